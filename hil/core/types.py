@@ -1,0 +1,64 @@
+"""Names shared by the plant and controller cores and the CAN contract.
+
+Axes follow ISO 8855: x forward, y left, z up; a positive yaw rate is counter-clockwise seen from
+above and a positive steering angle turns left. Internally everything is SI (rad, rad/s, m/s, N·m);
+the DBC carries degrees for angles, and only the service edge converts.
+"""
+
+from enum import IntEnum
+
+
+class Wheel(IntEnum):
+    """Index of a wheel in every length-4 array: front-left, front-right, rear-left, rear-right."""
+
+    FL = 0
+    FR = 1
+    RL = 2
+    RR = 3
+
+
+class Strategy(IntEnum):
+    """Controller strategy, as carried in CTRL_STATUS.Strategy."""
+
+    PASSIVE = 0
+    PROPOSED = 1
+    DYN = 2
+    MPC = 3
+
+
+class CtrlMode(IntEnum):
+    """Controller mode, as carried in CTRL_STATUS.CtrlMode."""
+
+    INIT = 0
+    NORMAL = 1
+    DEGRADED = 2
+    FAULT = 3
+
+
+class SteerModeRequest(IntEnum):
+    """Driver's steering-mode request, DRIVER_INPUT.SteerModeReq."""
+
+    AUTO = 0
+    CONVENTIONAL = 1
+    OBLIQUE = 2
+
+
+class PlantMode(IntEnum):
+    """Plant mode, PLANT_STATUS.PlantMode."""
+
+    IDLE = 0
+    RUNNING = 1
+    SAFE = 2
+    FINISHED = 3
+    FAULT = 4
+
+
+class Manoeuvre(IntEnum):
+    """Manoeuvre id, PLANT_STATUS.Manoeuvre."""
+
+    NONE = 0
+    ISO3888_1 = 1
+    ISO3888_2 = 2
+    SLALOM = 3
+    STEP_STEER = 4
+    SINE_DWELL = 5
