@@ -1,0 +1,317 @@
+"""Real-vcan checks in a QEMU guest (hil/qemu_vcan.py, deploy/vcan-up; DESIGN.md section 2).
+
+One guest boot (module-scoped) runs this file as a script (``guest-check``) and prints one JSON
+line the host-side tests assert on: links present, ``deploy/vcan-up`` run twice, a python-can
+socketcan exchange between two separate processes over vcan0, the environment the command saw,
+and a deliberate ``exit 3`` that must come back as the return code. A second, very short run
+checks that the host-side timeout kills QEMU. Without QEMU the guest tests are skipped, unless
+``HIL_REQUIRE_QEMU=1`` (CI) turns that into a failure.
+
+Host-only tests check the initramfs pieces against independent tools: the module load order
+against ``modprobe --show-depends`` and the cpio archive against ``cpio -t``.
+"""
+
+from __future__ import annotations
+
+import functools
+import gzip
+import json
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from hil import qemu_vcan  # noqa: E402
+
+N_FRAMES = 200
+CHECK_TAG = "HILCHECK "
+PROBE_VALUE = "a b 'c' $HOME \"d\" `x` ; \\ end"
+GUEST_EXIT = 3
+
+
+# --------------------------------------------------------------------------- guest side (script)
+
+
+def _flags(ifname: str) -> int:
+    return int(Path(f"/sys/class/net/{ifname}/flags").read_text(), 16)
+
+
+def _iface(ifname: str) -> dict:
+    sysfs = Path(f"/sys/class/net/{ifname}")
+    if not sysfs.exists():
+        return {"exists": False}
+    return {
+        "exists": True,
+        "up": bool(_flags(ifname) & 0x1),
+        "txqueuelen": int((sysfs / "tx_queue_len").read_text()),
+        "type": int((sysfs / "type").read_text()),  # ARPHRD_CAN = 280
+    }
+
+
+def _run(argv: list[str]) -> dict:
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=120, check=False)
+    return {"rc": proc.returncode, "out": proc.stdout + proc.stderr}
+
+
+def _guest_send() -> None:
+    import can
+
+    with can.Bus(interface="socketcan", channel="vcan0") as bus:
+        for seq in range(N_FRAMES):
+            bus.send(can.Message(arbitration_id=0x100 + (seq % 16), is_extended_id=False,
+                                 data=seq.to_bytes(2, "big") + bytes([0xA5] * 6)))  # fmt: skip
+            time.sleep(0.002)  # a paced sender, as a 10 ms cycle is: vcan drops for slow readers
+
+
+def _guest_recv() -> None:
+    import can
+
+    with can.Bus(interface="socketcan", channel="vcan0") as bus:
+        print("ready", flush=True)
+        got: list[list[int]] = []
+        deadline = time.monotonic() + 120
+        while len(got) < N_FRAMES and time.monotonic() < deadline:
+            msg = bus.recv(timeout=1.0)
+            if msg is not None:
+                got.append([msg.arbitration_id, int.from_bytes(msg.data[:2], "big"), len(msg.data),
+                            int(msg.is_extended_id), int(msg.is_error_frame)])  # fmt: skip
+        print(json.dumps({"frames": got}), flush=True)
+
+
+def _guest_exchange() -> dict:
+    py = sys.executable
+    me = str(Path(__file__).resolve())
+    recv = subprocess.Popen([py, me, "guest-recv"], stdout=subprocess.PIPE, text=True)
+    assert recv.stdout is not None
+    ready = recv.stdout.readline().strip()
+    send = subprocess.run([py, me, "guest-send"], capture_output=True, text=True, timeout=300, check=False)
+    out, _ = recv.communicate(timeout=300)
+    result = {"ready": ready, "send_rc": send.returncode, "send_err": send.stderr[-2000:],
+              "recv_rc": recv.returncode, "recv_pid": recv.pid, "send_pid": os.getpid()}  # fmt: skip
+    try:
+        result.update(json.loads(out))
+    except json.JSONDecodeError:
+        result["recv_raw"] = out[-2000:]
+    return result
+
+
+def _guest_check() -> None:
+    vcan_up = str(ROOT / "deploy" / "vcan-up")
+    report: dict = {"links": _run(["ip", "-o", "link"])["out"], "vcan0_at_start": _iface("vcan0")}
+    report["env"] = {k: os.environ.get(k) for k in ("HIL_PROBE", "TMPDIR", "HOME", "PYTHONDONTWRITEBYTECODE")}
+    report["cwd"] = os.getcwd()
+    t = time.perf_counter()
+    import can  # noqa: F401
+    import cantools  # noqa: F401
+    import numpy  # noqa: F401
+
+    report["import_s"] = time.perf_counter() - t
+    # vcan-up from scratch (vcan0 deleted), again on the existing interface, and with a name and
+    # txqueuelen of its own.
+    report["del"] = _run(["ip", "link", "del", "dev", "vcan0"])
+    report["after_del"] = _iface("vcan0")
+    report["vcan_up"] = []
+    for _ in range(2):
+        report["vcan_up"].append({**_run([vcan_up]), "iface": _iface("vcan0")})
+    report["vcan_up_named"] = {**_run([vcan_up, "--txqueuelen", "64", "hilcan7"]), "iface": _iface("hilcan7")}
+    report["vcan_up_not_vcan"] = _run([vcan_up, "lo"])
+    t = time.perf_counter()
+    report["exchange"] = _guest_exchange()
+    report["exchange_s"] = time.perf_counter() - t
+    print(CHECK_TAG + json.dumps(report), flush=True)
+
+
+# --------------------------------------------------------------------------- host side (pytest)
+
+@functools.cache
+def _available() -> tuple[bool, str]:
+    return qemu_vcan.available()
+
+
+def _need_qemu() -> None:
+    ok, reason = _available()
+    if ok:
+        return
+    if os.environ.get("HIL_REQUIRE_QEMU") == "1":
+        pytest.fail(f"HIL_REQUIRE_QEMU=1 but the QEMU vcan guest is unavailable: {reason}")
+    pytest.skip(f"QEMU vcan guest unavailable: {reason}")
+
+
+@pytest.fixture(scope="module")
+def guest() -> tuple[qemu_vcan.GuestResult, dict]:
+    _need_qemu()
+    me = Path(__file__).resolve()
+    command = (f"{shlex.quote(sys.executable)} {shlex.quote(str(me))} guest-check; "
+               f"echo \"guest-check rc=$?\"; exit {GUEST_EXIT}")  # fmt: skip
+    result = qemu_vcan.run_in_vcan_guest(command, timeout_s=420, env={"HIL_PROBE": PROBE_VALUE},
+                                         cwd=str(ROOT))  # fmt: skip
+    lines = [ln for ln in result.output.splitlines() if ln.startswith(CHECK_TAG)]
+    assert lines, f"guest-check printed no report:\n{result.output[-4000:]}"
+    report = json.loads(lines[-1][len(CHECK_TAG) :])
+    print(f"\nqemu guest: vcan0 up after {result.boot_s:.1f} s, total {result.total_s:.1f} s, "
+          f"import cantools+numpy+can {report['import_s']:.1f} s, "
+          f"exchange {report['exchange_s']:.1f} s")  # fmt: skip
+    return result, report
+
+
+@pytest.mark.qemu
+def test_guest_command_exit_code_propagates(guest):
+    result, _ = guest
+    assert "guest-check rc=0" in result.output, result.output[-4000:]
+    assert result.returncode == GUEST_EXIT
+    assert result.boot_s > 0 and result.total_s >= result.boot_s
+
+
+@pytest.mark.qemu
+def test_guest_has_only_lo_and_vcan0(guest):
+    _, report = guest
+    names = sorted(line.split(":")[1].strip().split("@")[0] for line in report["links"].splitlines() if line)
+    assert names == ["lo", "vcan0"], report["links"]
+    assert report["vcan0_at_start"] == {"exists": True, "up": True, "txqueuelen": 1000, "type": 280}
+
+
+@pytest.mark.qemu
+def test_guest_sees_env_cwd_and_writable_tmp(guest):
+    _, report = guest
+    assert report["env"] == {"HIL_PROBE": PROBE_VALUE, "TMPDIR": "/run", "HOME": "/run",
+                             "PYTHONDONTWRITEBYTECODE": "1"}  # fmt: skip
+    assert report["cwd"] == str(ROOT)
+
+
+@pytest.mark.qemu
+def test_vcan_up_is_idempotent_in_guest(guest):
+    _, report = guest
+    assert report["del"]["rc"] == 0 and report["after_del"] == {"exists": False}, report["del"]
+    up = {"exists": True, "up": True, "txqueuelen": 1000, "type": 280}
+    for run in report["vcan_up"]:
+        assert run["rc"] == 0, run["out"]
+        assert run["iface"] == up
+    named = report["vcan_up_named"]
+    assert named["rc"] == 0, named["out"]
+    assert named["iface"] == {"exists": True, "up": True, "txqueuelen": 64, "type": 280}
+    # An existing interface that is not vcan is left alone.
+    assert report["vcan_up_not_vcan"]["rc"] == 1
+    assert "not a vcan interface" in report["vcan_up_not_vcan"]["out"]
+
+
+@pytest.mark.qemu
+def test_python_can_socketcan_exchange_between_processes(guest):
+    _, report = guest
+    ex = report["exchange"]
+    assert ex["ready"] == "ready"
+    assert ex["send_rc"] == 0, ex["send_err"]
+    assert ex["recv_rc"] == 0, ex.get("recv_raw")
+    frames = ex["frames"]
+    assert len(frames) == N_FRAMES
+    assert [f[1] for f in frames] == list(range(N_FRAMES)), "frames lost or reordered"
+    assert [f[0] for f in frames] == [0x100 + (i % 16) for i in range(N_FRAMES)]
+    assert all(f[2:] == [8, 0, 0] for f in frames)
+
+
+@pytest.mark.qemu
+def test_timeout_kills_qemu():
+    _need_qemu()
+    result = qemu_vcan.run_in_vcan_guest("sleep 600", timeout_s=2.0)
+    assert result.returncode == qemu_vcan.RC_TIMEOUT
+    assert "timeout after 2 s" in result.output
+    assert result.total_s < 30
+    assert result.qemu_pid > 0
+    assert not Path(f"/proc/{result.qemu_pid}").exists(), "the timed-out qemu is still running"
+
+
+def test_vcan_up_fails_cleanly_without_kernel_can():
+    if Path("/proc/net/can").is_dir():
+        pytest.skip("this host kernel has CAN; the no-CAN path is exercised on CAN-less hosts only")
+    proc = subprocess.run([str(ROOT / "deploy" / "vcan-up")], capture_output=True, text=True, check=False)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "no CAN support" in proc.stderr
+    assert "hil bus up" in proc.stderr and "deploy/qemu/vcan-run" in proc.stderr
+
+
+@pytest.mark.parametrize("args", [["--help"], ["-h"]])
+def test_scripts_have_help(args):
+    for script in ("deploy/vcan-up", "deploy/qemu/vcan-run"):
+        proc = subprocess.run([str(ROOT / script), *args], capture_output=True, text=True, check=False)
+        assert proc.returncode == 0 and "usage:" in proc.stdout, proc.stderr
+
+
+def test_vcan_up_rejects_bad_arguments():
+    for args in (["--txqueuelen", "0"], ["--txqueuelen", "x"], ["bad/name"], ["--nope"],
+                 ["a_name_longer_than_15"]):  # fmt: skip
+        proc = subprocess.run([str(ROOT / "deploy" / "vcan-up"), *args], capture_output=True, text=True,
+                              check=False)  # fmt: skip
+        assert proc.returncode == 1, (args, proc.stderr)
+
+
+def test_module_order_matches_modprobe():
+    """Our modules.dep resolution gives the same insmod sequence as kmod's own resolver."""
+    if shutil.which("modprobe") is None:
+        pytest.skip("modprobe (kmod) not installed")
+    try:
+        kernel = qemu_vcan.find_kernel()
+    except qemu_vcan.QemuVcanError as exc:
+        pytest.skip(str(exc))
+    for mods in (["virtio_pci"], ["9pnet_virtio"], ["9p"], ["vcan"], ["can_raw"]):
+        proc = subprocess.run(["modprobe", "-S", kernel.version, "--show-depends", *mods],
+                              capture_output=True, text=True, check=True)  # fmt: skip
+        expected = [Path(line.split()[1]) for line in proc.stdout.splitlines() if line.startswith("insmod ")]
+        assert qemu_vcan.module_load_order(kernel.modules_dir, mods) == expected
+
+
+def test_module_order_resolves_shared_deps_once(tmp_path):
+    (tmp_path / "modules.dep").write_text(
+        "kernel/a.ko: kernel/c.ko kernel/b-x.ko\nkernel/b-x.ko: kernel/c.ko\nkernel/c.ko:\n"
+        "kernel/d.ko.xz: kernel/c.ko\n"
+    )
+    (tmp_path / "modules.builtin").write_text("kernel/e.ko\n")
+    order = qemu_vcan.module_load_order(tmp_path, ["a", "d", "e", "b_x"])
+    assert [p.name for p in order] == ["c.ko", "b-x.ko", "a.ko", "d.ko.xz"]
+    with pytest.raises(qemu_vcan.QemuVcanError, match="neither"):
+        qemu_vcan.module_load_order(tmp_path, ["nope"])
+
+
+def test_initramfs_is_a_valid_newc_archive(tmp_path):
+    if shutil.which("cpio") is None:
+        pytest.skip("cpio not installed")
+    ok, reason = _available()
+    if not ok:
+        pytest.skip(reason)
+    kernel = qemu_vcan.find_kernel()
+    blob = qemu_vcan.build_initramfs(kernel, "echo 'hi there'", "tok123", env={"A": "1"}, cwd="/tmp")
+    archive = gzip.decompress(blob)
+    listing = subprocess.run(["cpio", "-t", "-v"], input=archive, capture_output=True, check=True)
+    lines = listing.stdout.decode().splitlines()
+    names = {line.split()[-1] for line in lines if "->" not in line}
+    assert {"init", "bin/busybox", "dev/console", "hil/cmd", "hil/token", "hil/env.sh"} <= names
+    assert any(line.startswith("c") and line.rstrip().endswith("dev/console") for line in lines)
+    modules = sorted(n for n in names if n.startswith("hil/modules/"))
+    assert [m.split("-", 1)[1] for m in modules][-1] == "9p.ko"
+    out = tmp_path / "x"
+    out.mkdir()
+    subprocess.run(["cpio", "-i", "-d", "--no-absolute-filenames", "--quiet", "hil/*", "init"],
+                   input=archive, cwd=out, check=True)  # fmt: skip
+    assert (out / "hil" / "cmd").read_text() == "echo 'hi there'"
+    assert (out / "hil" / "env.sh").read_text() == "export A=1\n"
+    assert os.access(out / "init", os.X_OK)
+    with (out / "hil" / "modules" / modules[0].split("/")[-1]).open("rb") as fh:
+        assert fh.read(4) == b"\x7fELF"
+
+
+def test_initramfs_rejects_bad_env_names():
+    ok, reason = _available()
+    if not ok:
+        pytest.skip(reason)
+    with pytest.raises(ValueError, match="valid shell name"):
+        qemu_vcan.build_initramfs(qemu_vcan.find_kernel(), "true", "t", env={"A-B": "1"})
+
+
+if __name__ == "__main__":
+    {"guest-check": _guest_check, "guest-send": _guest_send, "guest-recv": _guest_recv}[sys.argv[1]]()
