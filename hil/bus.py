@@ -1,0 +1,180 @@
+"""Bus backends, chosen by configuration, with one python-can `BusABC` code path above them.
+
+- `socketcan`: a kernel CAN interface (default `vcan0`);
+- `hub`: the loopback hub (`hil.hub`), started on demand when nothing answers on its port;
+- `virtual`: python-can's in-process bus, for single-process runs and tests;
+- `auto`: socketcan when the interface exists and the kernel has CAN, else the hub.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import can
+
+from hil.hub import DEFAULT_HOST, DEFAULT_PORT, hub_reachable, hub_url, is_loopback
+
+
+class BusError(RuntimeError):
+    """A bus could not be opened; the message says why and what to do."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class BusConfig:
+    backend: str = "auto"
+    channel: str = "vcan0"
+    hub_host: str = DEFAULT_HOST
+    hub_port: int = DEFAULT_PORT
+    autostart_hub: bool = True
+    bitrate_bps: int = 500_000
+
+    def __post_init__(self):
+        if self.backend not in ("auto", *BACKENDS):
+            raise ValueError(f"unknown bus backend {self.backend!r}; choose from auto, {', '.join(BACKENDS)}")
+        if not 0 < self.hub_port < 65536:
+            raise ValueError(f"hub_port {self.hub_port} is not a TCP port")
+
+
+def kernel_has_can() -> bool:
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except (OSError, AttributeError):
+        return False
+    s.close()
+    return True
+
+
+def interface_exists(name: str) -> bool:
+    return os.path.exists(f"/sys/class/net/{name}")
+
+
+def resolve_backend(config: BusConfig) -> str:
+    if config.backend != "auto":
+        return config.backend
+    return "socketcan" if kernel_has_can() and interface_exists(config.channel) else "hub"
+
+
+class HubProcess:
+    """A hub this process started; stopped (by its PID) on close."""
+
+    def __init__(self, host: str, port: int, timeout_s: float = 10.0):
+        self.proc = subprocess.Popen([sys.executable, "-m", "hil.hub", "--host", host, "--port", str(port)],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.PIPE)
+        deadline = time.monotonic() + timeout_s
+        while not hub_reachable(host, port):
+            if self.proc.poll() is not None:
+                err = self.proc.stderr.read().decode(errors="replace").strip()
+                if hub_reachable(host, port):
+                    break  # another process won the race to start it
+                raise BusError(f"the CAN hub did not start on {host}:{port}: {err or 'exited'}")
+            if time.monotonic() > deadline:
+                self.close()
+                raise BusError(f"the CAN hub did not answer on {host}:{port} within {timeout_s:.0f} s")
+            time.sleep(0.05)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        if self.proc.stderr:
+            self.proc.stderr.close()
+
+
+def _open_socketcan(config: BusConfig) -> can.BusABC:
+    if not kernel_has_can():
+        raise BusError("this kernel has no CAN support (socket(AF_CAN) fails); use the loopback hub "
+                       "(--bus hub, `hil bus up`) or run inside the QEMU guest (deploy/qemu/vcan-run)")
+    if not interface_exists(config.channel):
+        raise BusError(f"CAN interface {config.channel!r} does not exist; create it with deploy/vcan-up")
+    return can.Bus(interface="socketcan", channel=config.channel)
+
+
+def _open_hub(config: BusConfig) -> can.BusABC:
+    if not is_loopback(config.hub_host):
+        raise BusError(f"hub host {config.hub_host!r} is not a loopback address")
+    try:
+        return can.Bus(interface="remote", channel=hub_url(config.hub_host, config.hub_port))
+    except (OSError, can.CanError) as exc:
+        raise BusError(f"cannot connect to the CAN hub at {hub_url(config.hub_host, config.hub_port)}: "
+                       f"{exc}; start it with `hil bus up`") from exc
+
+
+def _open_virtual(config: BusConfig) -> can.BusABC:
+    return can.Bus(interface="virtual", channel=config.channel)
+
+
+BACKENDS: dict[str, Callable[[BusConfig], can.BusABC]] = {
+    "socketcan": _open_socketcan,
+    "hub": _open_hub,
+    "virtual": _open_virtual,
+}
+
+
+class BusHandle:
+    """An open bus and whatever was started for it. Use as a context manager."""
+
+    def __init__(self, bus: can.BusABC, backend: str, hub: HubProcess | None = None):
+        self.bus = bus
+        self.backend = backend
+        self.hub = hub
+
+    def close(self) -> None:
+        try:
+            self.bus.shutdown()
+        finally:
+            if self.hub is not None:
+                self.hub.close()
+
+    def __enter__(self) -> BusHandle:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_bus(config: BusConfig | None = None) -> BusHandle:
+    config = config or BusConfig()
+    backend = resolve_backend(config)
+    hub = None
+    if backend == "hub" and config.autostart_hub and not hub_reachable(config.hub_host, config.hub_port):
+        if not is_loopback(config.hub_host):
+            raise BusError(f"hub host {config.hub_host!r} is not a loopback address")
+        hub = HubProcess(config.hub_host, config.hub_port)
+    try:
+        bus = BACKENDS[backend](config)
+    except BaseException:
+        if hub is not None:
+            hub.close()
+        raise
+    return BusHandle(bus, backend, hub)
+
+
+def add_bus_arguments(parser) -> None:
+    """The bus options every command that touches the bus takes."""
+    parser.add_argument("--bus", default="auto", choices=["auto", *BACKENDS],
+                        help="bus backend (default auto: socketcan if the interface exists, else the hub)")
+    parser.add_argument("--channel", default="vcan0", help="socketcan interface or virtual channel (default vcan0)")
+    parser.add_argument("--hub-host", default=DEFAULT_HOST, help=f"hub address (default {DEFAULT_HOST})")
+    parser.add_argument("--hub-port", type=int, default=DEFAULT_PORT, help=f"hub port (default {DEFAULT_PORT})")
+    parser.add_argument("--no-autostart-hub", action="store_true",
+                        help="fail instead of starting a hub when none answers")
+
+
+def bus_config_from_args(args) -> BusConfig:
+    return BusConfig(backend=args.bus, channel=args.channel, hub_host=args.hub_host, hub_port=args.hub_port,
+                     autostart_hub=not args.no_autostart_hub)

@@ -1,0 +1,236 @@
+"""`hil`: the command line of the HIL system. Every subcommand has --help."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+from hil import exchange, hub
+from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
+
+
+def _cmd_bus_up(args) -> int:
+    return hub.run(args)
+
+
+def _cmd_bus_monitor(args) -> int:
+    from hil.contract import load_codec
+    from hil.monitor import monitor
+
+    try:
+        handle = open_bus(bus_config_from_args(args))
+    except (BusError, ValueError) as exc:
+        print(f"hil bus monitor: {exc}", file=sys.stderr)
+        return 2
+    live = sys.stdout.isatty() and not args.once
+    duration = args.duration if args.duration is not None else (None if live else 2.0)
+    try:
+        with handle:
+            monitor(handle.bus, load_codec(), duration_s=duration, live=live)
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+def _cmd_bus_load(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from hil.contract import load_codec
+    from hil.core.busload import measured_load_pct, message_set_load
+
+    codec = load_codec()
+    rows = message_set_load(codec.specs.values(), args.bitrate)
+    total_worst = sum(r.load_worst_pct for r in rows)
+    total_nominal = sum(r.load_nominal_pct for r in rows)
+    if args.json:
+        print(json.dumps({"bitrate_bps": args.bitrate, "budget_pct": args.budget,
+                          "messages": [r.__dict__ for r in rows],
+                          "total_worst_pct": total_worst, "total_nominal_pct": total_nominal}))
+    else:
+        table = Table(title=f"Worst-case bus load at {args.bitrate / 1000:g} kbit/s (55 + 10·n bits per frame)")
+        for col in ("ID", "Message", "DLC", "Cycle ms", "Bits", "Worst %", "Unstuffed %"):
+            table.add_column(col, justify="left" if col == "Message" else "right", no_wrap=True)
+        for r in rows:
+            table.add_row(f"0x{r.frame_id:03X}", r.name, str(r.length), f"{r.cycle_ms:g}", str(r.bits_worst),
+                          f"{r.load_worst_pct:.2f}", f"{r.load_nominal_pct:.2f}")
+        table.add_section()
+        table.add_row("", "TOTAL", "", "", "", f"{total_worst:.2f}", f"{total_nominal:.2f}")
+        console = Console()
+        console.print(table)
+        verdict = "within" if total_worst <= args.budget else "OVER"
+        console.print(f"Total worst-case load {total_worst:.2f} % is {verdict} the {args.budget:g} % budget "
+                      f"({args.budget - total_worst:.2f} % left for XCP DAQ and events).")
+    if args.measure:
+        try:
+            handle = open_bus(bus_config_from_args(args))
+        except (BusError, ValueError) as exc:
+            print(f"hil bus load: {exc}", file=sys.stderr)
+            return 2
+        lengths = []
+        with handle:
+            end = time.monotonic() + args.measure
+            while (left := end - time.monotonic()) > 0:
+                msg = handle.bus.recv(min(left, 0.1))
+                if msg is not None:
+                    lengths.append(msg.dlc)
+        print(f"Measured over {args.measure:g} s: {len(lengths)} frames, worst-case load "
+              f"{measured_load_pct(lengths, args.measure, args.bitrate):.2f} %")
+    return 0 if total_worst <= args.budget else 3
+
+
+def _cmd_bus_dump(args) -> int:
+    try:
+        handle = open_bus(bus_config_from_args(args))
+    except (BusError, ValueError) as exc:
+        print(f"hil bus dump: {exc}", file=sys.stderr)
+        return 2
+    name = args.channel if handle.backend != "hub" else "hub0"
+    end = None if args.duration is None else time.monotonic() + args.duration
+    count = 0
+    out = sys.stdout
+    try:
+        with handle:
+            while end is None or time.monotonic() < end:
+                msg = handle.bus.recv(0.1)
+                if msg is None:
+                    continue
+                out.write(format_candump(msg, name))
+                count += 1
+                if args.count and count >= args.count:
+                    break
+    except KeyboardInterrupt:
+        pass
+    except BrokenPipeError:
+        return 0
+    out.flush()
+    return 0
+
+
+def format_candump(msg, interface: str) -> str:
+    """One frame in candump's -L log format: `(seconds.micros) iface ID#DATA`."""
+    ts = msg.timestamp or time.time()
+    ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
+    body = "R" if msg.is_remote_frame else msg.data.hex().upper()
+    return f"({ts:.6f}) {interface} {ident}#{body}\n"
+
+
+def _cmd_exchange(args) -> int:
+    return exchange.run(args)
+
+
+def _cmd_up(args) -> int:
+    """The main job, for now: the bus and a full-contract frame exchange between two processes."""
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    config = bus_config_from_args(args)
+    try:
+        handle = open_bus(config)
+    except (BusError, ValueError) as exc:
+        print(f"hil up: {exc}", file=sys.stderr)
+        return 2
+    procs: list[subprocess.Popen] = []
+    with handle:
+        where = (f"hub ws://{config.hub_host}:{config.hub_port}/" if handle.backend == "hub"
+                 else f"{handle.backend} {config.channel}")
+        console.print(f"[bold]hil up[/]: bus on {where}" + (" (started)" if handle.hub else ""))
+        common = ["--bus", handle.backend, "--channel", config.channel, "--hub-host", config.hub_host,
+                  "--hub-port", str(config.hub_port), "--no-autostart-hub", "--cycles", str(args.cycles)]
+        try:
+            for role in ("controller", "plant"):
+                procs.append(subprocess.Popen([sys.executable, "-m", "hil.exchange", "--role", role, *common],
+                                              stdout=subprocess.PIPE, text=True, start_new_session=True))
+                console.print(f"  started {role} (pid {procs[-1].pid})")
+                if role == "controller" and procs[-1].stdout.readline().strip() != "READY":
+                    console.print("hil up: the controller did not come up")
+                    return 1
+            console.print(f"  exchanging the full message set for {args.cycles} cycles of 10 ms; Ctrl-C stops")
+            reports = [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in procs]
+        except KeyboardInterrupt:
+            console.print("hil up: stopping")
+            return 130
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.terminate()
+                    try:
+                        p.wait(5)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+                        p.wait()
+    ok = True
+    for r in reports:
+        ok &= r["clean"]
+        line = (f"  {r['role']:<10} cycles {r['cycles_checked']}/{r['cycles_sent']} sent {r['frames_sent']} "
+                f"received {r['frames_received']} E2E errors {sum(r['e2e_errors'].values())} "
+                f"incomplete {r['incomplete_cycles']} misordered {r['misordered']}")
+        if r.get("rtt_p50_ms") is not None:
+            line += f" round trip p50 {r['rtt_p50_ms']:.2f} ms p99 {r['rtt_p99_ms']:.2f} ms"
+        console.print(line)
+    console.print("[green]exchange clean[/]" if ok else "[red]exchange NOT clean[/]")
+    return 0 if ok else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hil", description="Real-time HIL system for 4WS-4WD vehicles.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    up = sub.add_parser("up", help="start the stack and run the main job",
+                        description="Start the bus (vcan0 if present, else the loopback hub) and run the main "
+                                    "job: for now a full-contract frame exchange between a plant process and "
+                                    "a controller process.")
+    up.add_argument("--cycles", type=int, default=1000, help="cycles of 10 ms (default 1000)")
+    add_bus_arguments(up)
+    up.set_defaults(func=_cmd_up)
+
+    bus = sub.add_parser("bus", help="the CAN bus: hub, monitor, load, dump",
+                         description="Work with the CAN bus.")
+    bsub = bus.add_subparsers(dest="bus_command", required=True, metavar="SUBCOMMAND")
+
+    b_up = bsub.add_parser("up", help="run the loopback CAN hub in the foreground",
+                           description="Run the loopback CAN hub (python-can-remote over a virtual bus).")
+    hub.add_arguments(b_up)
+    b_up.set_defaults(func=_cmd_bus_up)
+
+    b_mon = bsub.add_parser("monitor", help="live table of frames, rates, signals and E2E errors",
+                            description="Show a live table of the frames on the bus (like cantools monitor).")
+    b_mon.add_argument("--duration", type=float, help="stop after this many seconds")
+    b_mon.add_argument("--once", action="store_true", help="collect for --duration (default 2 s), print once")
+    add_bus_arguments(b_mon)
+    b_mon.set_defaults(func=_cmd_bus_monitor)
+
+    b_load = bsub.add_parser("load", help="worst-case bus load of the contract at 500 kbit/s",
+                             description="Compute the worst-case bus load of the DBC's cyclic message set.")
+    b_load.add_argument("--bitrate", type=int, default=500_000, help="bit rate in bit/s (default 500000)")
+    b_load.add_argument("--budget", type=float, default=35.0, help="budget in percent (default 35); "
+                        "exit code 3 when the total exceeds it")
+    b_load.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    b_load.add_argument("--measure", type=float, metavar="S", help="also measure the bus for S seconds")
+    add_bus_arguments(b_load)
+    b_load.set_defaults(func=_cmd_bus_load)
+
+    b_dump = bsub.add_parser("dump", help="print frames in candump -L format",
+                             description="Print received frames in candump's -L log format.")
+    b_dump.add_argument("--duration", type=float, help="stop after this many seconds")
+    b_dump.add_argument("--count", type=int, help="stop after this many frames")
+    add_bus_arguments(b_dump)
+    b_dump.set_defaults(func=_cmd_bus_dump)
+
+    ex = sub.add_parser("exchange", help="speak the contract as the plant or the controller (transport check)",
+                        description=exchange.__doc__.splitlines()[0])
+    exchange.add_arguments(ex)
+    ex.set_defaults(func=_cmd_exchange)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

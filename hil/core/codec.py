@@ -1,0 +1,308 @@
+"""The CAN contract codec: strict encoding with E2E protection, and validating reception.
+
+`Codec` is built once from the DBC (see `hil.contract.load_codec`) and turns signal values into frame bytes,
+filling the alive counter and the CRC itself, so no caller ever handles them. `RxMonitor` is the receiving
+side: it validates every frame (ID, DLC, CRC, raw range, counter), holds the last good values per message,
+and follows opendbc's validity rules:
+
+- a frame that fails any check never updates the held values;
+- a message turns invalid after `MAX_CONSECUTIVE_BAD` consecutive bad frames;
+- a message times out after `TIMEOUT_PERIODS` of its cycle time without a good frame.
+
+Time is an input: every call that needs it takes `t_ns`, monotonic integer nanoseconds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from enum import Enum
+
+from cantools.database.can import Database, Message
+
+from .e2e import COUNTER_MODULO, counter_delta, e2e_crc
+
+MAX_CONSECUTIVE_BAD = 5
+TIMEOUT_PERIODS = 10
+
+
+class EncodeError(ValueError):
+    """A value cannot go on the bus: unknown message or signal, missing, non-finite or out of range."""
+
+
+class RxStatus(Enum):
+    OK = "ok"
+    UNKNOWN_ID = "unknown_id"
+    DLC = "dlc"
+    CRC = "crc"
+    RANGE = "range"
+    COUNTER_FREEZE = "counter_freeze"
+    COUNTER_JUMP = "counter_jump"
+
+
+@dataclass(frozen=True, kw_only=True)
+class SignalSpec:
+    name: str
+    scale: float
+    offset: float
+    minimum: float
+    maximum: float
+    raw_min: int
+    raw_max: int
+    unit: str
+
+    @property
+    def resolution(self) -> float:
+        return abs(self.scale)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MessageSpec:
+    name: str
+    frame_id: int
+    length: int
+    cycle_ns: int | None
+    sender: str
+    protected: bool
+    data_id: int
+    crc_signal: str | None
+    counter_signal: str | None
+    signals: tuple[SignalSpec, ...]
+
+    def signal(self, name: str) -> SignalSpec:
+        for spec in self.signals:
+            if spec.name == name:
+                return spec
+        raise KeyError(f"{self.name} has no signal {name!r}")
+
+
+def _attribute(message: Message, name: str, default):
+    attrs = message.dbc.attributes if message.dbc is not None else {}
+    return attrs[name].value if name in attrs else default
+
+
+def _signal_spec(signal) -> SignalSpec:
+    scale = float(signal.scale)
+    offset = float(signal.offset)
+    lo = float(signal.minimum) if signal.minimum is not None else None
+    hi = float(signal.maximum) if signal.maximum is not None else None
+    bits_lo = -(1 << (signal.length - 1)) if signal.is_signed else 0
+    bits_hi = (1 << (signal.length - 1)) - 1 if signal.is_signed else (1 << signal.length) - 1
+    if lo is None or hi is None or lo == hi:
+        raw_min, raw_max = bits_lo, bits_hi
+        lo, hi = bits_lo * scale + offset, bits_hi * scale + offset
+    else:
+        # A tiny tolerance: 30 / 0.01 is 2999.9999999999995 in binary floating point.
+        raw_min = max(bits_lo, math.ceil((lo - offset) / scale - 1e-6))
+        raw_max = min(bits_hi, math.floor((hi - offset) / scale + 1e-6))
+    return SignalSpec(name=signal.name, scale=scale, offset=offset, minimum=lo, maximum=hi,
+                      raw_min=raw_min, raw_max=raw_max, unit=signal.unit or "")
+
+
+def _message_spec(message: Message) -> MessageSpec:
+    protected = _attribute(message, "E2E_Protected", 1) == 1
+    crc = f"{message.name}_CRC"
+    counter = f"{message.name}_COUNTER"
+    names = {s.name for s in message.signals}
+    if protected and not {crc, counter} <= names:
+        raise ValueError(f"{message.name} is E2E protected but lacks {crc} or {counter}")
+    if protected and (message.get_signal_by_name(crc).start != 0 or message.get_signal_by_name(crc).length != 8):
+        raise ValueError(f"{message.name}: the CRC must be byte 0")
+    cycle_ms = message.cycle_time
+    return MessageSpec(
+        name=message.name,
+        frame_id=message.frame_id,
+        length=message.length,
+        cycle_ns=int(cycle_ms) * 1_000_000 if cycle_ms else None,
+        sender=message.senders[0] if message.senders else "",
+        protected=protected,
+        data_id=int(_attribute(message, "E2E_DataID", 0)),
+        crc_signal=crc if protected else None,
+        counter_signal=counter if protected else None,
+        signals=tuple(_signal_spec(s) for s in message.signals if not protected or s.name not in (crc, counter)),
+    )
+
+
+class Codec:
+    """Encoder for the contract. Holds the transmit alive counters, one per message."""
+
+    def __init__(self, db: Database):
+        self.db = db
+        self._messages: dict[str, Message] = {m.name: m for m in db.messages}
+        self.specs: dict[str, MessageSpec] = {m.name: _message_spec(m) for m in db.messages}
+        self.by_id: dict[int, MessageSpec] = {s.frame_id: s for s in self.specs.values()}
+        self._tx_counter: dict[str, int] = dict.fromkeys(self.specs, 0)
+
+    def spec(self, name: str) -> MessageSpec:
+        try:
+            return self.specs[name]
+        except KeyError:
+            raise EncodeError(f"unknown message {name!r}") from None
+
+    def sent_by(self, node: str) -> list[MessageSpec]:
+        """The cyclic protected messages `node` sends, in CAN-ID order."""
+        return sorted((s for s in self.specs.values() if s.sender == node and s.protected),
+                      key=lambda s: s.frame_id)
+
+    def encode(self, name: str, values: Mapping[str, float]) -> tuple[int, bytes]:
+        """Encode one frame strictly, with the next alive counter and the CRC. Returns (CAN ID, data)."""
+        spec = self.spec(name)
+        payload = dict(values)
+        for sig in spec.signals:
+            value = payload.get(sig.name)
+            if value is None:
+                raise EncodeError(f"{name}: signal {sig.name} missing")
+            if not math.isfinite(value):
+                raise EncodeError(f"{name}.{sig.name}: non-finite value {value!r}")
+            if not sig.minimum - 1e-9 <= value <= sig.maximum + 1e-9:
+                raise EncodeError(f"{name}.{sig.name} = {value!r} {sig.unit} is outside "
+                                  f"[{sig.minimum}, {sig.maximum}]")
+        if spec.protected:
+            counter = self._tx_counter[name]
+            self._tx_counter[name] = (counter + 1) % COUNTER_MODULO
+            payload[spec.counter_signal] = counter
+            payload[spec.crc_signal] = 0
+        try:
+            data = bytearray(self._messages[name].encode(payload, strict=True))
+        except Exception as exc:  # cantools raises EncodeError, bitstruct OverflowError, KeyError
+            raise EncodeError(f"{name}: {exc}") from exc
+        if spec.protected:
+            data[0] = e2e_crc(spec.data_id, data[1:])
+        return spec.frame_id, bytes(data)
+
+    def clamp(self, name: str, values: Mapping[str, float]) -> tuple[dict[str, float], bool]:
+        """Clamp values into the contract's ranges (for sensor edges). Returns (values, any_saturated).
+
+        Non-finite values are not clamped: they stay, and `encode` refuses them.
+        """
+        spec = self.spec(name)
+        out = dict(values)
+        saturated = False
+        for sig in spec.signals:
+            value = out.get(sig.name)
+            if value is None or not math.isfinite(value):
+                continue
+            if value < sig.minimum or value > sig.maximum:
+                out[sig.name] = min(max(value, sig.minimum), sig.maximum)
+                saturated = True
+        return out, saturated
+
+
+@dataclass(kw_only=True)
+class MessageState:
+    """Reception state of one message."""
+
+    spec: MessageSpec
+    values: dict[str, float] = field(default_factory=dict)
+    seen: bool = False
+    last_counter: int | None = None
+    last_good_ns: int | None = None
+    consecutive_bad: int = 0
+    timed_out: bool = False
+    good: int = 0
+    errors: dict[str, int] = field(default_factory=lambda: {s.value: 0 for s in RxStatus if s not in
+                                                             (RxStatus.OK, RxStatus.UNKNOWN_ID)})
+    timeouts: int = 0
+
+    @property
+    def valid(self) -> bool:
+        return self.seen and not self.timed_out and self.consecutive_bad < MAX_CONSECUTIVE_BAD
+
+
+@dataclass(frozen=True, slots=True)
+class RxResult:
+    status: RxStatus
+    name: str | None
+    values: dict[str, float] | None
+
+
+class RxMonitor:
+    """Validates received frames of the messages it watches and holds their last good values."""
+
+    def __init__(self, codec: Codec, watch: Iterable[str] | None = None):
+        self.codec = codec
+        names = list(watch) if watch is not None else [s.name for s in codec.specs.values() if s.protected]
+        self.states: dict[str, MessageState] = {n: MessageState(spec=codec.spec(n)) for n in names}
+        self._by_id = {codec.spec(n).frame_id: self.states[n] for n in names}
+        self._messages = {n: codec._messages[n] for n in names}
+        self.unknown_id = 0
+        self.unwatched = 0
+
+    def feed(self, frame_id: int, data: bytes | bytearray, t_ns: int) -> RxResult:
+        state = self._by_id.get(frame_id)
+        if state is None:
+            if frame_id in self.codec.by_id:
+                self.unwatched += 1
+            else:
+                self.unknown_id += 1
+            return RxResult(RxStatus.UNKNOWN_ID, None, None)
+        spec = state.spec
+        status, values = self._check(state, spec, data)
+        if status is RxStatus.OK:
+            state.values = values
+            state.seen = True
+            state.good += 1
+            state.last_good_ns = t_ns
+            state.consecutive_bad = 0
+            state.timed_out = False
+            return RxResult(status, spec.name, values)
+        state.errors[status.value] += 1
+        state.consecutive_bad += 1
+        return RxResult(status, spec.name, None)
+
+    def _check(self, state: MessageState, spec: MessageSpec, data) -> tuple[RxStatus, dict | None]:
+        if len(data) != spec.length:
+            return RxStatus.DLC, None
+        if spec.protected and e2e_crc(spec.data_id, data[1:]) != data[0]:
+            return RxStatus.CRC, None
+        raw = self._messages[spec.name].decode(bytes(data), decode_choices=False, scaling=False)
+        values = {}
+        for sig in spec.signals:
+            r = raw[sig.name]
+            if not sig.raw_min <= r <= sig.raw_max:
+                return RxStatus.RANGE, None
+            values[sig.name] = r * sig.scale + sig.offset
+        if spec.protected:
+            counter = raw[spec.counter_signal]
+            previous = state.last_counter
+            if previous is not None and not state.timed_out:
+                delta = counter_delta(previous, counter)
+                if delta == 0:
+                    return RxStatus.COUNTER_FREEZE, None
+                state.last_counter = counter
+                if delta != 1:
+                    return RxStatus.COUNTER_JUMP, None
+            state.last_counter = counter
+        return RxStatus.OK, values
+
+    def poll(self, t_ns: int) -> list[str]:
+        """Mark messages whose last good frame is older than TIMEOUT_PERIODS cycles; returns new timeouts."""
+        new = []
+        for state in self.states.values():
+            cycle = state.spec.cycle_ns
+            if not cycle or state.timed_out or state.last_good_ns is None:
+                continue
+            if t_ns - state.last_good_ns > TIMEOUT_PERIODS * cycle:
+                state.timed_out = True
+                state.timeouts += 1
+                new.append(state.spec.name)
+        return new
+
+    def valid(self, name: str) -> bool:
+        return self.states[name].valid
+
+    def all_valid(self, names: Iterable[str] | None = None) -> bool:
+        return all(self.states[n].valid for n in (names if names is not None else self.states))
+
+    def values(self, name: str) -> dict[str, float]:
+        return self.states[name].values
+
+    def error_totals(self) -> dict[str, int]:
+        totals = {s.value: 0 for s in RxStatus if s is not RxStatus.OK}
+        for state in self.states.values():
+            for key, n in state.errors.items():
+                totals[key] += n
+        totals[RxStatus.UNKNOWN_ID.value] = self.unknown_id
+        totals["timeout"] = sum(s.timeouts for s in self.states.values())
+        return totals

@@ -1,0 +1,48 @@
+"""End-to-end protection of CAN frames, in the manner of AUTOSAR E2E profile 1.
+
+Byte 0 of a protected frame is a CRC-8 SAE J1850 (polynomial 0x1D, initial value 0xFF, final XOR 0xFF,
+not reflected) computed over the message's 16-bit data ID (low byte, then high byte) followed by bytes
+1..n-1 of the frame. Folding the data ID into the CRC means a frame that arrives under the wrong CAN ID
+fails its check even when its bytes are intact. A 4-bit alive counter sits in the low nibble of byte 1.
+"""
+
+CRC8_POLY = 0x1D
+CRC8_INIT = 0xFF
+CRC8_XOROUT = 0xFF
+COUNTER_MODULO = 16
+
+
+def _make_table(poly: int) -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_TABLE = _make_table(CRC8_POLY)
+
+
+def crc8_j1850(data: bytes | bytearray, crc: int = CRC8_INIT) -> int:
+    """CRC-8 SAE J1850 of `data`; the check value of b"123456789" is 0x4B."""
+    table = _TABLE
+    for byte in data:
+        crc = table[crc ^ byte]
+    return crc ^ CRC8_XOROUT
+
+
+def e2e_crc(data_id: int, payload: bytes | bytearray) -> int:
+    """CRC of a protected frame: `payload` is the frame without its CRC byte (bytes 1..n-1)."""
+    table = _TABLE
+    crc = table[CRC8_INIT ^ (data_id & 0xFF)]
+    crc = table[crc ^ ((data_id >> 8) & 0xFF)]
+    for byte in payload:
+        crc = table[crc ^ byte]
+    return crc ^ CRC8_XOROUT
+
+
+def counter_delta(previous: int, current: int) -> int:
+    """Steps from `previous` to `current` on the wrapping alive counter (0 means repeated)."""
+    return (current - previous) % COUNTER_MODULO

@@ -1,0 +1,45 @@
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from hil.contract import load_codec
+from hil.hub import hub_reachable
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def codec():
+    return load_codec()
+
+
+@pytest.fixture
+def hub_port():
+    """A hub on a free loopback port, started as its own process and stopped (by PID) afterwards."""
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "hil.hub", "--port", str(port)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 10
+        while not hub_reachable("127.0.0.1", port):
+            assert proc.poll() is None, "hub exited at start"
+            assert time.monotonic() < deadline, "hub did not come up"
+            time.sleep(0.05)
+        yield port, proc
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()

@@ -1,0 +1,88 @@
+import can
+import pytest
+
+from hil.bus import BusConfig, BusError, kernel_has_can, open_bus, resolve_backend
+from hil.contract import load_codec
+from hil.core.codec import RxMonitor, RxStatus
+from hil.hub import hub_reachable, make_server
+from tests.conftest import free_port
+
+
+def test_virtual_backend_delivers_between_two_buses():
+    cfg = BusConfig(backend="virtual", channel="test-virtual-1")
+    with open_bus(cfg) as a, open_bus(cfg) as b:
+        a.bus.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
+        msg = b.bus.recv(1.0)
+        assert msg is not None and msg.arbitration_id == 0x123 and bytes(msg.data) == b"\x01\x02"
+        assert a.bus.recv(0.1) is None  # no echo to the sender
+
+
+def test_hub_is_started_on_demand_and_stopped_with_its_owner():
+    port = free_port()
+    cfg = BusConfig(backend="hub", hub_port=port)
+    with open_bus(cfg) as owner:
+        assert owner.hub is not None
+        with open_bus(cfg) as other:
+            assert other.hub is None  # already running: reused, not started twice
+            owner.bus.send(can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False))
+            assert other.bus.recv(2.0).arbitration_id == 0x100
+    assert not hub_reachable("127.0.0.1", port)
+
+
+def test_hub_without_autostart_fails_clearly():
+    with pytest.raises(BusError, match="hil bus up"):
+        open_bus(BusConfig(backend="hub", hub_port=free_port(), autostart_hub=False))
+
+
+def test_hub_refuses_non_loopback_addresses():
+    with pytest.raises(ValueError, match="non-loopback"):
+        make_server("0.0.0.0", free_port())
+    with pytest.raises(BusError, match="loopback"):
+        open_bus(BusConfig(backend="hub", hub_host="10.1.2.3", hub_port=free_port()))
+
+
+def test_unknown_backend_rejected():
+    with pytest.raises(ValueError, match="unknown bus backend"):
+        BusConfig(backend="udp_multicast")
+
+
+@pytest.mark.skipif(kernel_has_can(), reason="this kernel has CAN")
+def test_socketcan_without_kernel_can_is_a_clear_error_and_auto_picks_the_hub():
+    with pytest.raises(BusError, match="no CAN support"):
+        open_bus(BusConfig(backend="socketcan"))
+    assert resolve_backend(BusConfig()) == "hub"
+
+
+@pytest.mark.parametrize("corruption", ["crc", "dlc", "freeze", "jump", "unknown"])
+def test_corruptions_through_the_hub_are_detected(hub_port, corruption):
+    port, _ = hub_port
+    codec = load_codec()
+    values = {s.name: 0.5 for s in codec.spec("STEER_CMD").signals}
+    cfg = BusConfig(backend="hub", hub_port=port, autostart_hub=False)
+    with open_bus(cfg) as tx, open_bus(cfg) as rx_bus:
+        fid, good = codec.encode("STEER_CMD", values)
+        _, nxt = codec.encode("STEER_CMD", {k: 1.0 for k in values})
+        if corruption == "crc":
+            bad = (fid, bytes([nxt[0] ^ 0xFF]) + nxt[1:])
+        elif corruption == "dlc":
+            bad = (fid, nxt[:6])
+        elif corruption == "freeze":
+            bad = (fid, good)
+        elif corruption == "jump":
+            _, bad_data = codec.encode("STEER_CMD", {k: 1.0 for k in values})
+            bad = (fid, bad_data)
+        else:
+            bad = (0x3FF, nxt)
+        for frame_id, data in ((fid, good), bad):
+            tx.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        rx = RxMonitor(codec)
+        statuses = []
+        for t in range(2):
+            msg = rx_bus.bus.recv(2.0)
+            assert msg is not None
+            statuses.append(rx.feed(msg.arbitration_id, msg.data, t).status)
+        expected = {"crc": RxStatus.CRC, "dlc": RxStatus.DLC, "freeze": RxStatus.COUNTER_FREEZE,
+                    "jump": RxStatus.COUNTER_JUMP, "unknown": RxStatus.UNKNOWN_ID}[corruption]
+        assert statuses == [RxStatus.OK, expected]
+        assert rx.values("STEER_CMD") == pytest.approx(values)
+        assert sum(rx.error_totals().values()) == 1
