@@ -19,6 +19,8 @@ How a run goes:
    prints an end marker carrying the exit code. ``/init`` then powers the guest off.
 
 The guest has no network device at all (``-nodefaults -nic none``): only ``lo`` and ``vcan0``.
+Its root is read-only and ``/run``, ``/tmp`` and ``/dev/shm`` are its own tmpfs (host files in
+``/tmp`` are hidden); results come back as the command's output, or through ``writable_dir``.
 The markers carry a random token per run, so the command's output cannot forge them.
 
 Timing under TCG is about ten times slower than the host and jittery: use the guest for
@@ -32,11 +34,13 @@ Python API: :func:`run_in_vcan_guest`, :func:`available`. CLI::
 from __future__ import annotations
 
 import argparse
+import codecs
 import contextlib
 import dataclasses
 import gzip
 import io
 import lzma
+import math
 import os
 import re
 import secrets
@@ -63,6 +67,7 @@ __all__ = [
     "find_kernel",
     "main",
     "module_load_order",
+    "parse_console",
     "run_in_vcan_guest",
 ]
 
@@ -292,6 +297,11 @@ mount -t tmpfs -o mode=1777 shm $R/dev/shm || fail "mount /dev/shm"
 mount -t tmpfs -o mode=755 run $R/run || fail "mount /run"
 mount -t tmpfs -o mode=1777 tmp $R/tmp || fail "mount /tmp"
 cp -a /hil $R/run/hil || fail "copy of the guest files"
+if [ -s /hil/rwdir ]; then
+  W=$R$(cat /hil/rwdir)
+  mkdir -p "$W" 2>/dev/null
+  mount -t 9p -o trans=virtio,version=9p2000.L,msize=262144 hostrw "$W" || fail "mount of the writable dir"
+fi
 cp /bin/busybox $R/run/hil/busybox
 chroot $R /bin/sh /run/hil/guest.sh
 sync
@@ -331,6 +341,7 @@ def build_initramfs(
     *,
     env: Mapping[str, str] | None = None,
     cwd: str = "/",
+    writable_dir: str | None = None,
     busybox: Path | None = None,
 ) -> bytes:
     """The gzip-compressed newc initramfs that runs ``command`` in a vcan guest."""
@@ -353,6 +364,7 @@ def build_initramfs(
     archive.file("hil/token", token.encode())
     archive.file("hil/cmd", command.encode())
     archive.file("hil/cwd", cwd.encode())
+    archive.file("hil/rwdir", (writable_dir or "").encode())
     exports = "".join(f"export {k}={shlex.quote(v)}\n" for k, v in (env or {}).items())
     archive.file("hil/env.sh", exports.encode())
     return gzip.compress(archive.finish(), compresslevel=6)
@@ -375,7 +387,12 @@ def available() -> tuple[bool, str]:
     return True, f"qemu + kernel {kernel.version} with vcan + busybox"
 
 
-def _qemu_argv(kernel: KernelInfo, initrd: Path, memory_mb: int, smp: int) -> list[str]:
+def _qemu_argv(
+    kernel: KernelInfo, initrd: Path, memory_mb: int, smp: int, writable_dir: str | None = None
+) -> list[str]:
+    rw = [] if writable_dir is None else [
+        "-virtfs", f"local,path={writable_dir},mount_tag=hostrw,security_model=none,multidevs=remap",
+    ]  # fmt: skip
     return [
         QEMU,
         "-nodefaults",
@@ -391,6 +408,7 @@ def _qemu_argv(kernel: KernelInfo, initrd: Path, memory_mb: int, smp: int) -> li
         "-initrd", str(initrd),
         "-append", "console=ttyS0 quiet loglevel=1 panic=-1 mitigations=off",
         "-virtfs", "local,path=/,mount_tag=hostroot,security_model=none,readonly=on,multidevs=remap",
+        *rw,
     ]  # fmt: skip
 
 
@@ -410,6 +428,7 @@ def run_in_vcan_guest(
     cwd: str | None = None,
     smp: int = 1,
     on_output: Callable[[str], None] | None = None,
+    writable_dir: str | None = None,
 ) -> GuestResult:
     """Boot a guest with a real ``vcan0``, run ``command`` with ``/bin/sh -c`` in it, power off.
 
@@ -418,6 +437,11 @@ def run_in_vcan_guest(
     writable tmpfs, ``HOME`` and ``TMPDIR`` are ``/run`` and ``PYTHONDONTWRITEBYTECODE=1``.
     ``env`` is added on top; ``cwd`` defaults to the caller's working directory. ``on_output``
     is called with each chunk of serial output as it arrives (for live progress).
+
+    Nothing the guest writes reaches the host, except under ``writable_dir``: an existing host
+    directory shared read-write at the same path (for logs, recordings, reports). Note that the
+    guest's ``/tmp`` is its own tmpfs, so host files under ``/tmp`` are not visible in the guest
+    unless ``writable_dir`` is (or contains) them.
 
     The command's exit code is returned as :attr:`GuestResult.returncode`; :data:`RC_TIMEOUT` if
     ``timeout_s`` (wall time including boot) ran out, in which case QEMU is killed;
@@ -436,14 +460,21 @@ def run_in_vcan_guest(
     kernel = find_kernel()
     token = secrets.token_hex(8)
     workdir = os.path.abspath(cwd if cwd is not None else os.getcwd())
-    begin_mark = f"{_MARK} {token} BEGIN@@"
-    end_re = re.compile(rf"\n?{re.escape(_MARK)} {token} END (\d+)@@")
-    fail_re = re.compile(rf"{re.escape(_MARK)} {token} ((?:SETUP|INIT)-FAILED [^\n]*?)@@")
+    rw_dir = None
+    if writable_dir is not None:
+        rw_dir = os.path.realpath(writable_dir)
+        if not os.path.isdir(rw_dir):
+            raise ValueError(f"writable_dir {writable_dir!r} is not an existing directory")
+        if rw_dir == "/" or "," in rw_dir:
+            raise ValueError(f"writable_dir {writable_dir!r} cannot be shared (it is / or contains a comma)")
+    begin_mark = f"{_MARK} {token} BEGIN@@".encode()
+    end_mark = f"{_MARK} {token} END ".encode()
 
     with tempfile.TemporaryDirectory(prefix="hil-qemu-vcan-") as tmp:
         initrd = Path(tmp) / "initrd.gz"
-        initrd.write_bytes(build_initramfs(kernel, command, token, env=env, cwd=workdir))
-        argv = _qemu_argv(kernel, initrd, memory_mb, smp)
+        initrd.write_bytes(build_initramfs(kernel, command, token, env=env, cwd=workdir,
+                                           writable_dir=rw_dir))  # fmt: skip
+        argv = _qemu_argv(kernel, initrd, memory_mb, smp, rw_dir)
         t0 = time.monotonic()
         try:
             proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
@@ -451,6 +482,7 @@ def run_in_vcan_guest(
         except OSError as exc:
             raise QemuVcanError(f"cannot start {QEMU}: {exc}") from exc
         raw = bytearray()
+        decoder = codecs.getincrementaldecoder("utf-8")(errors="replace")
         boot_s = float("nan")
         timed_out = False
         end_seen_at: float | None = None
@@ -472,34 +504,42 @@ def run_in_vcan_guest(
                     chunk = proc.stdout.read()
                     if not chunk:
                         break
+                    scan_from = max(0, len(raw) - len(end_mark) - 16)
                     raw += chunk
                     if on_output is not None:
-                        on_output(chunk.decode(errors="replace"))
-                    if boot_s != boot_s and begin_mark.encode() in raw:
+                        on_output(decoder.decode(chunk))
+                    if math.isnan(boot_s) and begin_mark in raw:
                         boot_s = time.monotonic() - t0
-                    if end_seen_at is None and end_re.search(raw.decode(errors="replace")):
+                    if end_seen_at is None and raw.find(end_mark, scan_from) >= 0:
                         end_seen_at = time.monotonic()
         finally:
             _kill(proc)
         total_s = time.monotonic() - t0
 
     console = raw.decode(errors="replace").replace("\r\n", "\n")
-    result = _parse(console, begin_mark, end_re, fail_re, boot_s, total_s, timed_out, timeout_s,
-                    proc.returncode)  # fmt: skip
+    result = parse_console(console, token, boot_s=boot_s, total_s=total_s, timed_out=timed_out,
+                           timeout_s=timeout_s, qemu_rc=proc.returncode)  # fmt: skip
     return dataclasses.replace(result, qemu_pid=proc.pid)
 
 
-def _parse(
+def parse_console(
     console: str,
-    begin_mark: str,
-    end_re: re.Pattern[str],
-    fail_re: re.Pattern[str],
-    boot_s: float,
-    total_s: float,
-    timed_out: bool,
-    timeout_s: float,
-    qemu_rc: int | None,
+    token: str,
+    *,
+    boot_s: float = math.nan,
+    total_s: float = math.nan,
+    timed_out: bool = False,
+    timeout_s: float = math.nan,
+    qemu_rc: int | None = None,
 ) -> GuestResult:
+    """Split a guest's serial log (CRLF already folded) into the command's output and exit code.
+
+    Only markers carrying this run's ``token`` count; the output is what lies between the begin
+    marker and the end marker (less the newline the end marker is printed after).
+    """
+    begin_mark = f"{_MARK} {token} BEGIN@@"
+    end_re = re.compile(rf"\n{re.escape(_MARK)} {re.escape(token)} END (\d+)@@")
+    fail_re = re.compile(rf"{re.escape(_MARK)} {re.escape(token)} ((?:SETUP|INIT)-FAILED [^\n]*?)@@")
     begin = console.find(begin_mark + "\n")
     end = end_re.search(console, begin + 1 if begin >= 0 else 0)
     if begin >= 0 and end is not None:
@@ -541,6 +581,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--cwd", default=None, help="working directory in the guest (default: current)")
     parser.add_argument("--env", action="append", default=[], metavar="K=V",
                         help="extra environment variable (repeatable)")  # fmt: skip
+    parser.add_argument("--writable-dir", metavar="DIR", default=None,
+                        help="host directory shared read-write at the same path in the guest")  # fmt: skip
     parser.add_argument("--stream", action="store_true",
                         help="echo the whole serial console live to stderr while running")  # fmt: skip
     parser.add_argument("--check", action="store_true", help="only report whether the guest can run here")
@@ -568,7 +610,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         result = run_in_vcan_guest(command, timeout_s=args.timeout, memory_mb=args.memory, env=env,
-                                   cwd=args.cwd, smp=args.smp,
+                                   cwd=args.cwd, smp=args.smp, writable_dir=args.writable_dir,
                                    on_output=echo if args.stream else None)  # fmt: skip
     except (QemuVcanError, ValueError) as exc:
         print(f"qemu_vcan: {exc}", file=sys.stderr)

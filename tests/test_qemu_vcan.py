@@ -108,6 +108,8 @@ def _guest_check() -> None:
     report: dict = {"links": _run(["ip", "-o", "link"])["out"], "vcan0_at_start": _iface("vcan0")}
     report["env"] = {k: os.environ.get(k) for k in ("HIL_PROBE", "TMPDIR", "HOME", "PYTHONDONTWRITEBYTECODE")}
     report["cwd"] = os.getcwd()
+    report["root_writable"] = _run(["touch", str(ROOT / ".hil-guest-write-probe")])["rc"] == 0
+    Path(os.environ["HIL_SHARED"], "from-guest.txt").write_text("written in the guest\n")
     t = time.perf_counter()
     import can  # noqa: F401
     import cantools  # noqa: F401
@@ -146,13 +148,19 @@ def _need_qemu() -> None:
 
 
 @pytest.fixture(scope="module")
-def guest() -> tuple[qemu_vcan.GuestResult, dict]:
+def shared_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("guest-rw")
+
+
+@pytest.fixture(scope="module")
+def guest(shared_dir) -> tuple[qemu_vcan.GuestResult, dict]:
     _need_qemu()
     me = Path(__file__).resolve()
     command = (f"{shlex.quote(sys.executable)} {shlex.quote(str(me))} guest-check; "
                f"echo \"guest-check rc=$?\"; exit {GUEST_EXIT}")  # fmt: skip
-    result = qemu_vcan.run_in_vcan_guest(command, timeout_s=420, env={"HIL_PROBE": PROBE_VALUE},
-                                         cwd=str(ROOT))  # fmt: skip
+    env = {"HIL_PROBE": PROBE_VALUE, "HIL_SHARED": str(shared_dir)}
+    result = qemu_vcan.run_in_vcan_guest(command, timeout_s=420, env=env, cwd=str(ROOT),
+                                         writable_dir=str(shared_dir))  # fmt: skip
     lines = [ln for ln in result.output.splitlines() if ln.startswith(CHECK_TAG)]
     assert lines, f"guest-check printed no report:\n{result.output[-4000:]}"
     report = json.loads(lines[-1][len(CHECK_TAG) :])
@@ -184,6 +192,14 @@ def test_guest_sees_env_cwd_and_writable_tmp(guest):
     assert report["env"] == {"HIL_PROBE": PROBE_VALUE, "TMPDIR": "/run", "HOME": "/run",
                              "PYTHONDONTWRITEBYTECODE": "1"}  # fmt: skip
     assert report["cwd"] == str(ROOT)
+
+
+@pytest.mark.qemu
+def test_guest_root_is_read_only_and_writable_dir_reaches_host(guest, shared_dir):
+    _, report = guest
+    assert report["root_writable"] is False
+    assert not (ROOT / ".hil-guest-write-probe").exists()
+    assert (shared_dir / "from-guest.txt").read_text() == "written in the guest\n"
 
 
 @pytest.mark.qemu
@@ -311,6 +327,38 @@ def test_initramfs_rejects_bad_env_names():
         pytest.skip(reason)
     with pytest.raises(ValueError, match="valid shell name"):
         qemu_vcan.build_initramfs(qemu_vcan.find_kernel(), "true", "t", env={"A-B": "1"})
+
+
+def _console(token: str, body: str) -> str:
+    return (f"SeaBIOS\n[    1.0] noise\n\n@@HIL-QEMU {token} BEGIN@@\n{body}"
+            f"\n@@HIL-QEMU {token} END 7@@\n[    3.5] reboot: Power down\n")  # fmt: skip
+
+
+@pytest.mark.parametrize("body", ["", "one\n", "no newline", "a\n\nb\n\n", "x" * 5000])
+def test_parse_console_returns_exactly_the_command_output(body):
+    result = qemu_vcan.parse_console(_console("t0k", body), "t0k")
+    assert result.returncode == 7
+    assert result.output == body
+
+
+def test_parse_console_ignores_markers_with_another_token():
+    forged = "@@HIL-QEMU bad BEGIN@@\nfake\n@@HIL-QEMU bad END 0@@\nreal\n"
+    result = qemu_vcan.parse_console(_console("good", forged), "good")
+    assert (result.returncode, result.output) == (7, forged)
+
+
+def test_parse_console_reports_failures():
+    died = "\n@@HIL-QEMU t BEGIN@@\npartial output\n[ 9.0] Kernel panic - not syncing: Out of memory\n"
+    result = qemu_vcan.parse_console(died, "t")
+    assert result.returncode == qemu_vcan.RC_GUEST_FAILED
+    assert "died while running" in result.output and "partial output" in result.output
+    setup = "boom\n\n@@HIL-QEMU t SETUP-FAILED modprobe vcan@@\n"
+    result = qemu_vcan.parse_console(setup, "t")
+    assert result.returncode == qemu_vcan.RC_GUEST_FAILED
+    assert "guest setup failed: SETUP-FAILED modprobe vcan" in result.output
+    result = qemu_vcan.parse_console("SeaBIOS\n", "t", timed_out=True, timeout_s=5)
+    assert result.returncode == qemu_vcan.RC_TIMEOUT
+    assert "timeout after 5 s (the guest had not started the command)" in result.output
 
 
 if __name__ == "__main__":
