@@ -1,0 +1,208 @@
+"""The controller core: one ``step`` per 10 ms cycle, no I/O, no clock.
+
+``Controller.step(inputs, t_ns, inputs_valid) -> (ControllerCommands, ControllerTelemetry)``:
+1. Supervision: invalid inputs (``inputs_valid`` False, from the CAN codec's E2E/timeout checks) or any
+   non-finite input drop the controller to DEGRADED in the same cycle; it returns to NORMAL on the
+   ``recovery_cycles``-th (5) consecutive valid cycle, with the strategy's internal state reset.
+   DEGRADED output: front = delta_sw / i_w, rear 0, equal torques from a_x,req, yaw control off.
+2. Shared derivations: v_eff = max(v_x, v_min), i_w (8)-(11), delta_f, its rate, mu clamped, dt from t_ns.
+   Yaw control fades in linearly between v_min and 2 v_min (the 1/v_x model terms are meaningless at rest).
+3. The selected strategy (``core.strategies`` registry) computes wheel angles and torques.
+4. Final sanitiser: non-finite values are replaced with the safe pass-through value (flag bit 3), then
+   everything is clipped to the actuator limits (+-30 deg front, +-6 deg rear, +-1000 N*m; flag bit 4).
+Fault bits set here: ALLOCATION_FALLBACK, NONFINITE_OUTPUT_REPLACED, OUTPUT_CLIPPED; the service ORs in
+input E2E/timeout, deadline overrun and parameter-commit bits.
+Parameters: a ``ControllerParams`` snapshot, swapped only between cycles with ``set_params``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import fields
+
+from controller_svc.core.allocation import equal_split_torques
+from controller_svc.core.config import ControllerParams
+from controller_svc.core.steering_ratio import steering_ratio
+from controller_svc.core.strategies import ControlStrategy, CycleContext, strategy_class
+from controller_svc.core.types import ControllerCommands, ControllerInputs, ControllerTelemetry, FaultFlags, Quad
+from hil.core.types import CtrlMode, Strategy
+
+_NAN = float("nan")
+_TEL_DEFAULTS: dict[str, object] = {}
+for _f in fields(ControllerTelemetry):
+    if _f.name in ("t_ns", "mode", "strategy", "fault_flags"):
+        continue
+    if _f.type in ("bool",):
+        _TEL_DEFAULTS[_f.name] = False
+    elif _f.type in ("int",):
+        _TEL_DEFAULTS[_f.name] = -1 if _f.name in ("qp_status", "mpc_status") else 0
+    elif _f.type in ("Quad",):
+        _TEL_DEFAULTS[_f.name] = (0.0, 0.0, 0.0, 0.0)
+    else:
+        _TEL_DEFAULTS[_f.name] = 0.0
+_TEL_FIELDS = frozenset(_TEL_DEFAULTS)
+
+
+def _finite(x: float) -> bool:
+    return isinstance(x, int | float) and math.isfinite(x)
+
+
+def inputs_finite(i: ControllerInputs) -> bool:
+    scalars = (
+        i.v_x_mps, i.a_x_mps2, i.a_y_mps2, i.yaw_rate_radps, i.beta_rad, i.delta_sw_rad, i.delta_sw_rate_radps,
+        i.a_x_req_mps2, i.mu_est,
+    )
+    if not all(_finite(x) for x in scalars):
+        return False
+    for quad in (i.wheel_speed_radps, i.steer_actual_rad, i.torque_actual_nm):
+        if len(quad) != 4 or not all(_finite(x) for x in quad):
+            return False
+    return True
+
+
+class Controller:
+    """Global coordinated controller with run-time selectable strategy."""
+
+    def __init__(self, params: ControllerParams | None = None, strategy: str | Strategy = "proposed") -> None:
+        self.params = params if params is not None else ControllerParams()
+        self._strategy_cls = strategy_class(strategy)
+        self._strategy: ControlStrategy = self._strategy_cls(self.params)
+        self.mode = CtrlMode.INIT
+        self._valid_run = 0
+        self._last_t_ns: int | None = None
+
+    @property
+    def strategy_id(self) -> Strategy:
+        return self._strategy_cls.strategy_id
+
+    def set_strategy(self, strategy: str | Strategy) -> None:
+        """Switch strategy between cycles; the new one starts from a reset state."""
+        self._strategy_cls = strategy_class(strategy)
+        self._strategy = self._strategy_cls(self.params)
+
+    def set_params(self, params: ControllerParams) -> None:
+        """Apply a committed parameter snapshot between cycles (rebuilds solvers only when needed)."""
+        old = self.params
+        self.params = params
+        if old is params:
+            return
+        if (old.tyre != params.tyre or old.allocation != params.allocation or old.mpc != params.mpc):
+            self._strategy = self._strategy_cls(params)
+        else:
+            self._strategy.params = params
+
+    def reset(self) -> None:
+        self._strategy.reset()
+        self.mode = CtrlMode.INIT
+        self._valid_run = 0
+        self._last_t_ns = None
+
+    def _dt(self, t_ns: int) -> float:
+        ts = self.params.smc.sample_time_s
+        last = self._last_t_ns
+        self._last_t_ns = t_ns
+        if last is None:
+            return ts
+        dt = (t_ns - last) * 1e-9
+        return dt if 1e-4 <= dt <= 0.1 else ts
+
+    def step(
+        self, inputs: ControllerInputs, t_ns: int, inputs_valid: bool = True
+    ) -> tuple[ControllerCommands, ControllerTelemetry]:
+        p = self.params
+        finite = inputs_finite(inputs)
+        valid = bool(inputs_valid) and finite
+        dt = self._dt(t_ns)
+        if valid:
+            self._valid_run += 1
+        else:
+            self._valid_run = 0
+        if not valid:
+            self.mode = CtrlMode.DEGRADED
+        elif self.mode in (CtrlMode.INIT, CtrlMode.NORMAL):
+            self.mode = CtrlMode.NORMAL
+        elif self.mode is CtrlMode.DEGRADED and self._valid_run >= p.supervisor.recovery_cycles:
+            self._strategy.reset()
+            self.mode = CtrlMode.NORMAL
+
+        i_w, safe_steer, safe_torque = self._safe_outputs(inputs)
+        flags = FaultFlags.NONE
+        tel: dict[str, object] = dict(_TEL_DEFAULTS)
+        if self.mode is CtrlMode.NORMAL:
+            ctx = self._context(inputs, i_w, dt)
+            res = self._strategy.compute(ctx)
+            steer, torque = res.steer_rad, res.torque_nm
+            for k, v in res.telemetry.items():
+                if k in _TEL_FIELDS:
+                    tel[k] = v
+            if res.allocation_fallback:
+                flags |= FaultFlags.ALLOCATION_FALLBACK
+                tel["allocation_fallback"] = True
+        else:
+            steer, torque = safe_steer, safe_torque
+        steer, torque, replaced, clipped = self._sanitise(steer, torque, safe_steer, safe_torque)
+        if replaced:
+            flags |= FaultFlags.NONFINITE_OUTPUT_REPLACED
+        if clipped:
+            flags |= FaultFlags.OUTPUT_CLIPPED
+        tel["inputs_nonfinite"] = not finite
+        tel["output_replaced"] = replaced
+        tel["output_clipped"] = clipped
+        tel["steering_ratio"] = i_w
+        tel["delta_f_driver_rad"] = safe_steer[0]
+        telemetry = ControllerTelemetry(
+            t_ns=int(t_ns), mode=self.mode, strategy=self.strategy_id, fault_flags=flags, **tel
+        )
+        return ControllerCommands(steer_rad=steer, torque_nm=torque), telemetry
+
+    def _safe_outputs(self, i: ControllerInputs) -> tuple[float, Quad, Quad]:
+        """Pass-through steering and equal torque split, computed defensively from possibly bad inputs."""
+        p = self.params
+        v = i.v_x_mps if _finite(i.v_x_mps) else 0.0
+        i_w = steering_ratio(p.vehicle, p.steering_ratio, v)
+        d_sw = i.delta_sw_rad if _finite(i.delta_sw_rad) else 0.0
+        lim = p.limits.front_steer_limit_rad
+        d_f = min(max(d_sw / i_w, -lim), lim)
+        a_req = i.a_x_req_mps2 if _finite(i.a_x_req_mps2) else 0.0
+        try:
+            ws = tuple(w if _finite(w) else 0.0 for w in i.wheel_speed_radps)
+            ws = ws if len(ws) == 4 else (0.0, 0.0, 0.0, 0.0)
+        except TypeError:
+            ws = (0.0, 0.0, 0.0, 0.0)
+        torque = equal_split_torques(p.vehicle, p.motor, p.limits.torque_limit_nm, a_req, ws)  # type: ignore[arg-type]
+        return i_w, (d_f, d_f, 0.0, 0.0), torque
+
+    def _context(self, i: ControllerInputs, i_w: float, dt: float) -> CycleContext:
+        p = self.params
+        v_min = p.feedforward.min_speed_mps
+        v_eff = max(i.v_x_mps, v_min)
+        gain = min(max((i.v_x_mps - v_min) / v_min, 0.0), 1.0)
+        mu = min(max(i.mu_est, p.coordination.mu_min), p.coordination.mu_max)
+        return CycleContext(
+            inputs=i, params=p, v_eff_mps=v_eff, steering_ratio=i_w, delta_f_rad=i.delta_sw_rad / i_w,
+            delta_f_rate_radps=i.delta_sw_rate_radps / i_w, mu=mu, dt_s=dt, yaw_control_gain=gain,
+        )
+
+    def _sanitise(self, steer: Quad, torque: Quad, safe_steer: Quad, safe_torque: Quad
+                  ) -> tuple[Quad, Quad, bool, bool]:
+        lim = self.params.limits
+        steer_lims = (lim.front_steer_limit_rad, lim.front_steer_limit_rad,
+                      lim.rear_steer_limit_rad, lim.rear_steer_limit_rad)
+        replaced = clipped = False
+        s_out, t_out = [], []
+        for k in range(4):
+            s = steer[k]
+            if not _finite(s):
+                s, replaced = safe_steer[k], True
+            c = min(max(s, -steer_lims[k]), steer_lims[k])
+            if abs(c - s) > 1e-9:
+                clipped = True
+            s_out.append(float(c))
+            t = torque[k]
+            if not _finite(t):
+                t, replaced = safe_torque[k], True
+            c = min(max(t, -lim.torque_limit_nm), lim.torque_limit_nm)
+            if abs(c - t) > 1e-9:
+                clipped = True
+            t_out.append(float(c))
+        return (tuple(s_out), tuple(t_out), replaced, clipped)  # type: ignore[return-value]

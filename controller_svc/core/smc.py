@@ -1,0 +1,72 @@
+"""Discrete sliding-mode yaw-moment controller, eqs. (28)-(33), with a saturation boundary layer.
+
+Error e = [beta_e, omega_re] = [beta - beta_ref, omega_r - omega_r,ref] (rad, rad/s); input the corrective
+yaw moment Delta M_z (N*m). Error model (28), Euler discretisation of A0 with T_s:
+    e(k+1) = A_bar e(k) + B_bar Delta M_z,   A_bar = I + A0 T_s,   B_bar = [0, T_s / I_z]
+Sliding variable (29) s = c' omega_re + d beta_e and reaching law (31)
+    s(k+1) = (1 - lambda T_s) s(k) - epsilon T_s sat(s(k)),  sat of (32) with boundary layer Phi.
+Law, derived as ERRATA says (the printed (33) multiplies by c where it must divide and has a sign slip):
+    Delta M_z = I_z/(c' T_s) [(1 - lambda T_s) s - epsilon T_s sat(s)
+                              - c' (A_bar21 beta_e + A_bar22 omega_re) - d (A_bar11 beta_e + A_bar12 omega_re)]
+On the error model it was derived on this gives the reaching law exactly (test_smc.py).
+
+Table 4 gains (c = 0.1, d = 1), resolution: on the surface s = 0 the sideslip error obeys
+beta_e_dot = (A11 - (d/c') A12) beta_e with A11 = (k_f + k_r)/(m v) ~ -5.2 1/s and A12 ~ -1 at 25 m/s,
+so the loop is stable only if d/c' < |A11/A12| (~3.6 at 130 km/h, ~15.7 at 30 km/h). In SI, d/c = 10 and
+the loop diverges (demonstrated in test_smc.py). We read Table 4 in the units the paper reports its
+results in: c weights the yaw-rate error in deg/s and d the sideslip error in rad, i.e.
+c' = c * 180/pi = 5.73 s/rad and d/c' = 0.175; the surface pole is then A11 + 0.175 A12 < -3.4 1/s
+over 30-130 km/h, and the closed loop on the independent 2-DOF model is stable at mu 0.35 and 0.85 for
+every FWS/RWS/4WD split tried (test_smc.py). The store keeps c in 1/(deg/s) and d in 1/rad, so the
+calibration values stay the paper's 0.1 and 1; the literal SI reading is c = 0.1*pi/180 in those units.
+lambda = 10 1/s, epsilon = 0.35 1/s, Phi = 0.01, T_s = 0.01 s (Table 4, eq. (32)).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from controller_svc.core.config import SmcParams, VehicleParams
+from controller_svc.core.vehicle_model import system_matrix
+
+RAD_TO_DEG = 180.0 / math.pi
+
+
+class SmcOutput(NamedTuple):
+    delta_mz_nm: float
+    s: float
+    s_next_target: float
+
+
+def sat(s: float, phi: float) -> float:
+    """Eq. (32)."""
+    if s > phi:
+        return 1.0
+    if s < -phi:
+        return -1.0
+    return s / phi
+
+
+def sliding_variable(sp: SmcParams, beta_e: float, omega_re: float) -> float:
+    """Eq. (29) with c applied per deg/s and d per rad."""
+    return sp.c_yaw_rate_weight_s_per_deg * RAD_TO_DEG * omega_re + sp.d_sideslip_weight_per_rad * beta_e
+
+
+def smc_yaw_moment(sp: SmcParams, vp: VehicleParams, v_x: float, beta_e: float, omega_re: float) -> SmcOutput:
+    """The derived law; the result is saturated at ``max_yaw_moment_nm``."""
+    ts = sp.sample_time_s
+    c = sp.c_yaw_rate_weight_s_per_deg * RAD_TO_DEG
+    d = sp.d_sideslip_weight_per_rad
+    a0 = system_matrix(vp, v_x)
+    a11, a12 = 1.0 + a0.m11 * ts, a0.m12 * ts
+    a21, a22 = a0.m21 * ts, 1.0 + a0.m22 * ts
+    s = c * omega_re + d * beta_e
+    target = (1.0 - sp.reaching_gain_lambda_1ps * ts) * s - sp.switching_gain_epsilon_1ps * ts * sat(
+        s, sp.boundary_layer_phi
+    )
+    mz = vp.yaw_inertia_kgm2 / (c * ts) * (
+        target - c * (a21 * beta_e + a22 * omega_re) - d * (a11 * beta_e + a12 * omega_re)
+    )
+    lim = sp.max_yaw_moment_nm
+    return SmcOutput(min(max(mz, -lim), lim), s, target)

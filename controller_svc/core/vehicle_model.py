@@ -1,0 +1,92 @@
+"""2-DOF single-track model, eqs. (1)-(2), and the kinematic model, eqs. (3)-(7).
+
+States x = [beta (rad), omega_r (rad/s)]; inputs delta = [delta_f, delta_r] (rad); parameters from
+``VehicleParams`` with the paper's negative cornering stiffnesses (F_y = k*alpha, Table 2).
+
+    x_dot = A0 x + B0 delta                                                           (2)
+    A0 = [[(k_f+k_r)/(m v),  (a k_f - b k_r)/(m v^2) - 1],
+          [(a k_f - b k_r)/I_z, (a^2 k_f + b^2 k_r)/(I_z v)]]                           (1)
+    B0 = [[-k_f/(m v), -k_r/(m v)], [-a k_f/I_z, b k_r/I_z]]      (ERRATA: signs restored)
+
+A direct yaw moment M_z enters as [0, M_z/I_z]. Kinematic desired yaw rate (7):
+    omega_rd = v (tan delta_f - tan delta_r) cos(beta) / (a + b).
+All functions are scalar ``math`` (they run every 10 ms); the speed is floored by the caller.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from controller_svc.core.config import VehicleParams
+
+
+class Mat2(NamedTuple):
+    """Row-major 2x2 matrix [[m11, m12], [m21, m22]]."""
+
+    m11: float
+    m12: float
+    m21: float
+    m22: float
+
+
+def system_matrix(vp: VehicleParams, v_x: float) -> Mat2:
+    """A0 of eq. (1)-(2) at speed v_x (m/s, > 0)."""
+    m, a, b, iz = vp.mass_kg, vp.cog_to_front_axle_m, vp.cog_to_rear_axle_m, vp.yaw_inertia_kgm2
+    kf, kr = vp.cornering_stiffness_front_npr, vp.cornering_stiffness_rear_npr
+    return Mat2(
+        (kf + kr) / (m * v_x),
+        (a * kf - b * kr) / (m * v_x * v_x) - 1.0,
+        (a * kf - b * kr) / iz,
+        (a * a * kf + b * b * kr) / (iz * v_x),
+    )
+
+
+def input_matrix(vp: VehicleParams, v_x: float) -> Mat2:
+    """B0 of eq. (2) with ERRATA's signs: positive delta_f yaws left, positive delta_r alone yaws right."""
+    m, a, b, iz = vp.mass_kg, vp.cog_to_front_axle_m, vp.cog_to_rear_axle_m, vp.yaw_inertia_kgm2
+    kf, kr = vp.cornering_stiffness_front_npr, vp.cornering_stiffness_rear_npr
+    return Mat2(-kf / (m * v_x), -kr / (m * v_x), -a * kf / iz, b * kr / iz)
+
+
+def rear_steady_state_ratio(vp: VehicleParams, v_x: float) -> float:
+    """delta_r,s / delta_f of eq. (13) as corrected by ERRATA (zero steady-state sideslip).
+
+    delta_r,s = -[(a+b) b k_f k_r + a k_f m v^2] / [a (a+b) k_f k_r - b k_r m v^2] * delta_f
+    """
+    m, a, b = vp.mass_kg, vp.cog_to_front_axle_m, vp.cog_to_rear_axle_m
+    kf, kr = vp.cornering_stiffness_front_npr, vp.cornering_stiffness_rear_npr
+    big_l = a + b
+    v2 = v_x * v_x
+    num = big_l * b * kf * kr + a * kf * m * v2
+    den = a * big_l * kf * kr - b * kr * m * v2
+    return -num / den
+
+
+def steady_state_gains(vp: VehicleParams, v_x: float, rear_ratio: float) -> tuple[float, float]:
+    """Steady-state (beta, omega_r) per radian of delta_f with delta_r = rear_ratio * delta_f.
+
+    Solves 0 = A0 x + B0 [1, rear_ratio]^T in closed form (2x2).
+    """
+    am = system_matrix(vp, v_x)
+    bm = input_matrix(vp, v_x)
+    g1 = bm.m11 + bm.m12 * rear_ratio
+    g2 = bm.m21 + bm.m22 * rear_ratio
+    det = am.m11 * am.m22 - am.m12 * am.m21
+    beta = -(am.m22 * g1 - am.m12 * g2) / det
+    omega = -(-am.m21 * g1 + am.m11 * g2) / det
+    return beta, omega
+
+
+def stability_factor(vp: VehicleParams) -> float:
+    """K of omega/delta_f = v / (L (1 + K v^2)) for front steer only (k < 0 convention), s^2/m^2."""
+    big_l = vp.wheelbase_m
+    return (vp.mass_kg / (big_l * big_l)) * (
+        vp.cog_to_front_axle_m / vp.cornering_stiffness_rear_npr
+        - vp.cog_to_rear_axle_m / vp.cornering_stiffness_front_npr
+    )
+
+
+def kinematic_yaw_rate(vp: VehicleParams, v_x: float, delta_f: float, delta_r: float, beta: float) -> float:
+    """Eq. (7): the driver's desired yaw rate from the kinematic model (rad/s)."""
+    return v_x * (math.tan(delta_f) - math.tan(delta_r)) * math.cos(beta) / vp.wheelbase_m

@@ -1,0 +1,272 @@
+"""Parameter store: every tunable of ``controller_svc.core.config`` with name, unit, range, step and index.
+
+* Names are ``"<block>.<field>"`` (e.g. ``"smc.reaching_gain_lambda_1ps"``); ``index`` is the stable position
+  in ``parameter_specs()`` (blocks in ``BLOCK_TYPES`` order, fields in declaration order). XCP maps indices
+  to addresses, so new parameters are appended at the end of their block's dataclass, never inserted.
+* Writes are staged (``stage``) from any thread and validated at once (unknown name, wrong type, out of
+  range -> ``ParameterError`` naming parameter, value, range and unit). The controller calls ``commit()`` at
+  the start of a cycle: all staged values are applied together or, if any block then fails its
+  cross-field checks, none is (the staged set is discarded and the result says why). Each applied commit
+  bumps ``version`` (16 bits, wraps 65535 -> 0), which CTRL_STATUS.ParamVersion reports.
+* ``snapshot()`` returns the immutable ``ControllerParams`` of the current version: one consistent set per cycle.
+* Working page (what the controller uses) and reference page: ``copy_working_to_reference``,
+  ``copy_reference_to_working`` and ``revert`` (staged, applied by the next commit), ``diff``.
+* ``save_json`` / ``load_json``: load validates the whole file first; a bad file changes nothing.
+All public methods take the store's lock.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import threading
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from controller_svc.core.config import (
+    BLOCK_TYPES,
+    ControllerParams,
+    ParamBlock,
+    ParameterError,
+    check_value,
+)
+
+FILE_FORMAT = "hil4ws-controller-params"
+FILE_FORMAT_VERSION = 1
+PAGES = ("working", "reference")
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class ParameterSpec:
+    index: int
+    name: str
+    block: str
+    field: str
+    type: str
+    unit: str
+    default: float | int
+    min: float
+    max: float
+    step: float
+    description: str
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class CommitResult:
+    applied: bool
+    version: int
+    changed: tuple[str, ...]
+    error: str | None = None
+
+
+def _build_specs() -> tuple[ParameterSpec, ...]:
+    out = []
+    for cls in BLOCK_TYPES:
+        for f in fields(cls):
+            md = f.metadata
+            out.append(
+                ParameterSpec(
+                    index=len(out), name=f"{cls.BLOCK}.{f.name}", block=cls.BLOCK, field=f.name,
+                    type="int" if f.type in (int, "int") else "float", unit=md["unit"], default=f.default,
+                    min=md["min"], max=md["max"], step=md["step"], description=md["description"],
+                )
+            )
+    return tuple(out)
+
+
+_SPECS = _build_specs()
+_BY_NAME = {s.name: s for s in _SPECS}
+_BLOCK_BY_NAME = {cls.BLOCK: cls for cls in BLOCK_TYPES}
+# ControllerParams attribute holding each block, e.g. "smc" -> "smc".
+_ATTR_BY_BLOCK = {type(f.default_factory()).BLOCK: f.name for f in fields(ControllerParams)}
+
+
+def parameter_specs() -> tuple[ParameterSpec, ...]:
+    """All parameters in their stable index order."""
+    return _SPECS
+
+
+def _validate(name: str, value: Any) -> float | int:
+    spec = _BY_NAME.get(name)
+    if spec is None:
+        raise ParameterError(f"unknown parameter {name!r}")
+    check_value(spec.block, spec.field, spec.type, {"unit": spec.unit, "min": spec.min, "max": spec.max}, value)
+    return int(value) if spec.type == "int" else float(value)
+
+
+def _params_from_values(values: dict[str, float | int]) -> ControllerParams:
+    blocks: dict[str, ParamBlock] = {}
+    for block, cls in _BLOCK_BY_NAME.items():
+        kwargs = {f.name: values[f"{block}.{f.name}"] for f in fields(cls)}
+        blocks[_ATTR_BY_BLOCK[block]] = cls(**kwargs)
+    return ControllerParams.from_blocks(blocks)
+
+
+def _values_from_params(params: ControllerParams) -> dict[str, float | int]:
+    out: dict[str, float | int] = {}
+    for block in (getattr(params, a) for a in _ATTR_BY_BLOCK.values()):
+        for f in fields(block):
+            out[f"{block.BLOCK}.{f.name}"] = getattr(block, f.name)
+    return out
+
+
+class ParameterStore:
+    """Thread-safe calibration store; the controller thread commits and snapshots once per cycle."""
+
+    def __init__(self, params: ControllerParams | None = None) -> None:
+        self._lock = threading.RLock()
+        p = params if params is not None else ControllerParams()
+        self._working = _values_from_params(p)
+        self._reference = dict(self._working)
+        self._staged: dict[str, float | int] = {}
+        self._snapshot = p
+        self._version = 0
+
+    # --- introspection -------------------------------------------------------------------------
+    @staticmethod
+    def specs() -> tuple[ParameterSpec, ...]:
+        return _SPECS
+
+    @staticmethod
+    def spec(name_or_index: str | int) -> ParameterSpec:
+        if isinstance(name_or_index, int):
+            if not 0 <= name_or_index < len(_SPECS):
+                raise ParameterError(f"no parameter with index {name_or_index}")
+            return _SPECS[name_or_index]
+        try:
+            return _BY_NAME[name_or_index]
+        except KeyError:
+            raise ParameterError(f"unknown parameter {name_or_index!r}") from None
+
+    @property
+    def version(self) -> int:
+        with self._lock:
+            return self._version
+
+    def get(self, name: str, page: str = "working") -> float | int:
+        self.spec(name)
+        with self._lock:
+            return self._page(page)[name]
+
+    def values(self, page: str = "working") -> dict[str, float | int]:
+        with self._lock:
+            return dict(self._page(page))
+
+    def staged(self) -> dict[str, float | int]:
+        with self._lock:
+            return dict(self._staged)
+
+    def snapshot(self) -> ControllerParams:
+        """The committed parameter set (immutable) of the current version."""
+        with self._lock:
+            return self._snapshot
+
+    def block(self, cls: type[ParamBlock]) -> ParamBlock:
+        with self._lock:
+            return getattr(self._snapshot, _ATTR_BY_BLOCK[cls.BLOCK])
+
+    # --- writes --------------------------------------------------------------------------------
+    def stage(self, name: str, value: Any) -> None:
+        """Validate and stage one write; applied by the next ``commit``."""
+        v = _validate(name, value)
+        with self._lock:
+            self._staged[name] = v
+
+    def discard_staged(self) -> None:
+        with self._lock:
+            self._staged.clear()
+
+    def commit(self) -> CommitResult:
+        """Apply every staged write together, or none of them. Called at a cycle boundary."""
+        with self._lock:
+            if not self._staged:
+                return CommitResult(applied=False, version=self._version, changed=())
+            staged, self._staged = self._staged, {}
+            candidate = dict(self._working)
+            candidate.update(staged)
+            try:
+                params = _params_from_values(candidate)
+            except ParameterError as exc:
+                return CommitResult(applied=False, version=self._version, changed=(), error=str(exc))
+            changed = tuple(n for n in staged if self._working[n] != candidate[n])
+            self._working = candidate
+            self._snapshot = params
+            self._version = (self._version + 1) & 0xFFFF
+            return CommitResult(applied=True, version=self._version, changed=changed)
+
+    # --- pages ---------------------------------------------------------------------------------
+    def _page(self, page: str) -> dict[str, float | int]:
+        if page == "working":
+            return self._working
+        if page == "reference":
+            return self._reference
+        raise ValueError(f"unknown page {page!r}; pages are {PAGES}")
+
+    def copy_working_to_reference(self) -> None:
+        with self._lock:
+            self._reference = dict(self._working)
+
+    def copy_reference_to_working(self) -> None:
+        """Stage the whole reference page onto the working page (applied by the next commit)."""
+        with self._lock:
+            self._staged = dict(self._reference)
+
+    def revert(self, name: str) -> None:
+        """Stage the reference value of one parameter."""
+        self.spec(name)
+        with self._lock:
+            self._staged[name] = self._reference[name]
+
+    def diff(self) -> dict[str, tuple[float | int, float | int]]:
+        """Parameters whose working value differs from the reference: name -> (working, reference)."""
+        with self._lock:
+            return {n: (w, self._reference[n]) for n, w in self._working.items() if w != self._reference[n]}
+
+    # --- files ---------------------------------------------------------------------------------
+    def save_json(self, path: str | Path, page: str = "working") -> None:
+        with self._lock:
+            values = dict(self._page(page))
+            version = self._version
+        doc = {
+            "format": FILE_FORMAT, "format_version": FILE_FORMAT_VERSION, "page": page,
+            "param_version": version, "parameters": {s.name: values[s.name] for s in _SPECS},
+        }
+        path = Path(path)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                json.dump(doc, fh, indent=2)
+                fh.write("\n")
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    def load_json(self, path: str | Path, page: str = "working") -> int:
+        """Load a file into a page after validating all of it; working-page values are staged.
+
+        Returns the number of parameters in the file. Raises ParameterError (nothing changed) on any
+        problem: unreadable JSON, wrong format, unknown names, bad types or ranges, inconsistent blocks.
+        """
+        self._page(page)
+        try:
+            doc = json.loads(Path(path).read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise ParameterError(f"cannot read parameter file {path}: {exc}") from exc
+        if not isinstance(doc, dict) or doc.get("format") != FILE_FORMAT:
+            raise ParameterError(f"{path}: not a {FILE_FORMAT} file")
+        params = doc.get("parameters")
+        if not isinstance(params, dict):
+            raise ParameterError(f"{path}: 'parameters' must be an object")
+        values = {name: _validate(name, value) for name, value in params.items()}
+        with self._lock:
+            base = dict(self._page(page))
+            base.update(values)
+            _params_from_values(base)
+            if page == "working":
+                self._staged = values
+            else:
+                self._reference = base
+        return len(values)
