@@ -1,0 +1,125 @@
+"""Transport round-trip benchmark: one 8-byte frame ping-ponged between two processes over the loopback hub,
+against a raw TCP ping-pong of the same size between two processes on loopback in the same run.
+vcan is measured too where the kernel has it (on a kernel without CAN it is reported as unavailable;
+under QEMU/TCG timing means nothing, so the guest is not used here).
+
+    python benchmarks/bench_transport.py [--n 2000]
+"""
+
+import argparse
+import multiprocessing as mp
+import socket
+import statistics
+import time
+
+import can
+
+from hil.bus import BusConfig, HubProcess, interface_exists, kernel_has_can, open_bus
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _echo_can(config: BusConfig, ready, n: int) -> None:
+    with open_bus(config) as h:
+        ready.set()
+        for _ in range(n):
+            msg = h.bus.recv(10)
+            if msg is None:
+                return
+            h.bus.send(can.Message(arbitration_id=msg.arbitration_id + 1, data=msg.data, is_extended_id=False))
+
+
+def bench_can(config: BusConfig, n: int) -> list[float]:
+    ctx = mp.get_context("spawn")
+    ready = ctx.Event()
+    peer = ctx.Process(target=_echo_can, args=(config, ready, n + 50))
+    peer.start()
+    try:
+        ready.wait(20)
+        time.sleep(0.3)
+        rtts = []
+        with open_bus(config) as h:
+            for i in range(n + 50):
+                t0 = time.perf_counter_ns()
+                h.bus.send(can.Message(arbitration_id=0x100, data=bytes([i & 0xFF] * 8), is_extended_id=False))
+                reply = h.bus.recv(5)
+                if reply is None:
+                    raise RuntimeError("no echo")
+                if i >= 50:
+                    rtts.append((time.perf_counter_ns() - t0) / 1e6)
+        return rtts
+    finally:
+        peer.join(10)
+        if peer.is_alive():
+            peer.kill()
+
+
+def _echo_tcp(port: int, ready, n: int) -> None:
+    srv = socket.create_server(("127.0.0.1", port))
+    ready.set()
+    conn, _ = srv.accept()
+    conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    for _ in range(n):
+        data = conn.recv(16)
+        if not data:
+            break
+        conn.sendall(data)
+    conn.close()
+    srv.close()
+
+
+def bench_tcp(n: int) -> list[float]:
+    ctx = mp.get_context("spawn")
+    ready = ctx.Event()
+    port = free_port()
+    peer = ctx.Process(target=_echo_tcp, args=(port, ready, n + 50))
+    peer.start()
+    ready.wait(20)
+    s = socket.create_connection(("127.0.0.1", port))
+    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    rtts = []
+    for i in range(n + 50):
+        t0 = time.perf_counter_ns()
+        s.sendall(b"\0" * 16)
+        s.recv(16)
+        if i >= 50:
+            rtts.append((time.perf_counter_ns() - t0) / 1e6)
+    s.close()
+    peer.join(10)
+    return rtts
+
+
+def summary(label: str, rtts: list[float]) -> float:
+    rtts = sorted(rtts)
+    p50 = statistics.median(rtts)
+    p99 = rtts[int(0.99 * (len(rtts) - 1))]
+    print(f"{label:<28} p50 {p50:7.3f} ms   p99 {p99:7.3f} ms   max {rtts[-1]:7.3f} ms   (n={len(rtts)})")
+    return p50
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=2000, help="round trips per transport")
+    args = parser.parse_args()
+
+    ref = summary("raw TCP loopback (reference)", bench_tcp(args.n))
+    port = free_port()
+    hub = HubProcess("127.0.0.1", port)
+    try:
+        hub_p50 = summary("hub (python-can-remote)", bench_can(BusConfig(backend="hub", hub_port=port), args.n))
+    finally:
+        hub.close()
+    print(f"ratio hub/raw TCP p50: {hub_p50 / ref:.1f}")
+    if kernel_has_can() and interface_exists("vcan0"):
+        vcan_p50 = summary("socketcan vcan0", bench_can(BusConfig(backend="socketcan"), args.n))
+        print(f"ratio vcan/raw TCP p50: {vcan_p50 / ref:.1f}")
+    else:
+        print("socketcan vcan0: unavailable (this kernel has no CAN)")
+
+
+if __name__ == "__main__":
+    main()

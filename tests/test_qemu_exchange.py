@@ -1,0 +1,68 @@
+"""Acceptance (b): the plant and controller processes exchange the full message set over a real vcan0.
+
+The kernel here has no CAN, so the exchange runs inside a QEMU guest booted on Debian's kernel with this
+machine's root shared read-only (hil.qemu_vcan). Under TCG the guest is about ten times slower, so the
+10 ms pace is not held there; what this checks is function: every frame arrives, decodes, passes E2E,
+in order, over the kernel's own CAN stack. Skipped without QEMU unless HIL_REQUIRE_QEMU=1 (CI).
+"""
+
+import json
+import os
+import shlex
+import sys
+
+import pytest
+
+from hil import qemu_vcan
+from tests.conftest import ROOT
+
+CYCLES = 1000
+
+
+def _require_guest():
+    ok, why = qemu_vcan.available()
+    if not ok:
+        if os.environ.get("HIL_REQUIRE_QEMU") == "1":
+            pytest.fail(f"HIL_REQUIRE_QEMU=1 but the QEMU guest is unavailable: {why}")
+        pytest.skip(why)
+
+
+@pytest.mark.qemu
+@pytest.mark.slow
+def test_two_processes_exchange_1000_cycles_over_real_vcan0():
+    _require_guest()
+    py = shlex.quote(sys.executable)
+    script = f"""
+set -e
+cd {shlex.quote(ROOT)}
+{py} -m hil.exchange --role controller --bus socketcan --channel vcan0 --cycles {CYCLES} \
+    --idle-timeout 60 > /run/ctrl.out &
+cpid=$!
+i=0
+until grep -q READY /run/ctrl.out 2>/dev/null; do
+  i=$((i+1)); [ $i -lt 1200 ] || {{ echo "controller never ready"; exit 9; }}; sleep 0.1
+done
+{py} -m hil.exchange --role plant --bus socketcan --channel vcan0 --cycles {CYCLES} > /run/plant.out || true
+wait $cpid || true
+echo "PLANT_REPORT $(tail -n 1 /run/plant.out)"
+echo "CTRL_REPORT $(tail -n 1 /run/ctrl.out)"
+"""
+    result = qemu_vcan.run_in_vcan_guest(script, timeout_s=900)
+    assert result.returncode == 0, result.output[-3000:]
+    reports = {}
+    for line in result.output.splitlines():
+        for tag in ("PLANT_REPORT ", "CTRL_REPORT "):
+            if line.startswith(tag):
+                reports[tag.strip()] = json.loads(line[len(tag):])
+    assert set(reports) == {"PLANT_REPORT", "CTRL_REPORT"}, result.output[-3000:]
+    plant, ctrl = reports["PLANT_REPORT"], reports["CTRL_REPORT"]
+    for r in (plant, ctrl):
+        assert r["backend"] == "socketcan"
+        assert r["errors"] == [] and r["clean"], r
+        assert r["cycles_checked"] == CYCLES and r["cycles_sent"] == CYCLES
+        assert r["incomplete_cycles"] == 0 and r["misordered"] == 0 and r["value_mismatches"] == 0
+        assert not any(r["e2e_errors"].values())
+    assert ctrl["frames_received"] == 7 * CYCLES
+    assert plant["frames_received"] == 4 * CYCLES
+    print(f"guest boot {result.boot_s:.1f} s, total {result.total_s:.1f} s, "
+          f"round trip p50 {plant['rtt_p50_ms']} ms (TCG)")
