@@ -65,6 +65,7 @@ __all__ = [
     "available",
     "build_initramfs",
     "find_kernel",
+    "is_static_elf",
     "main",
     "module_load_order",
     "parse_console",
@@ -229,16 +230,30 @@ def _read_module(path: Path) -> bytes:
     return data
 
 
+def is_static_elf(path: Path) -> bool:
+    """Whether ``path`` is a 64-bit little-endian ELF without a program interpreter (PT_INTERP).
+
+    The initramfs has no C library, so only a statically linked busybox can run there.
+    """
+    with path.open("rb") as fh:
+        head = fh.read(64)
+        if len(head) < 64 or head[:4] != b"\x7fELF" or head[4] != 2 or head[5] != 1:
+            return False
+        phoff = int.from_bytes(head[32:40], "little")
+        phentsize = int.from_bytes(head[54:56], "little")
+        phnum = int.from_bytes(head[56:58], "little")
+        fh.seek(phoff)
+        table = fh.read(phentsize * phnum)
+    pt_interp = 3
+    return all(int.from_bytes(table[i : i + 4], "little") != pt_interp
+               for i in range(0, len(table), phentsize))  # fmt: skip
+
+
 def _find_busybox() -> Path:
     for candidate in BUSYBOX_CANDIDATES:
-        if candidate.is_file() and os.access(candidate, os.X_OK):
-            probe = subprocess.run(
-                ["file", "-b", str(candidate)], capture_output=True, text=True, check=False
-            ) if shutil.which("file") else None
-            if probe is not None and probe.returncode == 0 and "dynamically linked" in probe.stdout:
-                continue
+        if candidate.is_file() and os.access(candidate, os.X_OK) and is_static_elf(candidate):
             return candidate
-    raise QemuVcanError("no static busybox (/bin/busybox): install Debian's busybox-static")
+    raise QemuVcanError("no statically linked busybox at /bin/busybox: install Debian's busybox-static")
 
 
 class _Cpio:

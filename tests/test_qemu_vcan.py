@@ -361,5 +361,22 @@ def test_parse_console_reports_failures():
     assert "timeout after 5 s (the guest had not started the command)" in result.output
 
 
+def test_static_elf_detection_agrees_with_file(tmp_path):
+    """Our PT_INTERP check against file(1)'s verdict on the host's binaries."""
+    if shutil.which("file") is None:
+        pytest.skip("file(1) not installed")
+    candidates = [Path(p) for p in ("/bin/busybox", "/bin/ls", "/usr/bin/env", sys.executable)]
+    checked = 0
+    for path in (p.resolve() for p in candidates if p.exists()):
+        verdict = subprocess.run(["file", "-b", str(path)], capture_output=True, text=True, check=True).stdout
+        if "ELF 64-bit LSB" not in verdict:
+            continue
+        assert qemu_vcan.is_static_elf(path) == ("statically linked" in verdict), (path, verdict)
+        checked += 1
+    assert checked >= 2
+    (tmp_path / "script").write_text("#!/bin/sh\n")
+    assert not qemu_vcan.is_static_elf(tmp_path / "script")
+
+
 if __name__ == "__main__":
     {"guest-check": _guest_check, "guest-send": _guest_send, "guest-recv": _guest_recv}[sys.argv[1]]()
