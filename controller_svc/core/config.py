@@ -176,6 +176,10 @@ class SmcParams(ParamBlock):
     max_yaw_moment_nm: float = _p(
         8000.0, unit="N*m", lo=0.0, hi=20000.0, step=100.0, desc="saturation of the requested Delta M_z"
     )
+    drift_compensation: float = _p(
+        1.0, unit="-", lo=0.0, hi=1.0, step=0.05,
+        desc="gain of the reference-drift (equivalent control) term; 0 = ERRATA's law of (33) exactly",
+    )
 
     def _check_consistency(self) -> None:
         if self.reaching_gain_lambda_1ps * self.sample_time_s >= 1.0:

@@ -8,7 +8,16 @@ Sliding variable (29) s = c' omega_re + d beta_e and reaching law (31)
 Law, derived as ERRATA says (the printed (33) multiplies by c where it must divide and has a sign slip):
     Delta M_z = I_z/(c' T_s) [(1 - lambda T_s) s - epsilon T_s sat(s)
                               - c' (A_bar21 beta_e + A_bar22 omega_re) - d (A_bar11 beta_e + A_bar12 omega_re)]
-On the error model it was derived on this gives the reaching law exactly (test_smc.py).
+On the error model it was derived on this gives the reaching law exactly (test_ctrl_smc.py).
+
+Deviation (``drift_compensation``, default 1): (28) assumes the reference is an equilibrium under the
+feedforward. It is not in general: the true error dynamics carry the drift w = T_s (A0 x_ref + B0 delta_ff)
+(delta_ff = the feedforward wheel angles actually commanded). Without it the law holds a steady s offset
+of about (c' w_2 + d w_1)/(T_s (lambda + epsilon/Phi)) and, below ~60 km/h where the natural yaw decay
+(A22 T_s) is faster than the reaching law's (lambda T_s), the moment even pushes the error the wrong way
+(measured: 'dyn' at 30 km/h ended at twice its reference yaw rate). The drift term is the equivalent-control
+part of the same derivation done on the full model: ``- k T_s (c' w_omega + d w_beta) I_z/(c' T_s)``; with
+k = 0 the law is ERRATA's exactly. The reference's own rate is not fed forward (it is not measured).
 
 Table 4 gains (c = 0.1, d = 1), resolution: on the surface s = 0 the sideslip error obeys
 beta_e_dot = (A11 - (d/c') A12) beta_e with A11 = (k_f + k_r)/(m v) ~ -5.2 1/s and A12 ~ -1 at 25 m/s,
@@ -17,7 +26,7 @@ the loop diverges (demonstrated in test_smc.py). We read Table 4 in the units th
 results in: c weights the yaw-rate error in deg/s and d the sideslip error in rad, i.e.
 c' = c * 180/pi = 5.73 s/rad and d/c' = 0.175; the surface pole is then A11 + 0.175 A12 < -3.4 1/s
 over 30-130 km/h, and the closed loop on the independent 2-DOF model is stable at mu 0.35 and 0.85 for
-every FWS/RWS/4WD split tried (test_smc.py). The store keeps c in 1/(deg/s) and d in 1/rad, so the
+every FWS/RWS/4WD split tried (test_ctrl_smc.py). The store keeps c in 1/(deg/s) and d in 1/rad, so the
 calibration values stay the paper's 0.1 and 1; the literal SI reading is c = 0.1*pi/180 in those units.
 lambda = 10 1/s, epsilon = 0.35 1/s, Phi = 0.01, T_s = 0.01 s (Table 4, eq. (32)).
 """
@@ -28,7 +37,7 @@ import math
 from typing import NamedTuple
 
 from controller_svc.core.config import SmcParams, VehicleParams
-from controller_svc.core.vehicle_model import system_matrix
+from controller_svc.core.vehicle_model import input_matrix, system_matrix
 
 RAD_TO_DEG = 180.0 / math.pi
 
@@ -53,8 +62,26 @@ def sliding_variable(sp: SmcParams, beta_e: float, omega_re: float) -> float:
     return sp.c_yaw_rate_weight_s_per_deg * RAD_TO_DEG * omega_re + sp.d_sideslip_weight_per_rad * beta_e
 
 
-def smc_yaw_moment(sp: SmcParams, vp: VehicleParams, v_x: float, beta_e: float, omega_re: float) -> SmcOutput:
-    """The derived law; the result is saturated at ``max_yaw_moment_nm``."""
+def reference_drift(vp: VehicleParams, v_x: float, beta_ref: float, omega_ref: float, delta_f: float,
+                    delta_r: float) -> tuple[float, float]:
+    """A0 x_ref + B0 delta_ff (rad/s, rad/s^2): how the model moves away from the reference per second."""
+    am = system_matrix(vp, v_x)
+    bm = input_matrix(vp, v_x)
+    return (
+        am.m11 * beta_ref + am.m12 * omega_ref + bm.m11 * delta_f + bm.m12 * delta_r,
+        am.m21 * beta_ref + am.m22 * omega_ref + bm.m21 * delta_f + bm.m22 * delta_r,
+    )
+
+
+def smc_yaw_moment(
+    sp: SmcParams, vp: VehicleParams, v_x: float, beta_e: float, omega_re: float,
+    drift: tuple[float, float] = (0.0, 0.0),
+) -> SmcOutput:
+    """The derived law; the result is saturated at ``max_yaw_moment_nm``.
+
+    ``drift`` = A0 x_ref + B0 delta_ff (see ``reference_drift``); it is scaled by
+    ``drift_compensation`` (0 gives ERRATA's law exactly).
+    """
     ts = sp.sample_time_s
     c = sp.c_yaw_rate_weight_s_per_deg * RAD_TO_DEG
     d = sp.d_sideslip_weight_per_rad
@@ -65,8 +92,10 @@ def smc_yaw_moment(sp: SmcParams, vp: VehicleParams, v_x: float, beta_e: float, 
     target = (1.0 - sp.reaching_gain_lambda_1ps * ts) * s - sp.switching_gain_epsilon_1ps * ts * sat(
         s, sp.boundary_layer_phi
     )
+    k = sp.drift_compensation
     mz = vp.yaw_inertia_kgm2 / (c * ts) * (
         target - c * (a21 * beta_e + a22 * omega_re) - d * (a11 * beta_e + a12 * omega_re)
+        - k * ts * (c * drift[1] + d * drift[0])
     )
     lim = sp.max_yaw_moment_nm
     return SmcOutput(min(max(mz, -lim), lim), s, target)

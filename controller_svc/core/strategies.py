@@ -21,7 +21,7 @@ from controller_svc.core.coordination import coordination_weights, split_yaw_mom
 from controller_svc.core.feedforward import HybridFeedforward, ObliquePolicy
 from controller_svc.core.intention import kinematic_reference, steady_state_reference
 from controller_svc.core.mpc import DycMpc
-from controller_svc.core.smc import smc_yaw_moment
+from controller_svc.core.smc import reference_drift, smc_yaw_moment
 from controller_svc.core.types import ControllerInputs, Quad
 from controller_svc.core.tyre_forces import FilteredDifference, lateral_forces, slip_ratios, vertical_loads
 from controller_svc.core.tyre_zones import TyreZones
@@ -159,7 +159,8 @@ class CoordinatedStrategy(ControlStrategy):
             ref = steady_state_reference(p.feedforward, vp, v, ctx.delta_f_rad, ctx.mu)
         beta_e = i.beta_rad - ref.beta_ref
         omega_re = i.yaw_rate_radps - ref.omega_r_ref
-        smc = smc_yaw_moment(p.smc, vp, v, beta_e, omega_re)
+        drift = reference_drift(vp, v, ref.beta_ref, ref.omega_r_ref, ff.delta_f1, ff.delta_r1)
+        smc = smc_yaw_moment(p.smc, vp, v, beta_e, omega_re, drift)
         mz = smc.delta_mz_nm * ctx.yaw_control_gain
 
         yaw_acc, fz, fy, slip = self.tyres.estimate(ctx)

@@ -4,7 +4,9 @@
     D_y = a0 F_z^2 + a1 F_z,  F_z in kN, D_y in N                                                              (47)
     F_y(alpha) = mu F_y0(alpha / mu)                                                                           (48)
 
-alpha in rad, s the longitudinal slip ratio (-), mu the adhesion estimate (-). Because of (48) the zone
+alpha in rad, s the longitudinal slip ratio (-), mu the adhesion estimate (-). The sine part is evaluated
+on |alpha| so that the factor tan(alpha)/sqrt(...) alone carries the sign: as printed, (46) at s = 0 is
+sgn(alpha) times an odd function, i.e. even in alpha (found by the symmetry property test). Because of (48) the zone
 boundaries scale with mu: alpha_i(mu) = mu * alpha_i(1). At mu = 1:
   * alpha_2 is the peak of the curve (saturation boundary): d/dalpha sin(C atan(phi(alpha))) = 0;
   * alpha_1 is where the slope falls to ``linear_zone_threshold`` (0.8) of the slope at the origin.
@@ -54,7 +56,7 @@ def lateral_force(tp: TyreModelParams, alpha: float, slip: float, fz_n: float, m
     t = math.tan(am)
     den = math.sqrt(slip * slip + t * t)
     combined = (t / den) if den > 0.0 else 0.0
-    return mu * combined * peak_load_n(tp, fz_n) * _shape(tp, am)
+    return mu * combined * peak_load_n(tp, fz_n) * _shape(tp, abs(am))
 
 
 class TyreZones:
