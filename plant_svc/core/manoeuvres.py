@@ -1,0 +1,404 @@
+"""Manoeuvres as data: course geometry, entry conditions and pass criteria, in a registry by name.
+
+Course frame: the road plane, x along the course [m], y to the left [m]; the car starts at
+x = −approach_m, y = 0, heading 0. Geometry follows DESIGN.md §9 with w = body width (1.85 m):
+
+* ISO 3888-1 double lane change ("HDLC"): A 15 m wide 1.1w+0.25, gap 30 m, B 25 m wide 1.2w+0.25,
+  gap 25 m, C 15 m wide 1.3w+0.25. The 3.5 m offset is read as in the standard's figure: from the
+  right-hand cone row of lane A to the right-hand cone row of lane B; lane C's right row is in
+  line with lane A's.
+* ISO 3888-2 obstacle avoidance ("LDLC"): A 12 m wide 1.1w+0.25, gap 13.5 m, B 11 m wide w+1,
+  gap 12.5 m, C 12 m wide 3 m. The 1 m offset is from lane A's left row to lane B's right row; lane
+  C's right row is in line with lane A's.
+* Slalom: 10 cones on y = 0 every 30 m (GB/T 6323, the paper authors' national slalom standard;
+  at 75 km/h the 18 m variant would need about 2 g, while 30 m gives the ~20 °/s yaw rate of the
+  paper's Table 7). The reference line weaves ±1.5 m through the cones.
+* Step steer (ISO 7401 style) and sine with dwell (FMVSS 126 style) are open-loop steering-wheel
+  inputs; they pass unless the car spins.
+
+Cones sit on the lane boundaries at most ``cone_spacing_max_m`` apart (ISO 3888 places them about
+3 m apart). A strike is a cone inside the body footprint (length × width rectangle rotated by ψ,
+grown by the cone radius). The reference line y_ref(x) is the centre of each lane, joined across
+the gaps by straight lines (the classic gate-to-gate path; the preview driver rounds its corners
+by itself. A pre-smoothed half-cosine blend, also available, made the single-point preview driver
+lag and then overshoot into the cones: with it the passive car failed ISO 3888-1 even at 60 km/h).
+"""
+
+from __future__ import annotations
+
+import bisect
+import itertools
+import math
+from dataclasses import dataclass, field, replace
+from enum import IntEnum
+
+from hil.core.types import Manoeuvre, SteerModeRequest
+
+BODY_WIDTH_M = 1.85
+
+
+class SegmentKind(IntEnum):
+    """Shape of one piece of the reference line."""
+
+    CONSTANT = 0
+    COSINE_BLEND = 1
+    SINE = 2
+    LINEAR = 3
+
+
+@dataclass(frozen=True, kw_only=True)
+class RefSegment:
+    """A piece of y_ref(x) on [x0_m, x1_m).
+
+    CONSTANT: y = y0_m. LINEAR: straight line y0_m → y1_m. COSINE_BLEND: y0_m → y1_m with zero
+    slope at both ends.
+    SINE: y = amplitude_m·sin(π·(x − x0_m)/half_period_m).
+    """
+
+    kind: SegmentKind
+    x0_m: float
+    x1_m: float
+    y0_m: float = 0.0
+    y1_m: float = 0.0
+    amplitude_m: float = 0.0
+    half_period_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not self.x1_m > self.x0_m:
+            raise ValueError(f"RefSegment: x1_m ({self.x1_m}) must exceed x0_m ({self.x0_m})")
+        if self.half_period_m <= 0.0:
+            raise ValueError("RefSegment.half_period_m must be > 0")
+
+    def y(self, x_m: float) -> float:
+        if self.kind is SegmentKind.CONSTANT:
+            return self.y0_m
+        if self.kind is SegmentKind.LINEAR or self.kind is SegmentKind.COSINE_BLEND:
+            s = (x_m - self.x0_m) / (self.x1_m - self.x0_m)
+            s = min(max(s, 0.0), 1.0)
+            if self.kind is SegmentKind.LINEAR:
+                return self.y0_m + (self.y1_m - self.y0_m) * s
+            return self.y0_m + (self.y1_m - self.y0_m) * 0.5 * (1.0 - math.cos(math.pi * s))
+        return self.amplitude_m * math.sin(math.pi * (x_m - self.x0_m) / self.half_period_m)
+
+    def mirrored(self) -> RefSegment:
+        return replace(self, y0_m=-self.y0_m, y1_m=-self.y1_m, amplitude_m=-self.amplitude_m)
+
+
+@dataclass(frozen=True, kw_only=True)
+class LaneSection:
+    """A gated lane: cones on both boundaries from x0_m to x1_m."""
+
+    x0_m: float
+    x1_m: float
+    y_right_m: float
+    y_left_m: float
+
+    def __post_init__(self) -> None:
+        if not (self.x1_m > self.x0_m and self.y_left_m > self.y_right_m):
+            raise ValueError(f"LaneSection: empty lane {self}")
+
+    @property
+    def width_m(self) -> float:
+        return self.y_left_m - self.y_right_m
+
+    @property
+    def centre_m(self) -> float:
+        return 0.5 * (self.y_left_m + self.y_right_m)
+
+    def mirrored(self) -> LaneSection:
+        return LaneSection(x0_m=self.x0_m, x1_m=self.x1_m, y_right_m=-self.y_left_m, y_left_m=-self.y_right_m)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Course:
+    """Geometry: reference line, lanes, cones, start and end. Cones are sorted by x."""
+
+    reference: tuple[RefSegment, ...]
+    lanes: tuple[LaneSection, ...] = ()
+    cones: tuple[tuple[float, float], ...] = ()
+    approach_m: float = 10.0
+    end_x_m: float = math.inf
+    cone_radius_m: float = 0.10
+    _starts: tuple[float, ...] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not self.reference:
+            raise ValueError("Course.reference must hold at least one segment")
+        starts = tuple(seg.x0_m for seg in self.reference)
+        if list(starts) != sorted(starts):
+            raise ValueError("Course.reference segments must be sorted by x0_m")
+        if list(self.cones) != sorted(self.cones):
+            raise ValueError("Course.cones must be sorted by x")
+        object.__setattr__(self, "_starts", starts)
+
+    def y_ref(self, x_m: float) -> float:
+        """Reference line (lane centres); constant beyond both ends."""
+        ref = self.reference
+        if x_m < ref[0].x0_m:
+            return ref[0].y(ref[0].x0_m)
+        i = bisect.bisect_right(self._starts, x_m) - 1
+        seg = ref[i]
+        if x_m >= seg.x1_m:
+            return seg.y(seg.x1_m)
+        return seg.y(x_m)
+
+    def mirrored(self) -> Course:
+        return replace(
+            self,
+            reference=tuple(s.mirrored() for s in self.reference),
+            lanes=tuple(lane.mirrored() for lane in self.lanes),
+            cones=tuple(sorted((x, -y) for x, y in self.cones)),
+        )
+
+
+@dataclass(frozen=True, kw_only=True)
+class OpenLoopSteer:
+    """Open-loop steering-wheel input (replaces the path-following driver's steering).
+
+    kind "step": ramp from 0 to amplitude over ramp_s starting at start_s, then hold.
+    kind "sine_dwell": sin(2πf·t') for 3/4 period, dwell at the second peak for dwell_s, then the
+    last quarter period back to 0 (FMVSS 126 shape); t' = t − start_s.
+    """
+
+    kind: str
+    amplitude_rad: float
+    start_s: float = 1.0
+    ramp_s: float = 0.15
+    frequency_hz: float = 0.7
+    dwell_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("step", "sine_dwell"):
+            raise ValueError(f"OpenLoopSteer.kind {self.kind!r}: must be 'step' or 'sine_dwell'")
+        if self.ramp_s <= 0.0 or self.frequency_hz <= 0.0 or self.dwell_s < 0.0 or self.start_s < 0.0:
+            raise ValueError("OpenLoopSteer: ramp_s, frequency_hz > 0; dwell_s, start_s >= 0")
+
+    def angle_rad(self, t_s: float) -> float:
+        tp = t_s - self.start_s
+        if tp <= 0.0:
+            return 0.0
+        if self.kind == "step":
+            return self.amplitude_rad * min(tp / self.ramp_s, 1.0)
+        w = 2.0 * math.pi * self.frequency_hz
+        t34 = 0.75 / self.frequency_hz
+        if tp < t34:
+            return self.amplitude_rad * math.sin(w * tp)
+        if tp < t34 + self.dwell_s:
+            return -self.amplitude_rad
+        tq = tp - self.dwell_s
+        if tq < 1.0 / self.frequency_hz:
+            return self.amplitude_rad * math.sin(w * tq)
+        return 0.0
+
+    def mirrored(self) -> OpenLoopSteer:
+        return replace(self, amplitude_rad=-self.amplitude_rad)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    """One manoeuvre: course, entry conditions and pass criteria."""
+
+    name: str
+    manoeuvre: Manoeuvre
+    course: Course
+    entry_speed_mps: float
+    mu: float
+    preview_s: float
+    duration_s: float | None = None
+    spin_threshold_rad: float = math.radians(15.0)
+    open_loop_steer: OpenLoopSteer | None = None
+    steer_mode_req: SteerModeRequest = SteerModeRequest.AUTO
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.entry_speed_mps <= 80.0):
+            raise ValueError(f"Scenario {self.name}: entry_speed_mps {self.entry_speed_mps} not in (0, 80]")
+        if not (0.0 < self.mu <= 1.2):
+            raise ValueError(f"Scenario {self.name}: mu {self.mu} not in (0, 1.2]")
+        if self.preview_s <= 0.0:
+            raise ValueError(f"Scenario {self.name}: preview_s must be > 0")
+        if self.duration_s is None and not math.isfinite(self.course.end_x_m):
+            raise ValueError(f"Scenario {self.name}: an open course needs duration_s")
+
+    def duration_at(self, entry_speed_mps: float) -> float:
+        """Time budget: the given duration, or 1.5× the course length at entry speed plus 2 s."""
+        if self.duration_s is not None:
+            return self.duration_s
+        length = self.course.end_x_m + self.course.approach_m
+        return 1.5 * length / max(entry_speed_mps, 1.0) + 2.0
+
+    def mirrored(self) -> Scenario:
+        """Left/right mirror image: course y → −y, open-loop steering negated."""
+        return replace(
+            self,
+            name=self.name + "_mirrored",
+            course=self.course.mirrored(),
+            open_loop_steer=None if self.open_loop_steer is None else self.open_loop_steer.mirrored(),
+        )
+
+
+def cones_on_lane(lane: LaneSection, spacing_max_m: float) -> list[tuple[float, float]]:
+    n = max(1, math.ceil((lane.x1_m - lane.x0_m) / spacing_max_m))
+    xs = [lane.x0_m + (lane.x1_m - lane.x0_m) * k / n for k in range(n + 1)]
+    return [(x, y) for x in xs for y in (lane.y_right_m, lane.y_left_m)]
+
+
+def lane_change_course(
+    sections: tuple[tuple[float, float, float, float], ...],
+    *,
+    approach_m: float = 10.0,
+    cone_spacing_max_m: float = 3.0,
+    rear_clearance_m: float = 2.65,
+    transition: SegmentKind = SegmentKind.LINEAR,
+) -> Course:
+    """Build a gated course from (x0, x1, y_right, y_left) lanes. The car must pass the last cone
+    with its whole body: the course ends ``rear_clearance_m`` (CG to rear bumper) after it."""
+    lanes = tuple(LaneSection(x0_m=x0, x1_m=x1, y_right_m=yr, y_left_m=yl) for x0, x1, yr, yl in sections)
+    ref: list[RefSegment] = []
+    ref.append(
+        RefSegment(kind=SegmentKind.CONSTANT, x0_m=-approach_m - 1000.0, x1_m=lanes[0].x1_m, y0_m=lanes[0].centre_m)
+    )
+    for prev, nxt in itertools.pairwise(lanes):
+        ref.append(RefSegment(kind=transition, x0_m=prev.x1_m, x1_m=nxt.x0_m, y0_m=prev.centre_m, y1_m=nxt.centre_m))
+        ref.append(RefSegment(kind=SegmentKind.CONSTANT, x0_m=nxt.x0_m, x1_m=nxt.x1_m, y0_m=nxt.centre_m))
+    last = lanes[-1]
+    ref.append(RefSegment(kind=SegmentKind.CONSTANT, x0_m=last.x1_m, x1_m=last.x1_m + 1000.0, y0_m=last.centre_m))
+    cones = sorted(c for lane in lanes for c in cones_on_lane(lane, cone_spacing_max_m))
+    return Course(
+        reference=tuple(ref),
+        lanes=lanes,
+        cones=tuple(cones),
+        approach_m=approach_m,
+        end_x_m=last.x1_m + rear_clearance_m,
+    )
+
+
+def iso3888_1_course(width_m: float = BODY_WIDTH_M) -> Course:
+    w_a, w_b, w_c = 1.1 * width_m + 0.25, 1.2 * width_m + 0.25, 1.3 * width_m + 0.25
+    right_a = -0.5 * w_a
+    right_b = right_a + 3.5
+    sections = (
+        (0.0, 15.0, right_a, right_a + w_a),
+        (45.0, 70.0, right_b, right_b + w_b),
+        (95.0, 110.0, right_a, right_a + w_c),
+    )
+    return lane_change_course(sections)
+
+
+def iso3888_2_course(width_m: float = BODY_WIDTH_M) -> Course:
+    w_a, w_b, w_c = 1.1 * width_m + 0.25, width_m + 1.0, 3.0
+    right_a = -0.5 * w_a
+    right_b = right_a + w_a + 1.0
+    sections = (
+        (0.0, 12.0, right_a, right_a + w_a),
+        (25.5, 36.5, right_b, right_b + w_b),
+        (49.0, 61.0, right_a, right_a + w_c),
+    )
+    return lane_change_course(sections)
+
+
+def slalom_course(
+    *, n_cones: int = 10, spacing_m: float = 30.0, amplitude_m: float = 1.5, first_cone_x_m: float = 30.0
+) -> Course:
+    """Cones on y = 0; y_ref = +A at even cones, −A at odd ones, straight before and after."""
+    x_start = first_cone_x_m - 0.5 * spacing_m
+    x_end = first_cone_x_m + (n_cones - 0.5) * spacing_m
+    ref = (
+        RefSegment(kind=SegmentKind.CONSTANT, x0_m=-1000.0, x1_m=x_start),
+        RefSegment(kind=SegmentKind.SINE, x0_m=x_start, x1_m=x_end, amplitude_m=amplitude_m, half_period_m=spacing_m),
+        RefSegment(kind=SegmentKind.CONSTANT, x0_m=x_end, x1_m=x_end + 1000.0),
+    )
+    cones = tuple((first_cone_x_m + k * spacing_m, 0.0) for k in range(n_cones))
+    return Course(reference=ref, cones=cones, approach_m=10.0, end_x_m=cones[-1][0] + 2.65)
+
+
+def open_course() -> Course:
+    return Course(reference=(RefSegment(kind=SegmentKind.CONSTANT, x0_m=-1e6, x1_m=1e6),), approach_m=0.0)
+
+
+def kmh(v_kmh: float) -> float:
+    return v_kmh / 3.6
+
+
+SCENARIOS: dict[str, Scenario] = {
+    "hdlc": Scenario(
+        name="hdlc",
+        manoeuvre=Manoeuvre.ISO3888_1,
+        course=iso3888_1_course(),
+        entry_speed_mps=kmh(90.0),
+        mu=0.85,
+        preview_s=0.5,
+    ),
+    "ldlc": Scenario(
+        name="ldlc",
+        manoeuvre=Manoeuvre.ISO3888_2,
+        course=iso3888_2_course(),
+        entry_speed_mps=kmh(50.0),
+        mu=0.35,
+        preview_s=0.5,
+    ),
+    "slalom": Scenario(
+        name="slalom",
+        manoeuvre=Manoeuvre.SLALOM,
+        course=slalom_course(),
+        entry_speed_mps=kmh(75.0),
+        mu=0.85,
+        preview_s=0.65,
+    ),
+    "step_steer": Scenario(
+        name="step_steer",
+        manoeuvre=Manoeuvre.STEP_STEER,
+        course=open_course(),
+        entry_speed_mps=kmh(80.0),
+        mu=0.85,
+        preview_s=0.5,
+        duration_s=5.0,
+        open_loop_steer=OpenLoopSteer(kind="step", amplitude_rad=math.radians(23.0)),
+    ),
+    "sine_dwell": Scenario(
+        name="sine_dwell",
+        manoeuvre=Manoeuvre.SINE_DWELL,
+        course=open_course(),
+        entry_speed_mps=kmh(80.0),
+        mu=0.85,
+        preview_s=0.5,
+        duration_s=5.0,
+        open_loop_steer=OpenLoopSteer(kind="sine_dwell", amplitude_rad=math.radians(90.0)),
+    ),
+}
+
+
+def get_scenario(name: str) -> Scenario:
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise KeyError(f"unknown scenario {name!r}; known: {sorted(SCENARIOS)}") from None
+
+
+def footprint_hits(
+    x_m: float,
+    y_m: float,
+    psi_rad: float,
+    cones: tuple[tuple[float, float], ...],
+    *,
+    front_m: float,
+    rear_m: float,
+    half_width_m: float,
+    cone_radius_m: float,
+    cone_xs: list[float] | None = None,
+) -> list[int]:
+    """Indices of cones inside the body rectangle (CG at x, y; heading ψ), grown by the cone radius."""
+    reach = math.hypot(max(front_m, rear_m), half_width_m) + cone_radius_m
+    if cone_xs is None:
+        cone_xs = [c[0] for c in cones]
+    lo = bisect.bisect_left(cone_xs, x_m - reach)
+    hi = bisect.bisect_right(cone_xs, x_m + reach)
+    c, s = math.cos(psi_rad), math.sin(psi_rad)
+    hits = []
+    for k in range(lo, hi):
+        dx = cones[k][0] - x_m
+        dy = cones[k][1] - y_m
+        lx = dx * c + dy * s
+        ly = -dx * s + dy * c
+        if -rear_m - cone_radius_m <= lx <= front_m + cone_radius_m and abs(ly) <= half_width_m + cone_radius_m:
+            hits.append(k)
+    return hits

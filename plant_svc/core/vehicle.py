@@ -1,0 +1,264 @@
+"""Ten-DOF vehicle body: planar motion, sprung-mass roll and four wheel spins, dt = 1 ms.
+
+States (SI, ISO 8855, body axes except X, Y, ψ which are in the course frame):
+    X, Y [m], ψ [rad]          position of the CG and heading
+    v_x, v_y [m/s], r [rad/s]  body-frame CG velocity and yaw rate
+    φ [rad], φ̇ [rad/s]         sprung-mass roll about the roll axis (positive: left side up,
+                               i.e. the body leans to the right in a left turn)
+    ω_i [rad/s]                wheel spin, hil.core.types.Wheel order
+    α'_i [rad]                 relaxed (lagged) slip angle of each tyre
+Inputs: actual road-wheel steer angles δ_i [rad] and motor torques T_i [N·m] (from the actuator
+models), road friction μ.
+
+Equations (small roll angle; roll-axis model of Gillespie, "Fundamentals of Vehicle Dynamics",
+ch. 8, and Kiencke & Nielsen, "Automotive Control Systems", ch. 7):
+    m(v̇_x − r·v_y)                  = Σ F_x,i − ½ρC_dA·v_x|v_x|
+    m(v̇_y + r·v_x) − m_s·h_s·φ̈      = Σ F_y,i
+    I_φ·φ̈ − m_s·h_s·(v̇_y + r·v_x)  = m_s·g·h_s·sin φ − K_φ·φ − C_φ·φ̇
+    I_z·ṙ                            = Σ (x_i·F_y,i − y_i·F_x,i)
+    I_w·ω̇_i                         = T_i − R·F_x,i^tyre − f_r·F_z,i·R·tanh(ω_i·R/v_rr)
+with I_φ the sprung roll inertia about the roll axis and h_s the sprung CG height above it.
+Vertical loads (no pitch DOF; accelerations from the previous step break the algebraic loop):
+    F_z = static ∓ m·a_x·h_g/(2L) ∓ [K_φa·φ + C_φa·φ̇ + (m_s·l_a/L·h_rc,a + m_u,a·h_u)·a_y]/t_a
+per axle a, so lateral load transfer splits by the roll-stiffness (and damping) distribution plus
+the roll-centre (geometric) and unsprung parts. F_z is floored at 0 (wheel lift).
+Tyre slips use v_den = sqrt(v_cx² + v_min²) (smooth low-speed floor): κ = (ωR − v_cx)/v_den,
+α = atan(v_cy/v_den); α' relaxes to α with length σ: dα'/dt = (α − α')·v_den/σ.
+
+Integration: semi-implicit Euler. Body velocities are updated first (the yaw coupling r×v as an
+exact rotation, which conserves kinetic energy), then positions and roll angle with the new
+velocities. The wheel spin is linearly-implicit in its own slip (denominator I_w + dt·R²·S/v_den,
+S the secant slip stiffness F_x/κ), because at low speed its eigenvalue K_x·R²/(I_w·v) reaches
+several thousand per second and explicit Euler at 1 ms would diverge; the implicit form is
+unconditionally stable for this term and exact in steady state. The slip-angle lag uses the exact
+exponential update. Not modelled: pitch and heave, camber, roll and compliance steer (absorbed into
+the tyre's per-axle stiffness scale), aligning moment, reversing (slips assume v_x ≥ 0).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from plant_svc.core.params import GRAVITY_MPS2, TyreParams, VehicleParams
+from plant_svc.core.tyre import MagicFormulaTyre
+
+
+@dataclass(frozen=True, kw_only=True)
+class VehicleState:
+    """Snapshot of the body and wheel states (a named view; see the module docstring for units)."""
+
+    x_m: float
+    y_m: float
+    psi_rad: float
+    v_x_mps: float
+    v_y_mps: float
+    yaw_rate_radps: float
+    roll_rad: float
+    roll_rate_radps: float
+    wheel_speed_radps: tuple[float, float, float, float]
+    slip_angle_rad: tuple[float, float, float, float]
+    slip_ratio: tuple[float, float, float, float]
+    wheel_load_n: tuple[float, float, float, float]
+    tyre_force_x_n: tuple[float, float, float, float]
+    tyre_force_y_n: tuple[float, float, float, float]
+    a_x_mps2: float
+    a_y_mps2: float
+
+    @property
+    def beta_rad(self) -> float:
+        """Sideslip at the CG, atan(v_y/|v_x|); 0 at standstill."""
+        if abs(self.v_x_mps) + abs(self.v_y_mps) < 1e-6:
+            return 0.0
+        return math.atan2(self.v_y_mps, abs(self.v_x_mps))
+
+
+class VehicleDynamics:
+    """Mutable integrator. Call ``reset`` then ``step`` once per dt."""
+
+    __slots__ = (
+        "_c",
+        "_tyre",
+        "a_x",
+        "a_y",
+        "alpha_lag",
+        "fx",
+        "fy",
+        "fz",
+        "kappa",
+        "omega",
+        "params",
+        "phi",
+        "phi_dot",
+        "psi",
+        "r",
+        "tyre_params",
+        "v_x",
+        "v_y",
+        "x",
+        "y",
+    )
+
+    def __init__(self, vehicle: VehicleParams, tyre: TyreParams, dt_s: float) -> None:
+        self.params = vehicle
+        self.tyre_params = tyre
+        self._tyre = MagicFormulaTyre(tyre)
+        p, t = vehicle, tyre
+        a, b, L = p.cg_to_front_axle_m, p.cg_to_rear_axle_m, p.wheelbase_m
+        m_s, h_s = p.sprung_mass_kg, p.sprung_cg_to_roll_axis_m
+        i_roll = p.sprung_roll_inertia_kgm2 + m_s * h_s * h_s
+        m_u_axle = 2.0 * p.unsprung_mass_per_corner_kg
+        self._c = {
+            "dt": dt_s,
+            "m": p.mass_kg,
+            "iz": p.yaw_inertia_kgm2,
+            "xs": (a, a, -b, -b),
+            "ys": (0.5 * p.track_front_m, -0.5 * p.track_front_m, 0.5 * p.track_rear_m, -0.5 * p.track_rear_m),
+            "fz_static": (p.static_axle_load_front_n / 2.0,) * 2 + (p.static_axle_load_rear_n / 2.0,) * 2,
+            "long_transfer": p.mass_kg * p.cg_height_m / L / 2.0,
+            "kf_t": p.roll_stiffness_front_nmprad / p.track_front_m,
+            "kr_t": p.roll_stiffness_rear_nmprad / p.track_rear_m,
+            "cf_t": p.roll_damping_front_nmsprad / p.track_front_m,
+            "cr_t": p.roll_damping_rear_nmsprad / p.track_rear_m,
+            "ayf_t": (m_s * b / L * p.roll_centre_height_front_m + m_u_axle * p.unsprung_cg_height_m) / p.track_front_m,
+            "ayr_t": (m_s * a / L * p.roll_centre_height_rear_m + m_u_axle * p.unsprung_cg_height_m) / p.track_rear_m,
+            "msh": m_s * h_s,
+            "msgh": m_s * GRAVITY_MPS2 * h_s,
+            "kphi": p.roll_stiffness_nmprad,
+            "cphi": p.roll_damping_front_nmsprad + p.roll_damping_rear_nmsprad,
+            "iroll": i_roll,
+            "det": p.mass_kg * i_roll - (m_s * h_s) ** 2,
+            "drag": 0.5 * p.air_density_kgpm3 * p.drag_area_m2,
+            "R": t.rolling_radius_m,
+            "iw": t.wheel_spin_inertia_kgm2,
+            "frR": p.rolling_resistance_coeff * t.rolling_radius_m,
+            "rr_gain": t.rolling_radius_m / t.rolling_resistance_speed_mps,
+            "vmin2": t.slip_min_speed_mps**2,
+            "inv_sigma": 1.0 / t.relaxation_length_m,
+            "scale": (t.cornering_scale_front,) * 2 + (t.cornering_scale_rear,) * 2,
+        }
+        self.reset(0.0)
+
+    def reset(self, v_x_mps: float) -> None:
+        self.x = 0.0
+        self.y = 0.0
+        self.psi = 0.0
+        self.v_x = v_x_mps
+        self.v_y = 0.0
+        self.r = 0.0
+        self.phi = 0.0
+        self.phi_dot = 0.0
+        w = v_x_mps / self.tyre_params.rolling_radius_m
+        self.omega = [w, w, w, w]
+        self.alpha_lag = [0.0, 0.0, 0.0, 0.0]
+        self.kappa = [0.0, 0.0, 0.0, 0.0]
+        self.fx = [0.0, 0.0, 0.0, 0.0]
+        self.fy = [0.0, 0.0, 0.0, 0.0]
+        self.fz = list(self._c["fz_static"])
+        self.a_x = 0.0
+        self.a_y = 0.0
+
+    def step(self, steer_rad, torque_nm, mu: float) -> None:
+        c = self._c
+        dt = c["dt"]
+        R = c["R"]
+        iw = c["iw"]
+        vx, vy, r = self.v_x, self.v_y, self.r
+        phi, phid = self.phi, self.phi_dot
+        ay_prev = self.a_y
+        dlong = c["long_transfer"] * self.a_x
+        dlat_f = c["kf_t"] * phi + c["cf_t"] * phid + c["ayf_t"] * ay_prev
+        dlat_r = c["kr_t"] * phi + c["cr_t"] * phid + c["ayr_t"] * ay_prev
+        fzs = c["fz_static"]
+        fz = self.fz
+        fz[0] = max(fzs[0] - dlong - dlat_f, 0.0)
+        fz[1] = max(fzs[1] - dlong + dlat_f, 0.0)
+        fz[2] = max(fzs[2] + dlong - dlat_r, 0.0)
+        fz[3] = max(fzs[3] + dlong + dlat_r, 0.0)
+        xs, ys, scale = c["xs"], c["ys"], c["scale"]
+        vmin2, inv_sigma = c["vmin2"], c["inv_sigma"]
+        frR, rr_gain = c["frR"], c["rr_gain"]
+        forces = self._tyre.forces
+        omega, alag, kap, fxl, fyl = self.omega, self.alpha_lag, self.kappa, self.fx, self.fy
+        sum_fx = 0.0
+        sum_fy = 0.0
+        sum_mz = 0.0
+        cos, sin, sqrt, atan2, exp, tanh = math.cos, math.sin, math.sqrt, math.atan2, math.exp, math.tanh
+        for i in range(4):
+            xi, yi = xs[i], ys[i]
+            d = steer_rad[i]
+            cd, sd = cos(d), sin(d)
+            vxi = vx - r * yi
+            vyi = vy + r * xi
+            vcx = vxi * cd + vyi * sd
+            vcy = vyi * cd - vxi * sd
+            vden = sqrt(vcx * vcx + vmin2)
+            w = omega[i]
+            k = (w * R - vcx) / vden
+            al = alag[i]
+            al += (atan2(vcy, vden) - al) * (1.0 - exp(-vden * dt * inv_sigma))
+            alag[i] = al
+            fzi = fz[i]
+            fx, fy, secant = forces(fzi, k, al, mu, scale[i])
+            kap[i] = k
+            fxl[i] = fx
+            fyl[i] = fy
+            fxb = fx * cd - fy * sd
+            fyb = fx * sd + fy * cd
+            sum_fx += fxb
+            sum_fy += fyb
+            sum_mz += xi * fyb - yi * fxb
+            t_rr = frR * fzi * tanh(w * rr_gain)
+            omega[i] = w + dt * (torque_nm[i] - R * fx - t_rr) / (iw + dt * R * R * secant / vden)
+        m = c["m"]
+        ax = (sum_fx - c["drag"] * vx * abs(vx)) / m
+        rhs_roll = c["msgh"] * sin(phi) - c["kphi"] * phi - c["cphi"] * phid
+        msh = c["msh"]
+        det = c["det"]
+        ay = (c["iroll"] * sum_fy + msh * rhs_roll) / det
+        phidd = (msh * sum_fy + m * rhs_roll) / det
+        rdot = sum_mz / c["iz"]
+        vx += dt * ax
+        vy += dt * ay
+        rot = r * dt
+        cr_, sr_ = cos(rot), sin(rot)
+        vx, vy = vx * cr_ + vy * sr_, vy * cr_ - vx * sr_
+        r += dt * rdot
+        phid += dt * phidd
+        phi += dt * phid
+        psi = self.psi
+        cp, sp = cos(psi), sin(psi)
+        self.x += dt * (vx * cp - vy * sp)
+        self.y += dt * (vx * sp + vy * cp)
+        self.psi = psi + dt * r
+        self.v_x, self.v_y, self.r = vx, vy, r
+        self.phi, self.phi_dot = phi, phid
+        self.a_x, self.a_y = ax, ay
+
+    def snapshot(self) -> VehicleState:
+        return VehicleState(
+            x_m=self.x,
+            y_m=self.y,
+            psi_rad=self.psi,
+            v_x_mps=self.v_x,
+            v_y_mps=self.v_y,
+            yaw_rate_radps=self.r,
+            roll_rad=self.phi,
+            roll_rate_radps=self.phi_dot,
+            wheel_speed_radps=tuple(self.omega),
+            slip_angle_rad=tuple(self.alpha_lag),
+            slip_ratio=tuple(self.kappa),
+            wheel_load_n=tuple(self.fz),
+            tyre_force_x_n=tuple(self.fx),
+            tyre_force_y_n=tuple(self.fy),
+            a_x_mps2=self.a_x,
+            a_y_mps2=self.a_y,
+        )
+
+    def kinetic_energy_j(self) -> float:
+        """½m(v_x²+v_y²) + ½I_z r² + ½I_w Σω² + roll kinetic and potential energy."""
+        c = self._c
+        e = 0.5 * c["m"] * (self.v_x**2 + self.v_y**2) + 0.5 * c["iz"] * self.r**2
+        e += 0.5 * c["iw"] * sum(w * w for w in self.omega)
+        e += 0.5 * c["iroll"] * self.phi_dot**2 + 0.5 * (c["kphi"] - c["msgh"]) * self.phi**2
+        return e
