@@ -312,6 +312,12 @@ mount -t tmpfs -o mode=1777 shm $R/dev/shm || fail "mount /dev/shm"
 mount -t tmpfs -o mode=755 run $R/run || fail "mount /run"
 mount -t tmpfs -o mode=1777 tmp $R/tmp || fail "mount /tmp"
 cp -a /hil $R/run/hil || fail "copy of the guest files"
+if [ -s /hil/rodir ]; then
+  D=$R$(cat /hil/rodir)
+  mkdir -p "$D" 2>/dev/null
+  mount -t 9p -o ro,trans=virtio,version=9p2000.L,msize=262144,cache=loose hostro "$D" \
+    || fail "mount of the hidden project dir"
+fi
 if [ -s /hil/rwdir ]; then
   W=$R$(cat /hil/rwdir)
   mkdir -p "$W" 2>/dev/null
@@ -357,6 +363,7 @@ def build_initramfs(
     env: Mapping[str, str] | None = None,
     cwd: str = "/",
     writable_dir: str | None = None,
+    readonly_dir: str | None = None,
     busybox: Path | None = None,
 ) -> bytes:
     """The gzip-compressed newc initramfs that runs ``command`` in a vcan guest."""
@@ -380,6 +387,7 @@ def build_initramfs(
     archive.file("hil/cmd", command.encode())
     archive.file("hil/cwd", cwd.encode())
     archive.file("hil/rwdir", (writable_dir or "").encode())
+    archive.file("hil/rodir", (readonly_dir or "").encode())
     exports = "".join(f"export {k}={shlex.quote(v)}\n" for k, v in (env or {}).items())
     archive.file("hil/env.sh", exports.encode())
     return gzip.compress(archive.finish(), compresslevel=6)
@@ -402,12 +410,28 @@ def available() -> tuple[bool, str]:
     return True, f"qemu + kernel {kernel.version} with vcan + busybox"
 
 
+# The guest mounts its own tmpfs on these, hiding the host's files there.
+GUEST_TMPFS = ("/tmp", "/run", "/dev/shm")
+
+
+def hidden_top_dir(path: str) -> str | None:
+    """The directory right under a guest tmpfs that holds `path` (e.g. /tmp/clone for /tmp/clone/x)."""
+    for top in GUEST_TMPFS:
+        if path.startswith(top + "/"):
+            return os.path.join(top, path[len(top) + 1:].split("/", 1)[0])
+    return None
+
+
 def _qemu_argv(
-    kernel: KernelInfo, initrd: Path, memory_mb: int, smp: int, writable_dir: str | None = None
+    kernel: KernelInfo, initrd: Path, memory_mb: int, smp: int, writable_dir: str | None = None,
+    readonly_dir: str | None = None,
 ) -> list[str]:
     rw = [] if writable_dir is None else [
         "-virtfs", f"local,path={writable_dir},mount_tag=hostrw,security_model=none,multidevs=remap",
     ]  # fmt: skip
+    if readonly_dir is not None:
+        rw += ["-virtfs",
+               f"local,path={readonly_dir},mount_tag=hostro,security_model=none,readonly=on,multidevs=remap"]
     return [
         QEMU,
         "-nodefaults",
@@ -456,7 +480,8 @@ def run_in_vcan_guest(
     Nothing the guest writes reaches the host, except under ``writable_dir``: an existing host
     directory shared read-write at the same path (for logs, recordings, reports). Note that the
     guest's ``/tmp`` is its own tmpfs, so host files under ``/tmp`` are not visible in the guest
-    unless ``writable_dir`` is (or contains) them.
+    unless ``writable_dir`` is (or contains) them; the one exception is ``cwd``: when it lies under
+    ``/tmp``, ``/run`` or ``/dev/shm`` (a CI clone), its top directory there is shared read-only.
 
     The command's exit code is returned as :attr:`GuestResult.returncode`; :data:`RC_TIMEOUT` if
     ``timeout_s`` (wall time including boot) ran out, in which case QEMU is killed;
@@ -482,14 +507,18 @@ def run_in_vcan_guest(
             raise ValueError(f"writable_dir {writable_dir!r} is not an existing directory")
         if rw_dir == "/" or "," in rw_dir:
             raise ValueError(f"writable_dir {writable_dir!r} cannot be shared (it is / or contains a comma)")
+    # A project checked out under /tmp (a CI clone) would be hidden by the guest's own tmpfs: share it.
+    ro_dir = hidden_top_dir(os.path.realpath(workdir))
+    if ro_dir is not None and (not os.path.isdir(ro_dir) or "," in ro_dir or ro_dir == rw_dir):
+        ro_dir = None
     begin_mark = f"{_MARK} {token} BEGIN@@".encode()
     end_mark = f"{_MARK} {token} END ".encode()
 
     with tempfile.TemporaryDirectory(prefix="hil-qemu-vcan-") as tmp:
         initrd = Path(tmp) / "initrd.gz"
         initrd.write_bytes(build_initramfs(kernel, command, token, env=env, cwd=workdir,
-                                           writable_dir=rw_dir))  # fmt: skip
-        argv = _qemu_argv(kernel, initrd, memory_mb, smp, rw_dir)
+                                           writable_dir=rw_dir, readonly_dir=ro_dir))  # fmt: skip
+        argv = _qemu_argv(kernel, initrd, memory_mb, smp, rw_dir, ro_dir)
         t0 = time.monotonic()
         try:
             proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,

@@ -380,3 +380,11 @@ def test_static_elf_detection_agrees_with_file(tmp_path):
 
 if __name__ == "__main__":
     {"guest-check": _guest_check, "guest-send": _guest_send, "guest-recv": _guest_recv}[sys.argv[1]]()
+
+
+def test_project_dirs_under_guest_tmpfs_are_shared():
+    # A CI clone under /tmp would be hidden by the guest's own /tmp: its top directory gets shared.
+    assert qemu_vcan.hidden_top_dir("/tmp/ci-clone/tests") == "/tmp/ci-clone"
+    assert qemu_vcan.hidden_top_dir("/run/x") == "/run/x"
+    assert qemu_vcan.hidden_top_dir("/work/main") is None
+    assert qemu_vcan.hidden_top_dir("/tmpfoo/bar") is None
