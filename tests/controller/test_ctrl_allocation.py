@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from ctrl_testlib import A, B, LW
+from ctrl_testlib import LW, A, B
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -83,7 +83,7 @@ def test_solution_always_inside_both_boxes(fx, mz, fz, mu, slip, ws, df, dr):
 )
 def test_feasible_requests_are_matched_within_1_percent(frac, fz, mu, slip, df, dr):
     ws = (70.0, 70.0, 70.0, 70.0)
-    lo, hi = _boxes(ws, fz, mu)
+    _lo, hi = _boxes(ws, fz, mu)
     u = np.array(frac) * hi  # a strictly interior feasible force set
     steer = (df, df, dr, dr)
     fx, mz = float(u.sum()), float(_levers(steer) @ u)

@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from ctrl_testlib import IZ, KF, KR, A0_CHECK_SPEEDS, L, a0, b0, steady_state
+from ctrl_testlib import A0_CHECK_SPEEDS, IZ, KF, KR, L, a0, b0, steady_state
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
