@@ -10,7 +10,8 @@ Constraints: |M_j| <= 5600 N*m (hard); |beta_k| <= atan(0.02 mu g) + sigma_beta 
 |omega_k| <= 0.85 mu g / v + sigma_omega (soft, sigma >= 0: hard state bounds went infeasible).
 Condensed (decision variables M_0..M_{Nc-1}, sigma_beta, sigma_omega); P and A are built once with a
 fixed pattern (every entry that can be non-zero stored explicitly) and updated with Px, Ax, q, l, u;
-warm start on, polishing off, status checked every cycle (failure -> Delta M_z = 0, flagged).
+warm start on, polishing off, adaptive_rho_interval = 25 (the automatic interval caused periodic
+millisecond refactorisations: p99 4.6 ms -> 0.5 ms), status checked every cycle (failure -> Delta M_z = 0, flagged).
 Q and R are the Table 4 values, taken as published: the PSO tuning of ref. [38] is not reproduced.
 """
 
@@ -106,7 +107,7 @@ class DycMpc:
         self._solver.setup(
             _pattern_like(p_rows, p_cols, (nz, nz)), np.zeros(nz), a_mat, l0, u0,
             verbose=False, polishing=False, warm_starting=True, max_iter=mp.osqp_max_iter,
-            eps_abs=1e-4, eps_rel=1e-4,
+            eps_abs=1e-4, eps_rel=1e-4, adaptive_rho_interval=25,
         )
         self._gamma = np.zeros((np_, 2, nc))
 
