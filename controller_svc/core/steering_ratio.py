@@ -11,44 +11,35 @@ Input v_x (m/s); output i_w (dimensionless). Zones of eq. (9):
   * v_x > v2:        i_w = i_fixed (21.5).
 Known paper issue kept visible: at v1 (40 km/h) the low zone gives i_wr ~ 15.2 with Table 2, the
 transition zone starts at i_min = 18.55, so i_w steps there (see CONTROL.md).
-The result is clamped to [ratio_low_speed_min, max(i_max, i_fixed)].
+The result is clamped to [ratio_low_speed_min, max(i_max, i_fixed)]. The law itself is
+hil.core.steering_ratio, shared with the plant's driver model.
 """
 
 from __future__ import annotations
 
-import math
+from functools import lru_cache
 
 from controller_svc.core.config import SteeringRatioParams, VehicleParams
 from controller_svc.core.vehicle_model import stability_factor
+from hil.core.steering_ratio import VariableRatioLaw
+
+
+@lru_cache(maxsize=32)
+def _law(vp: VehicleParams, sp: SteeringRatioParams) -> VariableRatioLaw:
+    return VariableRatioLaw(
+        wheelbase_m=vp.wheelbase_m, stability_factor_s2pm2=stability_factor(vp),
+        ratio_low_speed_min=sp.ratio_low_speed_min, ratio_transition_min=sp.ratio_transition_min,
+        ratio_transition_max=sp.ratio_transition_max, ratio_fixed=sp.ratio_fixed,
+        yaw_gain_target_1ps=sp.yaw_gain_target_1ps, transition_start_speed_mps=sp.transition_start_speed_mps,
+        transition_end_speed_mps=sp.transition_end_speed_mps, transition_width_mps=sp.transition_width_mps,
+    )
 
 
 def yaw_gain_ratio(vp: VehicleParams, sp: SteeringRatioParams, v_x: float) -> float:
     """i_wr of eq. (10), ERRATA reading."""
-    k = stability_factor(vp)
-    return (v_x / (vp.wheelbase_m * sp.yaw_gain_target_1ps)) / (1.0 + k * v_x * v_x)
-
-
-def _logistic(x: float) -> float:
-    if x >= 0.0:
-        return 1.0 / (1.0 + math.exp(-x))
-    e = math.exp(x)
-    return e / (1.0 + e)
+    return _law(vp, sp).yaw_gain_ratio(v_x)
 
 
 def steering_ratio(vp: VehicleParams, sp: SteeringRatioParams, v_x: float) -> float:
     """i_w(v_x) of eq. (9); symmetric in the sign of v_x."""
-    v = abs(v_x)
-    v1, v2 = sp.transition_start_speed_mps, sp.transition_end_speed_mps
-    top = max(sp.ratio_transition_max, sp.ratio_fixed)
-    if v < v1:
-        i_w = max(yaw_gain_ratio(vp, sp, v), sp.ratio_low_speed_min)
-    elif v <= v2:
-        mid = 0.5 * (v1 + v2)
-        w = sp.transition_width_mps
-        lo = _logistic((v1 - mid) / w)
-        hi = _logistic((v2 - mid) / w)
-        chi = (_logistic((v - mid) / w) - lo) / (hi - lo)
-        i_w = sp.ratio_transition_min + (sp.ratio_transition_max - sp.ratio_transition_min) * chi
-    else:
-        i_w = sp.ratio_fixed
-    return min(max(i_w, sp.ratio_low_speed_min), top)
+    return _law(vp, sp).ratio(v_x)

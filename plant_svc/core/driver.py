@@ -69,7 +69,7 @@ class PreviewDriver:
             t_prev = sc.preview_s
             d = v * t_prev
             ay_des = 2.0 * (sc.course.y_ref(x_m + d) - y_m - d * psi_rad) / (t_prev * t_prev)
-            target = p.steering_ratio * (p.wheelbase_m / (v * v) + p.understeer_gradient_radpmps2) * ay_des
+            target = p.ratio_at(v_x_mps) * (p.wheelbase_m / (v * v) + p.understeer_gradient_radpmps2) * ay_des
         lim = p.max_steering_wheel_angle_rad
         target = min(max(target, -lim), lim)
         old = self.steer_wheel_rad

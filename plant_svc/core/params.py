@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from hil.core.steering_ratio import VariableRatioLaw, table2_law
+
 GRAVITY_MPS2 = 9.81
 
 
@@ -353,10 +355,13 @@ class DriverParams:
     """Single-point preview driver (DESIGN.md §9) and its speed holder.
 
     The driver's own vehicle knowledge (wheelbase, understeer gradient) is Table 2's linear model,
-    not the plant's truth. Steering wheel angle = ratio · front wheel angle.
+    not the plant's truth. Steering wheel angle = ratio · front wheel angle, where the ratio is the
+    car's nominal variable steer-by-wire law i_w(v_x) of eqs. (8)-(11) (hil.core.steering_ratio, the
+    same code the controller runs), or the fixed `steering_ratio` when `steering_ratio_law` is None.
     """
 
     steering_ratio: float = 16.0
+    steering_ratio_law: VariableRatioLaw | None = field(default_factory=table2_law)
     wheelbase_m: float = 3.05
     understeer_gradient_radpmps2: float = field(default_factory=_table2_understeer_gradient)
     steer_lag_s: float = 0.10
@@ -388,6 +393,11 @@ class DriverParams:
             "finite",
         )
         _require(0.1 <= self.steer_lag_s <= 0.2, block, "steer_lag_s", self.steer_lag_s, "in [0.1, 0.2] s")
+
+    def ratio_at(self, v_x_mps: float) -> float:
+        """Steering-wheel to front-wheel ratio the driver assumes at speed v_x."""
+        law = self.steering_ratio_law
+        return self.steering_ratio if law is None else law.ratio(v_x_mps)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -300,9 +300,9 @@ class Plant:
 
 
 def passthrough_commands(sensors: SensorSample, params: PlantParams) -> ActuatorCommands:
-    """The "no controller" baseline: δ_f = δ_sw/ratio on both fronts, rear 0, T = m·a_x,req·R/4 each,
+    """The "no controller" baseline: δ_f = δ_sw/i_w(v_x) on both fronts, rear 0, T = m·a_x,req·R/4 each,
     each torque clipped to the motor envelope at that wheel's measured speed."""
-    delta_f = sensors.delta_sw_rad / params.driver.steering_ratio
+    delta_f = sensors.delta_sw_rad / params.driver.ratio_at(sensors.v_x_mps)
     lim_f = params.steering.limit_front_rad
     delta_f = min(max(delta_f, -lim_f), lim_f)
     t_each = params.vehicle.mass_kg * sensors.a_x_req_mps2 * params.tyre.rolling_radius_m / 4.0

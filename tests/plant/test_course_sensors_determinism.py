@@ -21,6 +21,7 @@ from plant_svc.core import (
     simulate,
 )
 from plant_svc.core.manoeuvres import footprint_hits
+from plant_svc.core.params import DriverParams
 
 from .conftest import straight_scenario
 
@@ -141,8 +142,19 @@ def test_sensor_values_clamped_to_can_ranges_with_flag():
     assert s.saturated and {"yaw_rate", "wheel_speed_FR"} <= s.saturated_signals
 
 
+def test_passthrough_commands_follow_the_variable_ratio_law():
+    plant = Plant(PlantParams(), straight_scenario(20.0))
+    plant.reset(entry_speed_mps=20.0, noise=False)
+    plant.driver.steer_wheel_rad = math.radians(40.0)
+    c = passthrough_commands(plant.sensors(), plant.params)
+    # 72 km/h is inside the 40-90 km/h transition zone of eq. (9): i_w between i_min 18.55 and i_max 21.5.
+    ratio = math.radians(40.0) / c.steer_rad[0]
+    assert 18.55 < ratio < 21.5
+    assert c.steer_rad[1] == c.steer_rad[0] and c.steer_rad[2:] == (0.0, 0.0)
+
+
 def test_passthrough_commands():
-    params = PlantParams()
+    params = PlantParams(driver=DriverParams(steering_ratio_law=None))
     plant = Plant(params, straight_scenario(20.0))
     plant.reset(entry_speed_mps=20.0, noise=False)
     plant.driver.steer_wheel_rad = math.radians(32.0)

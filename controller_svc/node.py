@@ -1,0 +1,184 @@
+"""The controller side of the loop at the frame level: the pure controller, the CAN contract, no bus I/O.
+
+The plant ends each cycle with PLANT_STATUS. When it arrives, `on_frame` checks that the cycle's other six
+frames arrived since the previous PLANT_STATUS, each E2E-valid; then it commits any staged calibration at
+this cycle boundary, steps the controller and returns the four answer frames (CTRL_STATUS last, echoing the
+cycle). If a frame was missing or bad, the cycle runs with `inputs_valid=False` on the values held from the
+last good frames, so the controller drops to DEGRADED within that cycle. If no PLANT_STATUS comes at all,
+the real-time service calls `on_deadline`, which runs a degraded cycle flagged INPUT_TIMEOUT.
+
+The controller's time is the plant's: t = cycle·10 ms, from the unwrapped 16-bit cycle counter, so lockstep
+and in-process runs are deterministic. The compute time is measured with the injected `perf_ns` clock and
+reported in CTRL_COORD, which the plant ignores.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from controller_svc.core.controller import Controller
+from controller_svc.core.types import ControllerCommands, ControllerInputs, ControllerTelemetry, FaultFlags
+from controller_svc.params.store import CommitResult, ParameterStore
+from hil.core.codec import Codec, RxMonitor, RxStatus
+from hil.core.types import SteerModeRequest
+
+PLANT_MESSAGES = ("VEH_MOTION_1", "VEH_MOTION_2", "DRIVER_INPUT", "WHEEL_SPEEDS", "STEER_FB", "TORQUE_FB",
+                  "PLANT_STATUS")
+CYCLE_NS = 10_000_000
+_WHEELS = ("FL", "FR", "RL", "RR")
+_RAD = math.pi / 180.0
+
+
+def inputs_from_messages(values: dict[str, dict[str, float]]) -> ControllerInputs:
+    """Decoded DBC values (degrees for angles) to the controller's SI inputs."""
+    m1, m2, drv = values["VEH_MOTION_1"], values["VEH_MOTION_2"], values["DRIVER_INPUT"]
+    ws, sf, tf = values["WHEEL_SPEEDS"], values["STEER_FB"], values["TORQUE_FB"]
+    mode = int(drv["SteerModeReq"])
+    return ControllerInputs(
+        v_x_mps=m1["VehSpeed"], a_x_mps2=m1["LongAccel"], a_y_mps2=m1["LatAccel"],
+        yaw_rate_radps=m2["YawRate"] * _RAD, beta_rad=m2["Sideslip"] * _RAD,
+        delta_sw_rad=drv["SteerWheelAngle"] * _RAD, delta_sw_rate_radps=drv["SteerWheelRate"] * _RAD,
+        a_x_req_mps2=drv["AccelReq"],
+        steer_mode_req=SteerModeRequest(mode) if mode in SteerModeRequest._value2member_map_ else
+        SteerModeRequest.AUTO,
+        wheel_speed_radps=tuple(ws[f"WhlSpd_{w}"] for w in _WHEELS), mu_est=m2["RoadMuEst"],
+        steer_actual_rad=tuple(sf[f"StrAct_{w}"] * _RAD for w in _WHEELS),
+        torque_actual_nm=tuple(tf[f"TrqAct_{w}"] for w in _WHEELS),
+    )
+
+
+_NEUTRAL = {
+    "VEH_MOTION_1": {"VehSpeed": 0.0, "LongAccel": 0.0, "LatAccel": 0.0},
+    "VEH_MOTION_2": {"YawRate": 0.0, "Sideslip": 0.0, "RoadMuEst": 0.85},
+    "DRIVER_INPUT": {"SteerWheelAngle": 0.0, "SteerWheelRate": 0.0, "AccelReq": 0.0, "SteerModeReq": 0.0},
+    "WHEEL_SPEEDS": {f"WhlSpd_{w}": 0.0 for w in _WHEELS},
+    "STEER_FB": {f"StrAct_{w}": 0.0 for w in _WHEELS},
+    "TORQUE_FB": {f"TrqAct_{w}": 0.0 for w in _WHEELS},
+}
+
+
+@dataclass(frozen=True, slots=True)
+class CycleRecord:
+    cycle: int
+    inputs_valid: bool
+    commands: ControllerCommands
+    telemetry: ControllerTelemetry
+    flags: FaultFlags
+    compute_us: float
+    param_version: int
+
+
+class ControllerNode:
+    def __init__(self, controller: Controller, codec: Codec, store: ParameterStore | None = None, *,
+                 perf_ns: Callable[[], int] = time.perf_counter_ns,
+                 on_commit: Callable[[CommitResult], None] | None = None):
+        self.controller = controller
+        self.codec = codec
+        self.store = store
+        self.perf_ns = perf_ns
+        self.on_commit = on_commit
+        self.rx = RxMonitor(codec, PLANT_MESSAGES)
+        self._order = [s.name for s in codec.sent_by("CONTROLLER")]
+        if self._order[-1] != "CTRL_STATUS":
+            raise ValueError("CTRL_STATUS must be the controller's last frame")
+        self._fresh: set[str] = set()
+        self._bad = False
+        self._cycle: int | None = None   # unwrapped plant cycle of the last answered cycle
+        self.last: CycleRecord | None = None
+        self.cycles = 0
+        self.degraded_cycles = 0
+        self._pending_strategy: str | None = None
+
+    @property
+    def param_version(self) -> int:
+        return self.store.version if self.store is not None else 0
+
+    def request_strategy(self, name: str) -> None:
+        """Switch strategy at the next cycle boundary (thread-safe enough: one attribute store)."""
+        from controller_svc.core.strategies import strategy_class
+
+        strategy_class(name)  # raises for an unknown name now, not in the hot loop
+        self._pending_strategy = name
+
+    def _unwrap(self, counter: int) -> int:
+        if self._cycle is None:
+            return counter
+        base = self._cycle + 1
+        return base + ((counter - base) % 65536 if (counter - base) % 65536 < 32768 else
+                       (counter - base) % 65536 - 65536)
+
+    def on_frame(self, frame_id: int, data: bytes, t_ns: int) -> list[tuple[int, bytes]] | None:
+        result = self.rx.feed(frame_id, data, t_ns)
+        if result.status is RxStatus.UNKNOWN_ID:
+            return None
+        if result.status is not RxStatus.OK:
+            self._bad = True
+            return None
+        if result.name != "PLANT_STATUS":
+            self._fresh.add(result.name)
+            return None
+        cycle = self._unwrap(int(result.values["CycleCounter"]))
+        complete = self._fresh >= set(PLANT_MESSAGES[:-1])
+        flags = FaultFlags.NONE
+        if self._bad:
+            flags |= FaultFlags.INPUT_E2E_INVALID
+        if not complete:
+            flags |= FaultFlags.INPUT_TIMEOUT
+        self._fresh.clear()
+        self._bad = False
+        return self._run(cycle, valid=complete and not flags, flags=flags)
+
+    def on_deadline(self) -> list[tuple[int, bytes]]:
+        """No plant cycle arrived in time: run a degraded cycle on held values, flagged INPUT_TIMEOUT."""
+        self.rx.poll(self.rx.states["PLANT_STATUS"].last_good_ns or 0)
+        cycle = (self._cycle + 1) if self._cycle is not None else 0
+        flags = FaultFlags.INPUT_TIMEOUT | (FaultFlags.INPUT_E2E_INVALID if self._bad else FaultFlags.NONE)
+        self._fresh.clear()
+        self._bad = False
+        return self._run(cycle, valid=False, flags=flags)
+
+    def _run(self, cycle: int, *, valid: bool, flags: FaultFlags) -> list[tuple[int, bytes]]:
+        if self._pending_strategy is not None:
+            self.controller.set_strategy(self._pending_strategy)
+            self._pending_strategy = None
+        if self.store is not None:
+            commit = self.store.commit()
+            if commit.applied:
+                self.controller.set_params(self.store.snapshot())
+            elif commit.error:
+                flags |= FaultFlags.PARAM_COMMIT_REFUSED
+            if self.on_commit is not None and (commit.applied or commit.error):
+                self.on_commit(commit)
+        held = {name: self.rx.values(name) or _NEUTRAL[name] for name in PLANT_MESSAGES[:-1]}
+        inputs = inputs_from_messages(held)
+        t0 = self.perf_ns()
+        commands, telemetry = self.controller.step(inputs, cycle * CYCLE_NS, valid)
+        compute_us = (self.perf_ns() - t0) / 1000.0
+        flags |= telemetry.fault_flags
+        self._cycle = cycle
+        self.cycles += 1
+        self.degraded_cycles += telemetry.mode.name == "DEGRADED"
+        version = self.param_version
+        self.last = CycleRecord(cycle, valid, commands, telemetry, flags, compute_us, version)
+        return self._frames(cycle, commands, telemetry, flags, compute_us, version)
+
+    def _frames(self, cycle, commands, telemetry, flags, compute_us, version) -> list[tuple[int, bytes]]:
+        deg = 180.0 / math.pi
+        messages = {
+            "STEER_CMD": {f"StrCmd_{w}": v * deg for w, v in zip(_WHEELS, commands.steer_rad, strict=True)},
+            "TORQUE_CMD": {f"TrqCmd_{w}": v for w, v in zip(_WHEELS, commands.torque_nm, strict=True)},
+            "CTRL_COORD": {"Eta4WD": telemetry.eta_4wd, "EtaFWS": telemetry.eta_fws, "EtaRWS": telemetry.eta_rws,
+                           "ComputeTime": float(min(round(compute_us), 4095))},
+            "CTRL_STATUS": {"Strategy": float(int(telemetry.strategy)), "CtrlMode": float(int(telemetry.mode)),
+                            "FaultFlags": float(int(flags) & 0xFF), "ParamVersion": float(version),
+                            "CycleEcho": float(cycle % 65536)},
+        }
+        frames = []
+        for name in self._order:
+            # The core clips to the actuator limits; this catches a degree rounding a hair past them.
+            values, _ = self.codec.clamp(name, messages[name])
+            frames.append(self.codec.encode(name, values))
+        return frames

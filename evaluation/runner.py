@@ -1,0 +1,147 @@
+"""One closed-loop run of a manoeuvre: plant node and controller node exchanging real contract frames.
+
+`run_in_process` moves the encoded frames directly from one node to the other, in the order they would
+travel on the bus, so it quantises, protects and validates exactly as the service pair does in lockstep
+(plant cycle k, then the controller's answer applied from the first physics step of interval k). The same
+seed therefore gives the same trajectory bit for bit in both; `tests/test_closed_loop.py` shows it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from controller_svc.core.controller import Controller
+from controller_svc.node import ControllerNode
+from controller_svc.params.store import ParameterStore
+from hil.contract import load_codec
+from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
+from plant_svc.core.params import PlantParams
+from plant_svc.core.plant import Plant
+from plant_svc.node import PlantNode
+
+STRATEGIES = ("passive", "proposed", "dyn", "mpc")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunConfig:
+    """Everything that determines a run; its hash keys the result cache."""
+
+    manoeuvre: str = "hdlc"
+    speed_kmh: float | None = None          # None: the scenario's entry speed
+    mu: float | None = None                 # None: the scenario's road
+    mu_est_bias: float = 0.0                # mu-hat = mu + bias (robustness studies)
+    strategy: str = "proposed"
+    seed: int = 0
+    noise: bool = True
+    mass_kg: float | None = None            # plant truth; the controller keeps its nominal belief
+    controller_params: tuple[tuple[str, float], ...] = ()   # store overrides, ("smc.c...", value)
+
+    def __post_init__(self):
+        if self.manoeuvre not in SCENARIOS:
+            raise ValueError(f"unknown manoeuvre {self.manoeuvre!r}; choose from {', '.join(SCENARIOS)}")
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"unknown strategy {self.strategy!r}; choose from {', '.join(STRATEGIES)}")
+        if self.speed_kmh is not None and not 0 < self.speed_kmh <= 250:
+            raise ValueError(f"speed_kmh {self.speed_kmh} not in (0, 250]")
+        if self.mu is not None and not 0 < self.mu <= 1.2:
+            raise ValueError(f"mu {self.mu} not in (0, 1.2]")
+
+    def key(self) -> str:
+        blob = json.dumps(asdict(self), sort_keys=True, default=str).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    @property
+    def scenario(self):
+        return get_scenario(self.manoeuvre)
+
+    @property
+    def entry_speed_mps(self) -> float:
+        return self.scenario.entry_speed_mps if self.speed_kmh is None else self.speed_kmh / 3.6
+
+
+@dataclass
+class RunResult:
+    config: RunConfig
+    log: dict[str, np.ndarray]
+    controller: dict[str, np.ndarray]
+    passed: bool
+    cone_strikes: int
+    spun: bool
+    completed: bool
+    max_abs_beta_rad: float
+    cycles: int
+    extra: dict = field(default_factory=dict)
+
+
+CONTROLLER_FIELDS = ("omega_r_ref_radps", "beta_ref_rad", "omega_rd_radps", "omega_r_max_radps", "eta_4wd",
+                     "eta_fws", "eta_rws", "eta1", "eta2", "sliding_s", "delta_mz_nm", "delta_f_driver_rad")
+
+
+def make_plant(config: RunConfig) -> Plant:
+    params = PlantParams()
+    if config.mass_kg is not None:
+        params = replace(params, vehicle=replace(params.vehicle, mass_kg=config.mass_kg))
+    return Plant(params, config.scenario, seed=config.seed)
+
+
+def make_controller(config: RunConfig) -> tuple[Controller, ParameterStore]:
+    store = ParameterStore()
+    for name, value in config.controller_params:
+        store.stage(name, value)
+    result = store.commit()
+    if result.error:
+        raise ValueError(f"controller parameters refused: {result.error}")
+    return Controller(store.snapshot(), config.strategy), store
+
+
+def start_plant(node: PlantNode, config: RunConfig) -> None:
+    node.start(scenario=config.scenario, entry_speed_mps=config.entry_speed_mps, mu=config.mu,
+               mu_est_bias=config.mu_est_bias, seed=config.seed, noise=config.noise)
+
+
+def controller_record(node: ControllerNode, rows: list) -> None:
+    tel = node.last.telemetry
+    rows.append((*(getattr(tel, f) for f in CONTROLLER_FIELDS), float(int(tel.mode)), float(int(node.last.flags))))
+
+
+def controller_arrays(rows: list) -> dict[str, np.ndarray]:
+    names = (*CONTROLLER_FIELDS, "mode", "fault_flags")
+    table = np.asarray(rows, dtype=float).reshape(len(rows), len(names))
+    return {n: table[:, i] for i, n in enumerate(names)}
+
+
+def finish(config: RunConfig, plant_node: PlantNode, rows: list) -> RunResult:
+    status = plant_node.plant.course_status()
+    return RunResult(config=config, log=plant_node.log(), controller=controller_arrays(rows),
+                     passed=status.passed, cone_strikes=status.cone_strikes, spun=status.spun,
+                     completed=status.completed, max_abs_beta_rad=status.max_abs_beta_rad,
+                     cycles=plant_node.cycle)
+
+
+def run_in_process(config: RunConfig, *, stop_on_failure: bool = False) -> RunResult:
+    codec_p, codec_c = load_codec(), load_codec()
+    plant_node = PlantNode(make_plant(config), codec_p)
+    controller, store = make_controller(config)
+    ctrl_node = ControllerNode(controller, codec_c, store, perf_ns=lambda: 0)
+    start_plant(plant_node, config)
+    rows: list = []
+    while True:
+        answer = []
+        for frame_id, data in plant_node.sensor_frames():
+            out = ctrl_node.on_frame(frame_id, data, 0)
+            if out:
+                answer = out
+        controller_record(ctrl_node, rows)
+        if plant_node.finished:
+            break
+        status = plant_node.plant.course_status()
+        if stop_on_failure and (status.spun or status.cone_strikes):
+            break
+        for frame_id, data in answer:
+            plant_node.on_frame(frame_id, data, 0)
+        plant_node.advance()
+    return finish(config, plant_node, rows)

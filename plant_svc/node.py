@@ -1,0 +1,236 @@
+"""The plant side of the loop at the frame level: the pure plant, the CAN contract, no I/O.
+
+Each 10 ms cycle k:
+1. `sensor_frames()` samples the sensors at t = k·10 ms and encodes the plant's seven frames, PLANT_STATUS
+   last carrying cycle counter k;
+2. `on_frame()` takes the controller's frames as they arrive, each tagged with the physics step (0..9 of
+   the coming interval) at which it arrived; a command set becomes effective at the step after CTRL_STATUS
+   (the controller's last frame) closes it, so commands apply "at the next physics step after receipt";
+3. `advance()` runs the interval's ten 1 ms physics steps.
+
+Commands are held for at most `command_timeout_cycles` cycles without a fresh, E2E-valid set; then the
+plant goes safe (zero torque, rear steer 0, front steer straight from the driver through the driver's own
+steering ratio) and flags it in PLANT_STATUS until commands return.
+
+The real-time service computes arrival steps from receipt times; lockstep runs and the in-process runner
+deliver the whole answer before the interval (step 0), which makes them deterministic and identical.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntFlag
+
+import numpy as np
+
+from hil.core.codec import Codec, RxMonitor, RxStatus
+from hil.core.types import PlantMode
+from plant_svc.core.plant import ActuatorCommands, Plant
+from plant_svc.core.sensors import SensorSample
+
+COMMAND_MESSAGES = ("STEER_CMD", "TORQUE_CMD", "CTRL_COORD", "CTRL_STATUS")
+_WHEELS = ("FL", "FR", "RL", "RR")
+_DEG = 180.0 / math.pi
+
+
+class PlantFlags(IntFlag):
+    """PLANT_STATUS.PlantFlags bits (dbc/vehicle.dbc)."""
+
+    NONE = 0
+    COMMAND_TIMEOUT = 1 << 0
+    COMMAND_E2E_INVALID = 1 << 1
+    SENSOR_SATURATED = 1 << 2
+    CONE_STRIKE = 1 << 3
+    SPIN = 1 << 4
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlantNodeConfig:
+    command_timeout_cycles: int = 3
+
+    def __post_init__(self):
+        if self.command_timeout_cycles < 0:
+            raise ValueError("command_timeout_cycles must be >= 0")
+
+
+def sensor_messages(sample: SensorSample) -> dict[str, dict[str, float]]:
+    """The plant's sensor sample as DBC signal values (degrees for angles, as the contract says)."""
+    return {
+        "VEH_MOTION_1": {"VehSpeed": sample.v_x_mps, "LongAccel": sample.a_x_mps2, "LatAccel": sample.a_y_mps2},
+        "VEH_MOTION_2": {"YawRate": sample.yaw_rate_radps * _DEG, "Sideslip": sample.beta_rad * _DEG,
+                         "RoadMuEst": sample.mu_est},
+        "DRIVER_INPUT": {"SteerWheelAngle": sample.delta_sw_rad * _DEG,
+                         "SteerWheelRate": sample.delta_sw_rate_radps * _DEG,
+                         "AccelReq": sample.a_x_req_mps2, "SteerModeReq": float(int(sample.steer_mode_req))},
+        "WHEEL_SPEEDS": {f"WhlSpd_{w}": v for w, v in zip(_WHEELS, sample.wheel_speed_radps, strict=True)},
+        "STEER_FB": {f"StrAct_{w}": v * _DEG for w, v in zip(_WHEELS, sample.steer_actual_rad, strict=True)},
+        "TORQUE_FB": {f"TrqAct_{w}": v for w, v in zip(_WHEELS, sample.torque_actual_nm, strict=True)},
+    }
+
+
+class PlantNode:
+    def __init__(self, plant: Plant, codec: Codec, config: PlantNodeConfig | None = None, *, record: bool = True):
+        self.plant = plant
+        self.codec = codec
+        self.config = config or PlantNodeConfig()
+        self.rx = RxMonitor(codec, COMMAND_MESSAGES)
+        self._order = [s.name for s in codec.sent_by("PLANT")]
+        if self._order[-1] != "PLANT_STATUS":
+            raise ValueError("PLANT_STATUS must be the plant's last frame")
+        self.record = record
+        self.mode = PlantMode.IDLE
+        self.cycle = 0
+        self.last_sample: SensorSample | None = None
+        self.last_echo: int | None = None
+        self.saturated_clamps = 0
+        self._reset_command_state()
+        self._rows: list[tuple] = []
+
+    def _reset_command_state(self) -> None:
+        self.command = ActuatorCommands()
+        self._steer: tuple | None = None
+        self._torque: tuple | None = None
+        self._pending: list[tuple[int, ActuatorCommands]] = []
+        self._carry: list[tuple[int, ActuatorCommands]] = []
+        self._answered = False
+        self.missed_cycles = 0
+        self.safe = False
+        self._e2e_bad = False
+
+    # ------------------------------------------------------------------------------------------ control
+    def start(self, **reset_kwargs) -> None:
+        """Reset the plant onto its scenario (Plant.reset keywords) and start cycle 0."""
+        self.plant.reset(**reset_kwargs)
+        self.cycle = 0
+        self.mode = PlantMode.RUNNING
+        self._reset_command_state()
+        self._rows = []
+        self.rx = RxMonitor(self.codec, COMMAND_MESSAGES)
+
+    @property
+    def finished(self) -> bool:
+        return self.mode is PlantMode.FINISHED
+
+    # ---------------------------------------------------------------------------------------- outbound
+    def flags(self) -> PlantFlags:
+        flags = PlantFlags.NONE
+        if self.safe:
+            flags |= PlantFlags.COMMAND_TIMEOUT
+        if self._e2e_bad:
+            flags |= PlantFlags.COMMAND_E2E_INVALID
+        if self.last_sample is not None and self.last_sample.saturated:
+            flags |= PlantFlags.SENSOR_SATURATED
+        status = self.plant.course_status()
+        if status.cone_strikes:
+            flags |= PlantFlags.CONE_STRIKE
+        if status.spun:
+            flags |= PlantFlags.SPIN
+        return flags
+
+    def sensor_frames(self) -> list[tuple[int, bytes]]:
+        """Sample the sensors now and encode the cycle's frames (PLANT_STATUS last)."""
+        sample = self.plant.sensors()
+        self.last_sample = sample
+        messages = sensor_messages(sample)
+        mode = PlantMode.SAFE if self.safe and self.mode is PlantMode.RUNNING else self.mode
+        messages["PLANT_STATUS"] = {
+            "PlantMode": float(int(mode)), "PlantFlags": float(int(self.flags())),
+            "CycleCounter": float(self.cycle % 65536),
+            "Manoeuvre": float(int(self.plant.scenario.manoeuvre)) if self.plant._scenario else 0.0,
+            "SimTime": min(round(self.plant.t_s, 2), 10000.0),
+        }
+        frames = []
+        for name in self._order:
+            # Unit conversion and rounding can land a hair past a range the plant already clamped to.
+            values, saturated = self.codec.clamp(name, messages[name])
+            self.saturated_clamps += saturated
+            frames.append(self.codec.encode(name, values))
+        if self.record:
+            self._record(sample)
+        return frames
+
+    # ----------------------------------------------------------------------------------------- inbound
+    def on_frame(self, frame_id: int, data: bytes, step: int = 0) -> None:
+        """A controller frame; `step` is the first physics step of the coming interval that starts after
+        its receipt (0 in lockstep, ceil(receipt offset / dt) in real time; >= 10 falls in a later one)."""
+        result = self.rx.feed(frame_id, data, self.plant.t_ns)
+        if result.status is RxStatus.UNKNOWN_ID:
+            return
+        if result.status is not RxStatus.OK:
+            self._e2e_bad = True
+            return
+        v = result.values
+        if result.name == "STEER_CMD":
+            self._steer = tuple(v[f"StrCmd_{w}"] / _DEG for w in _WHEELS)
+        elif result.name == "TORQUE_CMD":
+            self._torque = tuple(v[f"TrqCmd_{w}"] for w in _WHEELS)
+        elif result.name == "CTRL_STATUS":
+            self.last_echo = int(v["CycleEcho"])
+            if self._steer is not None and self._torque is not None:
+                cmd = ActuatorCommands(steer_rad=self._steer, torque_nm=self._torque)
+                effective = max(int(step), 0)
+                if effective < self.plant.params.control_period_steps:
+                    self._pending.append((effective, cmd))
+                else:
+                    self._carry.append((effective - self.plant.params.control_period_steps, cmd))
+                self._answered = True
+                self._e2e_bad = False
+            self._steer = self._torque = None
+
+    # ---------------------------------------------------------------------------------------- physics
+    def _safe_command(self) -> ActuatorCommands:
+        p = self.plant.params
+        lim = p.steering.limit_front_rad
+        ratio = p.driver.ratio_at(self.plant.vehicle.v_x)
+        delta_f = min(max(self.plant.driver.steer_wheel_rad / ratio, -lim), lim)
+        return ActuatorCommands(steer_rad=(delta_f, delta_f, 0.0, 0.0), torque_nm=(0.0, 0.0, 0.0, 0.0))
+
+    def advance(self) -> None:
+        """Run the interval's physics steps, applying each command set from its effective step."""
+        if self.mode is not PlantMode.RUNNING:
+            raise RuntimeError(f"the plant is not running (mode {self.mode.name})")
+        if self._answered:
+            self.missed_cycles = 0
+            self.safe = False
+        else:
+            self.missed_cycles += 1
+            if self.missed_cycles > self.config.command_timeout_cycles:
+                self.safe = True
+        pending = sorted(self._pending, key=lambda p: p[0])
+        self._pending, self._carry = self._carry, []
+        self._answered = bool(self._pending)
+        n = self.plant.params.control_period_steps
+        i = 0
+        for step in range(n):
+            while i < len(pending) and pending[i][0] <= step:
+                self.command = pending[i][1]
+                i += 1
+            self.plant.step(self._safe_command() if self.safe else self.command)
+        self.cycle += 1
+        status = self.plant.course_status()
+        if status.completed or self.plant.t_s >= self.plant.duration_s - 1e-9:
+            self.mode = PlantMode.FINISHED
+
+    # -------------------------------------------------------------------------------------- recording
+    def _record(self, sample: SensorSample) -> None:
+        veh = self.plant.vehicle
+        beta = 0.0 if abs(veh.v_x) + abs(veh.v_y) < 1e-6 else math.atan2(veh.v_y, abs(veh.v_x))
+        self._rows.append((
+            self.plant.t_s, veh.x, veh.y, veh.psi, veh.v_x, veh.v_y, veh.r, beta, veh.a_x, veh.a_y, veh.phi,
+            self.plant.driver.steer_wheel_rad, self.plant.driver.steer_wheel_rate_radps,
+            *self.plant.steering.angle_rad, *self.plant.motors.torque_nm, *self.command.steer_rad,
+            *self.command.torque_nm, float(self.safe),
+        ))
+
+    LOG_COLUMNS = ("t_s", "x_m", "y_m", "psi_rad", "v_x_mps", "v_y_mps", "yaw_rate_radps", "beta_rad", "a_x_mps2",
+                   "a_y_mps2", "roll_rad", "delta_sw_rad", "delta_sw_rate_radps",
+                   *(f"steer_actual_{w}_rad" for w in _WHEELS), *(f"torque_actual_{w}_nm" for w in _WHEELS),
+                   *(f"steer_cmd_{w}_rad" for w in _WHEELS), *(f"torque_cmd_{w}_nm" for w in _WHEELS), "safe")
+
+    def log(self) -> dict[str, np.ndarray]:
+        """The per-cycle trajectory recorded at each sensor sample (true state, not the noisy sensors)."""
+        if not self._rows:
+            return {c: np.zeros(0) for c in self.LOG_COLUMNS}
+        table = np.asarray(self._rows, dtype=float)
+        return {c: table[:, i] for i, c in enumerate(self.LOG_COLUMNS)}
