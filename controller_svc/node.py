@@ -71,6 +71,30 @@ class CycleRecord:
     param_version: int
 
 
+RECORD_FIELDS = ("omega_r_ref_radps", "beta_ref_rad", "omega_rd_radps", "omega_r_max_radps", "eta_4wd", "eta_fws",
+                 "eta_rws", "eta1", "eta2", "sliding_s", "delta_mz_nm", "delta_f_driver_rad")
+
+
+class CycleLog:
+    """Per-cycle record of the controller's reference and coordination telemetry, as numpy columns."""
+
+    COLUMNS = ("cycle", *RECORD_FIELDS, "mode", "fault_flags", "param_version")
+
+    def __init__(self):
+        self.rows: list[tuple] = []
+
+    def add(self, record: CycleRecord) -> None:
+        tel = record.telemetry
+        self.rows.append((float(record.cycle), *(float(getattr(tel, f)) for f in RECORD_FIELDS),
+                          float(int(tel.mode)), float(int(record.flags)), float(record.param_version)))
+
+    def arrays(self) -> dict:
+        import numpy as np
+
+        table = np.asarray(self.rows, dtype=float).reshape(len(self.rows), len(self.COLUMNS))
+        return {n: table[:, i] for i, n in enumerate(self.COLUMNS)}
+
+
 class ControllerNode:
     def __init__(self, controller: Controller, codec: Codec, store: ParameterStore | None = None, *,
                  perf_ns: Callable[[], int] = time.perf_counter_ns,

@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from controller_svc.core.controller import Controller
-from controller_svc.node import ControllerNode
+from controller_svc.node import ControllerNode, CycleLog
 from controller_svc.params.store import ParameterStore
 from hil.contract import load_codec
 from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
@@ -77,10 +77,6 @@ class RunResult:
     extra: dict = field(default_factory=dict)
 
 
-CONTROLLER_FIELDS = ("omega_r_ref_radps", "beta_ref_rad", "omega_rd_radps", "omega_r_max_radps", "eta_4wd",
-                     "eta_fws", "eta_rws", "eta1", "eta2", "sliding_s", "delta_mz_nm", "delta_f_driver_rad")
-
-
 def make_plant(config: RunConfig) -> Plant:
     params = PlantParams()
     if config.mass_kg is not None:
@@ -103,20 +99,9 @@ def start_plant(node: PlantNode, config: RunConfig) -> None:
                mu_est_bias=config.mu_est_bias, seed=config.seed, noise=config.noise)
 
 
-def controller_record(node: ControllerNode, rows: list) -> None:
-    tel = node.last.telemetry
-    rows.append((*(getattr(tel, f) for f in CONTROLLER_FIELDS), float(int(tel.mode)), float(int(node.last.flags))))
-
-
-def controller_arrays(rows: list) -> dict[str, np.ndarray]:
-    names = (*CONTROLLER_FIELDS, "mode", "fault_flags")
-    table = np.asarray(rows, dtype=float).reshape(len(rows), len(names))
-    return {n: table[:, i] for i, n in enumerate(names)}
-
-
-def finish(config: RunConfig, plant_node: PlantNode, rows: list) -> RunResult:
+def finish(config: RunConfig, plant_node: PlantNode, controller_log: dict[str, np.ndarray]) -> RunResult:
     status = plant_node.plant.course_status()
-    return RunResult(config=config, log=plant_node.log(), controller=controller_arrays(rows),
+    return RunResult(config=config, log=plant_node.log(), controller=controller_log,
                      passed=status.passed, cone_strikes=status.cone_strikes, spun=status.spun,
                      completed=status.completed, max_abs_beta_rad=status.max_abs_beta_rad,
                      cycles=plant_node.cycle)
@@ -128,14 +113,14 @@ def run_in_process(config: RunConfig, *, stop_on_failure: bool = False) -> RunRe
     controller, store = make_controller(config)
     ctrl_node = ControllerNode(controller, codec_c, store, perf_ns=lambda: 0)
     start_plant(plant_node, config)
-    rows: list = []
+    clog = CycleLog()
     while True:
         answer = []
         for frame_id, data in plant_node.sensor_frames():
             out = ctrl_node.on_frame(frame_id, data, 0)
             if out:
                 answer = out
-        controller_record(ctrl_node, rows)
+        clog.add(ctrl_node.last)
         if plant_node.finished:
             break
         status = plant_node.plant.course_status()
@@ -144,4 +129,4 @@ def run_in_process(config: RunConfig, *, stop_on_failure: bool = False) -> RunRe
         for frame_id, data in answer:
             plant_node.on_frame(frame_id, data, 0)
         plant_node.advance()
-    return finish(config, plant_node, rows)
+    return finish(config, plant_node, clog.arrays())

@@ -175,6 +175,24 @@ def _cmd_up(args) -> int:
     return 0 if ok else 1
 
 
+def _plant_app():
+    from plant_svc import app
+
+    return app
+
+
+def _controller_app():
+    from controller_svc import app
+
+    return app
+
+
+def _run_app():
+    from evaluation import run_cli
+
+    return run_cli
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hil", description="Real-time HIL system for 4WS-4WD vehicles.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -219,6 +237,26 @@ def build_parser() -> argparse.ArgumentParser:
     b_dump.add_argument("--count", type=int, help="stop after this many frames")
     add_bus_arguments(b_dump)
     b_dump.set_defaults(func=_cmd_bus_dump)
+
+    plant = sub.add_parser("plant", help="the plant emulator service", description="The plant emulator service.")
+    psub = plant.add_subparsers(dest="plant_command", required=True, metavar="SUBCOMMAND")
+    p_run = psub.add_parser("run", help="run one manoeuvre as the plant on the bus",
+                            description="Run the plant emulator on the bus for one manoeuvre (reset, run, report).")
+    _plant_app().add_arguments(p_run)
+    p_run.set_defaults(func=lambda a: _plant_app().run(a))
+
+    ctrl = sub.add_parser("controller", help="the controller service", description="The controller service.")
+    csub = ctrl.add_subparsers(dest="controller_command", required=True, metavar="SUBCOMMAND")
+    c_run = csub.add_parser("run", help="run the controller on the bus",
+                            description="Run the controller service on the bus until stopped.")
+    _controller_app().add_arguments(c_run)
+    c_run.set_defaults(func=lambda a: _controller_app().run(a))
+
+    run = sub.add_parser("run", help="run one manoeuvre over the service pair (or in-process)",
+                         description="Run one manoeuvre closed-loop: controller and plant processes on the bus "
+                                     "(lockstep by default), or --in-process over the same codec.")
+    _run_app().add_arguments(run)
+    run.set_defaults(func=lambda a: _run_app().run(a))
 
     ex = sub.add_parser("exchange", help="speak the contract as the plant or the controller (transport check)",
                         description=exchange.__doc__.splitlines()[0])

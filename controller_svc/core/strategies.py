@@ -103,7 +103,12 @@ class PassiveStrategy(ControlStrategy):
         p = ctx.params
         i = ctx.inputs
         t = equal_split_torques(p.vehicle, p.motor, p.limits.torque_limit_nm, i.a_x_req_mps2, i.wheel_speed_radps)
-        return StrategyResult(_pass_through(ctx), t, {"force_x_req_n": p.vehicle.mass_kg * i.a_x_req_mps2}, False)
+        # Monitoring only: the bicycle-model intention ESC-style systems use (as `mpc` and `dyn` do), so a
+        # passive run's yaw-rate error is measured against a driver reference too.
+        ref = steady_state_reference(p.feedforward, p.vehicle, ctx.v_eff_mps, ctx.delta_f_rad, ctx.mu)
+        tel = {"force_x_req_n": p.vehicle.mass_kg * i.a_x_req_mps2, "beta_ref_rad": ref.beta_ref,
+               "omega_r_ref_radps": ref.omega_r_ref, "omega_rd_radps": ref.omega_r_ref}
+        return StrategyResult(_pass_through(ctx), t, tel, False)
 
 
 class _TyreState:

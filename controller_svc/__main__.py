@@ -1,0 +1,5 @@
+import sys
+
+from controller_svc.app import main
+
+sys.exit(main())

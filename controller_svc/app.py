@@ -1,0 +1,89 @@
+"""`hil controller run`: run the controller service on the bus."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from controller_svc.core.controller import Controller
+from controller_svc.core.strategies import strategy_class
+from controller_svc.node import ControllerNode, CycleLog
+from controller_svc.params.store import ParameterStore
+from controller_svc.service import ControllerService
+from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
+from hil.contract import load_codec
+
+STRATEGIES = ("proposed", "dyn", "mpc", "passive")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--strategy", default="proposed", choices=STRATEGIES,
+                        help="control strategy (default proposed)")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="set a parameter before starting (repeatable), e.g. smc.reaching_gain_lambda_1ps=12")
+    parser.add_argument("--params-file", metavar="JSON", help="load a saved parameter set into the working page")
+    parser.add_argument("--lockstep", action="store_true", help="the plant owns time: no deadline timer")
+    parser.add_argument("--deadline-ms", type=float, default=15.0,
+                        help="real time: run a degraded cycle when no plant cycle came for this long (default 15)")
+    parser.add_argument("--idle-timeout", type=float, metavar="S", help="exit after S seconds without a frame")
+    parser.add_argument("--cycles", type=int, help="exit after this many cycles")
+    parser.add_argument("--out", metavar="DIR", help="write controller_log.npz and controller_summary.json here")
+    add_bus_arguments(parser)
+
+
+def build_store(args) -> ParameterStore:
+    store = ParameterStore()
+    if args.params_file:
+        store.load_json(args.params_file)
+    for item in args.param:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--param wants NAME=VALUE, got {item!r}")
+        spec = store.spec(name.strip())
+        store.stage(spec.name, int(value) if spec.type == "int" else float(value))
+    result = store.commit()
+    if result.error:
+        raise ValueError(result.error)
+    return store
+
+
+def run(args) -> int:
+    try:
+        strategy_class(args.strategy)
+        store = build_store(args)
+        handle = open_bus(bus_config_from_args(args))
+    except (BusError, ValueError, KeyError) as exc:
+        print(f"hil controller run: {exc}", file=sys.stderr)
+        return 2
+    log = CycleLog()
+    node = ControllerNode(Controller(store.snapshot(), args.strategy), load_codec(), store)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print("READY", flush=True)
+    with handle:
+        service = ControllerService(handle.bus, node, lockstep=args.lockstep, deadline_ms=args.deadline_ms,
+                                    on_cycle=lambda n: log.add(n.last))
+        stats = service.run(stop=stop, idle_timeout_s=args.idle_timeout, max_cycles=args.cycles)
+    summary = {"strategy": args.strategy, "backend": handle.backend, "param_version": store.version,
+               "degraded_cycles": node.degraded_cycles, "stats": asdict(stats)}
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        np.savez(out / "controller_log.npz", **log.arrays())
+        (out / "controller_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary))
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m controller_svc", description="Run the controller service.")
+    add_arguments(parser)
+    return run(parser.parse_args(argv))

@@ -1,0 +1,79 @@
+"""controller_svc: the controller service.
+
+Built from a bus, a clock and a `ControllerNode`. It reacts to each cycle's sensor frames: when the plant's
+PLANT_STATUS closes a cycle, the node steps the controller and the service sends the four answer frames at
+once. In real time it also keeps a deadline timer: when no cycle arrives within `deadline_ms` of the last
+one (a dead or muted plant), it runs a degraded cycle on held inputs and keeps answering every 10 ms, so the
+plant and the bus see the controller flag DEGRADED within two cycles. In lockstep the plant owns time and
+the timer is off.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import can
+
+from controller_svc.node import ControllerNode
+from hil.clock import Clock, MonotonicClock
+
+CYCLE_NS = 10_000_000
+
+
+@dataclass
+class ControllerRunStats:
+    cycles: int = 0
+    deadline_cycles: int = 0
+    frames_sent: int = 0
+    frames_received: int = 0
+
+
+class ControllerService:
+    def __init__(self, bus: can.BusABC, node: ControllerNode, *, clock: Clock | None = None, lockstep: bool = False,
+                 deadline_ms: float = 15.0, on_cycle: Callable[[ControllerNode], None] | None = None):
+        self.bus = bus
+        self.node = node
+        self.clock = clock or MonotonicClock()
+        self.lockstep = lockstep
+        self.deadline_ns = int(deadline_ms * 1e6)
+        self.on_cycle = on_cycle
+        self.stats = ControllerRunStats()
+
+    def _send(self, frames) -> None:
+        for frame_id, data in frames:
+            self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        self.stats.frames_sent += len(frames)
+        self.stats.cycles += 1
+        if self.on_cycle is not None:
+            self.on_cycle(self.node)
+
+    def run(self, *, stop: threading.Event | None = None, idle_timeout_s: float | None = None,
+            max_cycles: int | None = None) -> ControllerRunStats:
+        clock = self.clock
+        next_deadline: int | None = None
+        last_rx = clock.now_ns()
+        while not (stop is not None and stop.is_set()):
+            if max_cycles is not None and self.stats.cycles >= max_cycles:
+                break
+            now = clock.now_ns()
+            if idle_timeout_s is not None and now - last_rx > idle_timeout_s * 1e9:
+                break
+            timeout = 0.1
+            if not self.lockstep and next_deadline is not None:
+                timeout = min(timeout, max(next_deadline - now, 0) / 1e9)
+            msg = self.bus.recv(timeout)
+            now = clock.now_ns()
+            if msg is not None:
+                last_rx = now
+                self.stats.frames_received += 1
+                frames = self.node.on_frame(msg.arbitration_id, bytes(msg.data), now)
+                if frames:
+                    self._send(frames)
+                    next_deadline = now + self.deadline_ns
+            elif not self.lockstep and next_deadline is not None and now >= next_deadline:
+                self._send(self.node.on_deadline())
+                self.stats.deadline_cycles += 1
+                next_deadline += CYCLE_NS
+        return self.stats

@@ -1,0 +1,5 @@
+import sys
+
+from plant_svc.app import main
+
+sys.exit(main())

@@ -1,0 +1,99 @@
+"""`hil plant run`: run the plant service on the bus for one manoeuvre."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
+from hil.contract import load_codec
+from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
+from plant_svc.node import PlantNode, PlantNodeConfig
+from plant_svc.service import PlantService
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """Manoeuvre options shared by `hil plant run` and `hil run`."""
+    parser.add_argument("--manoeuvre", default="hdlc", choices=sorted(SCENARIOS),
+                        help="manoeuvre (default hdlc = ISO 3888-1)")
+    parser.add_argument("--speed", type=float, metavar="KMH", help="entry speed in km/h (default: the scenario's)")
+    parser.add_argument("--mu", type=float, help="road adhesion (default: the scenario's)")
+    parser.add_argument("--mu-bias", type=float, default=0.0, help="mu-hat = mu + bias (default 0)")
+    parser.add_argument("--mass", type=float, metavar="KG", help="plant vehicle mass (default 1830)")
+    parser.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    parser.add_argument("--no-noise", action="store_true", help="noise-free sensors")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_run_arguments(parser)
+    parser.add_argument("--lockstep", action="store_true",
+                        help="virtual time: wait for each answer (default: real time)")
+    parser.add_argument("--cycles", type=int, help="stop after this many cycles")
+    parser.add_argument("--command-timeout", type=int, default=3, metavar="CYCLES",
+                        help="hold the last command this many cycles, then go safe (default 3)")
+    parser.add_argument("--mute", metavar="START:COUNT",
+                        help="send no sensor frames for COUNT cycles from cycle START (fault injection)")
+    parser.add_argument("--out", metavar="DIR", help="write plant_log.npz and plant_summary.json here")
+    add_bus_arguments(parser)
+
+
+def _mute_window(spec: str | None):
+    if not spec:
+        return None
+    try:
+        start, count = (int(x) for x in spec.split(":"))
+    except ValueError:
+        raise SystemExit(f"hil plant run: --mute wants START:COUNT, got {spec!r}") from None
+    return lambda cycle: start <= cycle < start + count
+
+
+def build_node(args) -> PlantNode:
+    from evaluation.runner import RunConfig, make_plant
+
+    config = RunConfig(manoeuvre=args.manoeuvre, speed_kmh=args.speed, mu=args.mu, mu_est_bias=args.mu_bias,
+                       seed=args.seed, noise=not args.no_noise, mass_kg=args.mass, strategy="passive")
+    node = PlantNode(make_plant(config), load_codec(), PlantNodeConfig(command_timeout_cycles=args.command_timeout))
+    node.start(scenario=get_scenario(args.manoeuvre), entry_speed_mps=config.entry_speed_mps, mu=args.mu,
+               mu_est_bias=args.mu_bias, seed=args.seed, noise=not args.no_noise)
+    return node
+
+
+def run(args) -> int:
+    try:
+        node = build_node(args)
+        mute = _mute_window(args.mute)
+        handle = open_bus(bus_config_from_args(args))
+    except (BusError, ValueError) as exc:
+        print(f"hil plant run: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with handle:
+        service = PlantService(handle.bus, node, lockstep=args.lockstep, mute=mute)
+        stats = service.run(max_cycles=args.cycles, stop=stop)
+    status = node.plant.course_status()
+    summary = {"manoeuvre": args.manoeuvre, "passed": status.passed, "completed": status.completed,
+               "cone_strikes": status.cone_strikes, "spun": status.spun,
+               "max_abs_beta_deg": float(np.degrees(status.max_abs_beta_rad)), "t_s": status.t_s,
+               "lockstep": args.lockstep, "backend": handle.backend, "stats": asdict(stats)}
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        np.savez(out / "plant_log.npz", **node.log())
+        (out / "plant_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary))
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m plant_svc", description="Run the plant emulator service.")
+    add_arguments(parser)
+    return run(parser.parse_args(argv))

@@ -1,0 +1,112 @@
+"""plant_svc: the plant emulator service, the time master of the loop.
+
+Built from a bus, a clock and a `PlantNode` (DESIGN.md section 10, rule 3). Two clocks:
+
+- **real time**: sensor frames leave at every absolute 10 ms deadline; controller frames are received
+  while waiting and tagged with the first physics step that starts after their receipt; at the next
+  deadline the interval's ten 1 ms physics steps are computed (so commands apply at the next physics step
+  after receipt, as on a real-time PC, without spinning a 1 kHz loop on a shared laptop core);
+- **lockstep**: virtual time. After sending cycle k the plant waits for the controller's answer to k
+  (CTRL_STATUS echoing k), applies it from the interval's first step, and only then computes cycle k+1.
+  It runs as fast as the CPU allows and is deterministic.
+
+A run ends when the manoeuvre finishes (course completed or time budget spent), after `max_cycles`, or
+when `stop` is set; the last frames carry PlantMode FINISHED.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+
+from hil.clock import Clock, MonotonicClock, RateKeeper
+from plant_svc.node import PlantNode
+
+CYCLE_NS = 10_000_000
+
+
+@dataclass
+class PlantRunStats:
+    cycles: int = 0
+    frames_sent: int = 0
+    frames_received: int = 0
+    answered_cycles: int = 0
+    lockstep_timeouts: int = 0
+    late_cycles: int = 0
+    skipped_periods: int = 0
+    max_lateness_us: int = 0
+    muted_cycles: int = 0
+    errors: list[str] = field(default_factory=list)
+
+
+class PlantService:
+    def __init__(self, bus: can.BusABC, node: PlantNode, *, clock: Clock | None = None, lockstep: bool = False,
+                 reply_timeout_s: float = 1.0, on_cycle: Callable[[PlantNode], None] | None = None,
+                 mute: Callable[[int], bool] | None = None):
+        self.bus = bus
+        self.node = node
+        self.clock = clock or MonotonicClock()
+        self.lockstep = lockstep
+        self.reply_timeout_ns = int(reply_timeout_s * 1e9)
+        self.on_cycle = on_cycle
+        self.mute = mute or (lambda cycle: False)
+        self.stats = PlantRunStats()
+        self._step_ns = round(node.plant.params.dt_s * 1e9)
+
+    def _send(self, frames) -> None:
+        if self.mute(self.node.cycle):
+            self.stats.muted_cycles += 1
+            return
+        for frame_id, data in frames:
+            self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        self.stats.frames_sent += len(frames)
+
+    def _receive(self, timeout_s: float, interval_start_ns: int | None) -> bool:
+        """Feed one received frame (if any) to the node; returns whether one came."""
+        msg = self.bus.recv(max(timeout_s, 0.0))
+        if msg is None:
+            return False
+        self.stats.frames_received += 1
+        if interval_start_ns is None:
+            step = 0
+        else:
+            step = max(0, math.ceil((self.clock.now_ns() - interval_start_ns) / self._step_ns))
+        self.node.on_frame(msg.arbitration_id, bytes(msg.data), step)
+        return True
+
+    def run(self, *, max_cycles: int | None = None, stop: threading.Event | None = None) -> PlantRunStats:
+        node = self.node
+        rate = RateKeeper(CYCLE_NS, self.clock)
+        while True:
+            self._send(node.sensor_frames())
+            cycle = node.cycle
+            if self.on_cycle is not None:
+                self.on_cycle(node)
+            if node.finished or (max_cycles is not None and self.stats.cycles >= max_cycles) or (
+                    stop is not None and stop.is_set()):
+                break
+            if self.lockstep:
+                deadline = self.clock.now_ns() + self.reply_timeout_ns
+                while node.last_echo != cycle % 65536 and self.clock.now_ns() < deadline:
+                    self._receive(0.05, None)
+                if node.last_echo == cycle % 65536:
+                    self.stats.answered_cycles += 1
+                else:
+                    self.stats.lockstep_timeouts += 1
+            else:
+                interval_start = self.clock.now_ns()
+                while (remaining := rate.time_to_deadline_ns()) > RateKeeper.SPIN_NS:
+                    self._receive((remaining - RateKeeper.SPIN_NS) / 1e9, interval_start)
+                rate.keep_time()
+                if node.last_echo == cycle % 65536:
+                    self.stats.answered_cycles += 1
+            node.advance()
+            self.stats.cycles += 1
+        self.stats.late_cycles = rate.stats.late
+        self.stats.skipped_periods = rate.stats.skipped
+        self.stats.max_lateness_us = rate.stats.max_lateness_ns // 1000
+        return self.stats
