@@ -1,0 +1,125 @@
+"""The controller node: per-cycle input validity, degraded mode and recovery, calibration at cycle boundaries."""
+
+import math
+
+import pytest
+
+from controller_svc.core.controller import Controller
+from controller_svc.core.types import FaultFlags
+from controller_svc.node import ControllerNode, inputs_from_messages
+from controller_svc.params.store import ParameterStore
+from hil.contract import load_codec
+from hil.core.codec import RxMonitor, RxStatus
+from hil.core.types import CtrlMode, SteerModeRequest
+from plant_svc.core.manoeuvres import get_scenario
+from plant_svc.core.plant import Plant
+from plant_svc.node import PlantNode
+
+
+def plant_node():
+    node = PlantNode(Plant(scenario=get_scenario("hdlc"), seed=3), load_codec())
+    node.start(scenario=get_scenario("hdlc"), entry_speed_mps=20.0, noise=True)
+    return node
+
+
+def status_of(frames):
+    rx = RxMonitor(load_codec(), ["CTRL_STATUS"])
+    result = rx.feed(*frames[-1], 0)
+    assert result.status is RxStatus.OK
+    return result.values
+
+
+def feed_cycle(ctrl, frames, drop=None, corrupt=None):
+    out = None
+    for i, (frame_id, data) in enumerate(frames):
+        if i == drop:
+            continue
+        if i == corrupt:
+            data = bytes([data[0] ^ 0x55]) + data[1:]
+        out = ctrl.on_frame(frame_id, data, 0) or out
+    return out
+
+
+def test_inputs_from_messages_converts_units():
+    values = {
+        "VEH_MOTION_1": {"VehSpeed": 25.0, "LongAccel": 0.5, "LatAccel": -1.0},
+        "VEH_MOTION_2": {"YawRate": 57.29577951308232, "Sideslip": -1.0, "RoadMuEst": 0.6},
+        "DRIVER_INPUT": {"SteerWheelAngle": 90.0, "SteerWheelRate": -180.0, "AccelReq": 1.5, "SteerModeReq": 2},
+        "WHEEL_SPEEDS": {f"WhlSpd_{w}": 75.0 for w in ("FL", "FR", "RL", "RR")},
+        "STEER_FB": {"StrAct_FL": 3.0, "StrAct_FR": 3.0, "StrAct_RL": -1.0, "StrAct_RR": -1.0},
+        "TORQUE_FB": {f"TrqAct_{w}": 100.0 for w in ("FL", "FR", "RL", "RR")},
+    }
+    i = inputs_from_messages(values)
+    assert i.yaw_rate_radps == pytest.approx(1.0)
+    assert i.beta_rad == pytest.approx(-math.pi / 180)
+    assert i.delta_sw_rad == pytest.approx(math.pi / 2) and i.delta_sw_rate_radps == pytest.approx(-math.pi)
+    assert i.steer_mode_req is SteerModeRequest.OBLIQUE
+    assert i.steer_actual_rad[2] == pytest.approx(-math.pi / 180)
+
+
+def test_answers_each_complete_cycle_with_the_echo():
+    plant = plant_node()
+    ctrl = ControllerNode(Controller(strategy="proposed"), load_codec(), ParameterStore())
+    for k in range(3):
+        frames = feed_cycle(ctrl, plant.sensor_frames())
+        codec = load_codec()
+        assert [codec.by_id[f].name for f, _ in frames] == [s.name for s in codec.sent_by("CONTROLLER")]
+        status = status_of(frames)
+        assert status["CycleEcho"] == k and status["CtrlMode"] == CtrlMode.NORMAL
+        for frame_id, data in frames:
+            plant.on_frame(frame_id, data)
+        plant.advance()
+
+
+@pytest.mark.parametrize("fault", ["drop", "corrupt"])
+def test_a_missing_or_bad_input_frame_degrades_within_the_cycle_and_recovery_takes_five(fault):
+    plant = plant_node()
+    ctrl = ControllerNode(Controller(strategy="proposed"), load_codec())
+    modes, flags = [], []
+    for k in range(12):
+        bad = k == 3
+        kwargs = {fault: 2} if bad else {}
+        frames = feed_cycle(ctrl, plant.sensor_frames(), **kwargs)
+        status = status_of(frames)
+        modes.append(CtrlMode(int(status["CtrlMode"])))
+        flags.append(FaultFlags(int(status["FaultFlags"])))
+        for frame_id, data in frames:
+            plant.on_frame(frame_id, data)
+        plant.advance()
+    assert modes[:3] == [CtrlMode.NORMAL] * 3
+    assert modes[3] is CtrlMode.DEGRADED  # the same cycle
+    expected_flag = FaultFlags.INPUT_TIMEOUT if fault == "drop" else FaultFlags.INPUT_E2E_INVALID
+    assert flags[3] & expected_flag
+    # Cycle 4's copy of that message carries an alive counter two steps on from the last good one: a
+    # counter jump, so cycle 4 is invalid too. Valid again from cycle 5: NORMAL on the 5th valid cycle (9).
+    assert flags[4] & FaultFlags.INPUT_E2E_INVALID
+    assert modes[4:9] == [CtrlMode.DEGRADED] * 5 and modes[9] is CtrlMode.NORMAL
+    assert not flags[9] & (FaultFlags.INPUT_E2E_INVALID | FaultFlags.INPUT_TIMEOUT)
+
+
+def test_deadline_cycle_is_degraded_with_timeout_flag():
+    plant = plant_node()
+    ctrl = ControllerNode(Controller(strategy="proposed"), load_codec())
+    feed_cycle(ctrl, plant.sensor_frames())
+    frames = ctrl.on_deadline()
+    status = status_of(frames)
+    assert status["CtrlMode"] == CtrlMode.DEGRADED and status["CycleEcho"] == 1
+    assert FaultFlags(int(status["FaultFlags"])) & FaultFlags.INPUT_TIMEOUT
+
+
+def test_calibration_commits_at_the_cycle_boundary_and_the_status_reports_the_version():
+    plant = plant_node()
+    store = ParameterStore()
+    ctrl = ControllerNode(Controller(store.snapshot(), "proposed"), load_codec(), store)
+    name = next(s.name for s in store.specs() if s.name.startswith("smc.") and "lambda" in s.name)
+    v0 = store.version
+    first = status_of(feed_cycle(ctrl, plant.sensor_frames()))
+    assert first["ParamVersion"] == v0
+    spec = store.spec(name)
+    new_value = min(spec.max, spec.default + 10 * spec.step)
+    store.stage(name, new_value)
+    assert ctrl.controller.params == store.snapshot()  # staged, not yet applied
+    second = status_of(feed_cycle(ctrl, plant.sensor_frames()))
+    assert second["ParamVersion"] == (v0 + 1) % 65536
+    assert store.get(name) == new_value
+    assert ctrl.controller.params == store.snapshot()
