@@ -1,0 +1,179 @@
+"""The one Zenoh session factory (DESIGN.md §3).
+
+Every process of the stack opens its session here, after it has started (a session inherited across
+``fork`` is dead; use the ``spawn`` start method for workers). The defaults are the project's network
+rules: ``mode: "peer"``, multicast scouting off, gossip off, explicit endpoints, loopback only.
+
+Port plan (full mesh, robust to start order): each long-lived role listens on its own loopback port
+and connects to every other role's port. Zenoh peers keep retrying their ``connect`` endpoints, so the
+services may start and restart in any order. A mesh is needed because peers in Zenoh's default
+``peer_to_peer`` routing do not forward between each other: with a star around the plant, the
+dashboard's calibration queries would never reach the controller. Short-lived tools (CLI, tests)
+listen nowhere and connect to every role.
+
+=============  =====================
+role           listens on
+=============  =====================
+plant          tcp/127.0.0.1:7447
+controller     tcp/127.0.0.1:7448
+dashboard      tcp/127.0.0.1:7449
+recorder       tcp/127.0.0.1:7450
+=============  =====================
+
+``HIL_ZENOH_BASE_PORT`` moves the whole plan (base, base+1, ...), e.g. to run two stacks side by side.
+A ``config_file`` (JSON5, as in deploy/zenoh/) replaces the defaults for other setups; the multicast,
+gossip and mode rules and the loopback check are applied to it as well.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import zenoh
+
+DEFAULT_BASE_PORT = 7447
+ROLES: tuple[str, ...] = ("plant", "controller", "dashboard", "recorder")
+_TRANSPORTS = ("tcp", "tls", "quic", "udp", "ws", "unixsock-stream")
+
+
+class SessionConfigError(ValueError):
+    """A session configuration breaks the project's network rules or is malformed."""
+
+
+def base_port() -> int:
+    raw = os.environ.get("HIL_ZENOH_BASE_PORT")
+    if raw is None:
+        return DEFAULT_BASE_PORT
+    try:
+        port = int(raw)
+    except ValueError:
+        raise SessionConfigError(f"HIL_ZENOH_BASE_PORT={raw!r} is not an integer") from None
+    if not 1024 <= port <= 65535 - len(ROLES):
+        raise SessionConfigError(f"HIL_ZENOH_BASE_PORT={port} out of range [1024, {65535 - len(ROLES)}]")
+    return port
+
+
+def role_endpoint(role: str, *, base: int | None = None) -> str:
+    """Loopback listen endpoint of a long-lived role in the default port plan."""
+    if role not in ROLES:
+        raise SessionConfigError(f"unknown role {role!r}; roles with a port are {ROLES}")
+    return f"tcp/127.0.0.1:{(base_port() if base is None else base) + ROLES.index(role)}"
+
+
+def default_endpoints(role: str, *, base: int | None = None) -> tuple[list[str], list[str]]:
+    """(listen, connect) of ``role`` in the full-mesh plan; a role outside ROLES only connects."""
+    others = [role_endpoint(r, base=base) for r in ROLES if r != role]
+    if role in ROLES:
+        return [role_endpoint(role, base=base)], others
+    return [], others
+
+
+def endpoint_host(endpoint: str) -> str:
+    """Host part of a Zenoh locator such as ``tcp/127.0.0.1:7447`` or ``tcp/[::1]:7447#iface=lo``."""
+    proto, sep, rest = endpoint.partition("/")
+    if not sep or proto not in _TRANSPORTS:
+        raise SessionConfigError(f"endpoint {endpoint!r}: expected '<proto>/<host>:<port>', proto in {_TRANSPORTS}")
+    if proto == "unixsock-stream":
+        return "unix"
+    addr = rest.split("?", 1)[0].split("#", 1)[0]
+    if addr.startswith("["):
+        host, _, port = addr[1:].partition("]:")
+    else:
+        host, _, port = addr.rpartition(":")
+    if not host or not port.isdigit():
+        raise SessionConfigError(f"endpoint {endpoint!r}: expected '<proto>/<host>:<port>'")
+    return host
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    host = endpoint_host(endpoint)
+    if host == "unix" or host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name other than localhost may resolve anywhere
+
+
+def _check_endpoints(kind: str, endpoints: Sequence[str], allow_non_loopback: bool) -> list[str]:
+    if isinstance(endpoints, str) or not all(isinstance(e, str) for e in endpoints):
+        raise SessionConfigError(f"{kind} endpoints must be a list of strings, got {endpoints!r}")
+    out = list(endpoints)
+    if not allow_non_loopback:
+        bad = [e for e in out if not is_loopback_endpoint(e)]
+        if bad:
+            raise SessionConfigError(
+                f"{kind} endpoints {bad} are not loopback; the stack is loopback-only by default "
+                "(pass allow_non_loopback=True, or --zenoh-allow-remote, to cross machines on purpose)"
+            )
+    else:
+        for e in out:
+            endpoint_host(e)
+    return out
+
+
+def build_config(
+    role: str,
+    *,
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] | None = None,
+    config_file: str | os.PathLike[str] | None = None,
+    allow_non_loopback: bool = False,
+) -> zenoh.Config:
+    """The zenoh.Config ``open_session`` would use (exposed for tests and ``--print-config``).
+
+    ``listen`` / ``connect`` override the endpoints of the port plan (or of ``config_file``).
+    """
+    if not role or not isinstance(role, str):
+        raise SessionConfigError("role must be a non-empty string")
+    if config_file is not None:
+        path = Path(config_file)
+        try:
+            cfg = zenoh.Config.from_file(str(path))
+        except Exception as exc:
+            raise SessionConfigError(f"cannot load Zenoh config {path}: {exc}") from exc
+        file_listen = json.loads(cfg.get_json("listen/endpoints"))
+        file_connect = json.loads(cfg.get_json("connect/endpoints"))
+        if isinstance(file_listen, dict) or isinstance(file_connect, dict):
+            raise SessionConfigError(f"{path}: per-mode endpoint maps are not supported; give plain lists")
+        plan_listen, plan_connect = list(file_listen or []), list(file_connect or [])
+    else:
+        cfg = zenoh.Config()
+        plan_listen, plan_connect = default_endpoints(role)
+    lst = _check_endpoints("listen", plan_listen if listen is None else listen, allow_non_loopback)
+    con = _check_endpoints("connect", plan_connect if connect is None else connect, allow_non_loopback)
+    if not lst and not con:
+        raise SessionConfigError(f"role {role!r}: no listen and no connect endpoint; the session would be alone")
+    cfg.insert_json5("mode", json.dumps("peer"))
+    cfg.insert_json5("listen/endpoints", json.dumps(lst))
+    cfg.insert_json5("connect/endpoints", json.dumps(con))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "false")
+    return cfg
+
+
+def config_value(cfg: zenoh.Config, key: str) -> object:
+    """A config entry as a Python value (zenoh returns JSON text)."""
+    return json.loads(cfg.get_json(key))
+
+
+def open_session(
+    role: str,
+    *,
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] | None = None,
+    config_file: str | os.PathLike[str] | None = None,
+    allow_non_loopback: bool = False,
+) -> zenoh.Session:
+    """Open a Zenoh session for ``role`` under the project's rules (see the module docstring).
+
+    Raises SessionConfigError for a rule violation (e.g. a non-loopback endpoint without
+    ``allow_non_loopback``), and lets zenoh's error through if a listen port is taken.
+    """
+    cfg = build_config(role, listen=listen, connect=connect, config_file=config_file,
+                       allow_non_loopback=allow_non_loopback)
+    return zenoh.open(cfg)
