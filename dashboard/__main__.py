@@ -1,0 +1,85 @@
+"""``python -m dashboard``: the HIL web dashboard (viser), bound to 127.0.0.1 by default."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from plant_svc.core.manoeuvres import SCENARIOS
+
+    ap = argparse.ArgumentParser(
+        prog="python -m dashboard",
+        description="HIL dashboard: 3D scene, live plots, status, run control and calibration over Zenoh.",
+    )
+    ap.add_argument("--host", default="127.0.0.1", help="HTTP bind address (default 127.0.0.1; anything else "
+                    "needs --allow-remote)")
+    ap.add_argument("--port", type=int, default=8080, help="HTTP port (default 8080)")
+    ap.add_argument("--allow-remote", action="store_true", help="allow a non-loopback --host or Zenoh endpoint")
+    ap.add_argument("--zenoh-config", default=None, help="JSON5 Zenoh config file replacing the port plan")
+    ap.add_argument("--listen", action="append", default=None, help="Zenoh listen endpoint (repeatable)")
+    ap.add_argument("--connect", action="append", default=None, help="Zenoh connect endpoint (repeatable)")
+    ap.add_argument("--scenario", default="hdlc", choices=sorted(SCENARIOS), help="course drawn until the "
+                    "plant reports one")
+    ap.add_argument("--frame-hz", type=float, default=25.0, help="GUI push rate (default 25)")
+    ap.add_argument("--window-s", type=float, default=10.0, help="plot window (default 10 s)")
+    ap.add_argument("--fake-stack", action="store_true", help="also run the in-process fake plant/controller "
+                    "(hil.telemetry.fake) for demos")
+    ap.add_argument("--duration-s", type=float, default=None, help="exit after this long (default: until Ctrl-C)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    import ipaddress
+
+    try:
+        loopback = args.host == "localhost" or ipaddress.ip_address(args.host).is_loopback
+    except ValueError:
+        loopback = False
+    if not loopback and not args.allow_remote:
+        print(f"refusing to bind {args.host}: the dashboard is loopback-only unless --allow-remote", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+    import viser
+
+    from dashboard.app import Dashboard
+    from hil.telemetry.session import SessionConfigError, open_session
+
+    try:
+        session = open_session("dashboard", listen=args.listen, connect=args.connect, config_file=args.zenoh_config,
+                               allow_non_loopback=args.allow_remote)
+    except SessionConfigError as exc:
+        print(f"zenoh: {exc}", file=sys.stderr)
+        return 2
+    fake = None
+    if args.fake_stack:
+        from hil.telemetry.fake import FakeStack
+
+        fake = FakeStack(session, scenario=args.scenario).start()
+    server = viser.ViserServer(host=args.host, port=args.port, label="HIL 4WS-4WD", verbose=False)
+    dash = Dashboard(server, session, frame_hz=args.frame_hz, window_s=args.window_s, scenario=args.scenario).start()
+    print(f"dashboard on http://{args.host}:{server.get_port()}/", flush=True)
+    try:
+        if args.duration_s is None:
+            while True:
+                time.sleep(1.0)
+        else:
+            time.sleep(args.duration_s)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        dash.close()
+        if fake is not None:
+            fake.close()
+        server.stop()
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,541 @@
+"""The HIL dashboard: a viser web app over the Zenoh telemetry and calibration planes.
+
+* 3D scene: road, the current manoeuvre's cones, lane boundaries and reference line
+  (``plant_svc.core.manoeuvres``), the car body with four wheels showing their actual steer angle and
+  spin, the trajectory trail and the driver's preview point.
+* Live plots (uPlot), a 10 s rolling window pushed at ~25 Hz and decimated (DESIGN.md §4: the
+  server keeps only the latest update per element per 1/60 s, so 100 Hz pushes would be wasted).
+* Status: loop period and jitter, telemetry lag, bus load, frame rates, E2E errors, timeouts,
+  controller mode, with warnings in colour.
+* Run control over ``hil/plant/run`` and a calibration panel over ``hil/controller/calib/**``.
+
+Threads: Zenoh callbacks only queue bytes (``TelemetrySubscriber``); one render thread drains, decodes
+and pushes batched updates inside ``server.atomic()``; calibration and run requests run in viser's
+callback threads or a worker, never on the render thread.
+"""
+
+from __future__ import annotations
+
+import html
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import viser
+import viser.uplot as vu
+import zenoh
+
+from controller_svc.calibration import CalibrationClient, CalibrationError, CalibrationTimeout
+from dashboard.model import PLOTS, DashboardModel, Finding, assess
+from hil.core.types import Strategy, Wheel
+from hil.telemetry import payloads as p
+from hil.telemetry import rpc
+from hil.telemetry.publisher import TelemetrySubscriber
+from hil.telemetry.run import RunClient
+from hil.telemetry.topics import CONTROLLER_STATE, EVENTS, HEALTH, PLANT_STATE
+from plant_svc.core.manoeuvres import SCENARIOS, Course, get_scenario
+from plant_svc.core.params import VehicleParams
+
+log = logging.getLogger(__name__)
+
+COLOURS = {"ok": "#2b8a3e", "warn": "#e67700", "error": "#c92a2a"}
+WHEEL_RADIUS_M = 0.33
+WHEEL_WIDTH_M = 0.24
+
+
+def _quat_z(angle: float) -> tuple[float, float, float, float]:
+    return (math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2))
+
+
+def _quat_x(angle: float) -> tuple[float, float, float, float]:
+    return (math.cos(angle / 2), math.sin(angle / 2), 0.0, 0.0)
+
+
+def _quat_y(angle: float) -> tuple[float, float, float, float]:
+    return (math.cos(angle / 2), 0.0, math.sin(angle / 2), 0.0)
+
+
+def _cone_mesh(radius: float = 0.15, height: float = 0.5, n: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    verts = np.vstack([np.c_[radius * np.cos(ang), radius * np.sin(ang), np.zeros(n)], [[0, 0, height]],
+                       [[0, 0, 0]]]).astype(np.float32)
+    apex, base = n, n + 1
+    faces = [(i, (i + 1) % n, apex) for i in range(n)] + [((i + 1) % n, i, base) for i in range(n)]
+    return verts, np.array(faces, dtype=np.uint32)
+
+
+@dataclass
+class ParamRow:
+    info: p.ParamInfo
+    handle: object  # viser GuiNumberHandle
+
+
+class Dashboard:
+    """Build the GUI on ``server`` and keep it fed from ``session``. ``start()`` runs the render thread."""
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        session: zenoh.Session,
+        *,
+        frame_hz: float = 25.0,
+        window_s: float = 10.0,
+        plot_points: int = 250,
+        scenario: str = "hdlc",
+        calib_timeout_s: float = 3.0,
+    ) -> None:
+        self.server = server
+        self.session = session
+        self.frame_hz = frame_hz
+        self.window_s = window_s
+        self.plot_stride = max(1, int(window_s * 100 / plot_points))
+        self.model = DashboardModel(window_s=window_s)
+        self.vehicle = VehicleParams()
+        self.calib = CalibrationClient(session, timeout_s=calib_timeout_s)
+        self.run_client = RunClient(session)
+        self.subs = {
+            "plant": TelemetrySubscriber(session, PLANT_STATE),
+            "ctrl": TelemetrySubscriber(session, CONTROLLER_STATE),
+            "health": TelemetrySubscriber(session, HEALTH, service="*"),
+            "events": TelemetrySubscriber(session, EVENTS, service="*"),
+        }
+        self.frames = 0
+        self.plot_updates = 0
+        self.params: dict[str, ParamRow] = {}
+        self._working: dict[str, float | int] = {}
+        self._reference: dict[str, float | int] = {}
+        self._param_version: int | None = None
+        self._calib_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._calib_thread: threading.Thread | None = None
+        self._course_name: str | None = None
+        self._lanes = None
+        self.last_calib_error: str | None = None
+
+        server.scene.set_up_direction("+z")
+        self._build_gui(scenario)
+        self._build_scene()
+        self._draw_course(get_scenario(scenario).course, scenario)
+
+    # === GUI construction ============================================================================
+    def _build_gui(self, scenario: str) -> None:
+        gui = self.server.gui
+        gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
+        self.status_html = gui.add_html("<b>waiting for telemetry...</b>")
+        tabs = gui.add_tab_group()
+        with tabs.add_tab("Plots"):
+            self.plots = {}
+            empty = np.zeros(0)
+            for spec in PLOTS:
+                series = [vu.Series(label="t [s]")] + [
+                    vu.Series(label=f"{label} [{spec.unit}]", stroke=colour, width=1.5)
+                    for _, label, colour in spec.channels
+                ]
+                self.plots[spec.key] = gui.add_uplot(
+                    data=tuple(empty for _ in series), series=tuple(series), title=spec.title,
+                    scales={"x": vu.Scale(time=False, auto=True)}, aspect=2.2,
+                )
+        with tabs.add_tab("Status"):
+            self.health_html = gui.add_html("<i>no health yet</i>")
+            self.events_html = gui.add_html("")
+        with tabs.add_tab("Run"):
+            self._build_run(scenario)
+        with tabs.add_tab("Calibration"):
+            self._build_calibration()
+        self.tabs = tabs
+        self.follow = gui.add_checkbox("Camera follows the car", True)
+
+    def _build_run(self, scenario: str) -> None:
+        gui = self.server.gui
+        sc = get_scenario(scenario)
+        self.run_manoeuvre = gui.add_dropdown("Manoeuvre", tuple(sorted(SCENARIOS)), initial_value=scenario)
+        self.run_speed = gui.add_number("Entry speed [km/h]", round(sc.entry_speed_mps * 3.6, 1), min=1.0,
+                                        max=288.0, step=1.0)
+        self.run_mu = gui.add_slider("Road mu [-]", min=0.1, max=1.2, step=0.05, initial_value=sc.mu)
+        self.run_strategy = gui.add_dropdown("Strategy", tuple(s.name for s in Strategy),
+                                             initial_value=Strategy.PROPOSED.name)
+        buttons = gui.add_button_group("Run", ("Start", "Stop", "Reset"))
+        self.run_reply = gui.add_html("")
+
+        @self.run_manoeuvre.on_update
+        def _(_event) -> None:
+            s = get_scenario(self.run_manoeuvre.value)
+            self.run_speed.value = round(s.entry_speed_mps * 3.6, 1)
+            self.run_mu.value = s.mu
+
+        @buttons.on_click
+        def _(_event) -> None:
+            self.send_run(buttons.value)
+
+    def _build_calibration(self) -> None:
+        gui = self.server.gui
+        self.calib_status = gui.add_html("<i>connecting to the controller...</i>")
+        with gui.add_folder("Actions"):
+            self.calib_apply = gui.add_button("Apply changes", color="green")
+            self.calib_revert = gui.add_button("Revert all to reference")
+            self.calib_to_ref = gui.add_button("Copy working to reference")
+            self.calib_path = gui.add_text("Parameter file", "hil-params.json")
+            self.calib_save = gui.add_button("Save set")
+            self.calib_load = gui.add_button("Load set")
+        self.calib_apply.on_click(lambda _e: self.apply_changes())
+        self.calib_revert.on_click(lambda _e: self._calib_action("revert", lambda: self.calib.revert()))
+        self.calib_to_ref.on_click(
+            lambda _e: self._calib_action("copy working to reference", self.calib.copy_working_to_reference))
+        self.calib_save.on_click(lambda _e: self._calib_action("save", lambda: self.calib.save(self.calib_path.value)))
+        self.calib_load.on_click(lambda _e: self._calib_action("load", lambda: self.calib.load(self.calib_path.value)))
+        self._param_container = gui.add_folder("Parameters (working page)")
+
+    def _build_param_inputs(self, listing: p.CalibListReply) -> None:
+        gui = self.server.gui
+        folders: dict[str, object] = {}
+        with self.server.atomic(), self._param_container:
+            for info in listing.params:
+                if info.name in self.params:
+                    continue
+                if info.block not in folders:
+                    folders[info.block] = gui.add_folder(info.block, expand_by_default=False)
+                with folders[info.block]:
+                    value = int(info.working) if info.type == "int" else float(info.working)
+                    # No min/max on the widget: an out-of-range entry must reach the controller and be
+                    # refused there with its message, not be clamped silently by the browser.
+                    handle = gui.add_number(
+                        self._label(info, info.working, info.reference), value, step=info.step,
+                        hint=f"{info.name} [{info.unit}], range [{info.min:g}, {info.max:g}], step {info.step:g}, "
+                             f"default {info.default:g}: {info.description}",
+                    )
+                self.params[info.name] = ParamRow(info=info, handle=handle)
+
+    @staticmethod
+    def _label(info: p.ParamInfo, working: float | int, reference: float | int) -> str:
+        marker = "● " if working != reference else ""
+        return f"{marker}{info.name.split('.', 1)[1]} [{info.unit}]"
+
+    # === scene =======================================================================================
+    def _build_scene(self) -> None:
+        sc = self.server.scene
+        v = self.vehicle
+        sc.add_light_hemisphere("/light")
+        self.car = sc.add_frame("/car", show_axes=False)
+        body_len, body_w = v.body_length_m, v.body_width_m
+        body_cx = v.cg_to_front_bumper_m - body_len / 2
+        self.body = sc.add_frame("/car/body_frame", show_axes=False)
+        sc.add_box("/car/body_frame/body", color=(40, 110, 200), dimensions=(body_len, body_w, 0.55),
+                   position=(body_cx, 0.0, 0.62), opacity=0.85)
+        sc.add_box("/car/body_frame/cabin", color=(30, 60, 110), dimensions=(2.2, body_w * 0.9, 0.45),
+                   position=(body_cx - 0.3, 0.0, 1.1))
+        a, b = v.cg_to_front_axle_m, v.cg_to_rear_axle_m
+        tf, tr = v.track_front_m, v.track_rear_m
+        pos = {Wheel.FL: (a, tf / 2), Wheel.FR: (a, -tf / 2), Wheel.RL: (-b, tr / 2), Wheel.RR: (-b, -tr / 2)}
+        self.wheel_frames = []
+        self.hub_frames = []
+        for w in Wheel:
+            x, y = pos[w]
+            wf = sc.add_frame(f"/car/wheel_{w.name}", show_axes=False, position=(x, y, WHEEL_RADIUS_M))
+            hub = sc.add_frame(f"/car/wheel_{w.name}/hub", show_axes=False)
+            sc.add_cylinder(f"/car/wheel_{w.name}/hub/tyre", radius=WHEEL_RADIUS_M, height=WHEEL_WIDTH_M,
+                            color=(25, 25, 25), wxyz=_quat_x(math.pi / 2))
+            sc.add_box(f"/car/wheel_{w.name}/hub/spoke", color=(230, 230, 230),
+                       dimensions=(2 * WHEEL_RADIUS_M * 0.9, WHEEL_WIDTH_M + 0.02, 0.07))
+            self.wheel_frames.append(wf)
+            self.hub_frames.append(hub)
+        self.preview = sc.add_icosphere("/preview", radius=0.25, color=(255, 200, 0), position=(0, 0, 0.3))
+        self.trail = None
+        self._spin = [0.0] * 4
+        self._last_spin_t: float | None = None
+
+    def _draw_course(self, course: Course, name: str) -> None:
+        sc = self.server.scene
+        end = course.end_x_m if math.isfinite(course.end_x_m) else 300.0
+        x0, x1 = -course.approach_m - 20.0, end + 40.0
+        with self.server.atomic():
+            sc.add_box("/course/road", color=(120, 120, 120), dimensions=(x1 - x0, 16.0, 0.02),
+                       position=((x0 + x1) / 2, 0.0, -0.012))
+            sc.add_grid("/course/grid", width=x1 - x0, height=40.0, plane="xy", position=((x0 + x1) / 2, 0.0, -0.001),
+                        cell_size=1.0, section_size=10.0)
+            xs = np.arange(x0, x1, 0.5)
+            ys = np.array([course.y_ref(x) for x in xs])
+            pts = np.c_[xs, ys, np.full_like(xs, 0.01)]
+            segs = np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32)
+            sc.add_line_segments("/course/reference", segs, (255, 255, 255), thickness=0.05)
+            lane_segs = []
+            for lane in course.lanes:
+                for y in (lane.y_right_m, lane.y_left_m):
+                    lane_segs.append(((lane.x0_m, y, 0.02), (lane.x1_m, y, 0.02)))
+            if self._lanes is not None:
+                self._lanes.remove()
+                self._lanes = None
+            if lane_segs:
+                self._lanes = sc.add_line_segments("/course/lanes", np.array(lane_segs, dtype=np.float32),
+                                                   (255, 140, 0), thickness=0.08)
+            verts, faces = _cone_mesh()
+            if course.cones:
+                cones = np.array([(x, y, 0.0) for x, y in course.cones], dtype=np.float32)
+                sc.add_batched_meshes_simple("/course/cones", verts, faces,
+                                             batched_wxyzs=np.tile([1.0, 0, 0, 0], (len(cones), 1)),
+                                             batched_positions=cones, batched_colors=(255, 100, 0))
+            else:
+                sc.add_batched_meshes_simple("/course/cones", verts, faces, batched_wxyzs=np.zeros((0, 4)),
+                                             batched_positions=np.zeros((0, 3)), batched_colors=(255, 100, 0))
+        self._course_name = name
+
+    def _update_scene(self, st: p.PlantState) -> None:
+        self.car.position = (st.x_m, st.y_m, 0.0)
+        self.car.wxyz = _quat_z(st.psi_rad)
+        self.body.wxyz = _quat_x(st.roll_rad)
+        t = st.t_ns / 1e9
+        dt = 0.0 if self._last_spin_t is None or t < self._last_spin_t else t - self._last_spin_t
+        self._last_spin_t = t
+        for i, w in enumerate(Wheel):
+            self.wheel_frames[i].wxyz = _quat_z(st.steer_actual_rad[w])
+            # Cap the displayed rotation per frame below half a turn so the spin stays readable.
+            self._spin[i] = (self._spin[i] + max(-2.5, min(2.5, st.wheel_speed_radps[w] * dt))) % (2 * math.pi)
+            self.hub_frames[i].wxyz = _quat_y(self._spin[i])
+        self.preview.position = (st.preview_x_m, st.preview_y_m, 0.3)
+
+    def _update_trail(self) -> None:
+        pts = self.model.trail
+        if len(pts) < 2:
+            return
+        arr = np.array(pts, dtype=np.float32)
+        arr = np.c_[arr, np.full(len(arr), 0.03, dtype=np.float32)]
+        segs = np.stack([arr[:-1], arr[1:]], axis=1)
+        if self.trail is None:
+            self.trail = self.server.scene.add_line_segments("/trail", segs, (220, 30, 30), thickness=0.1)
+        else:
+            self.trail.points = segs
+
+    def _follow_camera(self, st: p.PlantState) -> None:
+        if not self.follow.value:
+            return
+        c, s = math.cos(st.psi_rad), math.sin(st.psi_rad)
+        for client in self.server.get_clients().values():
+            client.camera.look_at = (st.x_m + 6 * c, st.y_m + 6 * s, 0.5)
+            client.camera.position = (st.x_m - 14 * c + 6 * s, st.y_m - 14 * s - 6 * c, 7.0)
+
+    # === plots and status ============================================================================
+    def _update_plots(self) -> None:
+        t, data = self.model.window(self.plot_stride)
+        if len(t) < 2:
+            return
+        for spec in PLOTS:
+            cols = tuple(data[ch].astype(np.float64) for ch, _, _ in spec.channels)
+            self.plots[spec.key].data = (t.astype(np.float64), *cols)
+        self.plot_updates += 1
+
+    def _update_status(self) -> None:
+        now = time.monotonic_ns()
+        findings = assess(self.model, now)
+        st, ctrl = self.model.plant, self.model.ctrl
+        if findings:
+            worst = findings[0].level
+            head = "".join(f'<div style="color:{COLOURS[f.level]}">⚠ {html.escape(f.what)}</div>' for f in findings[:4])
+        else:
+            worst, head = "ok", f'<div style="color:{COLOURS["ok"]}">● all nominal</div>'
+        parts = []
+        if st is not None:
+            parts.append(f"{html.escape(st.scenario or st.manoeuvre.name)} · {st.plant_mode.name} · "
+                         f"v {st.v_x_mps * 3.6:.0f} km/h · progress {st.progress * 100:.0f} % · "
+                         f"cones {st.cone_strikes}")
+        if ctrl is not None:
+            parts.append(f"controller {ctrl.mode.name} · {ctrl.strategy.name} · params v{ctrl.param_version}")
+        lag50, lag95 = self.model.lag.percentile_ms(50), self.model.lag.percentile_ms(95)
+        parts.append(f"telemetry lag p50 {lag50:.1f} ms, p95 {lag95:.1f} ms")
+        self.status_html.content = (
+            f'<div id="hil-status" data-level="{worst}" style="border-left:6px solid {COLOURS[worst]};'
+            f'padding-left:6px;font-size:0.85em">{head}<div>{"<br>".join(parts)}</div></div>')
+        rows = []
+        for service, (h, rx) in sorted(self.model.health.items()):
+            age = (now - rx) / 1e9
+            rows.append(
+                f"<tr><td><b>{html.escape(service)}</b></td><td>{h.period_mean_us / 1000:.2f}</td>"
+                f"<td>{h.period_jitter_us / 1000:.2f}</td><td>{h.late_cycles}</td><td>{_fmt(h.latency_us / 1000)}</td>"
+                f"<td>{_fmt(h.bus_load_pct)}</td><td>{_fmt(h.frames_rx_per_s, 0)}/{_fmt(h.frames_tx_per_s, 0)}</td>"
+                f"<td>{h.e2e_errors}</td><td>{h.timeouts}</td><td>{h.telemetry_dropped}</td><td>{age:.1f}</td></tr>")
+        if rows:
+            self.health_html.content = (
+                '<table style="font-size:0.75em;width:100%"><tr><th></th><th>period ms</th><th>jitter ms</th>'
+                "<th>late</th><th>latency ms</th><th>bus %</th><th>rx/tx fps</th><th>E2E</th><th>timeouts</th>"
+                "<th>drops</th><th>age s</th></tr>" + "".join(rows) + "</table>")
+        if self.model.events:
+            ev = list(self.model.events)[-8:][::-1]
+            self.events_html.content = "<div style='font-size:0.75em'>" + "".join(
+                f"<div style='color:{_sev_colour(e.severity)}'>[{e.service}] {e.severity.name}: "
+                f"{html.escape(e.message)}</div>" for e in ev) + "</div>"
+
+    # === render loop =================================================================================
+    def tick(self) -> None:
+        """One frame: drain, ingest, push. Called by the render thread (or a test)."""
+        m = self.model
+        for r in self.subs["ctrl"].drain():
+            m.ingest_controller(r.payload, r.receive_ns)
+        for r in self.subs["plant"].drain():
+            m.ingest_plant(r.payload, r.receive_ns)
+        for r in self.subs["health"].drain():
+            m.ingest_health(r.payload, r.receive_ns)
+        for r in self.subs["events"].drain():
+            m.events.append(r.payload)
+        st = m.plant
+        with self.server.atomic():
+            if st is not None:
+                if st.scenario and st.scenario != self._course_name and st.scenario in SCENARIOS:
+                    self._draw_course(get_scenario(st.scenario).course, st.scenario)
+                self._update_scene(st)
+                self._follow_camera(st)
+            self._update_plots()
+            if self.frames % 5 == 0:
+                self._update_trail()
+                self._update_status()
+        if m.ctrl is not None and m.ctrl.param_version != self._param_version and self.params:
+            self._param_version = m.ctrl.param_version
+            self._spawn(self.refresh_params)
+        self.frames += 1
+
+    def _render_loop(self) -> None:
+        period = 1.0 / self.frame_hz
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self.tick()
+            except Exception:
+                log.exception("dashboard frame failed")
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < 0:
+                next_t = time.monotonic()
+                delay = 0
+            self._stop.wait(delay)
+
+    def _calib_loop(self) -> None:
+        while not self._stop.is_set() and not self.params:
+            try:
+                listing = self.calib.list()
+            except (CalibrationError, CalibrationTimeout) as exc:
+                self.calib_status.content = (f"<span style='color:{COLOURS['warn']}'>no controller: "
+                                             f"{html.escape(str(exc))}</span>")
+                self._stop.wait(2.0)
+                continue
+            self._build_param_inputs(listing)
+            self._apply_listing(listing)
+            self.calib_status.content = f"<span style='color:{COLOURS['ok']}'>{len(listing.params)} parameters, " \
+                                        f"version {listing.version}</span>"
+
+    def _spawn(self, fn) -> None:
+        threading.Thread(target=fn, daemon=True).start()
+
+    def start(self) -> Dashboard:
+        self._thread = threading.Thread(target=self._render_loop, name="dashboard-render", daemon=True)
+        self._thread.start()
+        self._calib_thread = threading.Thread(target=self._calib_loop, name="dashboard-calib", daemon=True)
+        self._calib_thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in (self._thread, self._calib_thread):
+            if t is not None:
+                t.join(3.0)
+        for s in self.subs.values():
+            s.close()
+
+    # === calibration =================================================================================
+    def _apply_listing(self, listing: p.CalibListReply) -> None:
+        with self._calib_lock:
+            new_w = {i.name: i.working for i in listing.params}
+            new_r = {i.name: i.reference for i in listing.params}
+            self._sync_inputs(new_w, new_r)
+
+    def _sync_inputs(self, new_w: dict, new_r: dict) -> None:
+        """Show new running values; keep values the user is editing (they differ from the old running value)."""
+        with self.server.atomic():
+            for name, row in self.params.items():
+                old = self._working.get(name)
+                if old is None or row.handle.value == old or new_w[name] == row.handle.value:
+                    row.handle.value = new_w[name]
+                row.handle.label = self._label(row.info, new_w[name], new_r[name])
+        self._working, self._reference = new_w, new_r
+
+    def refresh_params(self) -> None:
+        try:
+            w = self.calib.get_many(page="working")
+            r = self.calib.get_many(page="reference")
+        except (CalibrationError, CalibrationTimeout) as exc:
+            self._calib_error(f"refresh failed: {exc}")
+            return
+        with self._calib_lock:
+            self._sync_inputs(dict(w.values), dict(r.values))
+
+    def pending_changes(self) -> dict[str, float | int]:
+        return {n: row.handle.value for n, row in self.params.items() if row.handle.value != self._working.get(n)}
+
+    def apply_changes(self) -> p.CalibSetReply | None:
+        """Send every edited parameter in one all-or-nothing ``set``; on refusal show the error and put
+        the inputs back to the running values."""
+        changes = self.pending_changes()
+        if not changes:
+            self._calib_ok("nothing to apply")
+            return None
+        try:
+            reply = self.calib.set_many(changes)
+        except (CalibrationError, CalibrationTimeout) as exc:
+            self._calib_error(str(exc))
+            self.refresh_params()
+            with self._calib_lock, self.server.atomic():
+                for n in changes:
+                    self.params[n].handle.value = self._working[n]
+            return None
+        self.refresh_params()
+        self._calib_ok(f"applied {', '.join(f'{k} = {v:g}' for k, v in reply.applied.items())} (version "
+                       f"{reply.version})")
+        return reply
+
+    def _calib_action(self, what: str, fn) -> None:
+        try:
+            reply = fn()
+        except (CalibrationError, CalibrationTimeout, rpc.RemoteError) as exc:
+            self._calib_error(f"{what}: {exc}")
+            return
+        self.refresh_params()
+        extra = f" ({reply.path}, {reply.count} parameters)" if isinstance(reply, p.CalibFileReply) else ""
+        self._calib_ok(f"{what} done{extra}, version {getattr(reply, 'version', '?')}")
+
+    def _calib_ok(self, msg: str) -> None:
+        self.last_calib_error = None
+        self.calib_status.content = f"<div id='hil-calib-ok' style='color:{COLOURS['ok']}'>✔ {html.escape(msg)}</div>"
+
+    def _calib_error(self, msg: str) -> None:
+        self.last_calib_error = msg
+        self.calib_status.content = (f"<div id='hil-calib-error' style='color:{COLOURS['error']};font-weight:bold'>"
+                                     f"✖ refused: {html.escape(msg)}</div>")
+        for client in self.server.get_clients().values():
+            client.add_notification("Calibration refused", msg, color="red", auto_close_seconds=8.0)
+
+    # === run control =================================================================================
+    def send_run(self, action_name: str) -> p.RunReply | None:
+        action = {"Start": p.RunAction.START, "Stop": p.RunAction.STOP, "Reset": p.RunAction.RESET}[action_name]
+        try:
+            reply = self.run_client.request(
+                action, manoeuvre=self.run_manoeuvre.value, speed_mps=float(self.run_speed.value) / 3.6,
+                mu=float(self.run_mu.value), strategy=Strategy[self.run_strategy.value])
+        except (rpc.RemoteError, rpc.RequestTimeout) as exc:
+            self.run_reply.content = f"<span style='color:{COLOURS['error']}'>{html.escape(str(exc))}</span>"
+            return None
+        colour = COLOURS["ok"] if reply.accepted else COLOURS["error"]
+        text = "accepted" if reply.accepted else f"refused: {reply.reason}"
+        self.run_reply.content = (f"<span style='color:{colour}'>{action_name} {html.escape(text)} "
+                                  f"(plant {reply.plant_mode.name}, run {reply.run_id})</span>")
+        return reply
+
+
+def _fmt(x: float, digits: int = 1) -> str:
+    return "–" if not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+def _sev_colour(sev: p.Severity) -> str:
+    return COLOURS["error"] if sev >= p.Severity.ERROR else COLOURS["warn"] if sev >= p.Severity.WARNING else "#333"
+
+
+__all__ = ["Dashboard", "Finding"]

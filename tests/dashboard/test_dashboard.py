@@ -1,0 +1,227 @@
+"""Dashboard unit level: binds loopback only, builds every parameter input from a fake stack, plots fill,
+apply/refuse through the calibration plane, run control, health warnings."""
+
+import math
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import viser
+
+from dashboard.app import Dashboard
+from dashboard.model import Ch, DashboardModel, RollingBuffer, assess
+from hil.core.types import CtrlMode
+from hil.telemetry import payloads as p
+from hil.telemetry.fake import FakeStack
+from hil.telemetry.session import open_session
+from tests.netcheck import listening_addresses, non_loopback
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+LAMBDA = "smc.reaching_gain_lambda_1ps"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond, timeout_s=15.0, what="condition"):
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def stack():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    a = open_session("plant", listen=[ep], connect=[])
+    b = open_session("dashboard", listen=[], connect=[ep])
+    fake = FakeStack(a, scenario="hdlc").start()
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    dash = Dashboard(server, b, scenario="hdlc").start()
+    wait_for(lambda: len(dash.params) == len(fake.store.specs()), what="parameter inputs")
+    yield fake, dash, server
+    dash.close()
+    server.stop()
+    fake.close()
+    b.close()
+    a.close()
+
+
+def test_every_parameter_has_an_input_with_its_metadata(stack):
+    fake, dash, _ = stack
+    assert set(dash.params) == {s.name for s in fake.store.specs()}
+    row = dash.params[LAMBDA]
+    assert row.handle.value == 10.0 and row.handle.step == 0.1
+    assert "1/s" in row.handle.label and "[0, 99]" in row.handle.hint
+
+
+def test_plots_receive_data(stack):
+    _, dash, _ = stack
+    wait_for(lambda: dash.plot_updates > 5 and dash.model.buffer.n > 50, what="plot data")
+    for key, handle in dash.plots.items():
+        assert len(handle.data[0]) >= 2, key
+        assert all(len(col) == len(handle.data[0]) for col in handle.data), key
+    # decimated: never more points than the window at the plot stride allows
+    assert len(dash.plots["yaw"].data[0]) <= dash.model.buffer.capacity // dash.plot_stride + 1
+
+
+def test_apply_changes_the_store_and_refusal_leaves_it(stack):
+    fake, dash, _ = stack
+    dash.params[LAMBDA].handle.value = 17.5
+    reply = dash.apply_changes()
+    assert reply is not None and reply.applied == {LAMBDA: 17.5}
+    assert fake.store.get(LAMBDA) == 17.5
+    wait_for(lambda: dash.params[LAMBDA].handle.label.startswith("● "), what="changed-vs-reference marker")
+    dash.params[LAMBDA].handle.value = 150.0
+    assert dash.apply_changes() is None
+    assert "out of range" in dash.last_calib_error and "hil-calib-error" in dash.calib_status.content
+    assert fake.store.get(LAMBDA) == 17.5
+    assert dash.params[LAMBDA].handle.value == 17.5  # the input shows the running value again
+    dash._calib_action("revert", lambda: dash.calib.revert())
+    assert fake.store.get(LAMBDA) == 10.0
+    wait_for(lambda: not dash.params[LAMBDA].handle.label.startswith("● "), what="marker cleared")
+
+
+def test_run_control(stack):
+    fake, dash, _ = stack
+    assert dash.send_run("Stop").accepted
+    dash.run_manoeuvre.value = "ldlc"
+    assert dash.run_speed.value == pytest.approx(50.0)  # the scenario's entry speed is filled in
+    assert dash.send_run("Start").accepted
+    assert fake.scenario.name == "ldlc" and fake.mode.name == "RUNNING"
+    refused = dash.send_run("Start")
+    assert not refused.accepted and "already" in refused.reason
+    wait_for(lambda: dash._course_name == "ldlc", what="course redraw")
+
+
+def test_status_shows_health(stack):
+    _, dash, _ = stack
+    wait_for(lambda: {"plant", "controller"} <= set(dash.model.health), what="health")
+    wait_for(lambda: "controller" in dash.health_html.content, what="health table")
+    assert 'id="hil-status"' in dash.status_html.content
+
+
+def test_server_binds_only_loopback(stack):
+    _, _, server = stack
+    ports = {a[2] for a in listening_addresses([os.getpid()]) if a[2] == server.get_port()}
+    assert ports == {server.get_port()}
+    assert non_loopback(listening_addresses([os.getpid()])) == []
+
+
+def test_cli_help_and_refusal_of_a_public_bind():
+    out = subprocess.run([sys.executable, "-m", "dashboard", "--help"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=30)
+    assert out.returncode == 0 and "--port" in out.stdout and "127.0.0.1" in out.stdout
+    out = subprocess.run([sys.executable, "-m", "dashboard", "--host", "0.0.0.0"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=30)
+    assert out.returncode == 2 and "loopback-only" in out.stderr
+
+
+# --- model (no viser, no zenoh) ------------------------------------------------------------------------
+
+def test_rolling_buffer_orders_decimates_and_resets():
+    b = RollingBuffer(10, 1)
+    for k in range(25):
+        b.append(k * 0.01, np.array([k]))
+    t, d = b.ordered()
+    assert np.allclose(t, np.arange(15, 25) * 0.01)
+    assert list(d[0]) == list(range(15, 25))
+    _t, d = b.ordered(stride=3)
+    assert list(d[0]) == [15, 18, 21, 24]  # every 3rd row counted back from the newest
+    b.append(0.0, np.array([99]))  # time went backwards: a new run
+    assert b.n == 1
+
+
+def _health(**kw):
+    base = dict(timestamp_ns=0, service="plant", window_s=1.0, cycle=1, period_mean_us=10_000.0,
+                period_jitter_us=100.0, period_max_us=10_500.0, late_cycles=0, overruns=0, latency_us=500.0,
+                bus_load_pct=30.0, frames_rx_per_s=800.0, frames_tx_per_s=800.0, e2e_errors=0, timeouts=0)
+    base.update(kw)
+    return p.Health(**base)
+
+
+def test_assess_flags_what_is_wrong():
+    m = DashboardModel()
+    now = 10_000_000_000
+    m.ingest_health(_health(), now)
+    assert assess(m, now) == []
+    m.ingest_health(_health(period_mean_us=10_500.0, e2e_errors=3, timeouts=1, period_jitter_us=4000.0), now)
+    levels = {f.what.split(": ", 1)[1].split(" ")[0]: f.level for f in assess(m, now)}
+    assert levels["mean"] == "warn" and levels["3"] == "error" and levels["1"] == "error"
+    assert levels["period"] == "warn"
+    assert assess(m, now + 5_000_000_000)[0].what == "plant: no health for 5 s"
+    m.health.clear()
+    ctrl = p.ControllerState(timestamp_ns=0, cycle=0, t_ns=0, strategy=p.Strategy.PROPOSED, mode=CtrlMode.FAULT,
+                             fault_flags=0, param_version=0, compute_time_us=0.0, steer_cmd_rad=p.ZERO4,
+                             torque_cmd_nm=p.ZERO4)
+    m.ingest_controller(ctrl, 60_000_000)  # 60 ms lag
+    found = assess(m, now)
+    assert found[0].level == "error" and "FAULT" in found[0].what
+    assert any("lag" in f.what for f in found)
+
+
+def test_model_converts_units_and_holds_the_controller_sample():
+    m = DashboardModel()
+    ctrl = p.ControllerState(timestamp_ns=0, cycle=0, t_ns=0, strategy=p.Strategy.PROPOSED, mode=CtrlMode.NORMAL,
+                             fault_flags=0, param_version=0, compute_time_us=0.0,
+                             steer_cmd_rad=(0.1, 0.3, -0.02, -0.04), torque_cmd_nm=p.ZERO4,
+                             omega_r_ref_radps=math.radians(12.0), eta_4wd=0.25)
+    m.ingest_controller(ctrl, 0)
+    from tests.telemetry.test_payloads_topics import _plant
+
+    for k in range(3):
+        m.ingest_plant(_plant(t_ns=k * 10_000_000, yaw_rate_radps=math.radians(10.0)), 0)
+    m.ingest_plant(_plant(t_ns=20_000_000), 0)  # a repeated t_ns (plant stopped) adds no row
+    t, d = m.window(1)
+    assert len(t) == 3
+    assert d[Ch.YAW_RATE][-1] == pytest.approx(10.0) and d[Ch.YAW_RATE_REF][-1] == pytest.approx(12.0)
+    assert d[Ch.FRONT_CMD][-1] == pytest.approx(math.degrees(0.2))
+    assert d[Ch.REAR_CMD][-1] == pytest.approx(math.degrees(-0.03))
+    assert d[Ch.ETA_4WD][-1] == 0.25
+
+
+# --- browser ------------------------------------------------------------------------------------------
+
+def _browser_missing() -> str | None:
+    if not os.path.exists("/usr/bin/chromium"):
+        return "Debian chromium not installed (/usr/bin/chromium)"
+    try:
+        import playwright  # noqa: F401
+    except ImportError:
+        return "playwright (python package) not installed"
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return "unshare/ip not available"
+    return None
+
+
+@pytest.mark.slow
+def test_browser_end_to_end(tmp_path):
+    reason = _browser_missing()
+    if reason:
+        if os.environ.get("HIL_REQUIRE_BROWSER") == "1":
+            pytest.fail(f"HIL_REQUIRE_BROWSER=1 but {reason}")
+        pytest.skip(reason)
+    shot = os.path.join(ROOT, "docs", "dashboard.png")
+    cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/browser_scenario.py --screenshot {shot}"
+    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-3000:]
+    import json
+
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["bound_host"] == "127.0.0.1"
+    assert res["gui_params"] == 72
+    assert res["canvas_count"] >= 1 + 7  # the 3D canvas and one per plot
+    assert res["uplot_count"] == 7 and res["plot_updates"] > 10
+    assert res["lambda_after_apply_store"] == res["lambda_expected"] == res["lambda_after_apply_client"]
+    assert res["lambda_expected"] != res["lambda_before"]
+    assert "out of range" in res["error_text"]
+    assert res["lambda_after_refused"] == res["lambda_expected"]
+    assert os.path.getsize(res["screenshot"]) > 20_000
