@@ -18,10 +18,27 @@ x = −approach_m, y = 0, heading 0. Geometry follows DESIGN.md §9 with w = bod
 
 Cones sit on the lane boundaries at most ``cone_spacing_max_m`` apart (ISO 3888 places them about
 3 m apart). A strike is a cone inside the body footprint (length × width rectangle rotated by ψ,
-grown by the cone radius). The reference line y_ref(x) is the centre of each lane, joined across
-the gaps by straight lines (the classic gate-to-gate path; the preview driver rounds its corners
-by itself. A pre-smoothed half-cosine blend, also available, made the single-point preview driver
-lag and then overshoot into the cones: with it the passive car failed ISO 3888-1 even at 60 km/h).
+grown by the cone radius).
+
+Two lines per course:
+
+* the centre line ``y_centre(x)``: the centre of each lane, joined across the gaps by straight
+  lines (slalom: the ±1.5 m sine). It fixes on which side of each cone the car must pass, and it
+  is the line a path-tracking error is measured against;
+* the driver's line ``y_ref(x)``: by default the centre line. ``plan_driver_line`` computes what
+  a skilled test driver could plan through the gates, from the cone positions and the body size
+  only: the minimum-peak-curvature path that keeps the body rectangle ``margin_m`` clear of every
+  cone (the "minimum-curvature racing line" of race-driver models, e.g. Braghin, Cheli, Melzi &
+  Sabbioni, Vehicle System Dynamics 46 (2008)); among paths within ``curvature_slack`` of that
+  minimum it takes the one with the smallest peak curvature rate. Both are linear programs on a
+  0.5 m grid (small-angle body kinematics: body heading = path slope). ``with_driver_line``
+  attaches it as ``Course.line``, which ``y_ref`` then returns.
+  The registered scenarios do NOT use it: measured with the pass-through car on ISO 3888-1, the
+  single-point preview driver (T = 0.5 s) tracks any of these lines with 0.2-0.5 m error, more
+  than the 0.12-0.14 m of slack lanes A and B leave beside the body and the cone radius, so the
+  planned line passed no faster than the centre line (60 km/h). See PHYSICS.md, "Driver".
+  Its peak curvature κ* is an independent feasibility bound: no controller completes a course
+  above v_max = sqrt(μ·g/κ*) (quasi-static, point-mass grip).
 """
 
 from __future__ import annotations
@@ -32,9 +49,17 @@ import math
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
+import numpy as np
+from scipy import sparse
+from scipy.optimize import linprog
+
 from hil.core.types import Manoeuvre, SteerModeRequest
 
 BODY_WIDTH_M = 1.85
+# Body size the driver plans with (plant_svc.core.params.VehicleParams: CG 2.25 m behind the front
+# bumper, 4.9 m long): a test driver knows the car's corners.
+BODY_FRONT_M = 2.25
+BODY_REAR_M = 2.65
 
 
 class SegmentKind(IntEnum):
@@ -110,8 +135,37 @@ class LaneSection:
 
 
 @dataclass(frozen=True, kw_only=True)
+class DriverLine:
+    """The driver's planned line, y sampled every ``step_m`` from ``x0_m``; linear in between and
+    constant beyond both ends. ``peak_curvature_1pm`` is the LP's minimum peak curvature."""
+
+    x0_m: float
+    step_m: float
+    y_m: tuple[float, ...]
+    peak_curvature_1pm: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.step_m > 0.0 and len(self.y_m) >= 2):
+            raise ValueError("DriverLine: step_m must be > 0 and y_m hold at least 2 samples")
+
+    def y(self, x_m: float) -> float:
+        u = (x_m - self.x0_m) / self.step_m
+        ys = self.y_m
+        if u <= 0.0:
+            return ys[0]
+        i = int(u)
+        if i >= len(ys) - 1:
+            return ys[-1]
+        f = u - i
+        return ys[i] + f * (ys[i + 1] - ys[i])
+
+    def mirrored(self) -> DriverLine:
+        return replace(self, y_m=tuple(-y for y in self.y_m))
+
+
+@dataclass(frozen=True, kw_only=True)
 class Course:
-    """Geometry: reference line, lanes, cones, start and end. Cones are sorted by x."""
+    """Geometry: centre line, driver's line, lanes, cones, start and end. Cones are sorted by x."""
 
     reference: tuple[RefSegment, ...]
     lanes: tuple[LaneSection, ...] = ()
@@ -119,6 +173,7 @@ class Course:
     approach_m: float = 10.0
     end_x_m: float = math.inf
     cone_radius_m: float = 0.10
+    line: DriverLine | None = None
     _starts: tuple[float, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -132,7 +187,14 @@ class Course:
         object.__setattr__(self, "_starts", starts)
 
     def y_ref(self, x_m: float) -> float:
-        """Reference line (lane centres); constant beyond both ends."""
+        """The line the driver follows: the planned line if there is one, else the centre line."""
+        line = self.line
+        if line is not None:
+            return line.y(x_m)
+        return self.y_centre(x_m)
+
+    def y_centre(self, x_m: float) -> float:
+        """Centre line (lane centres joined by straight lines); constant beyond both ends."""
         ref = self.reference
         if x_m < ref[0].x0_m:
             return ref[0].y(ref[0].x0_m)
@@ -148,6 +210,7 @@ class Course:
             reference=tuple(s.mirrored() for s in self.reference),
             lanes=tuple(lane.mirrored() for lane in self.lanes),
             cones=tuple(sorted((x, -y) for x, y in self.cones)),
+            line=None if self.line is None else self.line.mirrored(),
         )
 
 
@@ -234,6 +297,88 @@ class Scenario:
             course=self.course.mirrored(),
             open_loop_steer=None if self.open_loop_steer is None else self.open_loop_steer.mirrored(),
         )
+
+
+def plan_driver_line(
+    course: Course,
+    *,
+    margin_m: float = 0.05,
+    step_m: float = 0.5,
+    curvature_slack: float = 0.10,
+    tail_m: float = 20.0,
+    front_m: float = BODY_FRONT_M,
+    rear_m: float = BODY_REAR_M,
+    half_width_m: float = 0.5 * BODY_WIDTH_M,
+) -> DriverLine:
+    """Minimum-peak-curvature line through the cones (see the module docstring).
+
+    Unknowns: y_i at x_i = −approach − step + i·step, up to ``tail_m`` past the last cone's rear
+    clearance; the first two are 0 (the car starts straight on y = 0). A cone (c_x, c_y) beside the
+    body at CG sample i (−rear − r ≤ c_x − x_i ≤ front + r) must stay clear of the body side on the
+    centre line's side s: s·(y_i + (c_x − x_i)·y'_i − c_y) ≥ half width + cone radius + margin,
+    y'_i the central difference. LP 1 minimises κ* = max|d²y/dx²|; LP 2 minimises max|d³y/dx³|
+    subject to |d²y/dx²| ≤ (1 + curvature_slack)·κ*.
+    """
+    if not course.cones:
+        raise ValueError("plan_driver_line: the course has no cones to plan through")
+    if not (margin_m >= 0.0 and step_m > 0.0 and curvature_slack >= 0.0 and tail_m >= 0.0):
+        raise ValueError("plan_driver_line: margin_m, curvature_slack, tail_m >= 0 and step_m > 0")
+    h = step_m
+    r_c = course.cone_radius_m
+    x0 = -course.approach_m - h
+    x_last = course.cones[-1][0] + rear_m + tail_m
+    n = math.ceil((x_last - x0) / h) + 1
+    xs = x0 + h * np.arange(n)
+    clearance = half_width_m + r_c + margin_m
+    rows: list[int] = []
+    cols: list[int] = []
+    vals: list[float] = []
+    rhs: list[float] = []
+    for c_x, c_y in course.cones:
+        side = 1.0 if course.y_centre(c_x) > c_y else -1.0
+        lo = int(np.searchsorted(xs, c_x - front_m - r_c))
+        hi = int(np.searchsorted(xs, c_x + rear_m + r_c, side="right"))
+        for i in range(max(lo, 1), min(hi, n - 1)):
+            lever = (c_x - xs[i]) / (2.0 * h)
+            k = len(rhs)
+            rows += [k, k, k]
+            cols += [i, i + 1, i - 1]
+            vals += [-side, -side * lever, side * lever]
+            rhs.append(-(side * c_y + clearance))
+    a_fp = sparse.csr_matrix((vals, (rows, cols)), shape=(len(rhs), n + 1))
+    b_fp = np.asarray(rhs)
+    d2 = sparse.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(n - 2, n), dtype=float) / (h * h)
+    d3 = sparse.diags([-1.0, 3.0, -3.0, 1.0], [0, 1, 2, 3], shape=(n - 3, n), dtype=float) / (h * h * h)
+    ones2 = sparse.csr_matrix(np.ones((n - 2, 1)))
+    ones3 = sparse.csr_matrix(np.ones((n - 3, 1)))
+    zero2 = sparse.csr_matrix((n - 2, 1))
+    bounds = [(0.0, 0.0), (0.0, 0.0)] + [(None, None)] * (n - 2) + [(0.0, None)]
+    cost = np.zeros(n + 1)
+    cost[-1] = 1.0
+    a1 = sparse.vstack([a_fp, sparse.hstack([d2, -ones2]), sparse.hstack([-d2, -ones2])]).tocsr()
+    b1 = np.concatenate([b_fp, np.zeros(2 * (n - 2))])
+    s1 = linprog(cost, A_ub=a1, b_ub=b1, bounds=bounds, method="highs")
+    if s1.status != 0:
+        raise ValueError(f"plan_driver_line: no line keeps {margin_m} m clear of every cone ({s1.message})")
+    kappa = float(s1.x[-1])
+    a2 = sparse.vstack(
+        [
+            a_fp,
+            sparse.hstack([d2, zero2]),
+            sparse.hstack([-d2, zero2]),
+            sparse.hstack([d3, -ones3]),
+            sparse.hstack([-d3, -ones3]),
+        ]
+    ).tocsr()
+    b2 = np.concatenate([b_fp, np.full(2 * (n - 2), (1.0 + curvature_slack) * kappa), np.zeros(2 * (n - 3))])
+    s2 = linprog(cost, A_ub=a2, b_ub=b2, bounds=bounds, method="highs")
+    y = s2.x[:n] if s2.status == 0 else s1.x[:n]
+    return DriverLine(x0_m=float(x0), step_m=h, y_m=tuple(float(v) for v in y), peak_curvature_1pm=kappa)
+
+
+def with_driver_line(course: Course, **planner_options: float) -> Course:
+    """The course with its planned driver's line (``plan_driver_line`` options pass through)."""
+    return replace(course, line=plan_driver_line(course, **planner_options))
 
 
 def cones_on_lane(lane: LaneSection, spacing_max_m: float) -> list[tuple[float, float]]:
