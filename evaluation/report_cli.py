@@ -1,0 +1,117 @@
+"""`hil report paper` and `hil sweep`: the paper's evaluation from one command.
+
+Wiring: `add_arguments(parser)` adds both commands as sub-commands ("report", "sweep"); `run(args)` dispatches.
+The lead wires them into the `hil` CLI; meanwhile `python -m evaluation.report_cli report paper --quick` works.
+
+    report paper [--quick] [--out DIR] [--workers N] [--seed S] [--service-pair] [--no-cache] [--sweeps A,B]
+    sweep NAME[,NAME...]|all [--grid quick|full] [--axis NAME=v1,v2,...] [--out DIR] [--workers N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from evaluation.batch import DEFAULT_CACHE_DIR, Batch
+from evaluation.sweeps import SWEEP_NAMES, run_sweep, sweep_specs
+
+
+def _common(p: argparse.ArgumentParser, default_out: str) -> None:
+    p.add_argument("--out", default=default_out, help=f"output folder (default {default_out})")
+    p.add_argument("--workers", type=int, default=2, help="parallel worker processes (spawn; default 2)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed for every run (default 0)")
+    p.add_argument("--cache-dir", default=str(DEFAULT_CACHE_DIR), help="run cache (default .cache/hil-runs)")
+    p.add_argument("--no-cache", action="store_true", help="run everything again, store nothing")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _sweep_list(text: str) -> tuple[str, ...]:
+    names = tuple(SWEEP_NAMES) if text == "all" else tuple(n.strip() for n in text.split(",") if n.strip())
+    bad = [n for n in names if n not in SWEEP_NAMES]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown sweep(s) {', '.join(bad)}; choose from {', '.join(SWEEP_NAMES)}")
+    return names
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="eval_command", required=True)
+    rep = sub.add_parser("report", help="reproduce the paper's evaluation (tables, figures, sweeps)")
+    rep.add_argument("target", choices=["paper"], help="what to report")
+    rep.add_argument("--quick", action="store_true",
+                     help="coarser passing-speed search (10 km/h scan, 2 km/h bisection) and only the Fig. 10 λ×ε "
+                          "and Fig. 14 μ̂-error sweeps on the quick grid")
+    rep.add_argument("--service-pair", action="store_true",
+                     help="run the paper-case runs over the real controller + plant processes (lockstep on the hub)")
+    rep.add_argument("--sweeps", type=_sweep_list, default=None,
+                     help=f"comma-separated sweeps to include, 'all', or '' for none ({', '.join(SWEEP_NAMES)})")
+    _common(rep, "out/report")
+    sw = sub.add_parser("sweep", help="parameter sweeps as heat maps (PNG + CSV)")
+    sw.add_argument("names", type=_sweep_list, help=f"comma-separated sweep names or 'all' ({', '.join(SWEEP_NAMES)})")
+    sw.add_argument("--grid", choices=["quick", "full"], default="quick", help="grid size (default quick)")
+    sw.add_argument("--axis", action="append", default=[], metavar="NAME=v1,v2,...",
+                    help="override an axis's values (axis names: parameter names or speed_kmh, mu_est_bias, mass_kg)")
+    _common(sw, "out/sweeps")
+
+
+def _parse_axes(items: list[str]) -> dict[str, tuple[float, ...]]:
+    out = {}
+    for item in items:
+        name, sep, values = item.partition("=")
+        if not sep:
+            raise ValueError(f"--axis wants NAME=v1,v2,..., got {item!r}")
+        out[name.strip()] = tuple(float(v) for v in values.split(",") if v.strip())
+    return out
+
+
+def run_report(args) -> int:
+    from evaluation.report import ReportOptions, paper_report
+
+    opts = ReportOptions(quick=args.quick, seed=args.seed, sweeps=args.sweeps)
+    summary = paper_report(Path(args.out), opts, workers=args.workers, cache_dir=Path(args.cache_dir),
+                           service_pair=args.service_pair, progress=not args.no_progress, use_cache=not args.no_cache)
+    summary["readme"] = str(Path(args.out) / "README.md")
+    print(json.dumps(summary, default=str))
+    return 0
+
+
+def run_sweeps(args) -> int:
+    from evaluation.report import sweep_section
+
+    specs = sweep_specs(args.grid, _parse_axes(args.axis))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    sections = []
+    with Batch(workers=args.workers, cache_dir=None if args.no_cache else Path(args.cache_dir),
+               progress=not args.no_progress) as batch:
+        for name in args.names:
+            sections.append(sweep_section(name, run_sweep(specs[name], batch, seed=args.seed), out))
+        wall = time.perf_counter() - t0
+        (out / "README.md").write_text(f"# Sweeps ({args.grid} grid)\n\n{batch.runs_executed} runs executed, "
+                                       f"{batch.runs_cached} cached, {wall:.0f} s wall.\n\n" + "\n".join(sections))
+        print(json.dumps({"sweeps": list(args.names), "out": str(out), "runtime_s": round(wall, 1),
+                          "runs_executed": batch.runs_executed, "runs_cached": batch.runs_cached}))
+    return 0
+
+
+def run(args) -> int:
+    try:
+        if args.eval_command == "report":
+            return run_report(args)
+        return run_sweeps(args)
+    except (ValueError, RuntimeError) as exc:
+        print(f"hil {args.eval_command}: {exc}", file=sys.stderr)
+        return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m evaluation.report_cli", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

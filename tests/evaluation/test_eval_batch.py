@@ -1,0 +1,76 @@
+"""Batch runner: cache round trip and staleness, parallel = serial, service pair = in-process (metrics and
+trajectories), on short runs."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from evaluation import batch as batch_mod
+from evaluation.batch import Batch, RunCache, cache_key, execute
+from evaluation.metrics import metrics_from_result
+from evaluation.runner import RunConfig, run_in_process
+from evaluation.service_pair import run_service_pair
+from hil.bus import BusConfig
+
+SHORT = RunConfig(manoeuvre="hdlc", speed_kmh=60.0, strategy="proposed", seed=3)
+
+
+def test_cache_round_trip_returns_the_same_metrics_and_series(tmp_path):
+    with Batch(workers=1, cache_dir=tmp_path, progress=False) as b:
+        first = b.run([SHORT], series=True)[0]
+        assert b.runs_executed == 1 and not first.cached
+        again = b.run([SHORT], series=True)[0]
+        assert b.runs_executed == 1 and b.runs_cached == 1 and again.cached
+    assert again.metrics == first.metrics
+    assert again.series.keys() == first.series.keys()
+    for k in first.series:
+        assert np.array_equal(again.series[k], first.series[k])
+    assert (tmp_path / ".gitignore").read_text().strip() == "*"
+
+
+def test_cache_entries_are_salted_by_the_code_version(tmp_path, monkeypatch):
+    with Batch(workers=1, cache_dir=tmp_path, progress=False) as b:
+        b.run([SHORT])
+    monkeypatch.setattr(batch_mod, "_SALT", "a-different-version")
+    cache = RunCache(tmp_path)
+    assert cache.load(SHORT, cache_key(SHORT, "in-process", False), series=False) is None
+
+
+def test_cache_key_separates_backend_stop_mode_and_config():
+    keys = {cache_key(SHORT, "in-process", False), cache_key(SHORT, "service-pair", False),
+            cache_key(SHORT, "in-process", True), cache_key(dataclasses.replace(SHORT, seed=4), "in-process", False)}
+    assert len(keys) == 4
+
+
+def test_parallel_spawn_pool_gives_the_serial_results(tmp_path):
+    configs = [dataclasses.replace(SHORT, strategy=s) for s in ("passive", "mpc")]
+    serial = [execute(c) for c in configs]
+    with Batch(workers=2, cache_dir=None, progress=False) as b:
+        parallel = b.run(configs)
+    assert [p.metrics for p in parallel] == [s.metrics for s in serial]
+
+
+def test_stop_on_failure_keeps_the_verdict():
+    cfg = RunConfig(manoeuvre="hdlc", speed_kmh=130.0, strategy="passive", seed=0)
+    full, short = execute(cfg), execute(cfg, stop_on_failure=True)
+    assert full.passed == short.passed
+    if not full.passed:
+        assert short.sim_s <= full.sim_s
+
+
+@pytest.mark.slow
+def test_service_pair_metrics_and_trajectories_equal_in_process(hub_port):
+    port, _ = hub_port
+    bus = BusConfig(backend="hub", hub_port=port, autostart_hub=False)
+    cfg = RunConfig(manoeuvre="ldlc", speed_kmh=45.0, strategy="proposed", seed=11)
+    pair, local = run_service_pair(cfg, bus=bus), run_in_process(cfg)
+    for key in local.log:
+        assert np.array_equal(pair.log[key], local.log[key]), f"plant {key} differs"
+    for key in ("omega_r_ref_radps", "delta_mz_nm", "eta2"):
+        assert np.array_equal(pair.controller[key], local.controller[key]), f"controller {key} differs"
+    assert metrics_from_result(pair) == metrics_from_result(local)
+    # and through the batch runner's service-pair backend
+    with Batch(backend="service-pair", cache_dir=None, progress=False, bus=bus) as b:
+        via_batch = b.run([cfg])[0]
+    assert via_batch.metrics == metrics_from_result(local)
