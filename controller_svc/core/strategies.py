@@ -137,10 +137,12 @@ class CoordinatedStrategy(ControlStrategy):
         self.tyres = _TyreState()
         self.zones = TyreZones(params.tyre)
         self.allocator = TorqueAllocator(params.allocation)
+        self._prev_ref: tuple[float, float] | None = None
 
     def reset(self) -> None:
         self.ff.reset()
         self.tyres.yaw_diff.reset()
+        self._prev_ref = None
 
     def compute(self, ctx: CycleContext) -> StrategyResult:
         p, i = ctx.params, ctx.inputs
@@ -164,7 +166,17 @@ class CoordinatedStrategy(ControlStrategy):
             ref = steady_state_reference(p.feedforward, vp, v, ctx.delta_f_rad, ctx.mu)
         beta_e = i.beta_rad - ref.beta_ref
         omega_re = i.yaw_rate_radps - ref.omega_r_ref
-        drift = reference_drift(vp, v, ref.beta_ref, ref.omega_r_ref, ff.delta_f1, ff.delta_r1)
+        # The error dynamics are de/dt = A0 e + (A0 x_ref + B0 delta_ff - dx_ref/dt) + B u: without the
+        # reference's own motion, the feedforward's dynamic compensation (built to produce dx_ref/dt) would
+        # look like a disturbance and the SMC would fight it.
+        prev = self._prev_ref
+        self._prev_ref = (ref.beta_ref, ref.omega_r_ref)
+        if prev is None or ctx.dt_s <= 0.0:
+            ref_rate = (0.0, 0.0)
+        else:
+            ref_rate = ((ref.beta_ref - prev[0]) / ctx.dt_s, (ref.omega_r_ref - prev[1]) / ctx.dt_s)
+        model = reference_drift(vp, v, ref.beta_ref, ref.omega_r_ref, ff.delta_f1, ff.delta_r1)
+        drift = (model[0] - ref_rate[0], model[1] - ref_rate[1])
         smc = smc_yaw_moment(p.smc, vp, v, beta_e, omega_re, drift)
         mz = smc.delta_mz_nm * ctx.yaw_control_gain
 
