@@ -28,6 +28,20 @@ class Committer:
             self.notifier.notify(res)
 
 
+def _wait_for_server(client, limit_s=10.0):
+    """A query sent before the queryable's declaration has reached this peer finds no server; retry."""
+    import time
+
+    deadline = time.monotonic() + limit_s
+    while True:
+        try:
+            return client.list()
+        except CalibrationTimeout:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
+
+
 @pytest.fixture
 def plane(zpair):
     from controller_svc.calibration import CommitNotifier
@@ -39,7 +53,7 @@ def plane(zpair):
     committer = Committer(store, notifier)
     committer.thread.start()
     client = CalibrationClient(b, timeout_s=3.0)
-    client.list()  # wait until the link is up (first query may race the connection)
+    _wait_for_server(client)
     yield store, client, committer, server
     committer.stop.set()
     committer.thread.join(2)
@@ -107,6 +121,7 @@ def test_set_without_a_running_controller_times_out_clearly(zpair):
     server = CalibrationServer(a, store, notifier=CommitNotifier(), commit_timeout_s=0.3)
     try:
         client = CalibrationClient(b, timeout_s=3.0)
+        _wait_for_server(client)
         with pytest.raises(CalibrationError, match="no controller commit"):
             client.set(LAMBDA, 20.0)
         assert store.get(LAMBDA) == 10.0  # staged, not running
@@ -190,6 +205,7 @@ def test_param_dir_confines_files(zpair, tmp_path):
     server = CalibrationServer(a, ParameterStore(), notifier=CommitNotifier(), param_dir=tmp_path)
     try:
         client = CalibrationClient(b)
+        _wait_for_server(client)
         assert client.save("inside.json").path == str(tmp_path / "inside.json")
         with pytest.raises(CalibrationError, match="outside the parameter directory"):
             client.save("../escape.json")
