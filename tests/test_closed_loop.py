@@ -1,0 +1,149 @@
+"""The service pair over the loopback hub: lockstep determinism, real time, degraded mode (issues 3 and 4)."""
+
+import json
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from evaluation.runner import RunConfig, run_in_process
+from evaluation.service_pair import run_service_pair
+from hil.bus import BusConfig, open_bus
+from hil.contract import load_codec
+from hil.core.codec import RxMonitor, RxStatus
+from hil.core.types import CtrlMode
+from tests.conftest import ROOT
+
+pytestmark = pytest.mark.slow
+
+
+def assert_identical(a, b):
+    assert a.log.keys() == b.log.keys()
+    for key in a.log:
+        assert np.array_equal(a.log[key], b.log[key]), f"plant {key} differs"
+    for key in a.controller:
+        assert np.array_equal(a.controller[key], b.controller[key]), f"controller {key} differs"
+
+
+def test_lockstep_service_pair_is_bit_identical_to_in_process_and_to_itself(hub_port):
+    port, _ = hub_port
+    bus = BusConfig(backend="hub", hub_port=port, autostart_hub=False)
+    config = RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="proposed", seed=7)
+    pair = run_service_pair(config, bus=bus)
+    assert pair.completed and pair.cycles > 500
+    assert_identical(pair, run_in_process(config))
+    assert_identical(pair, run_service_pair(config, bus=bus))
+
+
+def test_plant_lockstep_against_passthrough_controller_is_reproducible(hub_port):
+    port, _ = hub_port
+    bus = BusConfig(backend="hub", hub_port=port, autostart_hub=False)
+    config = RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="passive", seed=11)
+    first, second = run_service_pair(config, bus=bus), run_service_pair(config, bus=bus)
+    assert_identical(first, second)
+    assert first.passed  # the driver completes ISO 3888-1 at 60 km/h without control, over the bus
+    # Pass-through control reads no noisy sensor (only the driver's requests), so the seed changes nothing
+    # here; under feedback control it must.
+    other_seed = run_service_pair(RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="passive", seed=12), bus=bus)
+    assert_identical(first, other_seed)
+    closed = [run_service_pair(RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="proposed", seed=s), bus=bus)
+              for s in (11, 12)]
+    assert not np.array_equal(closed[0].log["y_m"], closed[1].log["y_m"])
+
+
+def spawn(module, args, port):
+    return subprocess.Popen([sys.executable, "-m", module, *args, "--bus", "hub", "--hub-port", str(port),
+                             "--no-autostart-hub"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+@pytest.fixture
+def procs():
+    started = []
+    yield started
+    for p in started:
+        if p.poll() is None:
+            p.kill()
+        p.wait(10)
+
+
+class Listener(threading.Thread):
+    """A third node on the bus that records every frame in arrival order."""
+
+    def __init__(self, port):
+        super().__init__(daemon=True)
+        self.handle = open_bus(BusConfig(backend="hub", hub_port=port, autostart_hub=False))
+        self.frames = []
+        self.stop = threading.Event()
+
+    def run(self):
+        while not self.stop.is_set():
+            msg = self.handle.bus.recv(0.1)
+            if msg is not None:
+                self.frames.append((msg.arbitration_id, bytes(msg.data)))
+
+    def close(self):
+        self.stop.set()
+        self.join(5)
+        self.handle.close()
+
+
+def test_real_time_plant_with_passthrough_controller_completes(hub_port, procs):
+    port, _ = hub_port
+    controller = spawn("controller_svc", ["--strategy", "passive", "--idle-timeout", "5"], port)
+    procs.append(controller)
+    assert controller.stdout.readline().strip() == "READY"
+    plant = spawn("plant_svc", ["--manoeuvre", "hdlc", "--speed", "60"], port)
+    procs.append(plant)
+    out, err = plant.communicate(timeout=120)
+    assert plant.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    stats = summary["stats"]
+    assert summary["completed"] and not summary["lockstep"]
+    assert stats["answered_cycles"] >= 0.9 * stats["cycles"], stats
+    assert summary["passed"], summary
+
+
+def test_killing_the_sensor_stream_degrades_within_two_cycles_and_recovers_within_ten(hub_port, procs):
+    port, _ = hub_port
+    listener = Listener(port)
+    listener.start()
+    try:
+        controller = spawn("controller_svc", ["--strategy", "proposed", "--idle-timeout", "5"], port)
+        procs.append(controller)
+        assert controller.stdout.readline().strip() == "READY"
+        plant = spawn("plant_svc", ["--manoeuvre", "hdlc", "--speed", "50", "--mute", "150:40",
+                                    "--cycles", "300"], port)
+        procs.append(plant)
+        plant.communicate(timeout=120)
+        time.sleep(0.2)
+    finally:
+        listener.close()
+    codec = load_codec()
+    events = []  # ("plant", cycle) or ("ctrl", echo, mode) in bus order
+    for frame_id, data in listener.frames:
+        # A fresh monitor per frame checks CRC and ranges; the alive counter legitimately jumps over the gap.
+        result = RxMonitor(codec, ["PLANT_STATUS", "CTRL_STATUS"]).feed(frame_id, data, 0)
+        if result.status is not RxStatus.OK:
+            continue
+        if result.name == "PLANT_STATUS":
+            events.append(("plant", int(result.values["CycleCounter"])))
+        elif result.name == "CTRL_STATUS":
+            events.append(("ctrl", int(result.values["CycleEcho"]), CtrlMode(int(result.values["CtrlMode"]))))
+    plant_cycles = [e[1] for e in events if e[0] == "plant"]
+    assert 149 in plant_cycles and 190 in plant_cycles and not set(range(150, 190)) & set(plant_cycles)
+    last_before = next(i for i, e in enumerate(events) if e == ("plant", 149))
+    after_gap = [e for e in events[last_before + 1:] if e[0] == "ctrl"]
+    assert after_gap[0][2] is CtrlMode.NORMAL  # the answer to cycle 149 itself
+    # The stream stopped: the controller's next answers (deadline cycles) flag DEGRADED within two cycles.
+    assert CtrlMode.DEGRADED in {after_gap[1][2], after_gap[2][2]}, after_gap[:4]
+    resume = next(i for i, e in enumerate(events) if e == ("plant", 190))
+    answers = [e for e in events[resume:] if e[0] == "ctrl" and e[1] >= 190]
+    first_normal = next(e[1] for e in answers if e[2] is CtrlMode.NORMAL)
+    assert first_normal - 190 < 10, answers[:12]
+    degraded_after = next(i for i, e in enumerate(after_gap[1:], 1) if e[2] is CtrlMode.DEGRADED)
+    print(f"degraded at controller answer {degraded_after} after the stream stopped; "
+          f"normal again {first_normal - 190 + 1} plant cycles after it resumed")
