@@ -155,9 +155,12 @@ class ControllerNode:
         self._bad = False
         return self._run(cycle, valid=complete and not flags, flags=flags)
 
-    def on_deadline(self) -> list[tuple[int, bytes]]:
-        """No plant cycle arrived in time: run a degraded cycle on held values, flagged INPUT_TIMEOUT."""
-        self.rx.poll(self.rx.states["PLANT_STATUS"].last_good_ns or 0)
+    def on_deadline(self, t_ns: int) -> list[tuple[int, bytes]]:
+        """No plant cycle arrived in time: run a degraded cycle on held values, flagged INPUT_TIMEOUT.
+
+        Polling the monitor at `t_ns` lets inputs silent for 10 periods time out, so the first frames after
+        the stream returns resynchronise their alive counters instead of counting as jumps."""
+        self.rx.poll(t_ns)
         cycle = (self._cycle + 1) if self._cycle is not None else 0
         flags = FaultFlags.INPUT_TIMEOUT | (FaultFlags.INPUT_E2E_INVALID if self._bad else FaultFlags.NONE)
         self._fresh.clear()

@@ -73,7 +73,7 @@ class ControllerService:
                     self._send(frames)
                     next_deadline = now + self.deadline_ns
             elif not self.lockstep and next_deadline is not None and now >= next_deadline:
-                self._send(self.node.on_deadline())
+                self._send(self.node.on_deadline(now))
                 self.stats.deadline_cycles += 1
                 next_deadline += CYCLE_NS
         return self.stats

@@ -144,6 +144,7 @@ def test_killing_the_sensor_stream_degrades_within_two_cycles_and_recovers_withi
     answers = [e for e in events[resume:] if e[0] == "ctrl" and e[1] >= 190]
     first_normal = next(e[1] for e in answers if e[2] is CtrlMode.NORMAL)
     assert first_normal - 190 < 10, answers[:12]
+    assert first_normal - 190 == 4, answers[:12]  # inputs resynchronised after their timeout: 5th valid cycle
     degraded_after = next(i for i, e in enumerate(after_gap[1:], 1) if e[2] is CtrlMode.DEGRADED)
     print(f"degraded at controller answer {degraded_after} after the stream stopped; "
           f"normal again {first_normal - 190 + 1} plant cycles after it resumed")

@@ -101,7 +101,7 @@ def test_deadline_cycle_is_degraded_with_timeout_flag():
     plant = plant_node()
     ctrl = ControllerNode(Controller(strategy="proposed"), load_codec())
     feed_cycle(ctrl, plant.sensor_frames())
-    frames = ctrl.on_deadline()
+    frames = ctrl.on_deadline(15_000_000)
     status = status_of(frames)
     assert status["CtrlMode"] == CtrlMode.DEGRADED and status["CycleEcho"] == 1
     assert FaultFlags(int(status["FaultFlags"])) & FaultFlags.INPUT_TIMEOUT
@@ -123,3 +123,21 @@ def test_calibration_commits_at_the_cycle_boundary_and_the_status_reports_the_ve
     assert second["ParamVersion"] == (v0 + 1) % 65536
     assert store.get(name) == new_value
     assert ctrl.controller.params == store.snapshot()
+
+
+def test_after_a_long_silence_the_first_cycle_back_resynchronises_instead_of_counting_jumps():
+    plant = plant_node()
+    ctrl = ControllerNode(Controller(strategy="proposed"), load_codec())
+    feed_cycle(ctrl, plant.sensor_frames(), )
+    plant.advance()
+    for k in range(20):  # 200 ms with no plant frames: the controller runs on its deadline timer
+        ctrl.on_deadline(10_000_000 * (k + 2))
+        plant.sensor_frames()  # produced but never delivered
+        plant.advance()
+    modes = []
+    for _ in range(6):
+        frames = feed_cycle(ctrl, plant.sensor_frames())
+        modes.append(CtrlMode(int(status_of(frames)["CtrlMode"])))
+        plant.advance()
+    assert ctrl.rx.error_totals()["counter_jump"] == 0
+    assert modes == [CtrlMode.DEGRADED] * 4 + [CtrlMode.NORMAL] * 2  # normal on the 5th valid cycle
