@@ -54,6 +54,7 @@ class RunSummary:
     wall_s: float
     sim_s: float
     cached: bool = False
+    salt: str = ""  # code version the run was executed with (a worker may see newer sources than its parent)
 
     @property
     def passed(self) -> bool:
@@ -105,7 +106,7 @@ def execute(config: RunConfig, backend: str = "in-process", stop_on_failure: boo
         data.update({f"controller/{k}": np.asarray(result.controller[k][:n], dtype=np.float32)
                      for k in SERIES_CONTROLLER})
     return RunSummary(config=config, metrics=metrics_from_result(result), series=data, wall_s=wall,
-                      sim_s=float(result.log["t_s"][-1]) if len(result.log["t_s"]) else 0.0)
+                      sim_s=float(result.log["t_s"][-1]) if len(result.log["t_s"]) else 0.0, salt=code_salt())
 
 
 class RunCache:
@@ -176,6 +177,7 @@ class Batch:
         self.runs_executed = 0
         self.runs_cached = 0
         self.sim_s_executed = 0.0
+        self.mixed_versions = False
 
     def __enter__(self) -> Batch:
         return self
@@ -218,7 +220,12 @@ class Batch:
             task = bar.add_task(label, total=len(todo))
 
             def done(key: str, summary: RunSummary) -> None:
-                self.cache.store(key, summary)
+                if summary.salt == code_salt():
+                    self.cache.store(key, summary)
+                elif not self.mixed_versions:
+                    self.mixed_versions = True
+                    print("hil batch: warning: the sources changed while this batch ran (a worker saw another "
+                          "code version); those runs are not cached and results may mix versions. Re-run.")
                 self.runs_executed += 1
                 self.sim_s_executed += summary.sim_s
                 for i in todo[key]:

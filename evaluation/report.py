@@ -365,6 +365,10 @@ def write_readme(out: Path, results: list[CaseResult], sweep_sections: list[str]
               f"{executed} runs executed ({sim:.0f} s simulated), {cached} taken from the cache. "
               f"Backend for the paper-case runs: {backend}; passing-speed searches and sweeps in-process. "
               f"Seed {opts.seed}, sensor noise on (Table 3).")
+    if batch.mixed_versions or search_batch.mixed_versions:
+        md.append("")
+        md.append("**Warning: the sources changed while this report ran; some runs used another code version. "
+                  "Re-run it.**")
     md.append("")
     md.append("Our plant is not CarSim and our driver is not the paper's; absolute numbers are expected to differ. "
               "What is compared is the ordering and the reasons. Nothing is tuned to the paper's numbers: every value "

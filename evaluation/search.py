@@ -114,7 +114,7 @@ def run_searches(specs: dict, evaluate: Callable[[list[tuple[object, float]]], I
         if len(verdicts) != len(batch):
             raise ValueError("run_searches: evaluate returned the wrong number of verdicts")
         answers: dict = {}
-        for (key, v), ok in zip(batch, verdicts):
+        for (key, v), ok in zip(batch, verdicts, strict=True):
             answers.setdefault(key, {})[v] = bool(ok)
         nxt = {}
         for key, got in answers.items():
