@@ -35,6 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--idle-timeout", type=float, metavar="S", help="exit after S seconds without a frame")
     parser.add_argument("--cycles", type=int, help="exit after this many cycles")
     parser.add_argument("--out", metavar="DIR", help="write controller_log.npz and controller_summary.json here")
+    parser.add_argument("--telemetry", action="store_true",
+                        help="publish state and health over Zenoh and serve calibration and strategy queries")
+    parser.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file (default: loopback port plan)")
+    parser.add_argument("--param-dir", metavar="DIR", help="where calibration save/load may read and write")
     add_bus_arguments(parser)
 
 
@@ -67,11 +71,35 @@ def run(args) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    telemetry = session = None
+    if args.telemetry:
+        from controller_svc.telemetry import ControllerTelemetry
+        from hil.telemetry.session import open_session
+
+        try:
+            session = open_session("controller", config_file=args.zenoh_config)
+        except Exception as exc:  # zenoh raises its own error type for a taken port
+            handle.close()
+            print(f"hil controller run: cannot open the Zenoh session: {exc}", file=sys.stderr)
+            return 2
+        telemetry = ControllerTelemetry(session, node, param_dir=args.param_dir)
+
+    def on_cycle(n):
+        if args.out:
+            log.add(n.last)
+        if telemetry is not None:
+            telemetry.on_cycle(n, service.stats)
+
     print("READY", flush=True)
     with handle:
         service = ControllerService(handle.bus, node, lockstep=args.lockstep, deadline_ms=args.deadline_ms,
-                                    on_cycle=lambda n: log.add(n.last))
-        stats = service.run(stop=stop, idle_timeout_s=args.idle_timeout, max_cycles=args.cycles)
+                                    on_cycle=on_cycle)
+        try:
+            stats = service.run(stop=stop, idle_timeout_s=args.idle_timeout, max_cycles=args.cycles)
+        finally:
+            if telemetry is not None:
+                telemetry.close()
+                session.close()
     summary = {"strategy": args.strategy, "backend": handle.backend, "param_version": store.version,
                "degraded_cycles": node.degraded_cycles, "stats": asdict(stats)}
     if args.out:

@@ -177,7 +177,7 @@ class ControllerNode:
                 self.controller.set_params(self.store.snapshot())
             elif commit.error:
                 flags |= FaultFlags.PARAM_COMMIT_REFUSED
-            if self.on_commit is not None and (commit.applied or commit.error):
+            if self.on_commit is not None:
                 self.on_commit(commit)
         held = {name: self.rx.values(name) or _NEUTRAL[name] for name in PLANT_MESSAGES[:-1]}
         inputs = inputs_from_messages(held)

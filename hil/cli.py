@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 
@@ -123,56 +122,9 @@ def _cmd_exchange(args) -> int:
 
 
 def _cmd_up(args) -> int:
-    """The main job, for now: the bus and a full-contract frame exchange between two processes."""
-    from rich.console import Console
+    from hil import stack
 
-    console = Console(stderr=True)
-    config = bus_config_from_args(args)
-    try:
-        handle = open_bus(config)
-    except (BusError, ValueError) as exc:
-        print(f"hil up: {exc}", file=sys.stderr)
-        return 2
-    procs: list[subprocess.Popen] = []
-    with handle:
-        where = (f"hub ws://{config.hub_host}:{config.hub_port}/" if handle.backend == "hub"
-                 else f"{handle.backend} {config.channel}")
-        console.print(f"[bold]hil up[/]: bus on {where}" + (" (started)" if handle.hub else ""))
-        common = ["--bus", handle.backend, "--channel", config.channel, "--hub-host", config.hub_host,
-                  "--hub-port", str(config.hub_port), "--no-autostart-hub", "--cycles", str(args.cycles)]
-        try:
-            for role in ("controller", "plant"):
-                procs.append(subprocess.Popen([sys.executable, "-m", "hil.exchange", "--role", role, *common],
-                                              stdout=subprocess.PIPE, text=True, start_new_session=True))
-                console.print(f"  started {role} (pid {procs[-1].pid})")
-                if role == "controller" and procs[-1].stdout.readline().strip() != "READY":
-                    console.print("hil up: the controller did not come up")
-                    return 1
-            console.print(f"  exchanging the full message set for {args.cycles} cycles of 10 ms; Ctrl-C stops")
-            reports = [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in procs]
-        except KeyboardInterrupt:
-            console.print("hil up: stopping")
-            return 130
-        finally:
-            for p in procs:
-                if p.poll() is None:
-                    p.terminate()
-                    try:
-                        p.wait(5)
-                    except subprocess.TimeoutExpired:
-                        p.kill()
-                        p.wait()
-    ok = True
-    for r in reports:
-        ok &= r["clean"]
-        line = (f"  {r['role']:<10} cycles {r['cycles_checked']}/{r['cycles_sent']} sent {r['frames_sent']} "
-                f"received {r['frames_received']} E2E errors {sum(r['e2e_errors'].values())} "
-                f"incomplete {r['incomplete_cycles']} misordered {r['misordered']}")
-        if r.get("rtt_p50_ms") is not None:
-            line += f" round trip p50 {r['rtt_p50_ms']:.2f} ms p99 {r['rtt_p99_ms']:.2f} ms"
-        console.print(line)
-    console.print("[green]exchange clean[/]" if ok else "[red]exchange NOT clean[/]")
-    return 0 if ok else 1
+    return stack.run(args)
 
 
 def _plant_app():
@@ -197,12 +149,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hil", description="Real-time HIL system for 4WS-4WD vehicles.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    up = sub.add_parser("up", help="start the stack and run the main job",
-                        description="Start the bus (vcan0 if present, else the loopback hub) and run the main "
-                                    "job: for now a full-contract frame exchange between a plant process and "
-                                    "a controller process.")
-    up.add_argument("--cycles", type=int, default=1000, help="cycles of 10 ms (default 1000)")
-    add_bus_arguments(up)
+    up = sub.add_parser("up", help="start the whole stack and run the main job",
+                        description="Start the bus (vcan0 if present, else the loopback hub), the controller, the "
+                                    "plant and the dashboard, and run the default HDLC (90 km/h, mu 0.85, "
+                                    "proposed) at once and in a loop. Ctrl-C stops everything.")
+    from hil import stack
+
+    stack.add_arguments(up)
     up.set_defaults(func=_cmd_up)
 
     bus = sub.add_parser("bus", help="the CAN bus: hub, monitor, load, dump",
@@ -244,6 +197,12 @@ def build_parser() -> argparse.ArgumentParser:
                             description="Run the plant emulator on the bus for one manoeuvre (reset, run, report).")
     _plant_app().add_arguments(p_run)
     p_run.set_defaults(func=lambda a: _plant_app().run(a))
+
+    p_serve = psub.add_parser("serve", help="run the plant in real time with telemetry and run control",
+                              description="Run the plant service in real time until stopped, publishing "
+                                          "telemetry and taking run requests over Zenoh.")
+    _plant_app().add_serve_arguments(p_serve)
+    p_serve.set_defaults(func=lambda a: _plant_app().serve(a))
 
     ctrl = sub.add_parser("controller", help="the controller service", description="The controller service.")
     csub = ctrl.add_subparsers(dest="controller_command", required=True, metavar="SUBCOMMAND")

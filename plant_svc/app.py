@@ -97,3 +97,63 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m plant_svc", description="Run the plant emulator service.")
     add_arguments(parser)
     return run(parser.parse_args(argv))
+
+
+def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--manoeuvre", default="hdlc", choices=sorted(SCENARIOS), help="default hdlc")
+    parser.add_argument("--speed", type=float, default=90.0, metavar="KMH", help="entry speed (default 90)")
+    parser.add_argument("--mu", type=float, default=0.85, help="road adhesion (default 0.85)")
+    parser.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    parser.add_argument("--no-noise", action="store_true", help="noise-free sensors")
+    parser.add_argument("--autostart", action="store_true", help="start the first run at once")
+    parser.add_argument("--no-loop", action="store_true", help="do not restart a finished run after 2 s")
+    parser.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file (default: loopback port plan)")
+    add_bus_arguments(parser)
+
+
+def serve(args) -> int:
+    """Real time until stopped, with telemetry and run control over Zenoh."""
+    from hil.telemetry.session import SessionConfigError, open_session
+    from plant_svc.telemetry import PlantTelemetry, RunSettings
+
+    settings = RunSettings(manoeuvre=args.manoeuvre, speed_mps=args.speed / 3.6, mu=args.mu, seed=args.seed,
+                           noise=not args.no_noise, loop=not args.no_loop)
+    try:
+        get_scenario(args.manoeuvre)
+        node = PlantNode(make_plant_for(settings), load_codec())
+        node.start(scenario=get_scenario(args.manoeuvre), entry_speed_mps=settings.speed_mps, mu=settings.mu,
+                   seed=settings.seed, noise=settings.noise)
+        node.stop()
+        handle = open_bus(bus_config_from_args(args))
+    except (BusError, ValueError) as exc:
+        print(f"hil plant serve: {exc}", file=sys.stderr)
+        return 2
+    try:
+        session = open_session("plant", config_file=args.zenoh_config)
+    except (SessionConfigError, Exception) as exc:  # zenoh raises its own error type for a taken port
+        handle.close()
+        print(f"hil plant serve: cannot open the Zenoh session: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    telemetry = PlantTelemetry(session, node, settings)
+    with handle:
+        service = PlantService(handle.bus, node, on_cycle=lambda n: telemetry.on_cycle(n, service.stats))
+        telemetry.round_trips_ns = service.round_trips_ns
+        if args.autostart:
+            telemetry.start_run()
+        print("READY", flush=True)
+        try:
+            service.serve(stop=stop, before_cycle=telemetry.apply_pending)
+        finally:
+            telemetry.close()
+            session.close()
+    print(json.dumps({"cycles": service.stats.cycles, "runs": telemetry.run_id}))
+    return 0
+
+
+def make_plant_for(settings):
+    from plant_svc.core.plant import Plant
+
+    return Plant(scenario=get_scenario(settings.manoeuvre), seed=settings.seed)

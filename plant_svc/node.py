@@ -212,6 +212,16 @@ class PlantNode:
         if status.completed or self.plant.t_s >= self.plant.duration_s - 1e-9:
             self.mode = PlantMode.FINISHED
 
+    def idle(self) -> None:
+        """A cycle with the plant parked (IDLE or FINISHED): the cycle counter runs on, physics does not."""
+        self._pending.clear()
+        self._carry.clear()
+        self._answered = False
+        self.cycle += 1
+
+    def stop(self) -> None:
+        self.mode = PlantMode.IDLE
+
     # -------------------------------------------------------------------------------------- recording
     def _record(self, sample: SensorSample) -> None:
         veh = self.plant.vehicle

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import can
 
 from hil.clock import Clock, MonotonicClock, RateKeeper
+from hil.core.types import PlantMode
 from plant_svc.node import PlantNode
 
 CYCLE_NS = 10_000_000
@@ -56,6 +57,9 @@ class PlantService:
         self.mute = mute or (lambda cycle: False)
         self.stats = PlantRunStats()
         self._step_ns = round(node.plant.params.dt_s * 1e9)
+        self.round_trips_ns: list[int] = []  # sensor frames out -> the controller's CTRL_STATUS back (serve)
+        self._sent_ns = 0
+        self._rtt_cycle: int | None = None
 
     def _send(self, frames) -> None:
         if self.mute(self.node.cycle):
@@ -76,7 +80,39 @@ class PlantService:
         else:
             step = max(0, math.ceil((self.clock.now_ns() - interval_start_ns) / self._step_ns))
         self.node.on_frame(msg.arbitration_id, bytes(msg.data), step)
+        if self._rtt_cycle is not None and self.node.last_echo == self._rtt_cycle % 65536:
+            self.round_trips_ns.append(self.clock.now_ns() - self._sent_ns)
+            self._rtt_cycle = None
         return True
+
+    def serve(self, *, stop: threading.Event, before_cycle: Callable[[], None] | None = None) -> PlantRunStats:
+        """Real time until `stop`: a parked plant (IDLE, FINISHED) keeps the 10 ms cycle and the bus alive;
+        `before_cycle` runs at each cycle boundary on this thread (run control applies there)."""
+        node = self.node
+        rate = RateKeeper(CYCLE_NS, self.clock)
+        while not stop.is_set():
+            if before_cycle is not None:
+                before_cycle()
+            self._send(node.sensor_frames())
+            cycle = node.cycle
+            self._sent_ns, self._rtt_cycle = self.clock.now_ns(), cycle
+            if self.on_cycle is not None:
+                self.on_cycle(node)
+            interval_start = self.clock.now_ns()
+            while (remaining := rate.time_to_deadline_ns()) > RateKeeper.SPIN_NS:
+                self._receive((remaining - RateKeeper.SPIN_NS) / 1e9, interval_start)
+            rate.keep_time()
+            if node.last_echo == cycle % 65536:
+                self.stats.answered_cycles += 1
+            if node.mode is PlantMode.RUNNING:
+                node.advance()
+            else:
+                node.idle()
+            self.stats.cycles += 1
+        self.stats.late_cycles = rate.stats.late
+        self.stats.skipped_periods = rate.stats.skipped
+        self.stats.max_lateness_us = rate.stats.max_lateness_ns // 1000
+        return self.stats
 
     def run(self, *, max_cycles: int | None = None, stop: threading.Event | None = None) -> PlantRunStats:
         node = self.node

@@ -226,6 +226,20 @@ class RunRequest(_Payload):
     mirrored: bool = False
 
 
+class StrategyRequest(_Payload):
+    """Query payload of ``hil/controller/strategy``: switch the strategy at the next cycle boundary."""
+
+    strategy: Strategy
+
+
+class StrategyReply(_Payload):
+    """Reply of ``hil/controller/strategy``: the strategy that will run from the next cycle."""
+
+    accepted: bool
+    reason: str
+    strategy: Strategy
+
+
 class RunReply(_Payload):
     """Reply of ``hil/plant/run``: accepted or refused, with the reason."""
 

@@ -89,6 +89,11 @@ RUN = Topic(
     priority=zenoh.Priority.INTERACTIVE_HIGH, description="run control: start/stop/reset (plant's queryable)",
 )
 
+STRATEGY = Topic(
+    name="strategy", key="hil/controller/strategy", kind=Kind.QUERY, rate_hz=None, payload=p.StrategyRequest,
+    reply=p.StrategyReply, priority=zenoh.Priority.INTERACTIVE_HIGH,
+    description="strategy switch at the next cycle boundary (controller's queryable; the plant relays run requests)",
+)
 CALIB_KEY_PREFIX = "hil/controller/calib"
 
 
@@ -110,7 +115,7 @@ CALIB_OPS: dict[str, Topic] = {t.key.rsplit("/", 1)[1]: t for t in
                                (CALIB_LIST, CALIB_GET, CALIB_SET, CALIB_PAGE, CALIB_SAVE, CALIB_LOAD)}
 CALIB_ALL_KEY = f"{CALIB_KEY_PREFIX}/**"
 
-TOPICS: tuple[Topic, ...] = (PLANT_STATE, CONTROLLER_STATE, HEALTH, EVENTS, RUN, *CALIB_OPS.values())
+TOPICS: tuple[Topic, ...] = (PLANT_STATE, CONTROLLER_STATE, HEALTH, EVENTS, RUN, STRATEGY, *CALIB_OPS.values())
 BY_NAME: dict[str, Topic] = {t.name: t for t in TOPICS}
 
 SERVICES: tuple[str, ...] = ("plant", "controller", "dashboard", "recorder")

@@ -350,16 +350,31 @@ def _table2_understeer_gradient() -> float:
     return m / (a + b) * (b / c_f - a / c_r)
 
 
+DRIVER_MODELS = ("optimal_preview", "single_point")
+DRIVER_PATHS = ("course", "planned")
+
+
 @dataclass(frozen=True, kw_only=True)
 class DriverParams:
-    """Single-point preview driver (DESIGN.md §9) and its speed holder.
+    """Closed-loop driver (plant_svc.core.driver) and its speed holder.
 
-    The driver's own vehicle knowledge (wheelbase, understeer gradient) is Table 2's linear model,
-    not the plant's truth. Steering wheel angle = ratio · front wheel angle, where the ratio is the
-    car's nominal variable steer-by-wire law i_w(v_x) of eqs. (8)-(11) (hil.core.steering_ratio, the
-    same code the controller runs), or the fixed `steering_ratio` when `steering_ratio_law` is None.
+    ``model`` selects the steering law: "optimal_preview" (default; MacAdam 1981: least-squares
+    steer over the preview window through the driver's internal linear 2-DOF bicycle + own lag) or
+    "single_point" (DESIGN.md §9: one preview point, L/v² + K_us gain). The driver's vehicle
+    knowledge (the ``model_*`` fields, wheelbase, understeer gradient) is Table 2's linear model,
+    not the plant's truth; the ``model_*`` cornering stiffnesses use Table 2's sign (negative,
+    F_y = k·α). Steering wheel angle = ratio · front wheel angle, where the ratio is the car's
+    nominal variable steer-by-wire law i_w(v_x) of eqs. (8)-(11) (hil.core.steering_ratio, the same
+    code the controller runs), or the fixed `steering_ratio` when `steering_ratio_law` is None.
+    ``path`` selects what the driver previews: "course" = ``Course.y_ref`` (the lane-centre line
+    unless the course carries a planned line) or "planned" = the minimum-curvature line of
+    ``manoeuvres.plan_driver_line`` with ``planned_line_margin_m`` (planned once per course).
+    PHYSICS.md ("Driver") gives the reasoning for every value.
     """
 
+    model: str = "optimal_preview"
+    path: str = "course"
+    planned_line_margin_m: float = 0.05
     steering_ratio: float = 16.0
     steering_ratio_law: VariableRatioLaw | None = field(default_factory=table2_law)
     wheelbase_m: float = 3.05
@@ -368,12 +383,24 @@ class DriverParams:
     min_speed_for_preview_mps: float = 3.0
     max_steering_wheel_angle_rad: float = math.radians(540.0)
     max_steering_wheel_rate_radps: float = math.radians(1200.0)
+    preview_points: int = 10
+    update_period_s: float = 0.01
+    model_refresh_speed_fraction: float = 0.03
+    model_steer_response_s: float = 0.0
+    model_mass_kg: float = 1830.0
+    model_cg_to_front_axle_m: float = 1.4
+    model_cg_to_rear_axle_m: float = 1.65
+    model_yaw_inertia_kgm2: float = 3234.0
+    model_cornering_stiffness_front_npr: float = -127_800.0
+    model_cornering_stiffness_rear_npr: float = -109_200.0
     speed_kp_per_s: float = 1.0
     speed_ki_per_s2: float = 0.2
     accel_limit_mps2: float = 10.0
 
     def __post_init__(self) -> None:
         block = "DriverParams"
+        _require(self.model in DRIVER_MODELS, block, "model", self.model, f"one of {DRIVER_MODELS}")
+        _require(self.path in DRIVER_PATHS, block, "path", self.path, f"one of {DRIVER_PATHS}")
         _positive(
             block,
             steering_ratio=self.steering_ratio,
@@ -382,9 +409,24 @@ class DriverParams:
             min_speed_for_preview_mps=self.min_speed_for_preview_mps,
             max_steering_wheel_angle_rad=self.max_steering_wheel_angle_rad,
             max_steering_wheel_rate_radps=self.max_steering_wheel_rate_radps,
+            update_period_s=self.update_period_s,
+            model_refresh_speed_fraction=self.model_refresh_speed_fraction,
+            model_mass_kg=self.model_mass_kg,
+            model_cg_to_front_axle_m=self.model_cg_to_front_axle_m,
+            model_cg_to_rear_axle_m=self.model_cg_to_rear_axle_m,
+            model_yaw_inertia_kgm2=self.model_yaw_inertia_kgm2,
             accel_limit_mps2=self.accel_limit_mps2,
         )
-        _non_negative(block, speed_kp_per_s=self.speed_kp_per_s, speed_ki_per_s2=self.speed_ki_per_s2)
+        _non_negative(
+            block,
+            speed_kp_per_s=self.speed_kp_per_s,
+            speed_ki_per_s2=self.speed_ki_per_s2,
+            planned_line_margin_m=self.planned_line_margin_m,
+            model_steer_response_s=self.model_steer_response_s,
+        )
+        for name in ("model_cornering_stiffness_front_npr", "model_cornering_stiffness_rear_npr"):
+            value = getattr(self, name)
+            _require(math.isfinite(value) and value < 0.0, block, name, value, "finite and < 0 (Table 2 sign)")
         _require(
             math.isfinite(self.understeer_gradient_radpmps2),
             block,
@@ -393,6 +435,14 @@ class DriverParams:
             "finite",
         )
         _require(0.1 <= self.steer_lag_s <= 0.2, block, "steer_lag_s", self.steer_lag_s, "in [0.1, 0.2] s")
+        _require(
+            isinstance(self.preview_points, int) and 1 <= self.preview_points <= 200,
+            block,
+            "preview_points",
+            self.preview_points,
+            "an int in [1, 200]",
+        )
+        _require(self.update_period_s <= 0.05, block, "update_period_s", self.update_period_s, "<= 0.05 s")
 
     def ratio_at(self, v_x_mps: float) -> float:
         """Steering-wheel to front-wheel ratio the driver assumes at speed v_x."""

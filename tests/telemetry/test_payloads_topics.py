@@ -19,7 +19,7 @@ from hil.telemetry import topics as T
 ROOT = Path(__file__).resolve().parents[2]
 STRUCTS = [p.PlantState, p.ControllerState, p.Health, p.Event, p.RunRequest, p.RunReply, p.CalibListReply,
            p.CalibGetRequest, p.CalibGetReply, p.CalibSetRequest, p.CalibSetReply, p.CalibPageRequest,
-           p.CalibPageReply, p.CalibFileRequest, p.CalibFileReply, p.CalibError]
+           p.CalibPageReply, p.CalibFileRequest, p.CalibFileReply, p.CalibError, p.StrategyRequest, p.StrategyReply]
 
 
 def test_every_topic_key_is_unique_and_well_formed():

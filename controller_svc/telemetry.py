@@ -1,0 +1,86 @@
+"""The controller's Zenoh edge: state at 100 Hz, health at 1 Hz, the calibration plane, strategy switching.
+
+Everything here runs off the hot path: `on_cycle` builds one payload and enqueues it (the publisher's own
+thread does the put), queries are answered on worker threads, and a strategy switch or a calibration write
+only takes effect at the controller's next cycle boundary.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import zenoh
+
+from controller_svc.calibration import CalibrationServer, CommitNotifier
+from controller_svc.node import ControllerNode
+from hil.core.types import Strategy
+from hil.telemetry import payloads as p
+from hil.telemetry import rpc
+from hil.telemetry.publisher import TelemetryPublisher
+from hil.telemetry.topics import CONTROLLER_STATE, HEALTH, STRATEGY
+
+
+class ControllerTelemetry:
+    def __init__(self, session: zenoh.Session, node: ControllerNode, *, param_dir: str | None = None):
+        self.node = node
+        self.notifier = CommitNotifier()
+        node.on_commit = self.notifier.notify
+        self.publisher = TelemetryPublisher(session, "controller")
+        self.calibration = CalibrationServer(session, node.store, notifier=self.notifier, param_dir=param_dir,
+                                             on_change=self._on_calibration)
+        self._strategy_server = rpc.Server(session, STRATEGY, self._on_strategy)
+        self._window_start_ns = time.monotonic_ns()
+        self._periods: list[int] = []
+        self._last_cycle_ns: int | None = None
+        self._rx0 = self._tx0 = 0
+
+    def _on_strategy(self, req: p.StrategyRequest) -> p.StrategyReply:
+        name = Strategy(req.strategy).name.lower()
+        try:
+            self.node.request_strategy(name)
+        except KeyError as exc:
+            return p.StrategyReply(timestamp_ns=time.monotonic_ns(), accepted=False, reason=str(exc),
+                                   strategy=req.strategy)
+        self.publisher.event(p.Severity.INFO, "strategy", f"strategy {name} from the next cycle")
+        return p.StrategyReply(timestamp_ns=time.monotonic_ns(), accepted=True, reason="", strategy=req.strategy)
+
+    def _on_calibration(self, op: str, detail: dict) -> None:
+        self.publisher.event(p.Severity.INFO, f"calib_{op}", str(detail)[:500])
+
+    def on_cycle(self, node: ControllerNode, stats) -> None:
+        rec = node.last
+        now = time.monotonic_ns()
+        if self._last_cycle_ns is not None:
+            self._periods.append(now - self._last_cycle_ns)
+        self._last_cycle_ns = now
+        self.publisher.publish(CONTROLLER_STATE, p.controller_state_from(
+            rec.telemetry, timestamp_ns=now, cycle=rec.cycle, param_version=rec.param_version,
+            compute_time_us=rec.compute_us, steer_cmd_rad=rec.commands.steer_rad,
+            torque_cmd_nm=rec.commands.torque_nm))
+        if now - self._window_start_ns >= 1_000_000_000:
+            self._health(now, stats)
+
+    def _health(self, now: int, stats) -> None:
+        window_s = (now - self._window_start_ns) / 1e9
+        periods = self._periods or [10_000_000]
+        mean = sum(periods) / len(periods)
+        jitter = math.sqrt(sum((x - mean) ** 2 for x in periods) / len(periods))
+        totals = self.node.rx.error_totals()
+        rx, tx = stats.frames_received - self._rx0, stats.frames_sent - self._tx0
+        bits = 135 * (rx + tx)  # worst-case 8-byte frames, DESIGN.md section 2
+        self.publisher.publish(HEALTH, p.Health(
+            timestamp_ns=now, service="controller", window_s=window_s, cycle=self.node.cycles,
+            period_mean_us=mean / 1000, period_jitter_us=jitter / 1000, period_max_us=max(periods) / 1000,
+            late_cycles=sum(1 for x in periods if x > 15_000_000), overruns=stats.deadline_cycles,
+            latency_us=float("nan"), bus_load_pct=100.0 * bits / (500_000 * window_s),
+            frames_rx_per_s=rx / window_s, frames_tx_per_s=tx / window_s,
+            e2e_errors=sum(v for k, v in totals.items() if k not in ("timeout", "unknown_id")),
+            timeouts=totals["timeout"], telemetry_dropped=self.publisher.stats.dropped))
+        self._window_start_ns, self._periods = now, []
+        self._rx0, self._tx0 = stats.frames_received, stats.frames_sent
+
+    def close(self) -> None:
+        self._strategy_server.close()
+        self.calibration.close()
+        self.publisher.close()

@@ -1,0 +1,143 @@
+"""`hil up`: the main job. The bus, the controller, the plant and the dashboard, each its own process.
+
+Start order: the bus (vcan0 if present, else the loopback hub, started here), the controller (waits for
+frames), the plant (time master; runs the default HDLC at once, then again every few seconds unless told
+otherwise), the dashboard. The URL is printed once everything is up. Ctrl-C (or SIGTERM) stops the
+processes this command started, by PID, newest first, and waits for each.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    lines: list[str] = field(default_factory=list)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--manoeuvre", default="hdlc", help="manoeuvre of the runs (default hdlc = ISO 3888-1)")
+    parser.add_argument("--speed", type=float, default=90.0, metavar="KMH", help="entry speed (default 90)")
+    parser.add_argument("--mu", type=float, default=0.85, help="road adhesion (default 0.85)")
+    parser.add_argument("--strategy", default="proposed", choices=["proposed", "dyn", "mpc", "passive"],
+                        help="control strategy (default proposed)")
+    parser.add_argument("--no-autostart", action="store_true", help="wait for Start on the dashboard")
+    parser.add_argument("--once", action="store_true", help="do not repeat the run when it finishes")
+    parser.add_argument("--port", type=int, default=8080, help="dashboard HTTP port on 127.0.0.1 (default 8080)")
+    parser.add_argument("--no-dashboard", action="store_true", help="run without the web dashboard")
+    parser.add_argument("--duration", type=float, metavar="S", help="stop everything after S seconds")
+    add_bus_arguments(parser)
+
+
+def _pump(child: Child, echo) -> None:
+    for line in child.proc.stdout:
+        child.lines.append(line.rstrip("\n"))
+        del child.lines[:-200]
+        echo(child, line.rstrip("\n"))
+
+
+def _wait_for(child: Child, marker: str, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if any(marker in line for line in child.lines):
+            return True
+        if child.proc.poll() is not None:
+            return False
+        time.sleep(0.05)
+    return False
+
+
+def run(args) -> int:
+    config = bus_config_from_args(args)
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        handle = open_bus(config)
+    except (BusError, ValueError) as exc:
+        print(f"hil up: {exc}", file=sys.stderr)
+        return 2
+    children: list[Child] = []
+    verbose = os.environ.get("HIL_UP_VERBOSE") == "1"
+
+    def echo(child: Child, line: str) -> None:
+        if verbose or "Traceback" in line or "Error" in line or line.startswith("dashboard on"):
+            print(f"[{child.name}] {line}", flush=True)
+
+    def spawn(name: str, argv: list[str]) -> Child:
+        proc = subprocess.Popen([sys.executable, *argv], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, text=True, start_new_session=True)
+        child = Child(name, proc)
+        children.append(child)
+        threading.Thread(target=_pump, args=(child, echo), daemon=True).start()
+        return child
+
+    bus_args = ["--bus", handle.backend, "--channel", config.channel, "--hub-host", config.hub_host,
+                "--hub-port", str(config.hub_port), "--no-autostart-hub"]
+    code = 0
+    try:
+        where = (f"hub ws://{config.hub_host}:{config.hub_port}/" if handle.backend == "hub"
+                 else f"{handle.backend} {config.channel}")
+        print(f"hil up: bus on {where}{' (started)' if handle.hub else ''}", flush=True)
+        ctrl = spawn("controller", ["-m", "controller_svc", "--strategy", args.strategy, "--telemetry",
+                                    *bus_args])
+        if not _wait_for(ctrl, "READY", 30):
+            raise RuntimeError("the controller did not start:\n" + "\n".join(ctrl.lines[-20:]))
+        plant_argv = ["-m", "hil", "plant", "serve", "--manoeuvre", args.manoeuvre, "--speed", str(args.speed),
+                      "--mu", str(args.mu), *bus_args]
+        if not args.no_autostart:
+            plant_argv.append("--autostart")
+        if args.once:
+            plant_argv.append("--no-loop")
+        plant = spawn("plant", plant_argv)
+        if not _wait_for(plant, "READY", 30):
+            raise RuntimeError("the plant did not start:\n" + "\n".join(plant.lines[-20:]))
+        url = None
+        if not args.no_dashboard:
+            dash = spawn("dashboard", ["-m", "dashboard", "--port", str(args.port), "--scenario", args.manoeuvre])
+            if not _wait_for(dash, "dashboard on", 60):
+                raise RuntimeError("the dashboard did not start:\n" + "\n".join(dash.lines[-20:]))
+            url = f"http://127.0.0.1:{args.port}/"
+        print(f"hil up: controller pid {ctrl.proc.pid}, plant pid {plant.proc.pid}"
+              + (f", dashboard {url}" if url else ""), flush=True)
+        print(f"hil up: {args.manoeuvre} at {args.speed:g} km/h, mu {args.mu:g}, {args.strategy}"
+              + ("" if args.no_autostart else (", once" if args.once else ", repeating")) + "; Ctrl-C stops",
+              flush=True)
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            dead = [c for c in children if c.proc.poll() is not None]
+            if dead:
+                c = dead[0]
+                print(f"hil up: {c.name} exited with {c.proc.returncode}:\n" + "\n".join(c.lines[-20:]),
+                      file=sys.stderr)
+                code = 1
+                break
+            stop.wait(0.2)
+    except RuntimeError as exc:
+        print(f"hil up: {exc}", file=sys.stderr)
+        code = 1
+    finally:
+        print("hil up: stopping", flush=True)
+        for child in reversed(children):
+            if child.proc.poll() is None:
+                child.proc.send_signal(signal.SIGTERM)
+        for child in reversed(children):
+            try:
+                child.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                child.proc.kill()
+                child.proc.wait(5)
+        handle.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return code

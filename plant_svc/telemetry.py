@@ -1,0 +1,171 @@
+"""The plant's Zenoh edge: state at 100 Hz, health at 1 Hz, events, and run control.
+
+Run requests arrive on a worker thread (`hil/plant/run`), are checked there, relayed to the controller
+when they name a strategy, and queued; the plant's own loop applies them at its next cycle boundary
+(`apply_pending`), so the physics is never touched from another thread.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from hil.core.types import PlantMode
+from hil.telemetry import payloads as p
+from hil.telemetry import rpc
+from hil.telemetry.publisher import TelemetryPublisher
+from hil.telemetry.run import check_run_request
+from hil.telemetry.topics import HEALTH, PLANT_STATE, RUN, STRATEGY
+from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
+from plant_svc.node import PlantNode
+
+
+@dataclass
+class RunSettings:
+    manoeuvre: str = "hdlc"
+    speed_mps: float | None = 90 / 3.6
+    mu: float | None = 0.85
+    seed: int = 0
+    noise: bool = True
+    loop: bool = True
+    loop_pause_cycles: int = 200
+
+
+class PlantTelemetry:
+    def __init__(self, session: zenoh.Session, node: PlantNode, settings: RunSettings, *,
+                 relay_strategy: bool = True):
+        self.session = session
+        self.node = node
+        self.settings = settings
+        self.relay_strategy = relay_strategy
+        self.publisher = TelemetryPublisher(session, "plant")
+        self._requests: queue.Queue = queue.Queue()
+        self.run_id = 0
+        self._finished_cycles = 0
+        self._server = rpc.Server(session, RUN, self._on_run)
+        self._window_start_ns = time.monotonic_ns()
+        self._periods: list[int] = []
+        self._last_ns: int | None = None
+        self._sent0 = self._rx0 = 0
+        self.round_trips_ns: list[int] = []  # the service's list, shared (median per health window)
+
+    # ---------------------------------------------------------------------------------- run control
+    def _on_run(self, req: p.RunRequest) -> p.RunReply:
+        now = time.monotonic_ns()
+        reason = check_run_request(req, set(SCENARIOS))
+        if reason is None and req.strategy is not None and self.relay_strategy:
+            try:
+                reply = rpc.call(self.session, STRATEGY, p.StrategyRequest(timestamp_ns=now, strategy=req.strategy),
+                                 timeout_s=2.0)
+                if not reply.accepted:
+                    reason = f"controller refused the strategy: {reply.reason}"
+            except (rpc.RemoteError, rpc.RequestTimeout) as exc:
+                reason = f"controller did not take the strategy: {exc}"
+        if reason is not None:
+            return p.RunReply(timestamp_ns=now, accepted=False, reason=reason, plant_mode=self.node.mode,
+                              run_id=self.run_id)
+        self._requests.put(req)
+        next_id = self.run_id + (1 if req.action is p.RunAction.START else 0)
+        return p.RunReply(timestamp_ns=now, accepted=True, reason="", plant_mode=self.node.mode, run_id=next_id)
+
+    def start_run(self) -> None:
+        s = self.settings
+        self.node.start(scenario=get_scenario(s.manoeuvre), entry_speed_mps=s.speed_mps, mu=s.mu, seed=s.seed,
+                        noise=s.noise)
+        self.run_id += 1
+        self._finished_cycles = 0
+        self.publisher.event(p.Severity.INFO, "run_start",
+                             f"run {self.run_id}: {s.manoeuvre} at {3.6 * (s.speed_mps or 0):.0f} km/h, mu {s.mu}")
+
+    def apply_pending(self) -> None:
+        """Called by the plant loop at each cycle boundary."""
+        while True:
+            try:
+                req = self._requests.get_nowait()
+            except queue.Empty:
+                break
+            s = self.settings
+            if req.manoeuvre:
+                sc = get_scenario(req.manoeuvre)
+                s.manoeuvre, s.speed_mps, s.mu = req.manoeuvre, sc.entry_speed_mps, sc.mu
+            if req.speed_mps is not None:
+                s.speed_mps = req.speed_mps
+            if req.mu is not None:
+                s.mu = req.mu
+            if req.action is p.RunAction.START:
+                self.start_run()
+            elif req.action is p.RunAction.STOP:
+                self.node.stop()
+                self.publisher.event(p.Severity.INFO, "run_stop", f"run {self.run_id} stopped")
+            else:
+                self.node.start(scenario=get_scenario(s.manoeuvre), entry_speed_mps=s.speed_mps, mu=s.mu,
+                                seed=s.seed, noise=s.noise)
+                self.node.stop()
+        if self.node.mode is PlantMode.FINISHED:
+            if self._finished_cycles == 0:
+                status = self.node.plant.course_status()
+                verdict = "passed" if status.passed else (
+                    "spun" if status.spun else f"{status.cone_strikes} cone strikes")
+                self.publisher.event(p.Severity.INFO if status.passed else p.Severity.WARNING, "run_end",
+                                     f"run {self.run_id} finished: {verdict}")
+            self._finished_cycles += 1
+            if self.settings.loop and self._finished_cycles >= self.settings.loop_pause_cycles:
+                self.start_run()
+
+    # ------------------------------------------------------------------------------------ publishing
+    def on_cycle(self, node: PlantNode, stats) -> None:
+        now = time.monotonic_ns()
+        if self._last_ns is not None:
+            self._periods.append(now - self._last_ns)
+        self._last_ns = now
+        plant, veh, drv = node.plant, node.plant.vehicle, node.plant.driver
+        sc = plant.scenario
+        beta = 0.0 if abs(veh.v_x) + abs(veh.v_y) < 1e-6 else math.atan2(veh.v_y, abs(veh.v_x))
+        preview_x = veh.x + max(veh.v_x, 0.0) * sc.preview_s
+        status = plant.course_status()
+        self.publisher.publish(PLANT_STATE, p.PlantState(
+            timestamp_ns=now, cycle=node.cycle, t_ns=plant.t_ns, x_m=veh.x, y_m=veh.y, psi_rad=veh.psi,
+            v_x_mps=veh.v_x, v_y_mps=veh.v_y, yaw_rate_radps=veh.r, beta_rad=beta, a_x_mps2=veh.a_x,
+            a_y_mps2=veh.a_y, roll_rad=veh.phi, steer_actual_rad=tuple(float(x) for x in plant.steering.angle_rad),
+            wheel_speed_radps=tuple(float(x) for x in veh.omega),
+            torque_actual_nm=tuple(float(x) for x in plant.motors.torque_nm), delta_sw_rad=drv.steer_wheel_rad,
+            delta_sw_rate_radps=drv.steer_wheel_rate_radps, a_x_req_mps2=drv.accel_req_mps2,
+            preview_x_m=preview_x, preview_y_m=sc.course.y_ref(preview_x), cone_strikes=status.cone_strikes,
+            progress=status.progress, manoeuvre=sc.manoeuvre, plant_mode=node.mode, flags=int(node.flags()),
+            mu=plant.mu, scenario=sc.name))
+        if now - self._window_start_ns >= 1_000_000_000:
+            self._health(now, stats)
+
+    def _health(self, now: int, stats) -> None:
+        window_s = (now - self._window_start_ns) / 1e9
+        periods = self._periods or [10_000_000]
+        mean = sum(periods) / len(periods)
+        jitter = math.sqrt(sum((x - mean) ** 2 for x in periods) / len(periods))
+        tx, rx = stats.frames_sent - self._sent0, stats.frames_received - self._rx0
+        totals = self.node.rx.error_totals()
+        self.publisher.publish(HEALTH, p.Health(
+            timestamp_ns=now, service="plant", window_s=window_s, cycle=self.node.cycle,
+            period_mean_us=mean / 1000, period_jitter_us=jitter / 1000, period_max_us=max(periods) / 1000,
+            late_cycles=sum(1 for x in periods if x > 15_000_000), overruns=0, latency_us=self._latency_us(),
+            bus_load_pct=100.0 * 135 * (tx + rx) / (500_000 * window_s), frames_rx_per_s=rx / window_s,
+            frames_tx_per_s=tx / window_s,
+            e2e_errors=sum(v for k, v in totals.items() if k not in ("timeout", "unknown_id")),
+            timeouts=totals["timeout"], telemetry_dropped=self.publisher.stats.dropped))
+        self._window_start_ns, self._periods = now, []
+        self._sent0, self._rx0 = stats.frames_sent, stats.frames_received
+
+    def _latency_us(self) -> float:
+        rtts = self.round_trips_ns
+        if not rtts:
+            return float("nan")
+        value = sorted(rtts)[len(rtts) // 2] / 1000
+        rtts.clear()
+        return value
+
+    def close(self) -> None:
+        self._server.close()
+        self.publisher.close()
