@@ -6,7 +6,9 @@ Also prints, per run at the limit, the peak |a_y|/g, y_max and strikes, so one c
 driver or the vehicle set the limit.
 
     .venv/bin/python scripts/driver_study.py                       # all courses, all strategies
-    .venv/bin/python scripts/driver_study.py --course hdlc --strategy passive --step 5
+    .venv/bin/python scripts/driver_study.py --course hdlc --strategy passive --step 5 --refine
+    --refine: after the coarse search, step 1 km/h from the last pass to the first failure.
+The plant runs its default driver (DriverParams(): optimal preview on the course's line).
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ def main() -> None:
     ap.add_argument("--step", type=float, default=5.0)
     ap.add_argument("--start", type=float, default=None, help="override the course's start speed [km/h]")
     ap.add_argument("--no-noise", action="store_true")
+    ap.add_argument("--refine", action="store_true", help="1 km/h steps between the last pass and the first failure")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args()
     for course in args.course or ("hdlc", "slalom", "ldlc"):
@@ -65,6 +68,12 @@ def main() -> None:
             if vp is None:
                 print(f"{head} fails already at {lo:.0f} km/h: {summary(rf)}", flush=True)
                 continue
+            if args.refine and vf is not None and args.step > 1.0:
+                vp2, rp2, vf2, rf2 = search(course, strategy, vp + 1.0, vf - 1.0, 1.0, not args.no_noise, args.verbose)
+                if vp2 is not None:
+                    vp, rp = vp2, rp2
+                if vf2 is not None:
+                    vf, rf = vf2, rf2
             print(f"{head} max pass {vp:5.0f} km/h: {summary(rp)}", flush=True)
             if vf is not None:
                 print(f"{'':15} fails at {vf:5.0f} km/h: {summary(rf)}", flush=True)
