@@ -142,7 +142,7 @@ def failure_mode(summary: RunSummary | None) -> str:
         return "—"
     m = summary.metrics
     if m.spun:
-        return "spun (|β| over the spin threshold)"
+        return f"spun at {summary.config.speed_kmh:g} km/h"
     if m.cone_strikes:
         return f"cone strike at {summary.config.speed_kmh:g} km/h"
     if not m.completed:
@@ -193,7 +193,12 @@ def plot_case(cr: CaseResult, path: Path) -> None:
         d = cr.runs[s].series
         ax.plot(d["plant/x_m"], d["plant/y_m"], color=COLOURS[s], lw=1.2, label=STRATEGY_LABELS[s])
     xs = np.linspace(-course.approach_m, course.end_x_m if math.isfinite(course.end_x_m) else 200.0, 600)
-    ax.plot(xs, [course.y_ref(x) for x in xs], ":", color="k", lw=0.8, label="reference y_ref(x)")
+    yr = [course.y_ref(x) for x in xs]
+    ax.plot(xs, yr, ":", color="k", lw=0.8, label="reference y_ref(x)")
+    ys = list(yr) + [y for _, y in course.cones] + [v for ln in course.lanes for v in (ln.y_left_m, ln.y_right_m)]
+    span = max(ys) - min(ys) or 2.0
+    ax.set_ylim(min(ys) - 0.35 * span, max(ys) + 0.35 * span)   # a car that left the course is clipped
+    ax.set_xlim(xs[0], xs[-1] + 5.0)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title("(a) CG path, cones and lane boundaries")
@@ -216,18 +221,52 @@ def plot_case(cr: CaseResult, path: Path) -> None:
             ax.plot(t, y, color=COLOURS[s], lw=1.0, label=STRATEGY_LABELS[s])
             if key == "plant/yaw_rate_radps":
                 ax.plot(t, np.degrees(d["controller/omega_r_ref_radps"]), "--", color=COLOURS[s], lw=0.7)
+        clip_to_stable(ax, cr, key, deg)
         ax.set_title(title)
         ax.set_xlabel("t (s)")
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
     panels[1].legend(fontsize=7)
-    draw_radar(radar, {s: cr.runs[s].metrics.indices for s in REPORT_STRATEGIES})
-    radar.set_title("(i) Table 5 indices, each / worst (smaller is better)", fontsize=9, pad=14)
+    draw_radar(radar, {s: cr.runs[s].metrics.indices for s in PAPER_STRATEGIES})
+    radar.set_title("(i) Table 5 indices, each / worst of MPC, Dyn, Proposed\n(smaller is better)", fontsize=9,
+                    pad=14)
     fig.suptitle(f"{case.figure}-style: {case.title}, {case.speed_kmh:g} km/h, μ {case.mu:g} (our plant, seed "
-                 f"{cr.runs['proposed'].config.seed})", fontsize=12)
+                 f"{cr.runs['proposed'].config.seed}{clip_note(cr)})", fontsize=12)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def _stable(cr: CaseResult) -> list[str]:
+    return [s for s in REPORT_STRATEGIES if not cr.runs[s].metrics.spun]
+
+
+def _clipping(cr: CaseResult) -> bool:
+    """Clip the axes to the stable runs only when a minority spun (one wild run would flatten the others)."""
+    n_spun = len(REPORT_STRATEGIES) - len(_stable(cr))
+    return 0 < n_spun < len(REPORT_STRATEGIES) / 2
+
+
+def clip_note(cr: CaseResult) -> str:
+    spun = [STRATEGY_LABELS[s] for s in REPORT_STRATEGIES if cr.runs[s].metrics.spun]
+    return f"; {', '.join(spun)} spun, axes clipped to the others" if _clipping(cr) else ""
+
+
+def clip_to_stable(ax, cr: CaseResult, key: str, deg: bool) -> None:
+    """Y limits from the runs that did not spin, so one spinning car does not flatten the others."""
+    if not _clipping(cr):
+        return
+    keep = _stable(cr)
+    vals = []
+    for s in keep:
+        d = cr.runs[s].series
+        y = d["plant/yaw_rate_radps"] - d["controller/omega_r_ref_radps"] if key == "yaw_err" else d[key]
+        vals.append(np.degrees(y) if deg else y)
+        if key == "plant/yaw_rate_radps":
+            vals.append(np.degrees(d["controller/omega_r_ref_radps"]))
+    lo, hi = float(min(v.min() for v in vals)), float(max(v.max() for v in vals))
+    pad = 0.1 * (hi - lo or 1.0)
+    ax.set_ylim(lo - pad, hi + pad)
 
 
 def draw_radar(ax, indices: dict[str, dict[str, float]]) -> None:
@@ -239,7 +278,8 @@ def draw_radar(ax, indices: dict[str, dict[str, float]]) -> None:
         ax.plot(np.append(angles, angles[0]), vals + vals[:1], color=COLOURS.get(s), lw=1.2,
                 label=STRATEGY_LABELS.get(s, s))
         ax.fill(np.append(angles, angles[0]), vals + vals[:1], color=COLOURS.get(s), alpha=0.08)
-    ax.set_xticks(angles, [INDEX_LABELS[n] for n in names], fontsize=7)
+    ax.set_theta_offset(np.pi / 2)
+    ax.set_xticks(angles, [INDEX_LABELS[n].replace(" (", "\n(") for n in names], fontsize=7)
     ax.set_ylim(0, 1.05)
     ax.tick_params(axis="y", labelsize=6)
     ax.legend(fontsize=6, loc="lower left", bbox_to_anchor=(-0.25, -0.2))
@@ -249,9 +289,9 @@ def plot_radar(cr: CaseResult, path: Path) -> None:
     plt = _plt()
     fig = plt.figure(figsize=(6, 5.5))
     ax = fig.add_subplot(projection="polar")
-    draw_radar(ax, {s: cr.runs[s].metrics.indices for s in REPORT_STRATEGIES})
-    ax.set_title(f"{cr.case.manoeuvre.upper()}: Table 5 indices / worst strategy (smaller is better)", fontsize=9,
-                 pad=16)
+    draw_radar(ax, {s: cr.runs[s].metrics.indices for s in PAPER_STRATEGIES})
+    ax.set_title(f"{cr.case.manoeuvre.upper()}: Table 5 indices / worst of MPC, Dyn, Proposed (smaller is better)",
+                 fontsize=9, pad=16)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -262,6 +302,10 @@ def _f(v: float | None, nd: int = 2) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "—"
     return f"{v:.{nd}f}"
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|")
 
 
 def case_table(cr: CaseResult) -> str:
@@ -312,7 +356,7 @@ def case_words(cr: CaseResult) -> str:
     for s in REPORT_STRATEGIES:
         u = actuator_usage(cr.runs[s])
         r = cr.searches[s]
-        lines.append(f"| {STRATEGY_LABELS[s]} | {r.describe()} | {failure_mode(cr.first_fail[s])} | {r.runs} | "
+        lines.append(f"| {STRATEGY_LABELS[s]} | {r.describe()} | {_cell(failure_mode(cr.first_fail[s]))} | {r.runs} | "
                      f"{u['rear_steer_rms_deg']:.2f} | {_f(u['front_extra_rms_deg'])} | {u['torque_mz_rms_nm']:.0f} | "
                      f"{100 * u['oblique_fraction']:.0f} % |")
     lines.append("")

@@ -273,7 +273,8 @@ def plot_sweep(result: SweepResult, path: Path) -> None:
             fig.colorbar(im, ax=ax, label=mlabel)
             if data.size <= 120:
                 finite = data[np.isfinite(data)]
-                mid = float(np.median(finite)) if finite.size else 0.0
+                lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+                mid = lo + 0.6 * (hi - lo)  # viridis is dark below about 60 % of its range
                 for iy in range(data.shape[0]):
                     for ix in range(data.shape[1]):
                         txt = _fmt(data[iy, ix]) + ("" if g["passed"][iy, ix] else "✗")

@@ -61,7 +61,7 @@ def test_failure_mode_names_spin_before_cones():
     spun = RunSummary(config=cfg, metrics=metrics(spun=True, cone_strikes=2, passed=False), series=None, wall_s=0,
                       sim_s=0)
     cone = RunSummary(config=cfg, metrics=metrics(cone_strikes=1, passed=False), series=None, wall_s=0, sim_s=0)
-    assert failure_mode(spun).startswith("spun")
+    assert failure_mode(spun) == "spun at 77 km/h"
     assert failure_mode(cone) == "cone strike at 77 km/h"
     assert failure_mode(None) == "—"
 
