@@ -36,6 +36,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--once", action="store_true", help="do not repeat the run when it finishes")
     parser.add_argument("--port", type=int, default=8080, help="dashboard HTTP port on 127.0.0.1 (default 8080)")
     parser.add_argument("--no-dashboard", action="store_true", help="run without the web dashboard")
+    parser.add_argument("--dashboard-hz", type=float, default=25.0, help="dashboard GUI push rate (default 25)")
     parser.add_argument("--duration", type=float, metavar="S", help="stop everything after S seconds")
     add_bus_arguments(parser)
 
@@ -104,7 +105,8 @@ def run(args) -> int:
             raise RuntimeError("the plant did not start:\n" + "\n".join(plant.lines[-20:]))
         url = None
         if not args.no_dashboard:
-            dash = spawn("dashboard", ["-m", "dashboard", "--port", str(args.port), "--scenario", args.manoeuvre])
+            dash = spawn("dashboard", ["-m", "dashboard", "--port", str(args.port), "--scenario", args.manoeuvre,
+                                       "--frame-hz", str(args.dashboard_hz)])
             if not _wait_for(dash, "dashboard on", 60):
                 raise RuntimeError("the dashboard did not start:\n" + "\n".join(dash.lines[-20:]))
             url = f"http://127.0.0.1:{args.port}/"

@@ -1,0 +1,134 @@
+"""Acceptance of the main job against a live `hil up`: browser end to end, loopback only, clean Ctrl-C."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import psutil
+import pytest
+
+from tests.conftest import ROOT, free_port
+from tests.netcheck import igmp_groups, listening_addresses, non_loopback
+
+pytestmark = pytest.mark.slow
+
+
+def _browser_missing() -> str | None:
+    if not os.path.exists("/usr/bin/chromium"):
+        return "Debian chromium not installed (/usr/bin/chromium)"
+    try:
+        import playwright  # noqa: F401
+    except ImportError:
+        return "playwright (python package) not installed"
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return "unshare/ip not available"
+    return None
+
+
+def test_browser_drives_a_live_stack_and_calibration_reaches_the_controller(tmp_path):
+    reason = _browser_missing()
+    if reason:
+        if os.environ.get("HIL_REQUIRE_BROWSER") == "1":
+            pytest.fail(f"HIL_REQUIRE_BROWSER=1 but {reason}")
+        pytest.skip(reason)
+    shot = (os.path.join(ROOT, "docs", "dashboard.png") if os.environ.get("HIL_UPDATE_SCREENSHOT") == "1"
+            else str(tmp_path / "dashboard.png"))
+    cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/live_stack_scenario.py --screenshot {shot}"
+    # Chromium, the stack and the checks all run in a fresh network namespace that has only loopback.
+    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True, timeout=420)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["canvas_count"] >= 1 + 7 and res["uplot_count"] == 7  # the 3D canvas and the plots
+    assert res["run_started"], "Start did not put the plant into RUNNING on the bus"
+    # Calibration: the dashboard's write is what the controller runs, per the calibration plane and the bus.
+    assert res["lambda_after"] == res["lambda_expected"] != res["lambda_before"]
+    assert res["version_after"] == (res["version_before"] + 1) % 65536
+    assert res["bus_saw_version"], "CTRL_STATUS.ParamVersion never showed the committed version"
+    # Out of range: a visible error, nothing changed.
+    assert "out of range" in res["error_text"]
+    assert res["lambda_after_refused"] == res["lambda_expected"]
+    assert res["version_after_refused"] == res["version_after"] == res["bus_version_after_refused"]
+    assert res["up_returncode"] == 0
+    assert os.path.getsize(shot) > 20_000
+
+
+class Up:
+    def __init__(self, *extra):
+        self.http, self.hub = free_port(), free_port()
+        # Its own Zenoh port plan, so a stack left running elsewhere on this machine cannot interfere.
+        env = dict(os.environ, HIL_ZENOH_BASE_PORT=str(20000 + (os.getpid() % 2000) * 10))
+        self.proc = subprocess.Popen([sys.executable, "-m", "hil", "up", "--hub-port", str(self.hub), "--port",
+                                      str(self.http), *extra], cwd=ROOT, stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True, env=env)
+        self.lines = []
+        threading.Thread(target=lambda: [self.lines.append(x) for x in self.proc.stdout], daemon=True).start()
+
+    def wait_ready(self, timeout_s=90):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if any("dashboard http" in line for line in self.lines):
+                return
+            assert self.proc.poll() is None, "".join(self.lines)
+            time.sleep(0.1)
+        raise AssertionError("hil up did not come up:\n" + "".join(self.lines))
+
+    def descendants(self):
+        return psutil.Process(self.proc.pid).children(recursive=True)
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(40)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+@pytest.fixture
+def up():
+    started = []
+
+    def start(*extra):
+        u = Up(*extra)
+        started.append(u)
+        return u
+
+    yield start
+    for u in started:
+        for child in (u.descendants() if u.proc.poll() is None else []):
+            child.kill()
+        u.stop()
+
+
+def test_no_stack_socket_listens_beyond_loopback_and_no_multicast_group_is_joined(up):
+    groups_before = igmp_groups()
+    stack = up()
+    stack.wait_ready()
+    time.sleep(2.0)
+    pids = [stack.proc.pid, *(c.pid for c in stack.descendants())]
+    assert len(pids) >= 5  # hil up, hub, controller, plant, dashboard
+    addresses = listening_addresses(pids)
+    assert addresses, "the stack should be listening somewhere (hub, Zenoh, dashboard)"
+    assert non_loopback(addresses) == [], addresses
+    udp = [(pid, c.laddr) for pid in pids for c in psutil.Process(pid).net_connections(kind="udp")]
+    assert udp == [], f"UDP sockets (multicast scouting?): {udp}"
+    assert igmp_groups() <= groups_before, "a multicast group was joined"
+
+
+def test_ctrl_c_stops_everything_and_leaves_no_process(up):
+    stack = up()
+    stack.wait_ready()
+    children = stack.descendants()
+    assert len(children) >= 4
+    stack.proc.send_signal(signal.SIGINT)
+    stack.proc.wait(40)
+    assert stack.proc.returncode == 0, "".join(stack.lines)
+    time.sleep(0.5)
+    alive = [c for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
+    assert alive == [], [c.cmdline() for c in alive]
