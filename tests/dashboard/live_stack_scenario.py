@@ -95,8 +95,8 @@ def main() -> int:
 
     # 10 Hz GUI pushes: software WebGL on a shared 2-core machine can fall seconds behind at 25 Hz.
     up = subprocess.Popen([sys.executable, "-m", "hil", "up", "--no-autostart", "--hub-port", str(HUB_PORT),
-                           "--port", str(HTTP_PORT), "--dashboard-hz", "10"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                          text=True)
+                           "--port", str(HTTP_PORT), "--dashboard-hz", "10"], cwd=ROOT, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     threading.Thread(target=lambda: [lines.append(line) for line in up.stdout], daemon=True).start()
     out: dict = {}
