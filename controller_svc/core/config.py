@@ -180,6 +180,11 @@ class SmcParams(ParamBlock):
         1.0, unit="-", lo=0.0, hi=1.0, step=0.05,
         desc="gain of the reference-drift (equivalent control) term; 0 = ERRATA's law of (33) exactly",
     )
+    never_oppose_convergence: int = _p(
+        1, unit="-", lo=0, hi=1, step=1,
+        desc="1: the feedback part never pushes s away from 0 (no model-based braking of convergence); "
+             "0: the exact reaching law",
+    )
 
     def _check_consistency(self) -> None:
         if self.reaching_gain_lambda_1ps * self.sample_time_s >= 1.0:

@@ -17,7 +17,15 @@ of about (c' w_2 + d w_1)/(T_s (lambda + epsilon/Phi)) and, below ~60 km/h where
 (A22 T_s) is faster than the reaching law's (lambda T_s), the moment even pushes the error the wrong way
 (measured: 'dyn' at 30 km/h ended at twice its reference yaw rate). The drift term is the equivalent-control
 part of the same derivation done on the full model: ``- k T_s (c' w_omega + d w_beta) I_z/(c' T_s)``; with
-k = 0 the law is ERRATA's exactly. The reference's own rate is not fed forward (it is not measured).
+k = 0 the law is ERRATA's exactly. The strategies pass the drift with the reference's own rate subtracted (the true error dynamics).
+
+Deviation (``never_oppose_convergence``, default 1): when the model's natural decay of s is faster than the
+reaching law (A22 T_s below -lambda T_s: below about 60 km/h with Table 2), the exact law brakes that decay
+with a moment of the same sign as s. On the nonlinear plant, with tyres near saturation, the decay is not
+there and the braking moment turns into positive feedback (measured: 'proposed' on ISO 3888-2 at 20 km/h,
+mu 0.35, held -6.6 kN*m against a +23 deg/s yaw-rate error until it left the course). With the flag the
+feedback part is set to 0 whenever it would push s away from zero: s then converges at least as fast as
+the reaching law asks (|s(k+1)| <= |(1 - lambda T_s) s - epsilon T_s sat(s)| on the model), never slower.
 
 Table 4 gains (c = 0.1, d = 1), resolution: on the surface s = 0 the sideslip error obeys
 beta_e_dot = (A11 - (d/c') A12) beta_e with A11 = (k_f + k_r)/(m v) ~ -5.2 1/s and A12 ~ -1 at 25 m/s,
@@ -93,9 +101,12 @@ def smc_yaw_moment(
         s, sp.boundary_layer_phi
     )
     k = sp.drift_compensation
-    mz = vp.yaw_inertia_kgm2 / (c * ts) * (
-        target - c * (a21 * beta_e + a22 * omega_re) - d * (a11 * beta_e + a12 * omega_re)
-        - k * ts * (c * drift[1] + d * drift[0])
-    )
+    feedback = target - c * (a21 * beta_e + a22 * omega_re) - d * (a11 * beta_e + a12 * omega_re)
+    if sp.never_oppose_convergence and feedback * s > 0.0:
+        # The model says the error already decays faster than the reaching law asks, so the exact law
+        # would push against that decay. Off the linear model (saturated tyres, low speed) the decay does
+        # not happen and that push becomes positive feedback: leave convergence to the plant instead.
+        feedback = 0.0
+    mz = vp.yaw_inertia_kgm2 / (c * ts) * (feedback - k * ts * (c * drift[1] + d * drift[0]))
     lim = sp.max_yaw_moment_nm
     return SmcOutput(min(max(mz, -lim), lim), s, target)

@@ -26,7 +26,7 @@ def _s(sp, e):
 @pytest.mark.parametrize("v", [8.0, 25.0, 36.0])
 @pytest.mark.parametrize("e0", [(0.01, 0.05), (-0.03, 0.002), (0.0001, -0.0003)])
 def test_derived_law_realises_the_reaching_law_on_its_model(v, e0):
-    sp = SmcParams(max_yaw_moment_nm=20000.0, drift_compensation=0.0)
+    sp = SmcParams(max_yaw_moment_nm=20000.0, drift_compensation=0.0, never_oppose_convergence=0)
     a_bar = np.eye(2) + a0(v) * TS
     b_bar = np.array([0.0, TS / IZ])
     e = np.array(e0)
@@ -36,6 +36,27 @@ def test_derived_law_realises_the_reaching_law_on_its_model(v, e0):
     s = _s(sp, e)
     expected = (1 - 10.0 * TS) * s - 0.35 * TS * sat(s, 0.01)
     assert _s(sp, e_next) == pytest.approx(expected, rel=1e-9, abs=1e-12)
+
+
+@pytest.mark.parametrize("v", [5.0, 8.0, 25.0, 36.0])
+@pytest.mark.parametrize("e0", [(0.01, 0.05), (-0.03, 0.002), (0.0001, -0.0003), (0.0, -0.2)])
+def test_limited_law_converges_at_least_as_fast_and_never_pushes_s_away(v, e0):
+    """With never_oppose_convergence the moment never has the sign of s, and on the model s(k+1) is at
+    least as close to zero as the reaching law asks (exactly the reaching law when that needs a moment)."""
+    sp = SmcParams(max_yaw_moment_nm=20000.0, drift_compensation=0.0, never_oppose_convergence=1)
+    exact = SmcParams(max_yaw_moment_nm=20000.0, drift_compensation=0.0, never_oppose_convergence=0)
+    a_bar = np.eye(2) + a0(v) * TS
+    b_bar = np.array([0.0, TS / IZ])
+    e = np.array(e0)
+    s = _s(sp, e)
+    out = smc_yaw_moment(sp, VP, v, e[0], e[1])
+    assert abs(out.delta_mz_nm) < 20000.0
+    assert out.delta_mz_nm * s <= 0.0
+    s_next = _s(sp, a_bar @ e + b_bar * out.delta_mz_nm)
+    target = (1 - 10.0 * TS) * s - 0.35 * TS * sat(s, 0.01)
+    assert abs(s_next) <= abs(target) + 1e-12
+    if smc_yaw_moment(exact, VP, v, e[0], e[1]).delta_mz_nm * s <= 0.0:
+        assert s_next == pytest.approx(target, rel=1e-9, abs=1e-12)
 
 
 def _regulate(sp, v, split, n=400):
