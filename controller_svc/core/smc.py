@@ -26,6 +26,9 @@ there and the braking moment turns into positive feedback (measured: 'proposed' 
 mu 0.35, held -6.6 kN*m against a +23 deg/s yaw-rate error until it left the course). With the flag the
 feedback part is set to 0 whenever it would push s away from zero: s then converges at least as fast as
 the reaching law asks (|s(k+1)| <= |(1 - lambda T_s) s - epsilon T_s sat(s)| on the model), never slower.
+The same rule covers the drift term: the total moment never has the sign of s (measured: in oblique mode
+on mu 0.35 the linear model's drift, built on the driver's unsaturated steady state, asked for -8 kN*m
+while the yaw rate was below its reference, and the car spun).
 
 Table 4 gains (c = 0.1, d = 1), resolution: on the surface s = 0 the sideslip error obeys
 beta_e_dot = (A11 - (d/c') A12) beta_e with A11 = (k_f + k_r)/(m v) ~ -5.2 1/s and A12 ~ -1 at 25 m/s,
@@ -48,6 +51,7 @@ from controller_svc.core.config import SmcParams, VehicleParams
 from controller_svc.core.vehicle_model import input_matrix, system_matrix
 
 RAD_TO_DEG = 180.0 / math.pi
+OPPOSE_FADE_PHI = 10.0  # beyond |s| = 10 Phi the moment never has the sign of s
 
 
 class SmcOutput(NamedTuple):
@@ -102,11 +106,14 @@ def smc_yaw_moment(
     )
     k = sp.drift_compensation
     feedback = target - c * (a21 * beta_e + a22 * omega_re) - d * (a11 * beta_e + a12 * omega_re)
-    if sp.never_oppose_convergence and feedback * s > 0.0:
-        # The model says the error already decays faster than the reaching law asks, so the exact law
-        # would push against that decay. Off the linear model (saturated tyres, low speed) the decay does
-        # not happen and that push becomes positive feedback: leave convergence to the plant instead.
-        feedback = 0.0
     mz = vp.yaw_inertia_kgm2 / (c * ts) * (feedback - k * ts * (c * drift[1] + d * drift[0]))
+    if sp.never_oppose_convergence and mz * s > 0.0:
+        # The linear model says s would otherwise shrink faster than the reaching law asks (natural decay,
+        # or a reference drift it expects to overshoot), so the exact law pushes s away from zero. Off the
+        # linear model (saturated tyres, low speed) that shrinking does not happen and the push becomes
+        # positive feedback. Near the surface the model holds and the push is the equivalent control that
+        # keeps s there, so it fades out between Phi and OPPOSE_FADE_PHI * Phi instead of switching.
+        phi = sp.boundary_layer_phi
+        mz *= min(max((OPPOSE_FADE_PHI * phi - abs(s)) / ((OPPOSE_FADE_PHI - 1.0) * phi), 0.0), 1.0)
     lim = sp.max_yaw_moment_nm
     return SmcOutput(min(max(mz, -lim), lim), s, target)

@@ -39,10 +39,11 @@ def test_derived_law_realises_the_reaching_law_on_its_model(v, e0):
 
 
 @pytest.mark.parametrize("v", [5.0, 8.0, 25.0, 36.0])
-@pytest.mark.parametrize("e0", [(0.01, 0.05), (-0.03, 0.002), (0.0001, -0.0003), (0.0, -0.2)])
+@pytest.mark.parametrize("e0", [(0.01, 0.05), (-0.03, 0.002), (0.0001, -0.0003), (0.0, -0.2), (0.0, 0.0008)])
 def test_limited_law_converges_at_least_as_fast_and_never_pushes_s_away(v, e0):
-    """With never_oppose_convergence the moment never has the sign of s, and on the model s(k+1) is at
-    least as close to zero as the reaching law asks (exactly the reaching law when that needs a moment)."""
+    """With never_oppose_convergence and |s| > 10 Phi the moment never has the sign of s, and on the model
+    s(k+1) is at least as close to zero as the reaching law asks (exactly the reaching law when that needs
+    a moment); within Phi it is the exact law."""
     sp = SmcParams(max_yaw_moment_nm=20000.0, drift_compensation=0.0, never_oppose_convergence=1)
     exact = SmcParams(max_yaw_moment_nm=20000.0, drift_compensation=0.0, never_oppose_convergence=0)
     a_bar = np.eye(2) + a0(v) * TS
@@ -50,12 +51,16 @@ def test_limited_law_converges_at_least_as_fast_and_never_pushes_s_away(v, e0):
     e = np.array(e0)
     s = _s(sp, e)
     out = smc_yaw_moment(sp, VP, v, e[0], e[1])
+    exact_mz = smc_yaw_moment(exact, VP, v, e[0], e[1]).delta_mz_nm
     assert abs(out.delta_mz_nm) < 20000.0
-    assert out.delta_mz_nm * s <= 0.0
     s_next = _s(sp, a_bar @ e + b_bar * out.delta_mz_nm)
     target = (1 - 10.0 * TS) * s - 0.35 * TS * sat(s, 0.01)
-    assert abs(s_next) <= abs(target) + 1e-12
-    if smc_yaw_moment(exact, VP, v, e[0], e[1]).delta_mz_nm * s <= 0.0:
+    if abs(s) <= 0.01:
+        assert out.delta_mz_nm == exact_mz
+    elif abs(s) >= 0.1:
+        assert out.delta_mz_nm * s <= 0.0
+        assert abs(s_next) <= abs(target) + 1e-12
+    if exact_mz * s <= 0.0:
         assert s_next == pytest.approx(target, rel=1e-9, abs=1e-12)
 
 
