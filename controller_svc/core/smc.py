@@ -17,7 +17,8 @@ of about (c' w_2 + d w_1)/(T_s (lambda + epsilon/Phi)) and, below ~60 km/h where
 (A22 T_s) is faster than the reaching law's (lambda T_s), the moment even pushes the error the wrong way
 (measured: 'dyn' at 30 km/h ended at twice its reference yaw rate). The drift term is the equivalent-control
 part of the same derivation done on the full model: ``- k T_s (c' w_omega + d w_beta) I_z/(c' T_s)``; with
-k = 0 the law is ERRATA's exactly. The strategies pass the drift with the reference's own rate subtracted (the true error dynamics).
+k = 0 the law is ERRATA's exactly. The strategies pass the drift with the reference's own rate subtracted
+(the true error dynamics).
 
 Deviation (``never_oppose_convergence``, default 1): when the model's natural decay of s is faster than the
 reaching law (A22 T_s below -lambda T_s: below about 60 km/h with Table 2), the exact law brakes that decay
