@@ -380,8 +380,11 @@ def explain(cr: CaseResult) -> str:
                 "says nothing about the controllers: a car that fails even at the lowest speed points at path "
                 "following or the course, not at the tyre limit (see the path panel).")
     if v["passive"] is not None and all(v[s] is not None and v[s] <= v["passive"] for s in PAPER_STRATEGIES):
-        out.append(f"No controller beats the passive car ({v['passive']:g} km/h): the limit is set by something "
-                   "the controllers cannot change (the driver's path following or the course), not by the tyres.")
+        out.append(f"No controller beats the passive car ({v['passive']:g} km/h) on this course.")
+    modes = {s: cr.first_fail[s] for s in REPORT_STRATEGIES if cr.first_fail[s] is not None}
+    if modes and all(not m.metrics.spun and m.metrics.cone_strikes for m in modes.values()):
+        out.append("Every strategy's first failure is a cone strike, none a spin: the limit here is path following "
+                   "(driver and course), not yaw stability.")
     for s in PAPER_STRATEGIES:
         ff = cr.first_fail[s]
         if ff is not None and ff.metrics.spun:
