@@ -1,6 +1,7 @@
 """`hil report paper` and `hil sweep`: the paper's evaluation from one command.
 
-Wiring: `add_arguments(parser)` adds both commands as sub-commands ("report", "sweep"); `run(args)` dispatches.
+Wiring: `add_arguments(parser)` adds both commands as sub-commands ("report", "sweep"); or wire them one by one
+with `add_report_arguments(hil_report_parser)` and `add_sweep_arguments(hil_sweep_parser)`. `run(args)` dispatches.
 The lead wires them into the `hil` CLI; meanwhile `python -m evaluation.report_cli report paper --quick` works.
 
     report paper [--quick] [--out DIR] [--workers N] [--seed S] [--service-pair] [--no-cache] [--sweeps A,B]
@@ -37,8 +38,15 @@ def _sweep_list(text: str) -> tuple[str, ...]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Both commands as sub-commands of `parser` ("report", "sweep")."""
     sub = parser.add_subparsers(dest="eval_command", required=True)
-    rep = sub.add_parser("report", help="reproduce the paper's evaluation (tables, figures, sweeps)")
+    add_report_arguments(sub.add_parser("report", help="reproduce the paper's evaluation (tables, figures, sweeps)"))
+    add_sweep_arguments(sub.add_parser("sweep", help="parameter sweeps as heat maps (PNG + CSV)"))
+
+
+def add_report_arguments(rep: argparse.ArgumentParser) -> None:
+    """`report paper ...` on a parser of its own (e.g. `hil report`); `run(args)` then dispatches to it."""
+    rep.set_defaults(eval_command="report")
     rep.add_argument("target", choices=["paper"], help="what to report")
     rep.add_argument("--quick", action="store_true",
                      help="coarser passing-speed search (10 km/h scan, 2 km/h bisection) and only the Fig. 10 λ×ε "
@@ -48,7 +56,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     rep.add_argument("--sweeps", type=_sweep_list, default=None,
                      help=f"comma-separated sweeps to include, 'all', or '' for none ({', '.join(SWEEP_NAMES)})")
     _common(rep, "out/report")
-    sw = sub.add_parser("sweep", help="parameter sweeps as heat maps (PNG + CSV)")
+
+
+def add_sweep_arguments(sw: argparse.ArgumentParser) -> None:
+    """`sweep NAMES ...` on a parser of its own (e.g. `hil sweep`); `run(args)` then dispatches to it."""
+    sw.set_defaults(eval_command="sweep")
     sw.add_argument("names", type=_sweep_list, help=f"comma-separated sweep names or 'all' ({', '.join(SWEEP_NAMES)})")
     sw.add_argument("--grid", choices=["quick", "full"], default="quick", help="grid size (default quick)")
     sw.add_argument("--axis", action="append", default=[], metavar="NAME=v1,v2,...",

@@ -84,3 +84,14 @@ def test_cli_parses_both_commands():
     assert a.names == ("fig10-lambda-epsilon", "fig14-mass-muerr") and a.grid == "full"
     with pytest.raises(SystemExit):
         p.parse_args(["sweep", "fig99"])
+
+
+def test_commands_can_be_wired_one_by_one():
+    from evaluation.report_cli import add_report_arguments, add_sweep_arguments
+
+    hil = argparse.ArgumentParser(prog="hil")
+    sub = hil.add_subparsers(dest="command")
+    add_report_arguments(sub.add_parser("report"))
+    add_sweep_arguments(sub.add_parser("sweep"))
+    assert hil.parse_args(["report", "paper", "--quick"]).eval_command == "report"
+    assert hil.parse_args(["sweep", "all"]).names == tuple(__import__("evaluation.sweeps").sweeps.SWEEP_NAMES)
