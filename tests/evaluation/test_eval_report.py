@@ -13,6 +13,7 @@ from evaluation.report import REPORT_STRATEGIES, CaseResult, actuator_usage, cas
 from evaluation.report_cli import add_arguments
 from evaluation.runner import RunConfig
 from evaluation.search import SearchResult
+from evaluation.sweeps import SWEEP_NAMES
 
 
 def metrics(**over):
@@ -94,4 +95,4 @@ def test_commands_can_be_wired_one_by_one():
     add_report_arguments(sub.add_parser("report"))
     add_sweep_arguments(sub.add_parser("sweep"))
     assert hil.parse_args(["report", "paper", "--quick"]).eval_command == "report"
-    assert hil.parse_args(["sweep", "all"]).names == tuple(__import__("evaluation.sweeps").sweeps.SWEEP_NAMES)
+    assert hil.parse_args(["sweep", "all"]).names == SWEEP_NAMES
