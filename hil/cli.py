@@ -139,6 +139,12 @@ def _controller_app():
     return app
 
 
+def _report_app():
+    from evaluation import report_cli
+
+    return report_cli
+
+
 def _run_app():
     from evaluation import run_cli
 
@@ -216,6 +222,18 @@ def build_parser() -> argparse.ArgumentParser:
                                      "(lockstep by default), or --in-process over the same codec.")
     _run_app().add_arguments(run)
     run.set_defaults(func=lambda a: _run_app().run(a))
+
+    rep = sub.add_parser("report", help="reproduce the paper's evaluation (Tables 7-9, figures, sweeps)",
+                         description="Reproduce the paper's evaluation on this plant: Tables 7-9 beside the "
+                                     "paper's, Figs. 11-13-style time series, radar charts and sweep heat maps, "
+                                     "written as markdown + PNG.")
+    _report_app().add_report_arguments(rep)
+    rep.set_defaults(func=lambda a: _report_app().run(a))
+
+    sw = sub.add_parser("sweep", help="parameter sweeps as heat maps (PNG + CSV)",
+                        description="Run parameter sweeps (Figs. 4, 7, 10, 14) and write heat maps.")
+    _report_app().add_sweep_arguments(sw)
+    sw.set_defaults(func=lambda a: _report_app().run(a))
 
     ex = sub.add_parser("exchange", help="speak the contract as the plant or the controller (transport check)",
                         description=exchange.__doc__.splitlines()[0])

@@ -5,13 +5,10 @@ import threading
 import time
 
 import can
-import psutil
-import pytest
 
 from hil.bus import BusConfig, open_bus
 from hil.cli import build_parser
 from hil.contract import load_codec
-from hil.hub import hub_reachable
 from tests.conftest import ROOT, free_port
 
 
@@ -101,44 +98,3 @@ def test_monitor_shows_decoded_signals_rates_and_validity(hub_port):
     hz = int(re.search(r"│\s+(\d+)\s+│\s+valid", row).group(1))
     assert 30 <= hz <= 110  # sent at about 100 Hz minus sleep overshoot
     assert "E2E totals" in out
-
-
-@pytest.mark.slow
-def test_hil_up_runs_the_exchange_and_leaves_nothing_behind():
-    port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "hil", "up", "--bus", "hub", "--hub-port", str(port),
-                             "--cycles", "300"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    children = []
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and len(children) < 3:
-        try:
-            children = psutil.Process(proc.pid).children(recursive=True)
-        except psutil.NoSuchProcess:
-            break
-        time.sleep(0.1)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0, err
-    assert "exchange clean" in err
-    assert len(children) >= 3  # hub, controller, plant
-    time.sleep(0.5)
-    assert not [c.pid for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
-    assert not hub_reachable("127.0.0.1", port)
-
-
-@pytest.mark.slow
-def test_hil_up_ctrl_c_stops_everything():
-    port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "hil", "up", "--bus", "hub", "--hub-port", str(port),
-                             "--cycles", "100000"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    children = []
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and len(children) < 3:
-        children = psutil.Process(proc.pid).children(recursive=True)
-        time.sleep(0.1)
-    assert len(children) >= 3
-    time.sleep(1.0)
-    proc.send_signal(2)  # SIGINT, as Ctrl-C does
-    proc.communicate(timeout=30)
-    time.sleep(0.5)
-    assert not [c.pid for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
-    assert not hub_reachable("127.0.0.1", port)

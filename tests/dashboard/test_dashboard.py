@@ -217,7 +217,9 @@ def test_browser_end_to_end(tmp_path):
 
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["bound_host"] == "127.0.0.1"
-    assert res["gui_params"] == 72
+    from controller_svc.params.store import ParameterStore
+
+    assert res["gui_params"] == len(ParameterStore.specs())
     assert res["canvas_count"] >= 1 + 7  # the 3D canvas and one per plot
     assert res["uplot_count"] == 7 and res["plot_updates"] > 10
     assert res["lambda_after_apply_store"] == res["lambda_expected"] == res["lambda_after_apply_client"]
