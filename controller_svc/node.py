@@ -206,6 +206,6 @@ class ControllerNode:
         frames = []
         for name in self._order:
             # The core clips to the actuator limits; this catches a degree rounding a hair past them.
-            values, _ = self.codec.clamp(name, messages[name])
-            frames.append(self.codec.encode(name, values))
+            frame_id, data, _ = self.codec.encode_saturated(name, messages[name])
+            frames.append((frame_id, data))
         return frames

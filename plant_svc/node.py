@@ -143,9 +143,9 @@ class PlantNode:
         frames = []
         for name in self._order:
             # Unit conversion and rounding can land a hair past a range the plant already clamped to.
-            values, saturated = self.codec.clamp(name, messages[name])
+            frame_id, data, saturated = self.codec.encode_saturated(name, messages[name])
             self.saturated_clamps += saturated
-            frames.append(self.codec.encode(name, values))
+            frames.append((frame_id, data))
         if self.record:
             self._record(sample)
         return frames

@@ -208,3 +208,19 @@ def test_invalid_after_five_consecutive_bad_frames_and_recovers_on_good():
 def test_never_seen_message_is_invalid():
     rx = RxMonitor(load_codec())
     assert not rx.valid("PLANT_STATUS")
+
+
+def test_encode_saturated_clamps_to_the_contract_and_still_refuses_non_finite():
+    codec = load_codec()
+    rx = RxMonitor(load_codec())
+    frame_id, data, saturated = codec.encode_saturated(
+        "STEER_CMD", {"StrCmd_FL": 30.004, "StrCmd_FR": -45.0, "StrCmd_RL": 1.0, "StrCmd_RR": -1.0})
+    assert saturated
+    values = rx.feed(frame_id, data, 0).values
+    assert values["StrCmd_FL"] == pytest.approx(30.0) and values["StrCmd_FR"] == pytest.approx(-30.0)
+    _, _, saturated = codec.encode_saturated(
+        "STEER_CMD", {"StrCmd_FL": 1.0, "StrCmd_FR": 1.0, "StrCmd_RL": 1.0, "StrCmd_RR": 1.0})
+    assert not saturated
+    with pytest.raises(EncodeError, match="non-finite"):
+        codec.encode_saturated("STEER_CMD", {"StrCmd_FL": math.nan, "StrCmd_FR": 0.0, "StrCmd_RL": 0.0,
+                                             "StrCmd_RR": 0.0})

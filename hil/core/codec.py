@@ -147,8 +147,19 @@ class Codec:
 
     def encode(self, name: str, values: Mapping[str, float]) -> tuple[int, bytes]:
         """Encode one frame strictly, with the next alive counter and the CRC. Returns (CAN ID, data)."""
+        frame_id, data, _ = self._encode(name, values, saturate=False)
+        return frame_id, data
+
+    def encode_saturated(self, name: str, values: Mapping[str, float]) -> tuple[int, bytes, bool]:
+        """Like `encode`, but values beyond the contract's range are clamped to it (for edges whose unit
+        conversion or rounding can land a hair past a limit). Non-finite values are still refused.
+        Returns (CAN ID, data, whether anything was clamped)."""
+        return self._encode(name, values, saturate=True)
+
+    def _encode(self, name: str, values: Mapping[str, float], *, saturate: bool) -> tuple[int, bytes, bool]:
         spec = self.spec(name)
         payload = dict(values)
+        saturated = False
         for sig in spec.signals:
             value = payload.get(sig.name)
             if value is None:
@@ -156,20 +167,24 @@ class Codec:
             if not math.isfinite(value):
                 raise EncodeError(f"{name}.{sig.name}: non-finite value {value!r}")
             if not sig.minimum - 1e-9 <= value <= sig.maximum + 1e-9:
-                raise EncodeError(f"{name}.{sig.name} = {value!r} {sig.unit} is outside "
-                                  f"[{sig.minimum}, {sig.maximum}]")
+                if not saturate:
+                    raise EncodeError(f"{name}.{sig.name} = {value!r} {sig.unit} is outside "
+                                      f"[{sig.minimum}, {sig.maximum}]")
+                payload[sig.name] = min(max(value, sig.minimum), sig.maximum)
+                saturated = True
         if spec.protected:
             counter = self._tx_counter[name]
             self._tx_counter[name] = (counter + 1) % COUNTER_MODULO
             payload[spec.counter_signal] = counter
             payload[spec.crc_signal] = 0
         try:
-            data = bytearray(self._messages[name].encode(payload, strict=True))
+            # The range checks above are the contract's; cantools' own strict pass would repeat them.
+            data = bytearray(self._messages[name].encode(payload, strict=False))
         except Exception as exc:  # cantools raises EncodeError, bitstruct OverflowError, KeyError
             raise EncodeError(f"{name}: {exc}") from exc
         if spec.protected:
             data[0] = e2e_crc(spec.data_id, data[1:])
-        return spec.frame_id, bytes(data)
+        return spec.frame_id, bytes(data), saturated
 
     def clamp(self, name: str, values: Mapping[str, float]) -> tuple[dict[str, float], bool]:
         """Clamp values into the contract's ranges (for sensor edges). Returns (values, any_saturated).
