@@ -10,20 +10,28 @@ Optimal preview (``DriverParams.model = "optimal_preview"``, the default; C. C. 
 IEEE Trans. SMC 11(6), 1981, the driver model of CarSim, the paper's plant). The driver holds an
 internal linear model of the car: the paper's 2-DOF bicycle (Table 2 m, a, b, I_z, k_f, k_r, eqs.
 (1)-(2) with δ_r = 0) in the course frame plus its own lag,
-    s = [Y, ψ, v_y, r, δ_f],  u = front-wheel target δ_f,des
+    s = [Y, ψ, v_y, r, δ_f, δ_road],  u = front-wheel target δ_f,des
     Ẏ = v ψ + v_y,  ψ̇ = r,
     m(v̇_y + v r) = k_f α_f + k_r α_r, I_z ṙ = a k_f α_f − b k_r α_r (slips in ``bicycle_matrices``),
-    τ δ̇_f = u − δ_f   (τ = ``steer_lag_s``),
+    τ δ̇_f = u − δ_f   (τ = ``steer_lag_s``),  τ_s δ̇_road = δ_f − δ_road (the slips use δ_road),
 discretised exactly (zero-order hold) at h = T/N. Holding u constant over the preview window
 [0, T], the predicted lateral position at t_i = i·h is Y_i = Φ_i·s_0 + g_i·u (free response plus
 step response), and the driver picks the u minimising Σ w_i (y_ref(x + v t_i) − Y_i)², i.e.
     u* = Σ w_i (y_ref,i − Φ_i s_0) g_i / Σ w_i g_i²,      δ_sw,des = i_w(v)·u*,
-with uniform weights w_i (MacAdam's integral criterion). Φ and g depend on speed only: they are
-computed at reset and again when v_x has moved by more than ``model_refresh_speed_fraction``. The
-state s_0 is what a driver perceives: the position and heading, and the lateral velocity and yaw
-rate from the motion over the last physics step (noise-free, like the driver's own senses). The
-target is re-solved every ``update_period_s`` (100 Hz) and held in between, as a sampled human or
-CarSim driver would; the lag and hand-rate limit run at the physics rate.
+with uniform weights w_i (MacAdam's integral criterion). With ``steer_profile_rate_weight_m2prad2``
+= w > 0 (the default) the driver plans a steering profile instead of one held steer: u_k held on
+[t_k, t_k+1), Y_i = Φ_i·s_0 + Σ_k G_ik u_k (G lower-triangular, the model's pulse responses) and
+    u = argmin Σ (y_ref,i − Y_i)² + w·Σ_k (u_k − u_k−1)²,   u_−1 = δ_f (the wheel angle now),
+of which it applies u_0 and re-plans at the next update (receding horizon; the rate term is the
+hand effort, τ²δ̇² per step through the lag). w → ∞ freezes the plan at the current angle;
+w = 0 selects MacAdam's held steer. The model also carries the steering response delay τ_s
+(``model_steer_response_s``: steering actuator + tyre relaxation) the driver expects.
+Φ, g and G depend on speed only: they are computed at reset and again when v_x has moved by more
+than ``model_refresh_speed_fraction``. The state s_0 is what a driver perceives: the position and
+heading, and the lateral velocity and yaw rate from the motion over the last physics step
+(noise-free, like the driver's own senses). The target is re-solved every ``update_period_s``
+(100 Hz) and held in between, as a sampled human or CarSim driver would; the lag and hand-rate
+limit run at the physics rate.
 
 Single-point preview (``model = "single_point"``, DESIGN.md §9):
     a_y,des = 2·[y_ref(x + vT) − y − vT·ψ]/T²
@@ -140,6 +148,39 @@ def preview_responses(
     return phi, g
 
 
+def preview_markov(params: DriverParams, v_x_mps: float, preview_s: float, n_points: int) -> np.ndarray:
+    """Lower-triangular G: Y(t_i) = Φ[i-1]·s_0 + Σ_k G[i-1, k]·u_k for a target u_k held on
+    [t_k, t_k+1) (exact ZOH); G[i-1, k] = C A^(i-1-k) B, so G.sum(axis=1) is the step response g."""
+    am, bm = bicycle_matrices(params, v_x_mps)
+    n = N_STATES
+    h = preview_s / n_points
+    aug = np.zeros((n + 1, n + 1))
+    aug[:n, :n] = am * h
+    aug[:n, n] = bm * h
+    e = _expm(aug)
+    ad, bd = e[:n, :n], e[:n, n]
+    markov = np.empty(n_points)
+    col = bd.copy()
+    for j in range(n_points):
+        markov[j] = col[ModelState.Y]
+        col = ad @ col
+    idx = np.arange(n_points)
+    lag = idx[:, None] - idx[None, :]
+    return np.where(lag >= 0, markov[np.clip(lag, 0, None)], 0.0)
+
+
+def profile_gain(gmat: np.ndarray, rate_weight: float) -> tuple[np.ndarray, float]:
+    """Gains of the first move of the planned steering profile over the preview window:
+    u = argmin ‖e − G u‖² + w·Σ_k (u_k − u_k−1)², u_−1 = δ_f (the wheel angle now), e = y_ref − Φ s_0.
+    Returns (K_e, K_δ) with u_0 = K_e·e + K_δ·δ_f (the rest of the plan is re-solved next update)."""
+    n = gmat.shape[0]
+    d = np.eye(n) - np.eye(n, k=-1)
+    hess = gmat.T @ gmat + rate_weight * d.T @ d
+    rhs = np.column_stack([gmat.T, rate_weight * d[0]])
+    first = np.linalg.solve(hess, rhs)[0]
+    return first[:n].copy(), float(first[n])
+
+
 def optimal_steer(y_ref: np.ndarray, y_free: np.ndarray, g: np.ndarray, w: np.ndarray | None = None) -> float:
     """argmin_u Σ w_i (y_ref,i − y_free,i − g_i u)² (closed form of the scalar least squares)."""
     wg = g if w is None else w * g
@@ -147,8 +188,10 @@ def optimal_steer(y_ref: np.ndarray, y_free: np.ndarray, g: np.ndarray, w: np.nd
 
 
 @functools.lru_cache(maxsize=16)
-def _planned(course: Course, margin_m: float) -> Course:
-    return with_driver_line(course, margin_m=margin_m)
+def _planned(course: Course, margin_m: float, curvature_slack: float, maximise_margin: bool) -> Course:
+    return with_driver_line(
+        course, margin_m=margin_m, curvature_slack=curvature_slack, maximise_margin=maximise_margin
+    )
 
 
 class PreviewDriver:
@@ -157,6 +200,7 @@ class PreviewDriver:
         "_course",
         "_dt",
         "_g",
+        "_kprof",
         "_model_v",
         "_n_update",
         "_p",
@@ -186,6 +230,7 @@ class PreviewDriver:
         self._model_v = -1.0
         self._phi = np.zeros((params.preview_points, N_STATES))
         self._g = np.zeros(params.preview_points)
+        self._kprof: tuple[np.ndarray, float] = (np.zeros(params.preview_points), 0.0)
         self._t_i = np.zeros(params.preview_points)
         self._prev: tuple[float, float, float] | None = None
         tau_s = params.model_steer_response_s
@@ -204,7 +249,9 @@ class PreviewDriver:
         self._scenario = scenario
         course = scenario.course
         if p.path == "planned" and scenario.open_loop_steer is None and course.cones:
-            course = _planned(course, p.planned_line_margin_m)
+            course = _planned(
+                course, p.planned_line_margin_m, p.planned_line_curvature_slack, p.planned_line_maximise_margin
+            )
         self._course = course
         self._v_ref = v_ref_mps
         self._model_v = -1.0
@@ -230,6 +277,10 @@ class PreviewDriver:
         v = max(v_x_mps, p.min_speed_for_preview_mps)
         if abs(v - self._model_v) > p.model_refresh_speed_fraction * self._model_v:
             self._phi, self._g = preview_responses(p, v, sc.preview_s, p.preview_points)
+            if p.steer_profile_rate_weight_m2prad2 > 0.0:
+                self._kprof = profile_gain(
+                    preview_markov(p, v, sc.preview_s, p.preview_points), p.steer_profile_rate_weight_m2prad2
+                )
             self._model_v = v
         prev = self._prev
         if prev is None:
@@ -243,7 +294,11 @@ class PreviewDriver:
         state = np.array((y_m, psi_rad, v_y, r, self.steer_wheel_rad / ratio, self._road_est / ratio))
         y_ref_fn = self._course.y_ref
         y_ref = np.array([y_ref_fn(x_m + v * t) for t in self._t_i])
-        return ratio * optimal_steer(y_ref, self._phi @ state, self._g)
+        y_free = self._phi @ state
+        if p.steer_profile_rate_weight_m2prad2 > 0.0:
+            k_e, k_delta = self._kprof
+            return ratio * (float(k_e @ (y_ref - y_free)) + k_delta * float(state[ModelState.DELTA_F]))
+        return ratio * optimal_steer(y_ref, y_free, self._g)
 
     def _single_point_target(self, x_m: float, y_m: float, psi_rad: float, v_x_mps: float) -> float:
         p = self._p

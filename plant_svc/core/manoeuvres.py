@@ -137,12 +137,14 @@ class LaneSection:
 @dataclass(frozen=True, kw_only=True)
 class DriverLine:
     """The driver's planned line, y sampled every ``step_m`` from ``x0_m``; linear in between and
-    constant beyond both ends. ``peak_curvature_1pm`` is the LP's minimum peak curvature."""
+    constant beyond both ends. ``peak_curvature_1pm`` is the LP's minimum peak curvature;
+    ``clearance_m`` the body-to-cone clearance the line keeps at every cone (small-angle kinematics)."""
 
     x0_m: float
     step_m: float
     y_m: tuple[float, ...]
     peak_curvature_1pm: float = 0.0
+    clearance_m: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.step_m > 0.0 and len(self.y_m) >= 2):
@@ -305,6 +307,8 @@ def plan_driver_line(
     margin_m: float = 0.05,
     step_m: float = 0.5,
     curvature_slack: float = 0.10,
+    maximise_margin: bool = False,
+    margin_cap_m: float = 0.30,
     tail_m: float = 20.0,
     front_m: float = BODY_FRONT_M,
     rear_m: float = BODY_REAR_M,
@@ -313,27 +317,41 @@ def plan_driver_line(
     """Minimum-peak-curvature line through the cones (see the module docstring).
 
     Unknowns: y_i at x_i = −approach − step + i·step, up to ``tail_m`` past the last cone's rear
-    clearance; the first two are 0 (the car starts straight on y = 0). A cone (c_x, c_y) beside the
-    body at CG sample i (−rear − r ≤ c_x − x_i ≤ front + r) must stay clear of the body side on the
-    centre line's side s: s·(y_i + (c_x − x_i)·y'_i − c_y) ≥ half width + cone radius + margin,
-    y'_i the central difference. LP 1 minimises κ* = max|d²y/dx²|; LP 2 minimises max|d³y/dx³|
-    subject to |d²y/dx²| ≤ (1 + curvature_slack)·κ*.
+    clearance; the first two are 0 (the car starts straight on y = 0); plus the clearance margin m,
+    the peak curvature κ and the peak curvature rate j. A cone (c_x, c_y) beside the body at CG
+    sample i (−rear − r ≤ c_x − x_i ≤ front + r) must stay clear of the body side on the centre
+    line's side s: s·(y_i + (c_x − x_i)·y'_i − c_y) ≥ half width + cone radius + m, y'_i the central
+    difference. Linear programs, in turn:
+
+    1. κ* = min max|d²y/dx²| with m = ``margin_m`` (the feasibility bound when ``margin_m`` = 0);
+    2. only if ``maximise_margin``: m* = max m ≤ ``margin_cap_m`` subject to |d²y/dx²| ≤
+       (1 + ``curvature_slack``)·κ*, i.e. the largest clearance, equal at every cone, that costs at
+       most that much extra curvature (else m* = ``margin_m``);
+    3. j* = min max|d³y/dx³| subject to m = m* and |d²y/dx²| ≤ (1 + ``curvature_slack``)·κ*;
+    4. min Σ|d²y/dx²| subject to all of the above and max|d³y/dx³| ≤ 1.05·j*: stage 3 leaves the
+       line free wherever no peak binds, and this keeps it straight there instead of wandering.
+    ``DriverLine.peak_curvature_1pm`` is κ*; ``clearance_m`` is m*.
     """
     if not course.cones:
         raise ValueError("plan_driver_line: the course has no cones to plan through")
     if not (margin_m >= 0.0 and step_m > 0.0 and curvature_slack >= 0.0 and tail_m >= 0.0):
         raise ValueError("plan_driver_line: margin_m, curvature_slack, tail_m >= 0 and step_m > 0")
+    if maximise_margin and not margin_cap_m >= margin_m:
+        raise ValueError("plan_driver_line: margin_cap_m must be >= margin_m")
     h = step_m
     r_c = course.cone_radius_m
     x0 = -course.approach_m - h
     x_last = course.cones[-1][0] + rear_m + tail_m
     n = math.ceil((x_last - x0) / h) + 1
     xs = x0 + h * np.arange(n)
-    clearance = half_width_m + r_c + margin_m
+    # Variables: y_0..y_{n-1}, κ, m, j, then n − 2 bounds on |d²y/dx²| (stage 4).
+    i_k, i_m, i_j = n, n + 1, n + 2
+    n_var = n + 3 + (n - 2)
     rows: list[int] = []
     cols: list[int] = []
     vals: list[float] = []
     rhs: list[float] = []
+    body = half_width_m + r_c
     for c_x, c_y in course.cones:
         side = 1.0 if course.y_centre(c_x) > c_y else -1.0
         lo = int(np.searchsorted(xs, c_x - front_m - r_c))
@@ -341,39 +359,71 @@ def plan_driver_line(
         for i in range(max(lo, 1), min(hi, n - 1)):
             lever = (c_x - xs[i]) / (2.0 * h)
             k = len(rhs)
-            rows += [k, k, k]
-            cols += [i, i + 1, i - 1]
-            vals += [-side, -side * lever, side * lever]
-            rhs.append(-(side * c_y + clearance))
-    a_fp = sparse.csr_matrix((vals, (rows, cols)), shape=(len(rhs), n + 1))
-    b_fp = np.asarray(rhs)
+            rows += [k, k, k, k]
+            cols += [i, i + 1, i - 1, i_m]
+            vals += [-side, -side * lever, side * lever, 1.0]
+            rhs.append(-(side * c_y + body))
+
+    def with_column(mat: sparse.spmatrix, col: int, value: float) -> sparse.csr_matrix:
+        m_rows = mat.shape[0]
+        where = (np.arange(m_rows), np.full(m_rows, col))
+        extra = sparse.csr_matrix((np.full(m_rows, value), where), shape=(m_rows, n_var))
+        return (sparse.hstack([mat, sparse.csr_matrix((m_rows, n_var - n))]) + extra).tocsr()
+
     d2 = sparse.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(n - 2, n), dtype=float) / (h * h)
     d3 = sparse.diags([-1.0, 3.0, -3.0, 1.0], [0, 1, 2, 3], shape=(n - 3, n), dtype=float) / (h * h * h)
-    ones2 = sparse.csr_matrix(np.ones((n - 2, 1)))
-    ones3 = sparse.csr_matrix(np.ones((n - 3, 1)))
-    zero2 = sparse.csr_matrix((n - 2, 1))
-    bounds = [(0.0, 0.0), (0.0, 0.0)] + [(None, None)] * (n - 2) + [(0.0, None)]
-    cost = np.zeros(n + 1)
-    cost[-1] = 1.0
-    a1 = sparse.vstack([a_fp, sparse.hstack([d2, -ones2]), sparse.hstack([-d2, -ones2])]).tocsr()
-    b1 = np.concatenate([b_fp, np.zeros(2 * (n - 2))])
-    s1 = linprog(cost, A_ub=a1, b_ub=b1, bounds=bounds, method="highs")
-    if s1.status != 0:
-        raise ValueError(f"plan_driver_line: no line keeps {margin_m} m clear of every cone ({s1.message})")
-    kappa = float(s1.x[-1])
-    a2 = sparse.vstack(
+    aux = sparse.hstack([sparse.csr_matrix((n - 2, n + 3)), -sparse.eye(n - 2)]).tocsr()
+    a_ub = sparse.vstack(
         [
-            a_fp,
-            sparse.hstack([d2, zero2]),
-            sparse.hstack([-d2, zero2]),
-            sparse.hstack([d3, -ones3]),
-            sparse.hstack([-d3, -ones3]),
+            sparse.csr_matrix((vals, (rows, cols)), shape=(len(rhs), n_var)),
+            with_column(d2, i_k, -1.0),
+            with_column(-d2, i_k, -1.0),
+            with_column(d3, i_j, -1.0),
+            with_column(-d3, i_j, -1.0),
+            with_column(d2, i_k, 0.0) + aux,
+            with_column(-d2, i_k, 0.0) + aux,
         ]
     ).tocsr()
-    b2 = np.concatenate([b_fp, np.full(2 * (n - 2), (1.0 + curvature_slack) * kappa), np.zeros(2 * (n - 3))])
-    s2 = linprog(cost, A_ub=a2, b_ub=b2, bounds=bounds, method="highs")
-    y = s2.x[:n] if s2.status == 0 else s1.x[:n]
-    return DriverLine(x0_m=float(x0), step_m=h, y_m=tuple(float(v) for v in y), peak_curvature_1pm=kappa)
+    b_ub = np.concatenate([np.asarray(rhs), np.zeros(2 * (n - 2) + 2 * (n - 3) + 2 * (n - 2))])
+    fixed = [(0.0, 0.0), (0.0, 0.0)] + [(None, None)] * (n - 2)
+    free_aux = [(0.0, None)] * (n - 2)
+
+    def solve(objective: int | None, kappa: tuple, margin: tuple, jerk: tuple) -> np.ndarray | None:
+        cost = np.zeros(n_var)
+        if objective is None:
+            cost[n + 3 :] = 1.0
+        elif objective == i_m:
+            cost[i_m] = -1.0
+        else:
+            cost[objective] = 1.0
+        res = linprog(cost, A_ub=a_ub, b_ub=b_ub, bounds=[*fixed, kappa, margin, jerk, *free_aux], method="highs")
+        return res.x if res.status == 0 else None
+
+    s1 = solve(i_k, (0.0, None), (margin_m, margin_m), (0.0, None))
+    if s1 is None:
+        raise ValueError(f"plan_driver_line: no line keeps {margin_m} m clear of every cone")
+    kappa_star = float(s1[i_k])
+    kappa_box = (0.0, (1.0 + curvature_slack) * kappa_star + 1e-12)
+    best, m_star = s1, margin_m
+    if maximise_margin:
+        s2 = solve(i_m, kappa_box, (margin_m, margin_cap_m), (0.0, None))
+        if s2 is not None:
+            best, m_star = s2, float(s2[i_m])
+    # Tiny give on the margin so stages 3 and 4 stay feasible after the solver's rounding.
+    m_box = (max(margin_m, m_star - 1e-6), max(margin_m, m_star - 1e-6))
+    s3 = solve(i_j, kappa_box, m_box, (0.0, None))
+    if s3 is not None:
+        best = s3
+        s4 = solve(None, kappa_box, m_box, (0.0, 1.05 * float(s3[i_j]) + 1e-12))
+        if s4 is not None:
+            best = s4
+    return DriverLine(
+        x0_m=float(x0),
+        step_m=h,
+        y_m=tuple(float(v) for v in best[:n]),
+        peak_curvature_1pm=kappa_star,
+        clearance_m=m_star,
+    )
 
 
 def with_driver_line(course: Course, **planner_options: float) -> Course:

@@ -366,15 +366,24 @@ class DriverParams:
     F_y = k·α). Steering wheel angle = ratio · front wheel angle, where the ratio is the car's
     nominal variable steer-by-wire law i_w(v_x) of eqs. (8)-(11) (hil.core.steering_ratio, the same
     code the controller runs), or the fixed `steering_ratio` when `steering_ratio_law` is None.
-    ``path`` selects what the driver previews: "course" = ``Course.y_ref`` (the lane-centre line
-    unless the course carries a planned line) or "planned" = the minimum-curvature line of
-    ``manoeuvres.plan_driver_line`` with ``planned_line_margin_m`` (planned once per course).
+    ``path`` selects what the driver previews: "planned" (default) = the body-aware clearance line
+    of ``manoeuvres.plan_driver_line`` (minimum clearance ``planned_line_margin_m``, curvature
+    allowance ``planned_line_curvature_slack`` above the course's minimum, clearance maximised
+    within it when ``planned_line_maximise_margin``; planned once per course, from the cones and
+    the body size only), or "course" = ``Course.y_ref`` (the lane-centre line unless the course
+    carries a planned line). ``steer_profile_rate_weight_m2prad2`` > 0 lets the optimal-preview
+    driver plan a piecewise-constant steering profile over the window (weight on the squared
+    target changes, per m² of squared path error); 0 is MacAdam's single held steer.
+    ``model_steer_response_s`` is the delay between hands and tyre forces the driver expects
+    (steering actuator + tyre relaxation).
     PHYSICS.md ("Driver") gives the reasoning for every value.
     """
 
     model: str = "optimal_preview"
-    path: str = "course"
-    planned_line_margin_m: float = 0.05
+    path: str = "planned"
+    planned_line_margin_m: float = 0.0
+    planned_line_curvature_slack: float = 0.30
+    planned_line_maximise_margin: bool = True
     steering_ratio: float = 16.0
     steering_ratio_law: VariableRatioLaw | None = field(default_factory=table2_law)
     wheelbase_m: float = 3.05
@@ -386,7 +395,8 @@ class DriverParams:
     preview_points: int = 10
     update_period_s: float = 0.01
     model_refresh_speed_fraction: float = 0.03
-    model_steer_response_s: float = 0.0
+    model_steer_response_s: float = 0.045
+    steer_profile_rate_weight_m2prad2: float = 0.3
     model_mass_kg: float = 1830.0
     model_cg_to_front_axle_m: float = 1.4
     model_cg_to_rear_axle_m: float = 1.65
@@ -422,7 +432,9 @@ class DriverParams:
             speed_kp_per_s=self.speed_kp_per_s,
             speed_ki_per_s2=self.speed_ki_per_s2,
             planned_line_margin_m=self.planned_line_margin_m,
+            planned_line_curvature_slack=self.planned_line_curvature_slack,
             model_steer_response_s=self.model_steer_response_s,
+            steer_profile_rate_weight_m2prad2=self.steer_profile_rate_weight_m2prad2,
         )
         for name in ("model_cornering_stiffness_front_npr", "model_cornering_stiffness_rear_npr"):
             value = getattr(self, name)

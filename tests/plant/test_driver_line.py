@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from plant_svc.core.manoeuvres import (
@@ -98,3 +99,34 @@ def test_ldlc_at_50_kmh_on_mu_035_is_beyond_any_line():
     assert v * v * kappa > 0.35 * 9.81 * 1.5
     hdlc = plan_driver_line(get_scenario("hdlc").course, margin_m=0.0).peak_curvature_1pm
     assert (90 / 3.6) ** 2 * hdlc < 0.85 * 9.81  # ISO 3888-1 at 90 km/h is not excluded by geometry
+
+
+def test_clearance_line_buys_margin_with_bounded_extra_curvature():
+    course = get_scenario("hdlc").course
+    lines = [
+        plan_driver_line(course, margin_m=0.0, curvature_slack=k, maximise_margin=True) for k in (0.1, 0.3, 0.5)
+    ]
+    margins = [ln.clearance_m for ln in lines]
+    assert 0.0 < margins[0] < margins[1] < margins[2]
+    # Lane A leaves (2.285 − 1.85 − 0.2) / 2 = 0.1175 m per side: no margin can exceed it.
+    assert margins[2] < 0.1175
+    for ln, k in zip(lines, (0.1, 0.3, 0.5), strict=True):
+        y = np.asarray(ln.y_m)
+        curv = np.abs(np.diff(y, 2)) / ln.step_m**2
+        assert curv.max() <= (1.0 + k) * ln.peak_curvature_1pm * (1 + 1e-6) + 1e-9
+        clr = _body_clearance(
+            ln, course.cones, course.cone_radius_m, BODY_FRONT_M, BODY_REAR_M, 0.5 * BODY_WIDTH_M,
+            -course.approach_m, course.end_x_m,
+        )
+        assert clr > ln.clearance_m - 0.02, (k, clr, ln.clearance_m)  # small-angle kinematics
+
+
+def test_clearance_line_is_straight_where_no_gate_binds():
+    # Stage 4 (least total curvature) keeps the run-up free of wander: in the 10 m before lane A the
+    # line drifts by at most a few cm (the racing set-up to the right), and beyond the last gate it
+    # is straight.
+    course = get_scenario("hdlc").course
+    ln = plan_driver_line(course, margin_m=0.0, curvature_slack=0.3, maximise_margin=True)
+    run_up = [ln.y(x) for x in np.arange(-course.approach_m, 0.0, 0.5)]
+    assert max(abs(v) for v in run_up) < 0.03
+    assert np.all(np.diff(run_up) <= 1e-9)  # monotonic: no wiggle before the first gate

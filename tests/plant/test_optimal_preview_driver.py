@@ -17,13 +17,15 @@ from scipy.integrate import solve_ivp
 
 from hil.core.types import Manoeuvre
 from plant_svc.core import PlantParams, Scenario, get_scenario, simulate
-from plant_svc.core.driver import PreviewDriver, optimal_steer, preview_responses
+from plant_svc.core.driver import PreviewDriver, optimal_steer, preview_markov, preview_responses, profile_gain
 from plant_svc.core.manoeuvres import SegmentKind, lane_change_course
 from plant_svc.core.params import DriverParams
 
 from .conftest import A_M, B_M, IZ, K_F, K_R, M_KG, straight_scenario
 
 C_F, C_R = -K_F, -K_R  # positive cornering stiffness [N/rad]
+# The reference model below has no steering-response delay: compare against the driver's model without it.
+MACADAM = DriverParams(model_steer_response_s=0.0, steer_profile_rate_weight_m2prad2=0.0)
 
 
 def _reference_lateral_position(v, tau, y0, psi0, vy0, r0, d0, u, times):
@@ -50,7 +52,7 @@ def _reference_lateral_position(v, tau, y0, psi0, vy0, r0, d0, u, times):
     curvature=st.floats(-0.01, 0.01),
 )
 def test_least_squares_steer_matches_brute_force_search(v, y0, psi0, r0, d0, y_target, curvature):
-    params = DriverParams()
+    params = MACADAM
     preview_s, n = 0.5, params.preview_points
     times = preview_s / n * np.arange(1, n + 1)
     y_ref = y_target + 0.5 * curvature * (v * times) ** 2
@@ -77,7 +79,7 @@ def test_least_squares_steer_matches_brute_force_search(v, y0, psi0, r0, d0, y_t
 
 
 def test_model_free_response_matches_independent_integration():
-    params = DriverParams()
+    params = MACADAM
     v, preview_s, n = 22.0, 0.5, params.preview_points
     times = preview_s / n * np.arange(1, n + 1)
     phi, g = preview_responses(params, v, preview_s, n)
@@ -130,7 +132,7 @@ def _single_lane_change(v_kmh: float) -> Scenario:
 
 def _lane_change_errors(model: str) -> tuple[float, float]:
     sc = _single_lane_change(60.0)
-    log = simulate(sc, params=PlantParams(driver=DriverParams(model=model))).log
+    log = simulate(sc, params=PlantParams(driver=DriverParams(model=model, path="course"))).log
     y_ref = np.array([sc.course.y_ref(x) for x in log.x_m])
     overshoot = float(np.max(log.y_m[log.x_m > 65.0]) - 3.5)
     return overshoot, float(np.max(np.abs(log.y_m - y_ref)))
@@ -161,10 +163,10 @@ def test_single_point_model_still_selectable_and_completes_iso3888_1_at_60():
     assert not np.array_equal(result.log.delta_sw_rad, default.log.delta_sw_rad)
 
 
-def test_planned_path_option_previews_the_planned_line():
+def test_planned_path_is_the_default_and_the_course_line_still_selectable():
     sc = get_scenario("hdlc")
-    centre = simulate(sc, entry_speed_mps=60 / 3.6)
-    planned = simulate(sc, params=PlantParams(driver=DriverParams(path="planned")), entry_speed_mps=60 / 3.6)
+    centre = simulate(sc, params=PlantParams(driver=DriverParams(path="course")), entry_speed_mps=60 / 3.6)
+    planned = simulate(sc, entry_speed_mps=60 / 3.6)
     # The minimum-curvature line needs less lateral acceleration than the lane centres.
     assert np.abs(planned.log.a_y_mps2).max() < np.abs(centre.log.a_y_mps2).max()
 
@@ -177,3 +179,58 @@ def test_driver_params_reject_bad_values(field, value):
     with pytest.raises(ValueError, match=field):
         DriverParams(**{field: value})
 
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(v=st.floats(8.0, 35.0), w=st.floats(0.01, 30.0), d_now=st.floats(-0.03, 0.03))
+def test_steer_profile_first_move_matches_augmented_least_squares(v, w, d_now):
+    # Independent: the pulse responses of the solve_ivp bicycle (held target on one interval), and
+    # numpy's lstsq on the stacked system [G; √w·D] u = [e; √w·(δ_now, 0, …)].
+    preview_s, n = 0.5, 10
+    h = preview_s / n
+    times = h * np.arange(1, n + 1)
+    step = _reference_lateral_position(v, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, np.concatenate([[0.0], times]))
+    pulse = np.diff(step)  # response at t_i to a unit target on [0, h): step(t_i) − step(t_i − h)
+    g_ref = np.zeros((n, n))
+    for i in range(n):
+        for k in range(i + 1):
+            g_ref[i, k] = pulse[i - k]
+    np.testing.assert_allclose(preview_markov(MACADAM, v, preview_s, n), g_ref, atol=1e-8)
+    rng = np.random.default_rng(int(v * 1000))
+    e = rng.normal(0.0, 0.3, n)
+    d = np.eye(n) - np.eye(n, k=-1)
+    target = np.zeros(n)
+    target[0] = d_now
+    stacked = np.vstack([g_ref, math.sqrt(w) * d])
+    u_ls = np.linalg.lstsq(stacked, np.concatenate([e, math.sqrt(w) * target]), rcond=None)[0]
+    k_e, k_d = profile_gain(preview_markov(MACADAM, v, preview_s, n), w)
+    assert float(k_e @ e + k_d * d_now) == pytest.approx(u_ls[0], abs=1e-7)
+
+
+def _body_clearance_along_run(log, cones, cone_r=0.10, front=2.25, rear=2.65, half_w=0.925):
+    """Smallest cone-edge-to-body-side distance over a run (exact rotation by the logged ψ)."""
+    x, y, psi = log.x_m, log.y_m, log.psi_rad
+    c, s = np.cos(psi), np.sin(psi)
+    worst = math.inf
+    for cx, cy in cones:
+        lx = (cx - x) * c + (cy - y) * s
+        ly = -(cx - x) * s + (cy - y) * c
+        beside = (lx >= -rear - cone_r) & (lx <= front + cone_r)
+        if beside.any():
+            worst = min(worst, float(np.min(np.abs(ly[beside]) - half_w - cone_r)))
+    return worst
+
+
+@pytest.mark.parametrize("v_kmh", [60.0, 75.0])
+def test_default_driver_keeps_the_whole_body_inside_iso3888_1_lanes(v_kmh):
+    # The passive car, noise on: the default driver follows the planned clearance line so closely
+    # that the body keeps a positive clearance from every cone, including lane A's exit cones
+    # (the centre-line driver touched them at every speed from 60 km/h with a controller on).
+    sc = get_scenario("hdlc")
+    result = simulate(sc, entry_speed_mps=v_kmh / 3.6)
+    assert result.status.passed, result.status
+    assert _body_clearance_along_run(result.log, sc.course.cones) > 0.01
+    centre = simulate(sc, params=PlantParams(driver=DriverParams(path="course")), entry_speed_mps=v_kmh / 3.6)
+    assert _body_clearance_along_run(result.log, sc.course.cones) > _body_clearance_along_run(
+        centre.log, sc.course.cones
+    )
