@@ -1,0 +1,107 @@
+"""Live-stack dashboard benchmark: the dashboard's CPU load and telemetry lag with a browser attached.
+
+Runs `hil up` and headless Debian Chromium inside a fresh network namespace (`unshare -n`, loopback only),
+starts the default run, and measures over `--seconds`:
+- the dashboard process's CPU as % of one core (psutil), first for 5 s with no browser connected
+  (the reference, same run), then with the browser attached and the car driving;
+- the telemetry lag (publish timestamp to dashboard receive, p50/p95) the dashboard itself computes and
+  shows in its status panel, read from the page.
+Targets (issue 6): lag p95 < 50 ms, dashboard CPU < 30 % of one core while streaming.
+
+    .venv/bin/python benchmarks/bench_live_dashboard.py [--seconds 10]    (as root: unshare -n)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--enable-unsafe-swiftshader"]
+
+
+def cpu_percent(proc, seconds: float) -> float:
+    t0 = sum(proc.cpu_times()[:2])
+    time.sleep(seconds)
+    return 100.0 * (sum(proc.cpu_times()[:2]) - t0) / seconds
+
+
+def inside(seconds: float) -> dict:
+    import psutil
+    from playwright.sync_api import sync_playwright
+
+    up = subprocess.Popen([sys.executable, "-m", "hil", "up", "--no-autostart"], cwd=ROOT, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: [lines.append(x) for x in up.stdout], daemon=True).start()
+    try:
+        deadline = time.monotonic() + 90
+        while not any("dashboard http" in x for x in lines):
+            if time.monotonic() > deadline or up.poll() is not None:
+                raise RuntimeError("hil up did not come up:\n" + "".join(lines[-20:]))
+            time.sleep(0.1)
+        dash = next(c for c in psutil.Process(up.pid).children(recursive=True)
+                    if "dashboard" in " ".join(c.cmdline()))
+        idle = cpu_percent(dash, 5.0)
+        with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+            browser = pw.chromium.launch_persistent_context(profile, executable_path="/usr/bin/chromium",
+                                                            headless=True, args=CHROMIUM_FLAGS,
+                                                            viewport={"width": 1500, "height": 950})
+            page = browser.new_page()
+            page.goto("http://127.0.0.1:8080/", wait_until="domcontentloaded")
+            page.wait_for_selector(".uplot canvas", timeout=60_000)
+            page.get_by_role("tab", name="Run").click(timeout=30_000)
+            page.get_by_role("button", name="Start").click(timeout=30_000)
+            page.get_by_role("tab", name="Plots").click(timeout=30_000)
+            time.sleep(2.0)
+            streaming = cpu_percent(dash, seconds)
+            text = page.inner_text("body")
+            browser.close()
+        match = re.search(r"telemetry lag p50 ([\d.]+) ms, p95 ([\d.]+) ms", text)
+        return {"dashboard_cpu_idle_pct": round(idle, 1), "dashboard_cpu_streaming_pct": round(streaming, 1),
+                "lag_p50_ms": float(match.group(1)) if match else None,
+                "lag_p95_ms": float(match.group(2)) if match else None}
+    finally:
+        up.send_signal(signal.SIGINT)
+        try:
+            up.wait(30)
+        except subprocess.TimeoutExpired:
+            up.kill()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=10.0, help="measurement window with the browser (default 10)")
+    ap.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.inside:
+        print(json.dumps(inside(args.seconds)), flush=True)
+        return 0
+    cmd = f"ip link set lo up && exec {sys.executable} {__file__} --inside --seconds {args.seconds}"
+    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], capture_output=True, text=True, timeout=300)
+    if out.returncode != 0:
+        print(out.stdout[-2000:], out.stderr[-3000:], file=sys.stderr)
+        return 1
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    print(f"dashboard CPU, no browser (reference): {res['dashboard_cpu_idle_pct']:5.1f} % of one core")
+    print(f"dashboard CPU, browser attached:       {res['dashboard_cpu_streaming_pct']:5.1f} % of one core "
+          f"(target < 30 %); ratio {res['dashboard_cpu_streaming_pct'] / max(res['dashboard_cpu_idle_pct'], 0.1):.1f}")
+    print(f"telemetry lag shown by the dashboard:  p50 {res['lag_p50_ms']} ms, p95 {res['lag_p95_ms']} ms "
+          "(target p95 < 50 ms)")
+    return 0
+
+
+if __name__ == "__main__":
+    os.chdir(ROOT)
+    raise SystemExit(main())
