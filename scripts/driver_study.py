@@ -8,7 +8,8 @@ driver or the vehicle set the limit.
     .venv/bin/python scripts/driver_study.py                       # all courses, all strategies
     .venv/bin/python scripts/driver_study.py --course hdlc --strategy passive --step 5 --refine
     --refine: after the coarse search, step 1 km/h from the last pass to the first failure.
-The plant runs its default driver (DriverParams(): optimal preview on the course's line).
+The plant runs its default driver (DriverParams(): optimal preview with a planned steering profile on
+the body-aware clearance line of plan_driver_line; PHYSICS.md, "Driver").
 """
 
 from __future__ import annotations

@@ -26,17 +26,16 @@ Two lines per course:
   lines (slalom: the ±1.5 m sine). It fixes on which side of each cone the car must pass, and it
   is the line a path-tracking error is measured against;
 * the driver's line ``y_ref(x)``: by default the centre line. ``plan_driver_line`` computes what
-  a skilled test driver could plan through the gates, from the cone positions and the body size
-  only: the minimum-peak-curvature path that keeps the body rectangle ``margin_m`` clear of every
-  cone (the "minimum-curvature racing line" of race-driver models, e.g. Braghin, Cheli, Melzi &
-  Sabbioni, Vehicle System Dynamics 46 (2008)); among paths within ``curvature_slack`` of that
-  minimum it takes the one with the smallest peak curvature rate. Both are linear programs on a
-  0.5 m grid (small-angle body kinematics: body heading = path slope). ``with_driver_line``
-  attaches it as ``Course.line``, which ``y_ref`` then returns.
-  The registered scenarios do NOT use it: measured with the pass-through car on ISO 3888-1, the
-  single-point preview driver (T = 0.5 s) tracks any of these lines with 0.2-0.5 m error, more
-  than the 0.12-0.14 m of slack lanes A and B leave beside the body and the cone radius, so the
-  planned line passed no faster than the centre line (60 km/h). See PHYSICS.md, "Driver".
+  a skilled test driver plans through the gates, from the cone positions and the body size only:
+  the minimum-peak-curvature path that keeps the body rectangle clear of every cone (the
+  "minimum-curvature racing line" of race-driver models, e.g. Braghin, Cheli, Melzi & Sabbioni,
+  Vehicle System Dynamics 46 (2008)); optionally the largest clearance, the same at every cone,
+  that costs at most ``curvature_slack`` extra peak curvature; then, within those bounds, the
+  smallest peak curvature rate, and the least total curvature (straight where no gate binds).
+  Linear programs on a 0.5 m grid (small-angle body kinematics: body heading = path slope).
+  ``with_driver_line`` attaches it as ``Course.line``, which ``y_ref`` then returns. The plant's
+  default driver (``DriverParams.path = "planned"``) previews this line with clearance maximised
+  at +30 % curvature (0.064 m on ISO 3888-1, limited by lane A); see PHYSICS.md, "Driver".
   Its peak curvature κ* is an independent feasibility bound: no controller completes a course
   above v_max = sqrt(μ·g/κ*) (quasi-static, point-mass grip).
 """
