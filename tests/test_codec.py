@@ -224,3 +224,27 @@ def test_encode_saturated_clamps_to_the_contract_and_still_refuses_non_finite():
     with pytest.raises(EncodeError, match="non-finite"):
         codec.encode_saturated("STEER_CMD", {"StrCmd_FL": math.nan, "StrCmd_FR": 0.0, "StrCmd_RL": 0.0,
                                              "StrCmd_RR": 0.0})
+
+
+raw_frames = st.sampled_from(PROTECTED).flatmap(lambda s: st.tuples(st.just(s), st.fixed_dictionaries({
+    sig.name: st.integers(sig.raw_min, sig.raw_max) for sig in s.signals})))
+
+
+@settings(max_examples=300, deadline=None)
+@given(raw_frames, st.integers(0, 15))
+def test_fast_layout_packs_and_unpacks_exactly_as_cantools(case, counter):
+    """The integer-shift packer must agree with cantools (bitstruct) bit for bit, both ways."""
+    spec, raw = case
+    codec = load_codec()
+    layout = codec.layouts[spec.name]
+    message = load_database().get_message_by_name(spec.name)
+    full = {**raw, spec.counter_signal: counter, spec.crc_signal: 0}
+    ours = bytes(layout.pack(full))
+    theirs = message.encode(full, scaling=False, strict=False)
+    assert ours == theirs
+    assert layout.unpack(theirs) == message.decode(theirs, decode_choices=False, scaling=False)
+
+
+def test_every_contract_message_uses_the_fast_layout():
+    codec = load_codec()
+    assert set(codec.layouts) == set(codec.specs)

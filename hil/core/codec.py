@@ -124,6 +124,41 @@ def _message_spec(message: Message) -> MessageSpec:
     )
 
 
+class _Layout:
+    """Bit layout of one message whose signals are all little-endian integers: packs and unpacks raw
+    values with integer shifts, the same arithmetic cantools does through bitstruct, at a fraction of the
+    cost (the hot path runs it 11 times per 10 ms cycle on each side). tests/test_codec.py checks it
+    against cantools bit for bit."""
+
+    __slots__ = ("fields", "length")
+
+    def __init__(self, message: Message):
+        self.length = message.length
+        self.fields = tuple((sig.name, sig.start, sig.length, (1 << sig.length) - 1, sig.is_signed)
+                            for sig in message.signals)
+
+    @staticmethod
+    def supports(message: Message) -> bool:
+        return all(sig.byte_order == "little_endian" and not sig.is_float and sig.start + sig.length <= 64
+                   for sig in message.signals) and message.length <= 8
+
+    def pack(self, raw: Mapping[str, int]) -> bytearray:
+        word = 0
+        for name, start, _length, mask, _signed in self.fields:
+            word |= (raw[name] & mask) << start
+        return bytearray(word.to_bytes(self.length, "little"))
+
+    def unpack(self, data: bytes) -> dict[str, int]:
+        word = int.from_bytes(data, "little")
+        out = {}
+        for name, start, length, mask, signed in self.fields:
+            raw = (word >> start) & mask
+            if signed and raw >> (length - 1):
+                raw -= 1 << length
+            out[name] = raw
+        return out
+
+
 class Codec:
     """Encoder for the contract. Holds the transmit alive counters, one per message."""
 
@@ -133,6 +168,7 @@ class Codec:
         self.specs: dict[str, MessageSpec] = {m.name: _message_spec(m) for m in db.messages}
         self.by_id: dict[int, MessageSpec] = {s.frame_id: s for s in self.specs.values()}
         self._tx_counter: dict[str, int] = dict.fromkeys(self.specs, 0)
+        self.layouts: dict[str, _Layout] = {m.name: _Layout(m) for m in db.messages if _Layout.supports(m)}
 
     def spec(self, name: str) -> MessageSpec:
         try:
@@ -177,11 +213,19 @@ class Codec:
             self._tx_counter[name] = (counter + 1) % COUNTER_MODULO
             payload[spec.counter_signal] = counter
             payload[spec.crc_signal] = 0
-        try:
-            # The range checks above are the contract's; cantools' own strict pass would repeat them.
-            data = bytearray(self._messages[name].encode(payload, strict=False))
-        except Exception as exc:  # cantools raises EncodeError, bitstruct OverflowError, KeyError
-            raise EncodeError(f"{name}: {exc}") from exc
+        layout = self.layouts.get(name)
+        if layout is not None:
+            raw = {sig.name: round((payload[sig.name] - sig.offset) / sig.scale) for sig in spec.signals}
+            if spec.protected:
+                raw[spec.counter_signal] = payload[spec.counter_signal]
+                raw[spec.crc_signal] = 0
+            data = layout.pack(raw)
+        else:
+            try:
+                # The range checks above are the contract's; cantools' own strict pass would repeat them.
+                data = bytearray(self._messages[name].encode(payload, strict=False))
+            except Exception as exc:  # cantools raises EncodeError, bitstruct OverflowError, KeyError
+                raise EncodeError(f"{name}: {exc}") from exc
         if spec.protected:
             data[0] = e2e_crc(spec.data_id, data[1:])
         return spec.frame_id, bytes(data), saturated
@@ -271,7 +315,11 @@ class RxMonitor:
             return RxStatus.DLC, None
         if spec.protected and e2e_crc(spec.data_id, data[1:]) != data[0]:
             return RxStatus.CRC, None
-        raw = self._messages[spec.name].decode(bytes(data), decode_choices=False, scaling=False)
+        layout = self.codec.layouts.get(spec.name)
+        if layout is not None:
+            raw = layout.unpack(data)
+        else:
+            raw = self._messages[spec.name].decode(bytes(data), decode_choices=False, scaling=False)
         values = {}
         for sig in spec.signals:
             r = raw[sig.name]
