@@ -104,7 +104,7 @@ def finish(config: RunConfig, plant_node: PlantNode, controller_log: dict[str, n
     return RunResult(config=config, log=plant_node.log(), controller=controller_log,
                      passed=status.passed, cone_strikes=status.cone_strikes, spun=status.spun,
                      completed=status.completed, max_abs_beta_rad=status.max_abs_beta_rad,
-                     cycles=plant_node.cycle)
+                     cycles=plant_node.cycle, extra={"off_course": status.off_course})
 
 
 def run_in_process(config: RunConfig, *, stop_on_failure: bool = False) -> RunResult:
@@ -124,7 +124,7 @@ def run_in_process(config: RunConfig, *, stop_on_failure: bool = False) -> RunRe
         if plant_node.finished:
             break
         status = plant_node.plant.course_status()
-        if stop_on_failure and (status.spun or status.cone_strikes):
+        if stop_on_failure and (status.spun or status.cone_strikes or status.off_course):
             break
         for frame_id, data in answer:
             plant_node.on_frame(frame_id, data, 0)

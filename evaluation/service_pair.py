@@ -83,4 +83,4 @@ def run_service_pair(config: RunConfig, *, bus: BusConfig | None = None, lockste
     return RunResult(config=config, log=log, controller=clog, passed=summary["passed"],
                      cone_strikes=summary["cone_strikes"], spun=summary["spun"], completed=summary["completed"],
                      max_abs_beta_rad=float(np.radians(summary["max_abs_beta_deg"])), cycles=summary["stats"]["cycles"],
-                     extra={"plant_summary": summary})
+                     extra={"plant_summary": summary, "off_course": summary["off_course"]})

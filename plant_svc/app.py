@@ -81,7 +81,7 @@ def run(args) -> int:
         stats = service.run(max_cycles=args.cycles, stop=stop)
     status = node.plant.course_status()
     summary = {"manoeuvre": args.manoeuvre, "passed": status.passed, "completed": status.completed,
-               "cone_strikes": status.cone_strikes, "spun": status.spun,
+               "cone_strikes": status.cone_strikes, "spun": status.spun, "off_course": status.off_course,
                "max_abs_beta_deg": float(np.degrees(status.max_abs_beta_rad)), "t_s": status.t_s,
                "lockstep": args.lockstep, "backend": handle.backend, "stats": asdict(stats)}
     if args.out:

@@ -43,6 +43,7 @@ class PlantFlags(IntFlag):
     SENSOR_SATURATED = 1 << 2
     CONE_STRIKE = 1 << 3
     SPIN = 1 << 4
+    OFF_COURSE = 1 << 5
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -126,6 +127,8 @@ class PlantNode:
             flags |= PlantFlags.CONE_STRIKE
         if status.spun:
             flags |= PlantFlags.SPIN
+        if status.off_course:
+            flags |= PlantFlags.OFF_COURSE
         return flags
 
     def sensor_frames(self) -> list[tuple[int, bytes]]:

@@ -160,3 +160,19 @@ def test_finishes_at_the_end_of_the_course():
     assert plant_status(node.sensor_frames())["PlantMode"] == PlantMode.FINISHED
     with pytest.raises(RuntimeError, match="not running"):
         node.advance()
+
+
+def test_leaving_the_course_without_a_cone_strike_is_a_failure():
+    """An open slalom has no outer cones: a car 3 m off the centre line has left the course."""
+    node = PlantNode(Plant(scenario=get_scenario("slalom"), seed=1), load_codec())
+    node.start(scenario=get_scenario("slalom"), entry_speed_mps=20.0, noise=False)
+    for _ in range(5):
+        node.sensor_frames()
+        node.advance()
+    assert not node.plant.course_status().off_course
+    node.plant.vehicle.y = get_scenario("slalom").course.y_centre(node.plant.vehicle.x) + 3.2
+    node.sensor_frames()
+    node.advance()
+    status = node.plant.course_status()
+    assert status.off_course and not status.passed and status.cone_strikes == 0
+    assert PlantFlags(int(plant_status(node.sensor_frames())["PlantFlags"])) & PlantFlags.OFF_COURSE

@@ -270,6 +270,9 @@ class Scenario:
     preview_s: float
     duration_s: float | None = None
     spin_threshold_rad: float = math.radians(15.0)
+    # Leaving the course without touching a cone is a failure too: the CG more than this far from the
+    # course's centre line (an open slalom has no outer cones to strike).
+    off_course_m: float = 3.0
     open_loop_steer: OpenLoopSteer | None = None
     steer_mode_req: SteerModeRequest = SteerModeRequest.AUTO
 

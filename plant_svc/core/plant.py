@@ -79,7 +79,7 @@ class DriverOutput:
 
 @dataclass(frozen=True, kw_only=True)
 class CourseStatus:
-    """Referee's verdict so far. ``passed`` = completed, no cone strike, no spin."""
+    """Referee's verdict so far. ``passed`` = completed, no cone strike, no spin, never off course."""
 
     cone_strikes: int
     struck_cones: tuple[int, ...]
@@ -88,10 +88,11 @@ class CourseStatus:
     progress: float
     max_abs_beta_rad: float
     t_s: float
+    off_course: bool = False
 
     @property
     def passed(self) -> bool:
-        return self.completed and self.cone_strikes == 0 and not self.spun
+        return self.completed and self.cone_strikes == 0 and not self.spun and not self.off_course
 
 
 class Plant:
@@ -159,6 +160,7 @@ class Plant:
         self._cone_xs = [c[0] for c in sc.course.cones]
         self._struck: set[int] = set()
         self._spun = False
+        self._off_course = False
         self._completed = False
         self._max_beta = 0.0
 
@@ -212,6 +214,8 @@ class Plant:
             self._max_beta = max(self._max_beta, beta)
             if beta > sc.spin_threshold_rad:
                 self._spun = True
+        if course.cones and abs(veh.y - course.y_centre(veh.x)) > sc.off_course_m:
+            self._off_course = True
         if math.isfinite(course.end_x_m):
             if veh.x >= course.end_x_m:
                 self._completed = True
@@ -247,6 +251,7 @@ class Plant:
             progress=min(max(progress, 0.0), 1.0),
             max_abs_beta_rad=self._max_beta,
             t_s=self.t_s,
+            off_course=self._off_course,
         )
 
     def sensors(self) -> SensorSample:
