@@ -525,8 +525,20 @@ SCENARIOS: dict[str, Scenario] = {
         mu=0.85,
         preview_s=0.5,
     ),
+    # The paper's LDLC (50 km/h, mu 0.35; its strategies pass at 45-51 km/h) runs on ISO 3888-1 geometry:
+    # ISO 3888-2 with the body-footprint cone rule admits at most about 35-39 km/h on mu 0.35 for ANY line
+    # (test_driver_line.py: the best line needs > 1.5 mu g at 50 km/h), so it cannot be the paper's course.
+    # ISO 3888-2 stays available as "iso3888_2".
     "ldlc": Scenario(
         name="ldlc",
+        manoeuvre=Manoeuvre.ISO3888_1,
+        course=iso3888_1_course(),
+        entry_speed_mps=kmh(50.0),
+        mu=0.35,
+        preview_s=0.5,
+    ),
+    "iso3888_2": Scenario(
+        name="iso3888_2",
         manoeuvre=Manoeuvre.ISO3888_2,
         course=iso3888_2_course(),
         entry_speed_mps=kmh(50.0),

@@ -38,7 +38,7 @@ def _body_clearance(line, cones, cone_r, front, rear, half_w, x_lo, x_hi, step=0
     return worst
 
 
-@pytest.mark.parametrize("name", ["hdlc", "ldlc", "slalom"])
+@pytest.mark.parametrize("name", ["hdlc", "iso3888_2", "slalom"])
 def test_planned_line_keeps_the_body_clear_of_every_cone(name):
     course = get_scenario(name).course
     margin = 0.05
@@ -91,10 +91,10 @@ def test_line_mirrors_and_y_ref_switches_to_it():
     assert plain.line is None and plain.y_ref(57.5) == plain.y_centre(57.5)
 
 
-def test_ldlc_at_50_kmh_on_mu_035_is_beyond_any_line():
+def test_iso3888_2_at_50_kmh_on_mu_035_is_beyond_any_line():
     # Feasibility bound: the quasi-static peak lateral acceleration of the best line is v^2*kappa*.
     # Even with the whole friction circle (mu*g, no load transfer) 50 km/h would need more.
-    kappa = plan_driver_line(get_scenario("ldlc").course, margin_m=0.0).peak_curvature_1pm
+    kappa = plan_driver_line(get_scenario("iso3888_2").course, margin_m=0.0).peak_curvature_1pm
     v = 50.0 / 3.6
     assert v * v * kappa > 0.35 * 9.81 * 1.5
     hdlc = plan_driver_line(get_scenario("hdlc").course, margin_m=0.0).peak_curvature_1pm
