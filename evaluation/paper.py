@@ -67,7 +67,8 @@ CASES = (
         }),
     ),
     PaperCase(
-        table="Table 9", figure="Fig. 13", manoeuvre="ldlc", title="Low-adhesion double lane change (LDLC: ISO 3888-1 course on mu 0.35)",
+        table="Table 9", figure="Fig. 13", manoeuvre="ldlc",
+        title="Low-adhesion double lane change (LDLC: ISO 3888-1 course on mu 0.35)",
         speed_kmh=50.0, mu=0.35, preview_s=0.5,
         values=_table({
             "max_abs_beta_deg": (29.45, 7.07, 1.73),
