@@ -148,3 +148,21 @@ def test_killing_the_sensor_stream_degrades_within_two_cycles_and_recovers_withi
     degraded_after = next(i for i, e in enumerate(after_gap[1:], 1) if e[2] is CtrlMode.DEGRADED)
     print(f"degraded at controller answer {degraded_after} after the stream stopped; "
           f"normal again {first_normal - 190 + 1} plant cycles after it resumed")
+
+
+def test_proposed_completes_iso3888_1_at_90_over_the_bus_and_tracks_better_than_passive(hub_port):
+    """Issue 4's closed-loop acceptance: lockstep over the hub, ISO 3888-1, 90 km/h, mu 0.85."""
+    port, _ = hub_port
+    bus = BusConfig(backend="hub", hub_port=port, autostart_hub=False)
+    runs = {s: run_service_pair(RunConfig(manoeuvre="hdlc", speed_kmh=90, mu=0.85, strategy=s, seed=0), bus=bus)
+            for s in ("proposed", "passive")}
+    proposed, passive = runs["proposed"], runs["passive"]
+    assert proposed.passed, (proposed.cone_strikes, proposed.spun, proposed.extra)
+    assert proposed.completed and proposed.cone_strikes == 0 and not proposed.spun
+
+    def max_yaw_error(r):
+        return float(np.max(np.abs(r.log["yaw_rate_radps"] - r.controller["omega_r_ref_radps"])))
+
+    # Both against a driver reference: proposed's own, and the bicycle-model intention passive reports.
+    assert max_yaw_error(proposed) < max_yaw_error(passive)
+    assert max_yaw_error(proposed) < np.radians(10.0)
