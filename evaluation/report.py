@@ -433,8 +433,9 @@ def write_readme(out: Path, results: list[CaseResult], sweep_sections: list[str]
               "above the lowest passing speed. Passes above that first failure are reported, not used. Ranges: "
               + ", ".join(f"{m} {lo:g}–{hi:g} km/h" for m, (lo, hi) in SEARCH_RANGES_KMH.items()) + ". "
               "'≥ X' means it still passed at the top of the range.")
-    md.append("* A run passes when it completes the course without a cone strike and without spinning (|β| over "
-              "the scenario's spin threshold).")
+    md.append("* A run passes when it completes the course without a cone strike, without spinning (|β| over "
+              "the scenario's spin threshold) and without leaving the course (CG more than 3 m off its centre "
+              "line; an open slalom has no outer cones).")
     md.append("")
     for cr in results:
         c = cr.case
