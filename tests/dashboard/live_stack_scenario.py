@@ -128,7 +128,7 @@ def main() -> int:
             click(page.get_by_role("button", name="Start"))
             out["run_started"] = wait_until(lambda: 1 in bus.plant_modes[-20:], 10)  # PlantMode RUNNING
             click(page.get_by_role("tab", name="Plots"))
-            time.sleep(5.5)  # the car drives into the lane change; the plots fill
+            time.sleep(4.0)  # the car drives into the lane change; the plots fill
             page.screenshot(path=args.screenshot)
             click(page.get_by_role("tab", name="Calibration"))
             click(page.get_by_text("smc", exact=True))
