@@ -209,7 +209,7 @@ def test_browser_end_to_end(tmp_path):
         if os.environ.get("HIL_REQUIRE_BROWSER") == "1":
             pytest.fail(f"HIL_REQUIRE_BROWSER=1 but {reason}")
         pytest.skip(reason)
-    shot = os.path.join(ROOT, "docs", "dashboard.png")
+    shot = str(tmp_path / "dashboard.png")  # the committed docs/dashboard.png comes from the live-stack test
     cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/browser_scenario.py --screenshot {shot}"
     out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert out.returncode == 0, out.stderr[-3000:]
