@@ -7,7 +7,6 @@ only takes effect at the controller's next cycle boundary.
 
 from __future__ import annotations
 
-import math
 import time
 
 import zenoh
@@ -17,6 +16,7 @@ from controller_svc.node import ControllerNode
 from hil.core.types import Strategy
 from hil.telemetry import payloads as p
 from hil.telemetry import rpc
+from hil.telemetry.health import bus_load_pct, period_stats
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.topics import CONTROLLER_STATE, HEALTH, STRATEGY
 
@@ -63,17 +63,14 @@ class ControllerTelemetry:
 
     def _health(self, now: int, stats) -> None:
         window_s = (now - self._window_start_ns) / 1e9
-        periods = self._periods or [10_000_000]
-        mean = sum(periods) / len(periods)
-        jitter = math.sqrt(sum((x - mean) ** 2 for x in periods) / len(periods))
+        ps = period_stats(self._periods)
         totals = self.node.rx.error_totals()
         rx, tx = stats.frames_received - self._rx0, stats.frames_sent - self._tx0
-        bits = 135 * (rx + tx)  # worst-case 8-byte frames, DESIGN.md section 2
         self.publisher.publish(HEALTH, p.Health(
             timestamp_ns=now, service="controller", window_s=window_s, cycle=self.node.cycles,
-            period_mean_us=mean / 1000, period_jitter_us=jitter / 1000, period_max_us=max(periods) / 1000,
-            late_cycles=sum(1 for x in periods if x > 15_000_000), overruns=stats.deadline_cycles,
-            latency_us=float("nan"), bus_load_pct=100.0 * bits / (500_000 * window_s),
+            period_mean_us=ps.mean_us, period_jitter_us=ps.jitter_us, period_max_us=ps.max_us,
+            late_cycles=ps.late, overruns=stats.deadline_cycles,
+            latency_us=float("nan"), bus_load_pct=bus_load_pct(rx + tx, window_s),
             frames_rx_per_s=rx / window_s, frames_tx_per_s=tx / window_s,
             e2e_errors=sum(v for k, v in totals.items() if k not in ("timeout", "unknown_id")),
             timeouts=totals["timeout"], telemetry_dropped=self.publisher.stats.dropped))

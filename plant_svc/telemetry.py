@@ -17,6 +17,7 @@ import zenoh
 from hil.core.types import PlantMode
 from hil.telemetry import payloads as p
 from hil.telemetry import rpc
+from hil.telemetry.health import bus_load_pct, period_stats
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.run import check_run_request
 from hil.telemetry.topics import HEALTH, PLANT_STATE, RUN, STRATEGY
@@ -142,16 +143,14 @@ class PlantTelemetry:
 
     def _health(self, now: int, stats) -> None:
         window_s = (now - self._window_start_ns) / 1e9
-        periods = self._periods or [10_000_000]
-        mean = sum(periods) / len(periods)
-        jitter = math.sqrt(sum((x - mean) ** 2 for x in periods) / len(periods))
+        ps = period_stats(self._periods)
         tx, rx = stats.frames_sent - self._sent0, stats.frames_received - self._rx0
         totals = self.node.rx.error_totals()
         self.publisher.publish(HEALTH, p.Health(
             timestamp_ns=now, service="plant", window_s=window_s, cycle=self.node.cycle,
-            period_mean_us=mean / 1000, period_jitter_us=jitter / 1000, period_max_us=max(periods) / 1000,
-            late_cycles=sum(1 for x in periods if x > 15_000_000), overruns=0, latency_us=self._latency_us(),
-            bus_load_pct=100.0 * 135 * (tx + rx) / (500_000 * window_s), frames_rx_per_s=rx / window_s,
+            period_mean_us=ps.mean_us, period_jitter_us=ps.jitter_us, period_max_us=ps.max_us,
+            late_cycles=ps.late, overruns=0, latency_us=self._latency_us(),
+            bus_load_pct=bus_load_pct(tx + rx, window_s), frames_rx_per_s=rx / window_s,
             frames_tx_per_s=tx / window_s,
             e2e_errors=sum(v for k, v in totals.items() if k not in ("timeout", "unknown_id")),
             timeouts=totals["timeout"], telemetry_dropped=self.publisher.stats.dropped))

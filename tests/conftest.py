@@ -43,3 +43,14 @@ def hub_port():
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+@pytest.fixture
+def procs():
+    """Processes a test starts; killed (by PID) at the end if still running, even when the test fails."""
+    started = []
+    yield started
+    for p in started:
+        if p.poll() is None:
+            p.kill()
+        p.wait(10)

@@ -60,14 +60,6 @@ def spawn(module, args, port):
                             text=True)
 
 
-@pytest.fixture
-def procs():
-    started = []
-    yield started
-    for p in started:
-        if p.poll() is None:
-            p.kill()
-        p.wait(10)
 
 
 class Listener(threading.Thread):

@@ -6,7 +6,6 @@ import sys
 import time
 
 import psutil
-import pytest
 
 from hil.contract import load_codec
 from tests.conftest import ROOT
@@ -21,14 +20,6 @@ def spawn(role, port, cycles=CYCLES, extra=()):
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-@pytest.fixture
-def procs():
-    started = []
-    yield started
-    for p in started:
-        if p.poll() is None:
-            p.kill()
-        p.wait(10)
 
 
 def report(proc, timeout):

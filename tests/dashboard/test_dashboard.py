@@ -3,7 +3,6 @@ apply/refuse through the calibration plane, run control, health warnings."""
 
 import math
 import os
-import shutil
 import socket
 import subprocess
 import sys
@@ -19,6 +18,7 @@ from hil.core.types import CtrlMode
 from hil.telemetry import payloads as p
 from hil.telemetry.fake import FakeStack
 from hil.telemetry.session import open_session
+from tests.dashboard.browser_env import require_browser
 from tests.netcheck import listening_addresses, non_loopback
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -190,25 +190,11 @@ def test_model_converts_units_and_holds_the_controller_sample():
 
 # --- browser ------------------------------------------------------------------------------------------
 
-def _browser_missing() -> str | None:
-    if not os.path.exists("/usr/bin/chromium"):
-        return "Debian chromium not installed (/usr/bin/chromium)"
-    try:
-        import playwright  # noqa: F401
-    except ImportError:
-        return "playwright (python package) not installed"
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        return "unshare/ip not available"
-    return None
 
 
 @pytest.mark.slow
 def test_browser_end_to_end(tmp_path):
-    reason = _browser_missing()
-    if reason:
-        if os.environ.get("HIL_REQUIRE_BROWSER") == "1":
-            pytest.fail(f"HIL_REQUIRE_BROWSER=1 but {reason}")
-        pytest.skip(reason)
+    require_browser()
     shot = str(tmp_path / "dashboard.png")  # the committed docs/dashboard.png comes from the live-stack test
     cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/browser_scenario.py --screenshot {shot}"
     out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True, timeout=240)

@@ -2,7 +2,6 @@
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -13,29 +12,16 @@ import psutil
 import pytest
 
 from tests.conftest import ROOT, free_port
+from tests.dashboard.browser_env import require_browser
 from tests.netcheck import igmp_groups, listening_addresses, non_loopback
 
 pytestmark = pytest.mark.slow
 
 
-def _browser_missing() -> str | None:
-    if not os.path.exists("/usr/bin/chromium"):
-        return "Debian chromium not installed (/usr/bin/chromium)"
-    try:
-        import playwright  # noqa: F401
-    except ImportError:
-        return "playwright (python package) not installed"
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        return "unshare/ip not available"
-    return None
 
 
 def test_browser_drives_a_live_stack_and_calibration_reaches_the_controller(tmp_path):
-    reason = _browser_missing()
-    if reason:
-        if os.environ.get("HIL_REQUIRE_BROWSER") == "1":
-            pytest.fail(f"HIL_REQUIRE_BROWSER=1 but {reason}")
-        pytest.skip(reason)
+    require_browser()
     shot = (os.path.join(ROOT, "docs", "dashboard.png") if os.environ.get("HIL_UPDATE_SCREENSHOT") == "1"
             else str(tmp_path / "dashboard.png"))
     cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/live_stack_scenario.py --screenshot {shot}"
