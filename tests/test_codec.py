@@ -248,3 +248,16 @@ def test_fast_layout_packs_and_unpacks_exactly_as_cantools(case, counter):
 def test_every_contract_message_uses_the_fast_layout():
     codec = load_codec()
     assert set(codec.layouts) == set(codec.specs)
+
+
+@settings(max_examples=300, deadline=None)
+@given(message_and_values)
+def test_one_pass_encode_matches_cantools_encoding(case):
+    """The hot-path encoder must produce exactly the bytes cantools does for the same counter, plus the CRC."""
+    spec, values = case
+    codec = load_codec()
+    frame_id, data = codec.encode(spec.name, values)
+    message = load_database().get_message_by_name(spec.name)
+    reference = bytearray(message.encode({**values, spec.counter_signal: 0, spec.crc_signal: 0}, strict=True))
+    reference[0] = e2e_crc(spec.data_id, reference[1:])
+    assert data == bytes(reference)

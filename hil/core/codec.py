@@ -169,6 +169,16 @@ class Codec:
         self.by_id: dict[int, MessageSpec] = {s.frame_id: s for s in self.specs.values()}
         self._tx_counter: dict[str, int] = dict.fromkeys(self.specs, 0)
         self.layouts: dict[str, _Layout] = {m.name: _Layout(m) for m in db.messages if _Layout.supports(m)}
+        self._fast = {}
+        for m in db.messages:
+            spec = self.specs[m.name]
+            if m.name not in self.layouts or (spec.protected and m.get_signal_by_name(spec.crc_signal).start != 0):
+                continue
+            fields = tuple((sig.name, sig.minimum, sig.maximum, sig.offset, sig.scale,
+                            m.get_signal_by_name(sig.name).start, (1 << m.get_signal_by_name(sig.name).length) - 1,
+                            sig.unit) for sig in spec.signals)
+            counter_start = m.get_signal_by_name(spec.counter_signal).start if spec.protected else None
+            self._fast[m.name] = (spec, fields, counter_start, m.length)
 
     def spec(self, name: str) -> MessageSpec:
         try:
@@ -193,6 +203,9 @@ class Codec:
         return self._encode(name, values, saturate=True)
 
     def _encode(self, name: str, values: Mapping[str, float], *, saturate: bool) -> tuple[int, bytes, bool]:
+        fast = self._fast.get(name)
+        if fast is not None:
+            return self._encode_fast(name, values, saturate, *fast)
         spec = self.spec(name)
         payload = dict(values)
         saturated = False
@@ -227,6 +240,31 @@ class Codec:
             except Exception as exc:  # cantools raises EncodeError, bitstruct OverflowError, KeyError
                 raise EncodeError(f"{name}: {exc}") from exc
         if spec.protected:
+            data[0] = e2e_crc(spec.data_id, data[1:])
+        return spec.frame_id, bytes(data), saturated
+
+    def _encode_fast(self, name, values, saturate, spec, fields, counter_start, length):
+        """Validation, scaling and packing in one pass over the signals (the hot path of both nodes)."""
+        word = 0
+        saturated = False
+        for sname, lo, hi, offset, scale, start, mask, unit in fields:
+            value = values.get(sname)
+            if value is None:
+                raise EncodeError(f"{name}: signal {sname} missing")
+            if not math.isfinite(value):
+                raise EncodeError(f"{name}.{sname}: non-finite value {value!r}")
+            if not lo - 1e-9 <= value <= hi + 1e-9:
+                if not saturate:
+                    raise EncodeError(f"{name}.{sname} = {value!r} {unit} is outside [{lo}, {hi}]")
+                value = min(max(value, lo), hi)
+                saturated = True
+            word |= (round((value - offset) / scale) & mask) << start
+        if counter_start is not None:
+            counter = self._tx_counter[name]
+            self._tx_counter[name] = (counter + 1) % COUNTER_MODULO
+            word |= counter << counter_start
+        data = bytearray(word.to_bytes(length, "little"))
+        if counter_start is not None:
             data[0] = e2e_crc(spec.data_id, data[1:])
         return spec.frame_id, bytes(data), saturated
 
