@@ -48,16 +48,18 @@ def _finite(x: float) -> bool:
 
 
 def inputs_finite(i: ControllerInputs) -> bool:
-    scalars = (
-        i.v_x_mps, i.a_x_mps2, i.a_y_mps2, i.yaw_rate_radps, i.beta_rad, i.delta_sw_rad, i.delta_sw_rate_radps,
-        i.a_x_req_mps2, i.mu_est,
-    )
-    if not all(_finite(x) for x in scalars):
-        return False
-    for quad in (i.wheel_speed_radps, i.steer_actual_rad, i.torque_actual_nm):
-        if len(quad) != 4 or not all(_finite(x) for x in quad):
+    """All inputs are real numbers and finite. One sum does it: NaN or inf anywhere makes it non-finite (so
+    does an overflow of absurdly large values, which is as well treated as invalid); a non-number raises."""
+    try:
+        quads = (i.wheel_speed_radps, i.steer_actual_rad, i.torque_actual_nm)
+        if len(quads[0]) != 4 or len(quads[1]) != 4 or len(quads[2]) != 4:
             return False
-    return True
+        total = (i.v_x_mps + i.a_x_mps2 + i.a_y_mps2 + i.yaw_rate_radps + i.beta_rad + i.delta_sw_rad
+                 + i.delta_sw_rate_radps + i.a_x_req_mps2 + i.mu_est + sum(quads[0]) + sum(quads[1])
+                 + sum(quads[2]))
+        return math.isfinite(total)
+    except TypeError:
+        return False
 
 
 class Controller:
