@@ -257,6 +257,7 @@ def test_one_pass_encode_matches_cantools_encoding(case):
     spec, values = case
     codec = load_codec()
     frame_id, data = codec.encode(spec.name, values)
+    assert frame_id == spec.frame_id
     message = load_database().get_message_by_name(spec.name)
     reference = bytearray(message.encode({**values, spec.counter_signal: 0, spec.crc_signal: 0}, strict=True))
     reference[0] = e2e_crc(spec.data_id, reference[1:])
