@@ -125,10 +125,10 @@ def _message_spec(message: Message) -> MessageSpec:
 
 
 class _Layout:
-    """Bit layout of one message whose signals are all little-endian integers: packs and unpacks raw
-    values with integer shifts, the same arithmetic cantools does through bitstruct, at a fraction of the
-    cost (the hot path runs it 11 times per 10 ms cycle on each side). tests/test_codec.py checks it
-    against cantools bit for bit."""
+    """Bit layout of one message whose signals are all little-endian integers: unpacks raw values with
+    integer shifts, the same arithmetic cantools does through bitstruct, at a fraction of the cost (the
+    hot path runs it 11 times per 10 ms cycle on each side). `Codec._encode_fast` packs the same way.
+    tests/test_codec.py checks both against cantools bit for bit."""
 
     __slots__ = ("fields", "length")
 
@@ -141,12 +141,6 @@ class _Layout:
     def supports(message: Message) -> bool:
         return all(sig.byte_order == "little_endian" and not sig.is_float and sig.start + sig.length <= 64
                    for sig in message.signals) and message.length <= 8
-
-    def pack(self, raw: Mapping[str, int]) -> bytearray:
-        word = 0
-        for name, start, _length, mask, _signed in self.fields:
-            word |= (raw[name] & mask) << start
-        return bytearray(word.to_bytes(self.length, "little"))
 
     def unpack(self, data: bytes) -> dict[str, int]:
         word = int.from_bytes(data, "little")
@@ -226,19 +220,11 @@ class Codec:
             self._tx_counter[name] = (counter + 1) % COUNTER_MODULO
             payload[spec.counter_signal] = counter
             payload[spec.crc_signal] = 0
-        layout = self.layouts.get(name)
-        if layout is not None:
-            raw = {sig.name: round((payload[sig.name] - sig.offset) / sig.scale) for sig in spec.signals}
-            if spec.protected:
-                raw[spec.counter_signal] = payload[spec.counter_signal]
-                raw[spec.crc_signal] = 0
-            data = layout.pack(raw)
-        else:
-            try:
-                # The range checks above are the contract's; cantools' own strict pass would repeat them.
-                data = bytearray(self._messages[name].encode(payload, strict=False))
-            except Exception as exc:  # cantools raises EncodeError, bitstruct OverflowError, KeyError
-                raise EncodeError(f"{name}: {exc}") from exc
+        try:
+            # The range checks above are the contract's; cantools' own strict pass would repeat them.
+            data = bytearray(self._messages[name].encode(payload, strict=False))
+        except Exception as exc:  # cantools raises EncodeError, bitstruct OverflowError, KeyError
+            raise EncodeError(f"{name}: {exc}") from exc
         if spec.protected:
             data[0] = e2e_crc(spec.data_id, data[1:])
         return spec.frame_id, bytes(data), saturated
@@ -267,23 +253,6 @@ class Codec:
         if counter_start is not None:
             data[0] = e2e_crc(spec.data_id, data[1:])
         return spec.frame_id, bytes(data), saturated
-
-    def clamp(self, name: str, values: Mapping[str, float]) -> tuple[dict[str, float], bool]:
-        """Clamp values into the contract's ranges (for sensor edges). Returns (values, any_saturated).
-
-        Non-finite values are not clamped: they stay, and `encode` refuses them.
-        """
-        spec = self.spec(name)
-        out = dict(values)
-        saturated = False
-        for sig in spec.signals:
-            value = out.get(sig.name)
-            if value is None or not math.isfinite(value):
-                continue
-            if value < sig.minimum or value > sig.maximum:
-                out[sig.name] = min(max(value, sig.minimum), sig.maximum)
-                saturated = True
-        return out, saturated
 
 
 @dataclass(kw_only=True)
