@@ -8,9 +8,6 @@ import signal
 import sys
 import threading
 from dataclasses import asdict
-from pathlib import Path
-
-import numpy as np
 
 from controller_svc.core.controller import Controller
 from controller_svc.core.strategies import strategy_class
@@ -19,6 +16,7 @@ from controller_svc.params.store import ParameterStore
 from controller_svc.service import ControllerService
 from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 from hil.contract import load_codec
+from hil.run_files import write_run_files
 
 STRATEGIES = ("proposed", "dyn", "mpc", "passive")
 
@@ -103,10 +101,7 @@ def run(args) -> int:
     summary = {"strategy": args.strategy, "backend": handle.backend, "param_version": store.version,
                "degraded_cycles": node.degraded_cycles, "stats": asdict(stats)}
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        np.savez(out / "controller_log.npz", **log.arrays())
-        (out / "controller_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        write_run_files(args.out, "controller", log.arrays(), summary)
     print(json.dumps(summary))
     return 0
 

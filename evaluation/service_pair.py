@@ -8,7 +8,6 @@ bit-identical for the same configuration.
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 import tempfile
@@ -18,6 +17,7 @@ import numpy as np
 
 from evaluation.runner import RunConfig, RunResult
 from hil.bus import BusConfig, open_bus
+from hil.run_files import read_run_log, read_run_summary
 
 
 def _plant_argv(config: RunConfig, out: Path, lockstep: bool) -> list[str]:
@@ -72,11 +72,9 @@ def run_service_pair(config: RunConfig, *, bus: BusConfig | None = None, lockste
                 except subprocess.TimeoutExpired:
                     controller.kill()
                     controller.communicate()
-            summary = json.loads((out / "plant_summary.json").read_text())
-            with np.load(out / "plant_log.npz") as f:
-                log = {k: f[k] for k in f.files}
-            with np.load(out / "controller_log.npz") as f:
-                clog = {k: f[k] for k in f.files}
+            summary = read_run_summary(out, "plant")
+            log = read_run_log(out, "plant")
+            clog = read_run_log(out, "controller")
     # The controller also answered the plant's final (FINISHED) frames; keep one row per plant sample.
     n = len(log["t_s"])
     clog = {k: v[:n] for k, v in clog.items()}

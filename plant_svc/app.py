@@ -8,12 +8,12 @@ import signal
 import sys
 import threading
 from dataclasses import asdict
-from pathlib import Path
 
 import numpy as np
 
 from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 from hil.contract import load_codec
+from hil.run_files import write_run_files
 from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
 from plant_svc.node import PlantNode, PlantNodeConfig
 from plant_svc.service import PlantService
@@ -85,10 +85,7 @@ def run(args) -> int:
                "max_abs_beta_deg": float(np.degrees(status.max_abs_beta_rad)), "t_s": status.t_s,
                "lockstep": args.lockstep, "backend": handle.backend, "stats": asdict(stats)}
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        np.savez(out / "plant_log.npz", **node.log())
-        (out / "plant_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        write_run_files(args.out, "plant", node.log(), summary)
     print(json.dumps(summary))
     return 0
 
