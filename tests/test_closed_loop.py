@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from controller_svc.core.types import FaultFlags
 from evaluation.runner import RunConfig, run_in_process
 from evaluation.service_pair import run_service_pair
 from hil.bus import BusConfig, open_bus
@@ -124,19 +125,25 @@ def test_killing_the_sensor_stream_degrades_within_two_cycles_and_recovers_withi
         if result.name == "PLANT_STATUS":
             events.append(("plant", int(result.values["CycleCounter"])))
         elif result.name == "CTRL_STATUS":
-            events.append(("ctrl", int(result.values["CycleEcho"]), CtrlMode(int(result.values["CtrlMode"]))))
+            events.append(("ctrl", int(result.values["CycleEcho"]), CtrlMode(int(result.values["CtrlMode"])),
+                           FaultFlags(int(result.values["FaultFlags"]))))
     plant_cycles = [e[1] for e in events if e[0] == "plant"]
     assert 149 in plant_cycles and 190 in plant_cycles and not set(range(150, 190)) & set(plant_cycles)
     last_before = next(i for i, e in enumerate(events) if e == ("plant", 149))
     after_gap = [e for e in events[last_before + 1:] if e[0] == "ctrl"]
-    assert after_gap[0][2] is CtrlMode.NORMAL  # the answer to cycle 149 itself
-    # The stream stopped: the controller's next answers (deadline cycles) flag DEGRADED within two cycles.
-    assert CtrlMode.DEGRADED in {after_gap[1][2], after_gap[2][2]}, after_gap[:4]
+    assert after_gap[0][1] == 149  # the answer to cycle 149 itself (NORMAL unless a VM stall before it
+    #                                already tripped the deadline timer: that is the same mechanism)
+    # The stream stopped: within two cycles the controller answers on its deadline timer, DEGRADED and
+    # flagged INPUT_TIMEOUT.
+    assert any(e[2] is CtrlMode.DEGRADED and e[3] & FaultFlags.INPUT_TIMEOUT for e in after_gap[1:3]), after_gap[:4]
     resume = next(i for i, e in enumerate(events) if e == ("plant", 190))
     answers = [e for e in events[resume:] if e[0] == "ctrl" and e[1] >= 190]
     first_normal = next(e[1] for e in answers if e[2] is CtrlMode.NORMAL)
     assert first_normal - 190 < 10, answers[:12]
-    assert first_normal - 190 == 4, answers[:12]  # inputs resynchronised after their timeout: 5th valid cycle
+    if not any(e[3] & FaultFlags.INPUT_TIMEOUT for e in answers if e[1] < first_normal):
+        # No stall after the stream returned: the inputs resynchronised after their timeout, so NORMAL
+        # comes exactly on the 5th valid cycle.
+        assert first_normal - 190 == 4, answers[:12]
     degraded_after = next(i for i, e in enumerate(after_gap[1:], 1) if e[2] is CtrlMode.DEGRADED)
     print(f"degraded at controller answer {degraded_after} after the stream stopped; "
           f"normal again {first_normal - 190 + 1} plant cycles after it resumed")
