@@ -93,13 +93,14 @@ class SteeringActuators:
 class InWheelMotors:
     """Four in-wheel motors in hil.core.types.Wheel order. ``torque_nm[i]`` is the output."""
 
-    __slots__ = ("_bounds", "_p", "torque_nm", "torque_rate_nmps")
+    __slots__ = ("_envelope", "_p", "torque_nm", "torque_rate_nmps")
 
     def __init__(self, params: MotorParams, dt_s: float) -> None:
         omega_n = 1.0 / math.sqrt(params.second_order_a2_s2)
         zeta = params.second_order_a1_s * omega_n / 2.0
         self._p = zoh_second_order(omega_n, zeta, dt_s)
-        self._bounds = params.torque_bounds_nm
+        self._envelope = (params.peak_torque_nm, params.peak_power_w, params.speed_fade_start_radps,
+                          params.max_speed_radps, params.max_speed_radps - params.speed_fade_start_radps)
         self.torque_nm = [0.0, 0.0, 0.0, 0.0]
         self.torque_rate_nmps = [0.0, 0.0, 0.0, 0.0]
 
@@ -109,10 +110,18 @@ class InWheelMotors:
 
     def step(self, command_nm, wheel_speed_radps) -> None:
         p11, p12, p21, p22, g1, g2 = self._p
-        bounds = self._bounds
+        peak, power, fade_start, max_speed, fade_span = self._envelope
         out, vel = self.torque_nm, self.torque_rate_nmps
         for i in range(4):
-            lo, hi = bounds(wheel_speed_radps[i])
+            # MotorParams.torque_bounds_nm, inlined (4 calls per 1 ms step).
+            ws = wheel_speed_radps[i]
+            w = abs(ws)
+            env = peak if w * peak <= power else power / w
+            fade = max(0.0, (max_speed - w) / fade_span) if w > fade_start else 1.0
+            if ws >= 0.0:
+                lo, hi = -env, env * fade
+            else:
+                lo, hi = -env * fade, env
             u = command_nm[i]
             if u > hi:
                 u = hi

@@ -231,7 +231,7 @@ class PreviewDriver:
         self._phi = np.zeros((params.preview_points, N_STATES))
         self._g = np.zeros(params.preview_points)
         self._kprof: tuple[np.ndarray, float] = (np.zeros(params.preview_points), 0.0)
-        self._t_i = np.zeros(params.preview_points)
+        self._t_i: tuple[float, ...] = (0.0,) * params.preview_points
         self._prev: tuple[float, float, float] | None = None
         tau_s = params.model_steer_response_s
         self._road_beta = 1.0 - math.exp(-dt_s / tau_s) if tau_s > 0.0 else 1.0
@@ -255,7 +255,8 @@ class PreviewDriver:
         self._course = course
         self._v_ref = v_ref_mps
         self._model_v = -1.0
-        self._t_i = scenario.preview_s / p.preview_points * np.arange(1, p.preview_points + 1)
+        # Python floats: the per-point course look-ups below are scalar work, slow on numpy scalars.
+        self._t_i = tuple((scenario.preview_s / p.preview_points * np.arange(1, p.preview_points + 1)).tolist())
         self._prev = None
         self._road_est = 0.0
         self._steps = 0

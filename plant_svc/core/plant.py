@@ -103,6 +103,7 @@ class Plant:
         p = self.params
         self._dt = p.dt_s
         self._dt_ns = round(p.dt_s * 1e9)
+        self._control_period_steps = p.control_period_steps
         self.vehicle = VehicleDynamics(p.vehicle, p.tyre, p.dt_s)
         self.steering = SteeringActuators(p.steering, p.dt_s)
         self.motors = InWheelMotors(p.motor, p.dt_s)
@@ -183,12 +184,13 @@ class Plant:
     def step(self, commands: ActuatorCommands) -> None:
         """Advance one physics step dt with the given actuator requests."""
         veh = self.vehicle
-        self.steering.step(commands.steer_rad)
-        self.motors.step(commands.torque_nm, veh.omega)
-        veh.step(self.steering.angle_rad, self.motors.torque_nm, self.mu)
-        self._steps += 1
-        self.driver.step(self.t_s, veh.x, veh.y, veh.psi, veh.v_x)
-        if self._steps % self.params.control_period_steps == 0:
+        steering, motors = self.steering, self.motors
+        steering.step(commands.steer_rad)
+        motors.step(commands.torque_nm, veh.omega)
+        veh.step(steering.angle_rad, motors.torque_nm, self.mu)
+        steps = self._steps = self._steps + 1
+        self.driver.step(steps * self._dt, veh.x, veh.y, veh.psi, veh.v_x)
+        if steps % self._control_period_steps == 0:
             self._referee()
 
     def _referee(self) -> None:

@@ -41,7 +41,7 @@ import math
 from dataclasses import dataclass
 
 from plant_svc.core.params import GRAVITY_MPS2, TyreParams, VehicleParams
-from plant_svc.core.tyre import MagicFormulaTyre
+from plant_svc.core.tyre import _MIN_LOAD_N, _MIN_MU, MagicFormulaTyre
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -78,6 +78,7 @@ class VehicleDynamics:
 
     __slots__ = (
         "_c",
+        "_k",
         "_tyre",
         "a_x",
         "a_y",
@@ -137,6 +138,15 @@ class VehicleDynamics:
             "inv_sigma": 1.0 / t.relaxation_length_m,
             "scale": (t.cornering_scale_front,) * 2 + (t.cornering_scale_rear,) * 2,
         }
+        c, ty = self._c, self._tyre
+        self._k = (
+            dt_s, c["R"], c["iw"], c["long_transfer"], c["kf_t"], c["cf_t"], c["ayf_t"], c["kr_t"], c["cr_t"],
+            c["ayr_t"], c["fz_static"], c["xs"], c["ys"], c["vmin2"], c["inv_sigma"], c["frR"], c["rr_gain"],
+            c["m"], c["drag"], c["msgh"], c["kphi"], c["cphi"], c["msh"], c["det"], c["iroll"], c["iz"],
+            tuple(sc * ty._pky1 * ty._fz0 for sc in c["scale"]),
+            (ty._fz0, ty._kmu, ty._pky2_fz0, ty._cy, ty._ey, ty._cx, ty._ex, ty._kx_per_load, ty._bxa, ty._cxa,
+             ty._by_k, ty._cy_k),
+        )
         self.reset(0.0)
 
     def reset(self, v_x_mps: float) -> None:
@@ -159,31 +169,29 @@ class VehicleDynamics:
         self.a_y = 0.0
 
     def step(self, steer_rad, torque_nm, mu: float) -> None:
-        c = self._c
-        dt = c["dt"]
-        R = c["R"]
-        iw = c["iw"]
+        # The tyre law is MagicFormulaTyre.forces inlined with the same operation order (bit-identical,
+        # tests/plant/test_vehicle.py checks it): four calls per 1 ms step were a fifth of the plant's time.
+        (dt, R, iw, long_transfer, kf_t, cf_t, ayf_t, kr_t, cr_t, ayr_t, fzs, xs, ys, vmin2, inv_sigma, frR,
+         rr_gain, m, drag, msgh, kphi, cphi, msh, det, iroll, iz, t_ky, tyre) = self._k
+        (fz0, kmu, pky2_fz0, cy, ey, cx, ex, kx_per_load, bxa, cxa, by_k, cy_k) = tyre
         vx, vy, r = self.v_x, self.v_y, self.r
         phi, phid = self.phi, self.phi_dot
         ay_prev = self.a_y
-        dlong = c["long_transfer"] * self.a_x
-        dlat_f = c["kf_t"] * phi + c["cf_t"] * phid + c["ayf_t"] * ay_prev
-        dlat_r = c["kr_t"] * phi + c["cr_t"] * phid + c["ayr_t"] * ay_prev
-        fzs = c["fz_static"]
+        dlong = long_transfer * self.a_x
+        dlat_f = kf_t * phi + cf_t * phid + ayf_t * ay_prev
+        dlat_r = kr_t * phi + cr_t * phid + ayr_t * ay_prev
         fz = self.fz
         fz[0] = max(fzs[0] - dlong - dlat_f, 0.0)
         fz[1] = max(fzs[1] - dlong + dlat_f, 0.0)
         fz[2] = max(fzs[2] + dlong - dlat_r, 0.0)
         fz[3] = max(fzs[3] + dlong + dlat_r, 0.0)
-        xs, ys, scale = c["xs"], c["ys"], c["scale"]
-        vmin2, inv_sigma = c["vmin2"], c["inv_sigma"]
-        frR, rr_gain = c["frR"], c["rr_gain"]
-        forces = self._tyre.forces
         omega, alag, kap, fxl, fyl = self.omega, self.alpha_lag, self.kappa, self.fx, self.fy
+        mu_t = max(mu, _MIN_MU)
         sum_fx = 0.0
         sum_fy = 0.0
         sum_mz = 0.0
-        cos, sin, sqrt, atan2, exp, tanh = math.cos, math.sin, math.sqrt, math.atan2, math.exp, math.tanh
+        cos, sin, sqrt, atan, atan2 = math.cos, math.sin, math.sqrt, math.atan, math.atan2
+        exp, tanh = math.exp, math.tanh
         for i in range(4):
             xi, yi = xs[i], ys[i]
             d = steer_rad[i]
@@ -199,7 +207,28 @@ class VehicleDynamics:
             al += (atan2(vcy, vden) - al) * (1.0 - exp(-vden * dt * inv_sigma))
             alag[i] = al
             fzi = fz[i]
-            fx, fy, secant = forces(fzi, k, al, mu, scale[i])
+            if fzi <= _MIN_LOAD_N:
+                fx = fy = secant = 0.0
+            else:
+                d1 = fzi * (1.0 - kmu * fzi / fz0)
+                by = t_ky[i] * sin(2.0 * atan(fzi / pky2_fz0)) / (cy * d1)
+                x = al / mu_t
+                bx_ = by * x
+                fy0 = -mu_t * d1 * sin(cy * atan(bx_ - ey * (bx_ - atan(bx_))))
+                bk = kx_per_load * fzi / (cx * d1)
+                z = k / mu_t
+                bz = bk * z
+                fx0 = mu_t * d1 * sin(cx * atan(bz - ex * (bz - atan(bz))))
+                gxa = cos(cxa * atan(bxa * x))
+                fx = gxa * fx0
+                fy = cos(cy_k * atan(by_k * z)) * fy0
+                dmax = mu_t * d1
+                ratio2 = (fx * fx + fy * fy) / (dmax * dmax)
+                if ratio2 > 1.0:
+                    shrink = 1.0 / sqrt(ratio2)
+                    fx *= shrink
+                    fy *= shrink
+                secant = fx / k if abs(k) > 1e-09 else gxa * kx_per_load * fzi
             kap[i] = k
             fxl[i] = fx
             fyl[i] = fy
@@ -210,14 +239,11 @@ class VehicleDynamics:
             sum_mz += xi * fyb - yi * fxb
             t_rr = frR * fzi * tanh(w * rr_gain)
             omega[i] = w + dt * (torque_nm[i] - R * fx - t_rr) / (iw + dt * R * R * secant / vden)
-        m = c["m"]
-        ax = (sum_fx - c["drag"] * vx * abs(vx)) / m
-        rhs_roll = c["msgh"] * sin(phi) - c["kphi"] * phi - c["cphi"] * phid
-        msh = c["msh"]
-        det = c["det"]
-        ay = (c["iroll"] * sum_fy + msh * rhs_roll) / det
+        ax = (sum_fx - drag * vx * abs(vx)) / m
+        rhs_roll = msgh * sin(phi) - kphi * phi - cphi * phid
+        ay = (iroll * sum_fy + msh * rhs_roll) / det
         phidd = (msh * sum_fy + m * rhs_roll) / det
-        rdot = sum_mz / c["iz"]
+        rdot = sum_mz / iz
         vx += dt * ax
         vy += dt * ay
         rot = r * dt
