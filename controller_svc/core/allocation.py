@@ -34,6 +34,7 @@ import osqp
 import scipy.sparse as sp
 
 from controller_svc.core.config import AllocationParams, MotorParams, VehicleParams
+from controller_svc.core.qp import FastOsqp
 
 Quad = tuple[float, float, float, float]
 
@@ -42,6 +43,7 @@ _ORDER = np.lexsort((_ROWS, _COLS))  # CSC order: by column, then row
 _P_ROWS = _ROWS[_ORDER]
 _P_COLS = _COLS[_ORDER]
 _SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
+_DIAG = np.diag_indices(4)
 
 
 class AllocationResult(NamedTuple):
@@ -94,11 +96,9 @@ def force_boxes(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Intersection of the motor box and the adhesion box per wheel (N)."""
     r = vp.tyre_radius_m
-    ub = np.empty(4)
-    for i in range(4):
-        t_max = min(motor_torque_limit(mp, wheel_speed[i]), torque_limit_nm)
-        ub[i] = min(t_max / r, mu * max(fz[i], 0.0))
-    return -ub, ub.copy()
+    ub = np.array([min(min(motor_torque_limit(mp, wheel_speed[i]), torque_limit_nm) / r, mu * max(fz[i], 0.0))
+                   for i in range(4)])
+    return -ub, ub
 
 
 def equal_split_torques(vp: VehicleParams, mp: MotorParams, torque_limit_nm: float, a_x_req: float,
@@ -127,8 +127,10 @@ class TorqueAllocator:
             verbose=False, polishing=False, warm_starting=True,
             eps_abs=ap.osqp_eps, eps_rel=ap.osqp_eps, max_iter=ap.osqp_max_iter,
         )
+        self._qp = FastOsqp(self._solver)
         self._b = np.empty((2, 4))
         self._b[0, :] = 1.0
+        self._w1 = np.array([ap.w1_force_per_kn2, ap.w1_moment_per_knm2])
 
     def solve(
         self, vp: VehicleParams, mp: MotorParams, torque_limit_nm: float, fx_req_n: float, mz_req_nm: float,
@@ -136,32 +138,33 @@ class TorqueAllocator:
     ) -> AllocationResult:
         ap = self.params
         b = self._b
+        # The matrix products stay numpy's: BLAS rounds differently from Python arithmetic (fused
+        # multiply-adds), and the runs are reproducible bit for bit.
         b[1, :] = yaw_lever_arms(vp, steer_rad)
-        w1 = np.array([ap.w1_force_per_kn2, ap.w1_moment_per_knm2])
         ws = np.array([slip_weight(ap, s) for s in slip])
-        bw = b.T * w1
+        bw = b.T * self._w1
         h = bw @ b
-        h[np.diag_indices(4)] += ws
+        h[_DIAG] += ws
         target = np.array([fx_req_n, mz_req_nm]) * 1e-3
         g = bw @ target
         lo_n, hi_n = force_boxes(vp, mp, torque_limit_nm, wheel_speed, fz, mu)
         lo, hi = lo_n * 1e-3, hi_n * 1e-3
-        self._solver.update(q=-2.0 * g, l=lo, u=hi, Px=2.0 * h[_P_ROWS, _P_COLS])
-        res = self._solver.solve(raise_error=False)
-        status = int(res.info.status_val)
-        iters = int(res.info.iter)
-        x = res.x
-        fallback = status != _SOLVED or x is None or not np.all(np.isfinite(x))
+        qp = self._qp
+        qp.update(q=-2.0 * g, l=lo, u=hi, Px=2.0 * h[_P_ROWS, _P_COLS])
+        status, iters, x = qp.solve()
+        fallback = status != _SOLVED or x is None or not np.isfinite(x).all()
         if fallback:
             x = self.closed_form(h, g)
         x = np.minimum(np.maximum(x, lo), hi)
         f = x * 1e3
         t = f * vp.tyre_radius_m
         mz = float(b[1] @ f)
+        t0, t1, t2, t3 = t.tolist()
+        f0, f1, f2, f3 = f.tolist()
+        l0, l1, l2, l3 = lo_n.tolist()
+        u0, u1, u2, u3 = hi_n.tolist()
         return AllocationResult(
-            (float(t[0]), float(t[1]), float(t[2]), float(t[3])),
-            (float(f[0]), float(f[1]), float(f[2]), float(f[3])),
-            tuple(float(v) for v in lo_n), tuple(float(v) for v in hi_n),
+            (t0, t1, t2, t3), (f0, f1, f2, f3), (l0, l1, l2, l3), (u0, u1, u2, u3),
             status, iters, bool(fallback), mz, float(f.sum()),
         )
 

@@ -25,6 +25,7 @@ import osqp
 import scipy.sparse as sp
 
 from controller_svc.core.config import FeedforwardParams, MpcParams, VehicleParams
+from controller_svc.core.qp import FastOsqp
 from controller_svc.core.tyre_forces import GRAVITY_MPS2
 from controller_svc.core.vehicle_model import input_matrix, system_matrix
 
@@ -109,7 +110,10 @@ class DycMpc:
             verbose=False, polishing=False, warm_starting=True, max_iter=mp.osqp_max_iter,
             eps_abs=1e-4, eps_rel=1e-4, adaptive_rho_interval=25,
         )
+        self._qp = FastOsqp(self._solver)
         self._gamma = np.zeros((np_, 2, nc))
+        self._qw = np.tile(np.array([mp.q_sideslip, mp.q_yaw_rate]), np_)
+        self._diag = np.diag_indices(nc)
 
     def reset(self) -> None:
         self._solver.warm_start(x=np.zeros(self._nc + 2))
@@ -141,12 +145,11 @@ class DycMpc:
         gamma = self._gamma
         gamma[:] = 0.0
         gamma[self._g_k - 1, :, self._g_j] = vals
-        q_diag = np.array([mp.q_sideslip, mp.q_yaw_rate])
         ref = np.array([0.0, omega_ref])
         g2 = gamma.reshape(np_ * 2, nc)
-        qw = np.tile(q_diag, np_)
+        qw = self._qw
         h = (g2.T * qw) @ g2
-        h[np.diag_indices(nc)] += mp.r_yaw_moment_per_knm2
+        h[self._diag] += mp.r_yaw_moment_per_knm2
         err = (free - ref).reshape(-1)
         q_u = 2.0 * (g2.T @ (qw * err))
         q = np.concatenate([q_u, [0.0, 0.0]])
@@ -155,7 +158,7 @@ class DycMpc:
         ax = self._a_vals[self._a_order]
         beta_lim = math.atan(fp.sideslip_limit_factor_s2pm * mu * GRAVITY_MPS2)
         omega_lim = fp.yaw_limit_factor * mu * GRAVITY_MPS2 / v_x
-        lims = np.tile([beta_lim, omega_lim], np_)
+        lims = np.array([beta_lim, omega_lim] * np_)
         fr = free.reshape(-1)
         lo = np.empty(self._m)
         up = np.empty(self._m)
@@ -168,12 +171,11 @@ class DycMpc:
         up[4 * np_ : 4 * np_ + nc] = mmax
         lo[4 * np_ + nc :] = 0.0
         up[4 * np_ + nc :] = _INF
-        self._solver.update(q=q, l=lo, u=up, Px=px[self._p_order], Ax=ax)
-        res = self._solver.solve(raise_error=False)
-        status = int(res.info.status_val)
-        ok = status == _SOLVED and res.x is not None and bool(np.all(np.isfinite(res.x)))
-        mz = float(np.clip(res.x[0], -mmax, mmax)) * 1e3 if ok else 0.0
-        return MpcOutput(mz, status, int(res.info.iter), not ok)
+        self._qp.update(q=q, l=lo, u=up, Px=px[self._p_order], Ax=ax)
+        status, iters, x = self._qp.solve()
+        ok = status == _SOLVED and x is not None and bool(np.all(np.isfinite(x)))
+        mz = float(np.clip(x[0], -mmax, mmax)) * 1e3 if ok else 0.0
+        return MpcOutput(mz, status, iters, not ok)
 
 
 def _pattern_like(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> sp.csc_matrix:

@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from controller_svc.core.allocation import TorqueAllocator, motor_torque_limit, slip_weight
 from controller_svc.core.config import AllocationParams, MotorParams, VehicleParams
+from controller_svc.core.qp import QpResult
 
 VP, MP, AP = VehicleParams(), MotorParams(), AllocationParams()
 R = VP.tyre_radius_m
@@ -96,16 +97,8 @@ def test_feasible_requests_are_matched_within_1_percent(frac, fz, mu, slip, df, 
 
 def test_fallback_engages_when_solver_fails(monkeypatch):
     alloc = TorqueAllocator(AP)
-
-    class _Info:
-        status_val = 7  # OSQP_MAX_ITER_REACHED
-        iter = 1
-
-    class _Res:
-        info = _Info()
-        x = np.array([np.nan] * 4)
-
-    monkeypatch.setattr(alloc._solver, "solve", lambda raise_error=False: _Res())
+    # status 7: OSQP_MAX_ITER_REACHED
+    monkeypatch.setattr(alloc._qp, "solve", lambda: QpResult(7, 1, np.array([np.nan] * 4)))
     fz = (4000.0, 4000.0, 4000.0, 4000.0)
     ws = (70.0,) * 4
     res = alloc.solve(VP, MP, 1000.0, 3000.0, 1500.0, (0.0,) * 4, fz, (0.0,) * 4, ws, 0.9)

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from controller_svc.core import STRATEGIES, Controller, ControllerInputs, FaultFlags
 from controller_svc.core.config import ControllerParams
+from controller_svc.core.qp import QpResult
 from hil.core.types import CtrlMode, SteerModeRequest, Strategy
 
 DEG = math.pi / 180
@@ -162,15 +163,7 @@ def test_passive_applies_no_yaw_moment():
 
 def test_allocation_fallback_sets_fault_bit(monkeypatch):
     c = Controller(strategy="proposed")
-
-    class _Res:
-        class info:
-            status_val = 7
-            iter = 1
-
-        x = None
-
-    monkeypatch.setattr(c._strategy.allocator._solver, "solve", lambda raise_error=False: _Res())
+    monkeypatch.setattr(c._strategy.allocator._qp, "solve", lambda: QpResult(7, 1, None))
     cmd, tel = c.step(_inputs(), 0)
     assert tel.allocation_fallback and FaultFlags.ALLOCATION_FALLBACK in tel.fault_flags
     assert _in_limits(cmd)
