@@ -1,5 +1,6 @@
-"""Transport round-trip benchmark: one 8-byte frame ping-ponged between two processes over the loopback hub,
-against a raw TCP ping-pong of the same size between two processes on loopback in the same run.
+"""Transport round-trip benchmark: one 8-byte frame ping-ponged between two processes over the loopback hub
+and over the local bus, against a raw TCP ping-pong of the same size between two processes on loopback in
+the same run. Also a burst: the 7 + 4 frames of one lockstep cycle, 7 out and 4 back.
 vcan is measured too where the kernel has it (on a kernel without CAN it is reported as unavailable;
 under QEMU/TCG timing means nothing, so the guest is not used here).
 
@@ -14,7 +15,7 @@ import time
 
 import can
 
-from hil.bus import BusConfig, HubProcess, interface_exists, kernel_has_can, open_bus
+from hil.bus import BusConfig, HubProcess, LocalBrokerProcess, interface_exists, kernel_has_can, open_bus
 
 
 def free_port() -> int:
@@ -23,20 +24,24 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _echo_can(config: BusConfig, ready, n: int) -> None:
+def _echo_can(config: BusConfig, ready, n: int, burst_in: int, burst_out: int) -> None:
     with open_bus(config) as h:
         ready.set()
         for _ in range(n):
-            msg = h.bus.recv(10)
-            if msg is None:
-                return
-            h.bus.send(can.Message(arbitration_id=msg.arbitration_id + 1, data=msg.data, is_extended_id=False))
+            for _ in range(burst_in):
+                msg = h.bus.recv(10)
+                if msg is None:
+                    return
+            for k in range(burst_out):
+                h.bus.send(can.Message(arbitration_id=msg.arbitration_id + 1 + k, data=msg.data,
+                                       is_extended_id=False))
 
 
-def bench_can(config: BusConfig, n: int) -> list[float]:
+def bench_can(config: BusConfig, n: int, burst_in: int = 1, burst_out: int = 1) -> list[float]:
+    """Round trips of `burst_in` frames out and `burst_out` frames back (1/1: one frame ping-pong)."""
     ctx = mp.get_context("spawn")
     ready = ctx.Event()
-    peer = ctx.Process(target=_echo_can, args=(config, ready, n + 50))
+    peer = ctx.Process(target=_echo_can, args=(config, ready, n + 50, burst_in, burst_out))
     peer.start()
     try:
         ready.wait(20)
@@ -45,10 +50,11 @@ def bench_can(config: BusConfig, n: int) -> list[float]:
         with open_bus(config) as h:
             for i in range(n + 50):
                 t0 = time.perf_counter_ns()
-                h.bus.send(can.Message(arbitration_id=0x100, data=bytes([i & 0xFF] * 8), is_extended_id=False))
-                reply = h.bus.recv(5)
-                if reply is None:
-                    raise RuntimeError("no echo")
+                for _ in range(burst_in):
+                    h.bus.send(can.Message(arbitration_id=0x100, data=bytes([i & 0xFF] * 8), is_extended_id=False))
+                for _ in range(burst_out):
+                    if h.bus.recv(5) is None:
+                        raise RuntimeError("no echo")
                 if i >= 50:
                     rtts.append((time.perf_counter_ns() - t0) / 1e6)
         return rtts
@@ -114,6 +120,21 @@ def main() -> None:
     finally:
         hub.close()
     print(f"ratio hub/raw TCP p50: {hub_p50 / ref:.1f}")
+    channel = f"bench-{time.monotonic_ns()}"
+    broker = LocalBrokerProcess(channel)
+    try:
+        local = BusConfig(backend="local", channel=channel, autostart_hub=False)
+        local_p50 = summary("local bus (Unix socket)", bench_can(local, args.n))
+        print(f"ratio local/raw TCP p50: {local_p50 / ref:.1f}")
+        local_cycle = summary("local bus, 7 out + 4 back", bench_can(local, args.n, 7, 4))
+    finally:
+        broker.close()
+    hub = HubProcess("127.0.0.1", port)
+    try:
+        hub_cycle = summary("hub, 7 out + 4 back", bench_can(BusConfig(backend="hub", hub_port=port), args.n, 7, 4))
+    finally:
+        hub.close()
+    print(f"ratio of one lockstep cycle's transport, local/hub p50: {local_cycle / hub_cycle:.2f}")
     if kernel_has_can() and interface_exists("vcan0"):
         vcan_p50 = summary("socketcan vcan0", bench_can(BusConfig(backend="socketcan"), args.n))
         print(f"ratio vcan/raw TCP p50: {vcan_p50 / ref:.1f}")

@@ -1,4 +1,17 @@
-"""`hil controller run`: run the controller service on the bus."""
+"""`hil controller run`: run the controller service on the bus.
+
+With `--batch` (lockstep only) the process stays up across runs, as a controller PC on a HIL bench does, and
+takes its orders as JSON lines on standard input, answering each with one JSON line on standard output:
+
+- `{"id": ID, "arm": [ARGS...]}`: a fresh controller (strategy, parameters, monitor, log) from the same
+  `--strategy/--param/--params-file` arguments as the command line, answering the next cycle; reply
+  `{"id": ID, "armed": true}`;
+- `{"id": ID, "end": DIR}`: write the run's controller_log.npz and controller_summary.json to DIR; reply
+  `{"id": ID, "saved": DIR, ...summary}`.
+
+A request that cannot be carried out gets `{"id": ID, "error": "..."}` and changes nothing. End of input
+stops the service.
+"""
 
 from __future__ import annotations
 
@@ -21,13 +34,26 @@ from hil.run_files import write_run_files
 STRATEGIES = ("proposed", "dyn", "mpc", "passive")
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
+class _RequestParser(argparse.ArgumentParser):
+    """Parses a batch request's arguments; raises instead of exiting."""
+
+    def error(self, message):
+        raise ValueError(message)
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--strategy", default="proposed", choices=STRATEGIES,
                         help="control strategy (default proposed)")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="set a parameter before starting (repeatable), e.g. smc.reaching_gain_lambda_1ps=12")
     parser.add_argument("--params-file", metavar="JSON", help="load a saved parameter set into the working page")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_config_arguments(parser)
     parser.add_argument("--lockstep", action="store_true", help="the plant owns time: no deadline timer")
+    parser.add_argument("--batch", action="store_true",
+                        help="with --lockstep: stay up across runs, taking JSON-line orders on stdin (see module doc)")
     parser.add_argument("--deadline-ms", type=float, default=15.0,
                         help="real time: run a degraded cycle when no plant cycle came for this long (default 15)")
     parser.add_argument("--idle-timeout", type=float, metavar="S", help="exit after S seconds without a frame")
@@ -57,6 +83,8 @@ def build_store(args) -> ParameterStore:
 
 
 def run(args) -> int:
+    if args.batch:
+        return run_batch(args)
     try:
         strategy_class(args.strategy)
         store = build_store(args)
@@ -110,3 +138,85 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m controller_svc", description="Run the controller service.")
     add_arguments(parser)
     return run(parser.parse_args(argv))
+
+
+class _BatchRun:
+    """The controller of the current batch run and its log."""
+
+    def __init__(self, args):
+        self.request_parser = _RequestParser(prog="arm", add_help=False)
+        add_config_arguments(self.request_parser)
+        self.codec = load_codec()
+        self.node, self.log, self.strategy = None, CycleLog(), args.strategy
+
+    def build(self, argv: list[str]) -> tuple[ControllerNode, str]:
+        if not isinstance(argv, list) or not all(isinstance(a, str) for a in argv):
+            raise ValueError("arm wants a list of argument strings")
+        req = self.request_parser.parse_args(argv)
+        store = build_store(req)
+        return ControllerNode(Controller(store.snapshot(), req.strategy), self.codec, store), req.strategy
+
+    def arm(self, node: ControllerNode, strategy: str) -> None:
+        self.node, self.log, self.strategy = node, CycleLog(), strategy
+
+    def summary(self, backend: str) -> dict:
+        node = self.node
+        return {"strategy": self.strategy, "backend": backend,
+                "param_version": node.param_version if node else 0,
+                "degraded_cycles": node.degraded_cycles if node else 0, "cycles": node.cycles if node else 0}
+
+
+def _serve_batch_orders(service: ControllerService, batch: _BatchRun, backend: str, stop: threading.Event) -> None:
+    for line in sys.stdin:
+        if not line.strip():
+            continue
+        order_id = None
+        try:
+            order = json.loads(line)
+            if not isinstance(order, dict):
+                raise ValueError("an order is a JSON object")
+            order_id = order.get("id")
+            if "arm" in order:
+                node, strategy = batch.build(order["arm"])
+                with service.lock:  # between two cycles: the next one is the fresh controller's first
+                    service.node = node
+                    batch.arm(node, strategy)
+                reply = {"armed": True}
+            elif "end" in order:
+                with service.lock:  # the run's last cycle is logged before this writes
+                    summary = batch.summary(backend)
+                    write_run_files(order["end"], "controller", batch.log.arrays(), summary)
+                reply = {"saved": order["end"], **summary}
+            else:
+                raise ValueError("an order has 'arm' or 'end'")
+        except (ValueError, KeyError, TypeError, OSError) as exc:
+            reply = {"error": f"{type(exc).__name__}: {exc}"}
+        print(json.dumps({"id": order_id, **reply}), flush=True)
+    stop.set()
+
+
+def run_batch(args) -> int:
+    if not args.lockstep:
+        print("hil controller run: --batch needs --lockstep", file=sys.stderr)
+        return 2
+    batch = _BatchRun(args)
+    try:
+        initial, strategy = batch.build(["--strategy", args.strategy,
+                                         *(a for p in args.param for a in ("--param", p)),
+                                         *(["--params-file", args.params_file] if args.params_file else [])])
+        batch.arm(initial, strategy)
+        handle = open_bus(bus_config_from_args(args))
+    except (BusError, ValueError, KeyError) as exc:
+        print(f"hil controller run: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with handle:
+        service = ControllerService(handle.bus, initial, lockstep=True, on_cycle=lambda n: batch.log.add(n.last))
+        orders = threading.Thread(target=_serve_batch_orders, args=(service, batch, handle.backend, stop),
+                                  name="batch-orders", daemon=True)
+        print("READY", flush=True)
+        orders.start()
+        service.run(stop=stop)
+    return 0

@@ -6,6 +6,9 @@ once. In real time it also keeps a deadline timer: when no cycle arrives within 
 one (a dead or muted plant), it runs a degraded cycle on held inputs and keeps answering every 10 ms, so the
 plant and the bus see the controller flag DEGRADED within two cycles. In lockstep the plant owns time and
 the timer is off.
+
+`lock` is held while a cycle is stepped, answered and logged, so another thread (the batch orders of
+`hil controller run --batch`) can swap in a fresh `node` between runs without splitting a cycle.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from dataclasses import dataclass
 import can
 
 from controller_svc.node import ControllerNode
+from hil.bus import send_burst
 from hil.clock import Clock, MonotonicClock
 
 CYCLE_NS = 10_000_000
@@ -40,10 +44,11 @@ class ControllerService:
         self.deadline_ns = int(deadline_ms * 1e6)
         self.on_cycle = on_cycle
         self.stats = ControllerRunStats()
+        self.lock = threading.Lock()
 
     def _send(self, frames) -> None:
-        for frame_id, data in frames:
-            self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        send_burst(self.bus, [can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+                              for frame_id, data in frames])
         self.stats.frames_sent += len(frames)
         self.stats.cycles += 1
         if self.on_cycle is not None:
@@ -68,12 +73,14 @@ class ControllerService:
             if msg is not None:
                 last_rx = now
                 self.stats.frames_received += 1
-                frames = self.node.on_frame(msg.arbitration_id, bytes(msg.data), now)
-                if frames:
-                    self._send(frames)
-                    next_deadline = now + self.deadline_ns
+                with self.lock:
+                    frames = self.node.on_frame(msg.arbitration_id, bytes(msg.data), now)
+                    if frames:
+                        self._send(frames)
+                        next_deadline = now + self.deadline_ns
             elif not self.lockstep and next_deadline is not None and now >= next_deadline:
-                self._send(self.node.on_deadline(now))
+                with self.lock:
+                    self._send(self.node.on_deadline(now))
                 self.stats.deadline_cycles += 1
                 next_deadline += CYCLE_NS
         return self.stats

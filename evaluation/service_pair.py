@@ -1,23 +1,35 @@
-"""One run over the real service pair: a controller process and a plant process on a real bus.
+"""Runs over the real service pair: a controller process and a plant process on a real bus.
 
-`run_service_pair` starts `hil controller run` and `hil plant run` as separate processes on the same bus
-(vcan0 or the loopback hub, started here if needed), waits for the plant to finish the manoeuvre, stops the
-controller, and loads both logs into the same `RunResult` as `run_in_process` gives. In lockstep the two are
-bit-identical for the same configuration.
+`ServicePair` is a HIL bench: it starts `hil controller run --batch` and `hil plant run --batch` once, in
+lockstep, on one bus (by default a private local bus, started here; or vcan0 or the loopback hub), and runs
+manoeuvre after manoeuvre on them. For each run it arms a fresh controller, orders the manoeuvre, and loads
+both processes' logs into the same `RunResult` as `run_in_process` gives; the two are bit-identical for the
+same configuration. The processes and the broker are stopped, by PID, on close.
+
+`run_service_pair` is one run: on a `ServicePair` in lockstep, or, in real time, the two processes started
+for that run alone.
 """
 
 from __future__ import annotations
 
+import contextlib
+import itertools
+import json
+import os
+import queue
 import subprocess
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 import numpy as np
 
 from evaluation.runner import RunConfig, RunResult
-from hil.bus import BusConfig, open_bus
+from hil.bus import BrokerProcess, BusConfig, ensure_broker, open_bus, resolve_backend
 from hil.run_files import read_run_log, read_run_summary
+
+_PAIRS = itertools.count()
 
 
 def _plant_argv(config: RunConfig, out: Path, lockstep: bool) -> list[str]:
@@ -36,17 +48,173 @@ def _plant_argv(config: RunConfig, out: Path, lockstep: bool) -> list[str]:
     return argv
 
 
-def _controller_argv(config: RunConfig, out: Path, lockstep: bool) -> list[str]:
-    argv = ["--strategy", config.strategy, "--out", str(out), "--idle-timeout", "30"]
+def _controller_config_argv(config: RunConfig) -> list[str]:
+    argv = ["--strategy", config.strategy]
     for name, value in config.controller_params:
         argv += ["--param", f"{name}={value!r}"]
+    return argv
+
+
+def _controller_argv(config: RunConfig, out: Path, lockstep: bool) -> list[str]:
+    argv = [*_controller_config_argv(config), "--out", str(out), "--idle-timeout", "30"]
     if lockstep:
         argv.append("--lockstep")
     return argv
 
 
+def _result(config: RunConfig, out: Path) -> RunResult:
+    summary = read_run_summary(out, "plant")
+    log = read_run_log(out, "plant")
+    clog = read_run_log(out, "controller")
+    # The controller also answered the plant's final (FINISHED) frames; keep one row per plant sample.
+    n = len(log["t_s"])
+    clog = {k: v[:n] for k, v in clog.items()}
+    return RunResult(config=config, log=log, controller=clog, passed=summary["passed"],
+                     cone_strikes=summary["cone_strikes"], spun=summary["spun"], completed=summary["completed"],
+                     max_abs_beta_rad=float(np.radians(summary["max_abs_beta_deg"])), cycles=summary["stats"]["cycles"],
+                     extra={"plant_summary": summary, "off_course": summary["off_course"]})
+
+
+class ServiceError(RuntimeError):
+    """A service of the pair failed or stopped answering; the message carries its last words."""
+
+
+class _Service:
+    """A batch-mode service process: JSON orders on its stdin, JSON replies read by a thread from its stdout."""
+
+    def __init__(self, name: str, argv: list[str], stderr_path: Path):
+        self.name = name
+        self._stderr = stderr_path.open("w+")
+        self.proc = subprocess.Popen([sys.executable, "-m", *argv], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     stderr=self._stderr, text=True, bufsize=1)
+        self._lines: queue.Queue[str | None] = queue.Queue()
+        self._reader = threading.Thread(target=self._read, name=f"{name}-replies", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self._lines.put(line)
+        self._lines.put(None)
+
+    def last_words(self) -> str:
+        self._stderr.flush()
+        self._stderr.seek(0)
+        return self._stderr.read()[-2000:].strip()
+
+    def readline(self, timeout_s: float) -> str:
+        try:
+            line = self._lines.get(timeout=timeout_s)
+        except queue.Empty:
+            raise ServiceError(f"the {self.name} did not answer within {timeout_s:.0f} s") from None
+        if line is None:
+            self.proc.wait(5)
+            raise ServiceError(f"the {self.name} exited ({self.proc.returncode}): {self.last_words()}")
+        return line
+
+    def wait_ready(self, timeout_s: float) -> None:
+        line = self.readline(timeout_s)
+        if line.strip() != "READY":
+            raise ServiceError(f"the {self.name} did not start: {line.strip()} {self.last_words()}")
+
+    def order(self, order: dict, timeout_s: float) -> dict:
+        try:
+            self.proc.stdin.write(json.dumps(order) + "\n")
+            self.proc.stdin.flush()
+        except (BrokenPipeError, ValueError):
+            raise ServiceError(f"the {self.name} is gone: {self.last_words()}") from None
+        while True:
+            reply = json.loads(self.readline(timeout_s))
+            if reply.get("id") == order["id"]:
+                break
+        if "error" in reply:
+            raise ServiceError(f"the {self.name} refused {order}: {reply['error']}")
+        return reply
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        if self.proc.poll() is None:
+            with contextlib.suppress(BrokenPipeError):
+                self.proc.stdin.close()   # end of orders: the service stops by itself
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.terminate()
+                try:
+                    self.proc.wait(5)
+                except subprocess.TimeoutExpired:
+                    self.proc.kill()
+                    self.proc.wait()
+        self._reader.join(5)
+        self.proc.stdout.close()
+        self._stderr.close()
+
+
+class ServicePair:
+    """Controller and plant processes kept up across lockstep runs on one bus. Use as a context manager."""
+
+    def __init__(self, bus: BusConfig | None = None, *, timeout_s: float = 600.0,
+                 workdir: str | Path | None = None, start_timeout_s: float = 60.0):
+        if bus is None:
+            bus = BusConfig(backend="local", channel=f"pair-{os.getpid()}-{next(_PAIRS)}")
+        self.bus = bus
+        self.backend = resolve_backend(bus)
+        self.timeout_s = timeout_s
+        self.runs = 0
+        self._tmp = tempfile.TemporaryDirectory(prefix="hil-pair-", dir=workdir)
+        self.dir = Path(self._tmp.name)
+        self._broker: BrokerProcess | None = None
+        self._services: list[_Service] = []
+        try:
+            self._broker = ensure_broker(bus)
+            common = ["--lockstep", "--batch", "--bus", self.backend, "--channel", bus.channel,
+                      "--hub-host", bus.hub_host, "--hub-port", str(bus.hub_port), "--no-autostart-hub"]
+            self.controller = self._start("controller", ["controller_svc", *common])
+            self.plant = self._start("plant", ["plant_svc", *common])
+            self.controller.wait_ready(start_timeout_s)
+            self.plant.wait_ready(start_timeout_s)
+        except BaseException:
+            self.close()
+            raise
+
+    def _start(self, name: str, argv: list[str]) -> _Service:
+        service = _Service(name, argv, self.dir / f"{name}.stderr")
+        self._services.append(service)
+        return service
+
+    def run(self, config: RunConfig) -> RunResult:
+        self.runs += 1
+        run_id = f"run{self.runs}"
+        out = self.dir / run_id
+        self.controller.order({"id": run_id, "arm": _controller_config_argv(config)}, 30)
+        self.plant.order({"id": run_id, "run": _plant_argv(config, out, False)}, self.timeout_s)
+        self.controller.order({"id": run_id, "end": str(out)}, 30)
+        try:
+            return _result(config, out)
+        finally:
+            for f in out.glob("*"):
+                f.unlink()
+            out.rmdir()
+
+    def close(self) -> None:
+        for service in reversed(self._services):
+            service.close()
+        self._services.clear()
+        if self._broker is not None:
+            self._broker.close()
+            self._broker = None
+        self._tmp.cleanup()
+
+    def __enter__(self) -> ServicePair:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def run_service_pair(config: RunConfig, *, bus: BusConfig | None = None, lockstep: bool = True,
                      timeout_s: float = 600.0, workdir: str | Path | None = None) -> RunResult:
+    if lockstep:
+        with ServicePair(bus, timeout_s=timeout_s, workdir=workdir) as pair:
+            return pair.run(config)
     bus = bus or BusConfig()
     with open_bus(bus) as handle:  # starts the hub when needed, and keeps it up for both processes
         common = ["--bus", handle.backend, "--channel", bus.channel, "--hub-host", bus.hub_host,
@@ -72,13 +240,4 @@ def run_service_pair(config: RunConfig, *, bus: BusConfig | None = None, lockste
                 except subprocess.TimeoutExpired:
                     controller.kill()
                     controller.communicate()
-            summary = read_run_summary(out, "plant")
-            log = read_run_log(out, "plant")
-            clog = read_run_log(out, "controller")
-    # The controller also answered the plant's final (FINISHED) frames; keep one row per plant sample.
-    n = len(log["t_s"])
-    clog = {k: v[:n] for k, v in clog.items()}
-    return RunResult(config=config, log=log, controller=clog, passed=summary["passed"],
-                     cone_strikes=summary["cone_strikes"], spun=summary["spun"], completed=summary["completed"],
-                     max_abs_beta_rad=float(np.radians(summary["max_abs_beta_deg"])), cycles=summary["stats"]["cycles"],
-                     extra={"plant_summary": summary, "off_course": summary["off_course"]})
+            return _result(config, out)

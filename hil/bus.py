@@ -1,7 +1,9 @@
 """Bus backends, chosen by configuration, with one python-can `BusABC` code path above them.
 
 - `socketcan`: a kernel CAN interface (default `vcan0`);
-- `hub`: the loopback hub (`hil.hub`), started on demand when nothing answers on its port;
+- `hub`: the loopback hub (`hil.hub`, python-can-remote), started on demand when nothing answers on its port;
+- `local`: SocketCAN frame records over a Unix-domain socket (`hil.localbus`), started on demand: the
+  fast path for lockstep on one machine;
 - `virtual`: python-can's in-process bus, for single-process runs and tests;
 - `auto`: socketcan when the interface exists and the kernel has CAN, else the hub.
 """
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 
 import can
 
+from hil import localbus
 from hil.hub import DEFAULT_HOST, DEFAULT_PORT, hub_reachable, hub_url, is_loopback
 
 
@@ -60,24 +63,24 @@ def resolve_backend(config: BusConfig) -> str:
     return "socketcan" if kernel_has_can() and interface_exists(config.channel) else "hub"
 
 
-class HubProcess:
-    """A hub this process started; stopped (by its PID) on close."""
+class BrokerProcess:
+    """A bus broker (the hub or the local bus) this process started; stopped by its PID on close."""
 
-    def __init__(self, host: str, port: int, timeout_s: float = 10.0):
-        self.proc = subprocess.Popen([sys.executable, "-m", "hil.hub", "--host", host, "--port", str(port)],
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.PIPE)
+    def __init__(self, argv: list[str], reachable: Callable[[], bool], where: str, timeout_s: float = 10.0):
+        # A broker that reads its stdin as a lifeline (the local bus) exits when this process dies.
+        self.proc = subprocess.Popen([sys.executable, "-m", *argv], stdin=subprocess.PIPE,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         deadline = time.monotonic() + timeout_s
-        while not hub_reachable(host, port):
+        while not reachable():
             if self.proc.poll() is not None:
                 err = self.proc.stderr.read().decode(errors="replace").strip()
-                if hub_reachable(host, port):
+                if reachable():
                     break  # another process won the race to start it
-                raise BusError(f"the CAN hub did not start on {host}:{port}: {err or 'exited'}")
+                raise BusError(f"the CAN bus broker did not start at {where}: {err or 'exited'}")
             if time.monotonic() > deadline:
                 self.close()
-                raise BusError(f"the CAN hub did not answer on {host}:{port} within {timeout_s:.0f} s")
-            time.sleep(0.05)
+                raise BusError(f"the CAN bus broker did not answer at {where} within {timeout_s:.0f} s")
+            time.sleep(0.02)
 
     @property
     def pid(self) -> int:
@@ -91,8 +94,26 @@ class HubProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(5)
-        if self.proc.stderr:
-            self.proc.stderr.close()
+        for pipe in (self.proc.stdin, self.proc.stderr):
+            if pipe:
+                pipe.close()
+
+
+class HubProcess(BrokerProcess):
+    """The loopback python-can-remote hub, started here."""
+
+    def __init__(self, host: str, port: int, timeout_s: float = 10.0):
+        super().__init__(["hil.hub", "--host", host, "--port", str(port)], lambda: hub_reachable(host, port),
+                         f"{host}:{port}", timeout_s)
+
+
+class LocalBrokerProcess(BrokerProcess):
+    """The local bus broker for `channel`, started here."""
+
+    def __init__(self, channel: str, timeout_s: float = 10.0):
+        super().__init__(["hil.localbus", "--channel", channel, "--stdin-lifeline"],
+                         lambda: localbus.broker_reachable(channel),
+                         str(localbus.socket_path(channel)), timeout_s)
 
 
 def _open_socketcan(config: BusConfig) -> can.BusABC:
@@ -114,6 +135,13 @@ def _open_hub(config: BusConfig) -> can.BusABC:
                        f"{exc}; start it with `hil bus up`") from exc
 
 
+def _open_local(config: BusConfig) -> can.BusABC:
+    try:
+        return localbus.LocalBus(config.channel)
+    except (ValueError, can.CanError) as exc:
+        raise BusError(str(exc)) from exc
+
+
 def _open_virtual(config: BusConfig) -> can.BusABC:
     return can.Bus(interface="virtual", channel=config.channel)
 
@@ -121,6 +149,7 @@ def _open_virtual(config: BusConfig) -> can.BusABC:
 BACKENDS: dict[str, Callable[[BusConfig], can.BusABC]] = {
     "socketcan": _open_socketcan,
     "hub": _open_hub,
+    "local": _open_local,
     "virtual": _open_virtual,
 }
 
@@ -128,7 +157,7 @@ BACKENDS: dict[str, Callable[[BusConfig], can.BusABC]] = {
 class BusHandle:
     """An open bus and whatever was started for it. Use as a context manager."""
 
-    def __init__(self, bus: can.BusABC, backend: str, hub: HubProcess | None = None):
+    def __init__(self, bus: can.BusABC, backend: str, hub: BrokerProcess | None = None):
         self.bus = bus
         self.backend = backend
         self.hub = hub
@@ -147,14 +176,29 @@ class BusHandle:
         self.close()
 
 
+def ensure_broker(config: BusConfig) -> BrokerProcess | None:
+    """Start the broker the configured backend needs (hub or local bus) when none answers and autostart is
+    on; returns the process started here, or None. Does not connect, so it adds no reader to the bus."""
+    backend = resolve_backend(config)
+    if not config.autostart_hub:
+        return None
+    if backend == "hub" and not hub_reachable(config.hub_host, config.hub_port):
+        if not is_loopback(config.hub_host):
+            raise BusError(f"hub host {config.hub_host!r} is not a loopback address")
+        return HubProcess(config.hub_host, config.hub_port)
+    if backend == "local" and not localbus.broker_reachable(config.channel):
+        try:
+            localbus.socket_path(config.channel)
+        except ValueError as exc:
+            raise BusError(str(exc)) from exc
+        return LocalBrokerProcess(config.channel)
+    return None
+
+
 def open_bus(config: BusConfig | None = None) -> BusHandle:
     config = config or BusConfig()
     backend = resolve_backend(config)
-    hub = None
-    if backend == "hub" and config.autostart_hub and not hub_reachable(config.hub_host, config.hub_port):
-        if not is_loopback(config.hub_host):
-            raise BusError(f"hub host {config.hub_host!r} is not a loopback address")
-        hub = HubProcess(config.hub_host, config.hub_port)
+    hub = ensure_broker(config)
     try:
         bus = BACKENDS[backend](config)
     except BaseException:
@@ -164,15 +208,26 @@ def open_bus(config: BusConfig | None = None) -> BusHandle:
     return BusHandle(bus, backend, hub)
 
 
+def send_burst(bus: can.BusABC, msgs: list[can.Message]) -> None:
+    """Send a cycle's frames in order: in one write where the bus can (the local bus), else one by one."""
+    burst = getattr(bus, "send_burst", None)
+    if burst is not None:
+        burst(msgs)
+    else:
+        for msg in msgs:
+            bus.send(msg)
+
+
 def add_bus_arguments(parser) -> None:
     """The bus options every command that touches the bus takes."""
     parser.add_argument("--bus", default="auto", choices=["auto", *BACKENDS],
                         help="bus backend (default auto: socketcan if the interface exists, else the hub)")
-    parser.add_argument("--channel", default="vcan0", help="socketcan interface or virtual channel (default vcan0)")
+    parser.add_argument("--channel", default="vcan0",
+                        help="socketcan interface, local bus name or socket path, or virtual channel (default vcan0)")
     parser.add_argument("--hub-host", default=DEFAULT_HOST, help=f"hub address (default {DEFAULT_HOST})")
     parser.add_argument("--hub-port", type=int, default=DEFAULT_PORT, help=f"hub port (default {DEFAULT_PORT})")
     parser.add_argument("--no-autostart-hub", action="store_true",
-                        help="fail instead of starting a hub when none answers")
+                        help="fail instead of starting a hub or local broker when none answers")
 
 
 def bus_config_from_args(args) -> BusConfig:

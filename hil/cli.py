@@ -7,12 +7,12 @@ import json
 import sys
 import time
 
-from hil import exchange, hub
+from hil import exchange, hub, localbus
 from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 
 
 def _cmd_bus_up(args) -> int:
-    return hub.run(args)
+    return localbus.run(args) if args.bus == "local" else hub.run(args)
 
 
 def _cmd_bus_monitor(args) -> int:
@@ -87,7 +87,7 @@ def _cmd_bus_dump(args) -> int:
     except (BusError, ValueError) as exc:
         print(f"hil bus dump: {exc}", file=sys.stderr)
         return 2
-    name = args.channel if handle.backend != "hub" else "hub0"
+    name = "hub0" if handle.backend == "hub" else args.channel if "/" not in args.channel else "local0"
     end = None if args.duration is None else time.monotonic() + args.duration
     count = 0
     out = sys.stdout
@@ -168,9 +168,17 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Work with the CAN bus.")
     bsub = bus.add_subparsers(dest="bus_command", required=True, metavar="SUBCOMMAND")
 
-    b_up = bsub.add_parser("up", help="run the loopback CAN hub in the foreground",
-                           description="Run the loopback CAN hub (python-can-remote over a virtual bus).")
+    b_up = bsub.add_parser("up", help="run the loopback CAN hub or the local bus broker in the foreground",
+                           description="Run a bus broker: the loopback CAN hub (python-can-remote over a virtual "
+                                       "bus, TCP on 127.0.0.1) or the local bus (SocketCAN frame records over a "
+                                       "Unix-domain socket, the fast path for lockstep).")
+    b_up.add_argument("--bus", default="hub", choices=["hub", "local"], help="which broker (default hub)")
     hub.add_arguments(b_up)
+    b_up.add_argument("--channel", default="vcan0",
+                      help="local bus: name or socket path (default vcan0)")
+    b_up.add_argument("--max-backlog", type=int, default=localbus.DEFAULT_MAX_BACKLOG_FRAMES, metavar="FRAMES",
+                      help="local bus: frames held for a slow reader before its frames drop "
+                           f"(default {localbus.DEFAULT_MAX_BACKLOG_FRAMES})")
     b_up.set_defaults(func=_cmd_bus_up)
 
     b_mon = bsub.add_parser("monitor", help="live table of frames, rates, signals and E2E errors",

@@ -1,4 +1,11 @@
-"""`hil plant run`: run the plant service on the bus for one manoeuvre."""
+"""`hil plant run`: run the plant service on the bus for one manoeuvre, or for many with `--batch`.
+
+With `--batch` (lockstep only) the process stays up and runs manoeuvres as they are ordered, one JSON line
+each on standard input: `{"id": ID, "run": [ARGS...]}`, where ARGS are this command's manoeuvre options and
+`--out`/`--command-timeout` (for example `["--manoeuvre", "hdlc", "--speed", "90", "--out", "/tmp/r1"]`). Each
+run answers with one JSON line on standard output, `{"id": ID, ...summary}`, after its files are written, or
+`{"id": ID, "error": "..."}` when the order is malformed. End of input ends the process.
+"""
 
 from __future__ import annotations
 
@@ -35,6 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
     parser.add_argument("--lockstep", action="store_true",
                         help="virtual time: wait for each answer (default: real time)")
+    parser.add_argument("--batch", action="store_true",
+                        help="with --lockstep: stay up and run the manoeuvres ordered as JSON lines on stdin "
+                             "(see module doc)")
     parser.add_argument("--cycles", type=int, help="stop after this many cycles")
     parser.add_argument("--command-timeout", type=int, default=3, metavar="CYCLES",
                         help="hold the last command this many cycles, then go safe (default 3)")
@@ -65,7 +75,24 @@ def build_node(args) -> PlantNode:
     return node
 
 
+class _RequestParser(argparse.ArgumentParser):
+    """Parses a batch order's arguments; raises instead of exiting."""
+
+    def error(self, message):
+        raise ValueError(message)
+
+
+def _summary(args, node: PlantNode, stats, backend: str) -> dict:
+    status = node.plant.course_status()
+    return {"manoeuvre": args.manoeuvre, "passed": status.passed, "completed": status.completed,
+            "cone_strikes": status.cone_strikes, "spun": status.spun, "off_course": status.off_course,
+            "max_abs_beta_deg": float(np.degrees(status.max_abs_beta_rad)), "t_s": status.t_s,
+            "lockstep": args.lockstep, "backend": backend, "stats": asdict(stats)}
+
+
 def run(args) -> int:
+    if args.batch:
+        return run_batch(args)
     try:
         node = build_node(args)
         mute = _mute_window(args.mute)
@@ -79,14 +106,61 @@ def run(args) -> int:
     with handle:
         service = PlantService(handle.bus, node, lockstep=args.lockstep, mute=mute)
         stats = service.run(max_cycles=args.cycles, stop=stop)
-    status = node.plant.course_status()
-    summary = {"manoeuvre": args.manoeuvre, "passed": status.passed, "completed": status.completed,
-               "cone_strikes": status.cone_strikes, "spun": status.spun, "off_course": status.off_course,
-               "max_abs_beta_deg": float(np.degrees(status.max_abs_beta_rad)), "t_s": status.t_s,
-               "lockstep": args.lockstep, "backend": handle.backend, "stats": asdict(stats)}
+    summary = _summary(args, node, stats, handle.backend)
     if args.out:
         write_run_files(args.out, "plant", node.log(), summary)
     print(json.dumps(summary))
+    return 0
+
+
+def _drain(bus) -> int:
+    n = 0
+    while bus.recv(0) is not None:
+        n += 1
+    return n
+
+
+def run_batch(args) -> int:
+    if not args.lockstep:
+        print("hil plant run: --batch needs --lockstep", file=sys.stderr)
+        return 2
+    order_parser = _RequestParser(prog="run", add_help=False)
+    add_run_arguments(order_parser)
+    order_parser.add_argument("--out")
+    order_parser.add_argument("--command-timeout", type=int, default=3)
+    try:
+        handle = open_bus(bus_config_from_args(args))
+    except (BusError, ValueError) as exc:
+        print(f"hil plant run: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with handle:
+        print("READY", flush=True)
+        for line in sys.stdin:
+            if stop.is_set():
+                break
+            if not line.strip():
+                continue
+            order_id = None
+            try:
+                order = json.loads(line)
+                order_id = order.get("id") if isinstance(order, dict) else None
+                if not isinstance(order, dict) or not isinstance(order.get("run"), list):
+                    raise ValueError('an order is {"id": ..., "run": [ARGS...]}')
+                req = order_parser.parse_args([str(a) for a in order["run"]])
+                req.lockstep, req.batch, req.mute = True, True, None
+                node = build_node(req)
+            except (ValueError, KeyError, TypeError) as exc:
+                print(json.dumps({"id": order_id, "error": f"{type(exc).__name__}: {exc}"}), flush=True)
+                continue
+            stale = _drain(handle.bus)
+            stats = PlantService(handle.bus, node, lockstep=True).run(stop=stop)
+            summary = {**_summary(req, node, stats, handle.backend), "stale_frames_drained": stale}
+            if req.out:
+                write_run_files(req.out, "plant", node.log(), summary)
+            print(json.dumps({"id": order_id, **summary}), flush=True)
     return 0
 
 

@@ -8,7 +8,8 @@ Built from a bus, a clock and a `PlantNode` (DESIGN.md section 10, rule 3). Two 
   after receipt, as on a real-time PC, without spinning a 1 kHz loop on a shared laptop core);
 - **lockstep**: virtual time. After sending cycle k the plant waits for the controller's answer to k
   (CTRL_STATUS echoing k), applies it from the interval's first step, and only then computes cycle k+1.
-  It runs as fast as the CPU allows and is deterministic.
+  It runs as fast as the CPU allows and is deterministic. The answer to the final frames is awaited as well,
+  so a plant that runs several manoeuvres on one bus (`hil plant run --batch`) starts each with a quiet bus.
 
 A run ends when the manoeuvre finishes (course completed or time budget spent), after `max_cycles`, or
 when `stop` is set; the last frames carry PlantMode FINISHED.
@@ -23,6 +24,7 @@ from dataclasses import dataclass, field
 
 import can
 
+from hil.bus import send_burst
 from hil.clock import Clock, MonotonicClock, RateKeeper
 from hil.core.types import PlantMode
 from plant_svc.node import PlantNode
@@ -65,8 +67,8 @@ class PlantService:
         if self.mute(self.node.cycle):
             self.stats.muted_cycles += 1
             return
-        for frame_id, data in frames:
-            self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        send_burst(self.bus, [can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+                              for frame_id, data in frames])
         self.stats.frames_sent += len(frames)
 
     def _receive(self, timeout_s: float, interval_start_ns: int | None) -> bool:
@@ -122,18 +124,20 @@ class PlantService:
             cycle = node.cycle
             if self.on_cycle is not None:
                 self.on_cycle(node)
-            if node.finished or (max_cycles is not None and self.stats.cycles >= max_cycles) or (
-                    stop is not None and stop.is_set()):
-                break
+            last = node.finished or (max_cycles is not None and self.stats.cycles >= max_cycles) or (
+                stop is not None and stop.is_set())
             if self.lockstep:
+                # The answer to the last frames is awaited too, so none is left on the bus for the next run.
                 deadline = self.clock.now_ns() + self.reply_timeout_ns
                 while node.last_echo != cycle % 65536 and self.clock.now_ns() < deadline:
                     self._receive(0.05, None)
                 if node.last_echo == cycle % 65536:
-                    self.stats.answered_cycles += 1
-                else:
+                    self.stats.answered_cycles += not last
+                elif not last:
                     self.stats.lockstep_timeouts += 1
-            else:
+            if last:
+                break
+            if not self.lockstep:
                 interval_start = self.clock.now_ns()
                 while (remaining := rate.time_to_deadline_ns()) > RateKeeper.SPIN_NS:
                     self._receive((remaining - RateKeeper.SPIN_NS) / 1e9, interval_start)

@@ -1,0 +1,112 @@
+"""The persistent service pair (a HIL bench): many lockstep runs on one controller and one plant process,
+each identical to its in-process run, and clear refusals of bad orders that leave the pair working."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from evaluation.runner import RunConfig, run_in_process
+from evaluation.service_pair import ServiceError, ServicePair
+from hil import localbus
+from hil.bus import LocalBrokerProcess
+from tests.conftest import ROOT
+
+pytestmark = pytest.mark.slow
+
+
+def assert_identical(a, b):
+    assert a.log.keys() == b.log.keys()
+    for key in a.log:
+        assert np.array_equal(a.log[key], b.log[key]), f"plant {key} differs"
+    for key in b.controller:
+        assert np.array_equal(a.controller[key], b.controller[key]), f"controller {key} differs"
+
+
+def test_one_pair_runs_many_configurations_each_identical_to_its_in_process_run():
+    configs = [
+        RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="proposed", seed=3),
+        RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="passive", seed=3),
+        RunConfig(manoeuvre="slalom", speed_kmh=50, strategy="mpc", seed=1, mu_est_bias=-0.1),
+        RunConfig(manoeuvre="hdlc", speed_kmh=70, strategy="dyn", seed=0, mass_kg=2030.0),
+        RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="proposed", seed=3,
+                  controller_params=(("smc.reaching_gain_lambda_1ps", 14.0),)),
+        RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="proposed", seed=3),  # the first again, after others
+    ]
+    with ServicePair() as pair:
+        results = [pair.run(c) for c in configs]
+        socket = localbus.socket_path(pair.bus.channel)
+        pids = [s.proc.pid for s in pair._services] + [pair._broker.pid]
+    for config, result in zip(configs, results, strict=True):
+        assert result.cycles > 300
+        assert_identical(result, run_in_process(config))
+    assert_identical(results[0], results[-1])  # no state leaks from one run into the next
+    assert not np.array_equal(results[0].log["y_m"], results[4].log["y_m"]), "the parameter order took effect"
+    assert not socket.exists()
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
+def test_a_refused_order_is_reported_and_the_pair_keeps_working():
+    good = RunConfig(manoeuvre="hdlc", speed_kmh=50, strategy="proposed", seed=0)
+    with ServicePair() as pair:
+        with pytest.raises(ServiceError, match=r"no\.such\.param"):
+            pair.run(RunConfig(manoeuvre="hdlc", speed_kmh=50, controller_params=(("no.such.param", 1.0),)))
+        with pytest.raises(ServiceError, match="out of range"):
+            pair.run(RunConfig(manoeuvre="hdlc", speed_kmh=50,
+                               controller_params=(("smc.reaching_gain_lambda_1ps", 150.0),)))
+        result = pair.run(good)
+    assert_identical(result, run_in_process(good))
+
+
+def _batch(module, channel, lines):
+    proc = subprocess.run([sys.executable, "-m", module, "--lockstep", "--batch", "--bus", "local", "--channel",
+                           channel, "--no-autostart-hub"], cwd=ROOT, input="".join(lines), capture_output=True,
+                          text=True, timeout=60)
+    replies = [json.loads(x) for x in proc.stdout.splitlines()[1:]]
+    assert proc.stdout.splitlines()[0] == "READY", proc.stderr
+    return proc.returncode, replies
+
+
+def test_batch_services_answer_malformed_orders_with_errors_and_exit_cleanly_at_end_of_input(tmp_path):
+    channel = str(tmp_path / "b.sock")
+    broker = LocalBrokerProcess(channel)
+    try:
+        rc, replies = _batch("plant_svc", channel, [
+            "not json\n",
+            '{"id": 1, "run": ["--manoeuvre", "nope"]}\n',
+            '{"id": 2, "run": "--speed 50"}\n',
+            '{"id": 3, "run": ["--speed", "fast"]}\n',
+        ])
+        assert rc == 0
+        assert [r["id"] for r in replies] == [None, 1, 2, 3]
+        assert all("error" in r for r in replies)
+        assert "invalid choice" in replies[1]["error"] and "fast" in replies[3]["error"]
+
+        rc, replies = _batch("controller_svc", channel, [
+            '{"id": "a", "arm": ["--strategy", "bogus"]}\n',
+            '{"id": "b", "arm": ["--param", "nope=1"]}\n',
+            '{"id": "c"}\n',
+            '[1, 2]\n',
+            '{"id": "d", "arm": ["--strategy", "dyn"]}\n',
+            f'{{"id": "e", "end": "{tmp_path / "out"}"}}\n',
+        ])
+        assert rc == 0
+        assert [r["id"] for r in replies] == ["a", "b", "c", None, "d", "e"]
+        assert all("error" in r for r in replies[:4])
+        assert replies[4] == {"id": "d", "armed": True}
+        assert replies[5]["strategy"] == "dyn" and replies[5]["cycles"] == 0
+        assert (tmp_path / "out" / "controller_log.npz").exists()
+    finally:
+        broker.close()
+
+
+@pytest.mark.parametrize("module", ["plant_svc", "controller_svc"])
+def test_batch_needs_lockstep(module):
+    proc = subprocess.run([sys.executable, "-m", module, "--batch", "--bus", "virtual"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--batch needs --lockstep" in proc.stderr
