@@ -250,3 +250,20 @@ def test_one_pass_encode_matches_cantools_encoding(case):
     reference = bytearray(message.encode({**values, spec.counter_signal: 0, spec.crc_signal: 0}, strict=True))
     reference[0] = e2e_crc(spec.data_id, reference[1:])
     assert data == bytes(reference)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.sampled_from(PROTECTED), st.lists(st.tuples(st.binary(min_size=8, max_size=8), st.booleans()), max_size=12))
+def test_one_pass_receive_matches_the_cantools_path(spec, frames):
+    """The hot-path receiver (unpack, range check, scaling in one pass) must give exactly what decoding through
+    cantools gives: the same status, values and counter state for any bytes, good CRC or not."""
+    fast = RxMonitor(load_codec(), [spec.name])
+    slow = RxMonitor(load_codec(), [spec.name])
+    slow._decoders = {}
+    for raw, fix_crc in frames:
+        data = bytearray(raw[: spec.length])
+        if fix_crc:
+            data[0] = e2e_crc(spec.data_id, data[1:])
+        a, b = fast.feed(spec.frame_id, bytes(data), 0), slow.feed(spec.frame_id, bytes(data), 0)
+        assert (a.status, a.values) == (b.status, b.values)
+        assert fast.states[spec.name].last_counter == slow.states[spec.name].last_counter

@@ -21,7 +21,7 @@ from enum import Enum
 
 from cantools.database.can import Database, Message
 
-from .e2e import COUNTER_MODULO, counter_delta, e2e_crc
+from .e2e import COUNTER_MODULO, counter_delta, e2e_crc, e2e_crc_from, e2e_crc_seed
 
 MAX_CONSECUTIVE_BAD = 5
 TIMEOUT_PERIODS = 10
@@ -168,11 +168,11 @@ class Codec:
             spec = self.specs[m.name]
             if m.name not in self.layouts or (spec.protected and m.get_signal_by_name(spec.crc_signal).start != 0):
                 continue
-            fields = tuple((sig.name, sig.minimum, sig.maximum, sig.offset, sig.scale,
-                            m.get_signal_by_name(sig.name).start, (1 << m.get_signal_by_name(sig.name).length) - 1,
-                            sig.unit) for sig in spec.signals)
+            fields = tuple((sig.name, sig.minimum, sig.maximum, sig.minimum - 1e-9, sig.maximum + 1e-9, sig.offset,
+                            sig.scale, m.get_signal_by_name(sig.name).start,
+                            (1 << m.get_signal_by_name(sig.name).length) - 1, sig.unit) for sig in spec.signals)
             counter_start = m.get_signal_by_name(spec.counter_signal).start if spec.protected else None
-            self._fast[m.name] = (spec, fields, counter_start, m.length)
+            self._fast[m.name] = (spec, fields, counter_start, m.length, e2e_crc_seed(spec.data_id))
 
     def spec(self, name: str) -> MessageSpec:
         try:
@@ -229,17 +229,18 @@ class Codec:
             data[0] = e2e_crc(spec.data_id, data[1:])
         return spec.frame_id, bytes(data), saturated
 
-    def _encode_fast(self, name, values, saturate, spec, fields, counter_start, length):
+    def _encode_fast(self, name, values, saturate, spec, fields, counter_start, length, crc_seed):
         """Validation, scaling and packing in one pass over the signals (the hot path of both nodes)."""
         word = 0
         saturated = False
-        for sname, lo, hi, offset, scale, start, mask, unit in fields:
-            value = values.get(sname)
+        get = values.get
+        for sname, lo, hi, lo_tol, hi_tol, offset, scale, start, mask, unit in fields:
+            value = get(sname)
             if value is None:
                 raise EncodeError(f"{name}: signal {sname} missing")
-            if not math.isfinite(value):
-                raise EncodeError(f"{name}.{sname}: non-finite value {value!r}")
-            if not lo - 1e-9 <= value <= hi + 1e-9:
+            if not lo_tol <= value <= hi_tol:  # NaN and infinities fail this too
+                if not math.isfinite(value):
+                    raise EncodeError(f"{name}.{sname}: non-finite value {value!r}")
                 if not saturate:
                     raise EncodeError(f"{name}.{sname} = {value!r} {unit} is outside [{lo}, {hi}]")
                 value = min(max(value, lo), hi)
@@ -249,10 +250,9 @@ class Codec:
             counter = self._tx_counter[name]
             self._tx_counter[name] = (counter + 1) % COUNTER_MODULO
             word |= counter << counter_start
-        data = bytearray(word.to_bytes(length, "little"))
-        if counter_start is not None:
-            data[0] = e2e_crc(spec.data_id, data[1:])
-        return spec.frame_id, bytes(data), saturated
+            # The CRC is byte 0, still zero here; it covers bytes 1..n-1.
+            word |= e2e_crc_from(crc_seed, (word >> 8).to_bytes(length - 1, "little"))
+        return spec.frame_id, word.to_bytes(length, "little"), saturated
 
 
 @dataclass(kw_only=True)
@@ -292,8 +292,20 @@ class RxMonitor:
         self.states: dict[str, MessageState] = {n: MessageState(spec=codec.spec(n)) for n in names}
         self._by_id = {codec.spec(n).frame_id: self.states[n] for n in names}
         self._messages = {n: codec._messages[n] for n in names}
+        self._decoders = {n: self._decoder(codec, codec.spec(n)) for n in names if n in codec.layouts}
         self.unknown_id = 0
         self.unwatched = 0
+
+    @staticmethod
+    def _decoder(codec: Codec, spec: MessageSpec) -> tuple:
+        """Per message: (CRC seed, the signals' bit fields with their raw range and scaling, the counter's
+        bit field), so `_check` unpacks, range-checks and scales in one pass over the frame's integer."""
+        bits = {name: (start, length, mask, signed)
+                for name, start, length, mask, signed in codec.layouts[spec.name].fields}
+        fields = tuple((sig.name, *bits[sig.name], sig.raw_min, sig.raw_max, sig.scale, sig.offset)
+                       for sig in spec.signals)
+        counter = bits[spec.counter_signal] if spec.protected else None
+        return e2e_crc_seed(spec.data_id), fields, counter
 
     def feed(self, frame_id: int, data: bytes | bytearray, t_ns: int) -> RxResult:
         state = self._by_id.get(frame_id)
@@ -320,13 +332,35 @@ class RxMonitor:
     def _check(self, state: MessageState, spec: MessageSpec, data) -> tuple[RxStatus, dict | None]:
         if len(data) != spec.length:
             return RxStatus.DLC, None
+        decoder = self._decoders.get(spec.name)
+        if decoder is None:
+            return self._check_slow(state, spec, data)
+        crc_seed, fields, counter_bits = decoder
+        if spec.protected and e2e_crc_from(crc_seed, data[1:]) != data[0]:
+            return RxStatus.CRC, None
+        word = int.from_bytes(data, "little")
+        values = {}
+        for name, start, length, mask, signed, raw_min, raw_max, scale, offset in fields:
+            r = (word >> start) & mask
+            if signed and r >> (length - 1):
+                r -= 1 << length
+            if not raw_min <= r <= raw_max:
+                return RxStatus.RANGE, None
+            values[name] = r * scale + offset
+        if spec.protected:
+            start, length, mask, signed = counter_bits
+            counter = (word >> start) & mask
+            if signed and counter >> (length - 1):
+                counter -= 1 << length
+            status = self._check_counter(state, counter)
+            return status, (values if status is RxStatus.OK else None)
+        return RxStatus.OK, values
+
+    def _check_slow(self, state: MessageState, spec: MessageSpec, data) -> tuple[RxStatus, dict | None]:
+        """A message `_Layout` cannot unpack: decoded through cantools."""
         if spec.protected and e2e_crc(spec.data_id, data[1:]) != data[0]:
             return RxStatus.CRC, None
-        layout = self.codec.layouts.get(spec.name)
-        if layout is not None:
-            raw = layout.unpack(data)
-        else:
-            raw = self._messages[spec.name].decode(bytes(data), decode_choices=False, scaling=False)
+        raw = self._messages[spec.name].decode(bytes(data), decode_choices=False, scaling=False)
         values = {}
         for sig in spec.signals:
             r = raw[sig.name]
@@ -334,17 +368,22 @@ class RxMonitor:
                 return RxStatus.RANGE, None
             values[sig.name] = r * sig.scale + sig.offset
         if spec.protected:
-            counter = raw[spec.counter_signal]
-            previous = state.last_counter
-            if previous is not None and not state.timed_out:
-                delta = counter_delta(previous, counter)
-                if delta == 0:
-                    return RxStatus.COUNTER_FREEZE, None
-                state.last_counter = counter
-                if delta != 1:
-                    return RxStatus.COUNTER_JUMP, None
-            state.last_counter = counter
+            status = self._check_counter(state, raw[spec.counter_signal])
+            return status, (values if status is RxStatus.OK else None)
         return RxStatus.OK, values
+
+    @staticmethod
+    def _check_counter(state: MessageState, counter: int) -> RxStatus:
+        previous = state.last_counter
+        if previous is not None and not state.timed_out:
+            delta = counter_delta(previous, counter)
+            if delta == 0:
+                return RxStatus.COUNTER_FREEZE
+            state.last_counter = counter
+            if delta != 1:
+                return RxStatus.COUNTER_JUMP
+        state.last_counter = counter
+        return RxStatus.OK
 
     def poll(self, t_ns: int) -> list[str]:
         """Mark messages whose last good frame is older than TIMEOUT_PERIODS cycles; returns new timeouts."""

@@ -35,9 +35,19 @@ def crc8_j1850(data: bytes | bytearray, crc: int = CRC8_INIT) -> int:
 
 def e2e_crc(data_id: int, payload: bytes | bytearray) -> int:
     """CRC of a protected frame: `payload` is the frame without its CRC byte (bytes 1..n-1)."""
+    return e2e_crc_from(e2e_crc_seed(data_id), payload)
+
+
+def e2e_crc_seed(data_id: int) -> int:
+    """The CRC register after the data ID, constant per message (for `e2e_crc_from`)."""
+    crc = _TABLE[CRC8_INIT ^ (data_id & 0xFF)]
+    return _TABLE[crc ^ ((data_id >> 8) & 0xFF)]
+
+
+def e2e_crc_from(seed: int, payload: bytes | bytearray) -> int:
+    """`e2e_crc` continued from a message's `e2e_crc_seed`."""
     table = _TABLE
-    crc = table[CRC8_INIT ^ (data_id & 0xFF)]
-    crc = table[crc ^ ((data_id >> 8) & 0xFF)]
+    crc = seed
     for byte in payload:
         crc = table[crc ^ byte]
     return crc ^ CRC8_XOROUT
