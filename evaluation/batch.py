@@ -11,14 +11,18 @@ any of those starts a fresh cache directory, so a stale result is never reused. 
 `.cache/hil-runs/` at the repository root; it carries its own `.gitignore`.
 
 Backends: "in-process" (`run_in_process`, parallel over `workers` spawn processes) or "service-pair"
-(`run_service_pair` in lockstep, one at a time, since every pair shares the bus).
+(lockstep on a `ServicePair` kept up across runs by each process that executes runs). Pairs on their own
+private local bus (the default, `bus=None`) run in parallel, one per worker; pairs on a given bus (vcan0, the
+hub) run one at a time, since they would share it.
 """
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import json
 import multiprocessing
+import multiprocessing.util
 import os
 import tempfile
 import time
@@ -86,6 +90,38 @@ def cache_key(config: RunConfig, backend: str, stop_on_failure: bool) -> str:
     return hashlib.sha256(blob).hexdigest()[:20]
 
 
+_PAIRS: dict = {}   # bus config -> the ServicePair this process runs on it
+
+
+def _service_pair(bus):
+    pair = _PAIRS.get(bus)
+    if pair is None:
+        from evaluation.service_pair import ServicePair
+
+        pair = _PAIRS[bus] = ServicePair(bus)
+        atexit.register(pair.close)
+        multiprocessing.util.Finalize(pair, pair.close, exitpriority=10)  # spawn workers do not run atexit
+    return pair
+
+
+def close_service_pairs() -> None:
+    while _PAIRS:
+        _PAIRS.popitem()[1].close()
+
+
+def _run_on_pair(config: RunConfig, bus):
+    from evaluation.service_pair import ServiceError
+
+    pair = _service_pair(bus)
+    try:
+        return pair.run(config)
+    except ServiceError:
+        # A service that failed may be gone; the next run starts a fresh pair.
+        _PAIRS.pop(bus, None)
+        pair.close()
+        raise
+
+
 def execute(config: RunConfig, backend: str = "in-process", stop_on_failure: bool = False,
             series: bool = False, bus=None) -> RunSummary:
     """One run, its metrics and (optionally) its figure series. Top-level so spawn workers can pickle it."""
@@ -93,9 +129,7 @@ def execute(config: RunConfig, backend: str = "in-process", stop_on_failure: boo
     if backend == "in-process":
         result = run_in_process(config, stop_on_failure=stop_on_failure)
     elif backend == "service-pair":
-        from evaluation.service_pair import run_service_pair
-
-        result = run_service_pair(config, bus=bus, lockstep=True)
+        result = _run_on_pair(config, bus)
     else:
         raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
     wall = time.perf_counter() - t0
@@ -168,9 +202,9 @@ class Batch:
             raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
         if workers < 1:
             raise ValueError("workers must be ≥ 1")
-        self.workers = 1 if backend == "service-pair" else workers
+        self.workers = 1 if backend == "service-pair" and bus is not None else workers
         self.backend = backend
-        self.bus = bus  # hil.bus.BusConfig for the service pair (None: the default hub, started if needed)
+        self.bus = bus  # hil.bus.BusConfig for the service pair (None: a private local bus per pair)
         self.cache = RunCache(cache_dir)
         self.progress = progress
         self._pool: ProcessPoolExecutor | None = None
@@ -189,6 +223,7 @@ class Batch:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+        close_service_pairs()
 
     def _get_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:

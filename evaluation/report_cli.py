@@ -52,7 +52,8 @@ def add_report_arguments(rep: argparse.ArgumentParser) -> None:
                      help="coarser passing-speed search (10 km/h scan, 2 km/h bisection) and only the Fig. 10 λ×ε "
                           "and Fig. 14 μ̂-error sweeps on the quick grid")
     rep.add_argument("--service-pair", action="store_true",
-                     help="run the paper-case runs over the real controller + plant processes (lockstep on the hub)")
+                     help="run the paper-case runs over the real controller + plant processes (lockstep; one "
+                          "persistent pair per worker, each on its own local bus)")
     rep.add_argument("--sweeps", type=_sweep_list, default=None,
                      help=f"comma-separated sweeps to include, 'all', or '' for none ({', '.join(SWEEP_NAMES)})")
     _common(rep, "out/report")

@@ -74,3 +74,20 @@ def test_service_pair_metrics_and_trajectories_equal_in_process(hub_port):
     with Batch(backend="service-pair", cache_dir=None, progress=False, bus=bus) as b:
         via_batch = b.run([cfg])[0]
     assert via_batch.metrics == metrics_from_result(local)
+
+
+@pytest.mark.slow
+def test_service_pair_batch_on_private_local_buses_runs_in_parallel_and_matches_in_process():
+    from hil.localbus import socket_dir
+
+    configs = [dataclasses.replace(SHORT, seed=s, strategy=st) for s, st in ((1, "proposed"), (2, "dyn"),
+                                                                             (3, "mpc"), (4, "passive"))]
+    sockets_before = set(socket_dir().glob("can-pair-*"))
+    with Batch(backend="service-pair", workers=2, cache_dir=None, progress=False) as b:
+        assert b.workers == 2   # each worker keeps its own pair on its own bus
+        via_pairs = b.run(configs)
+    with Batch(workers=2, cache_dir=None, progress=False) as b:
+        in_process = b.run(configs)
+    assert [r.metrics for r in via_pairs] == [r.metrics for r in in_process]
+    # The workers closed their pairs as they exited: no broker socket is left behind.
+    assert set(socket_dir().glob("can-pair-*")) <= sockets_before
