@@ -17,6 +17,7 @@ output are limited to the torque–speed envelope min(T_peak, P/|ω|) at the pre
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -25,8 +26,11 @@ from scipy.linalg import expm
 from plant_svc.core.params import MotorParams, SteeringActuatorParams
 
 
+@functools.lru_cache(maxsize=64)
 def zoh_second_order(omega_n: float, zeta: float, dt_s: float) -> tuple[float, float, float, float, float, float]:
-    """Exact ZOH discretisation of ẍ = ω_n²(u − x) − 2ζω_n ẋ: (Φ11, Φ12, Φ21, Φ22, Γ1, Γ2)."""
+    """Exact ZOH discretisation of ẍ = ω_n²(u − x) − 2ζω_n ẋ: (Φ11, Φ12, Φ21, Φ22, Γ1, Γ2).
+
+    Cached: scipy's expm takes milliseconds even for this 3×3, and every plant built for a run needs it."""
     a = np.array([[0.0, 1.0, 0.0], [-(omega_n**2), -2.0 * zeta * omega_n, omega_n**2], [0.0, 0.0, 0.0]])
     m = expm(a * dt_s)
     return (
