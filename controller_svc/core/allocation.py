@@ -43,7 +43,7 @@ _ORDER = np.lexsort((_ROWS, _COLS))  # CSC order: by column, then row
 _P_ROWS = _ROWS[_ORDER]
 _P_COLS = _COLS[_ORDER]
 _SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
-_DIAG = np.diag_indices(4)
+_P_PAIRS = tuple(zip(_P_ROWS.tolist(), _P_COLS.tolist(), strict=True))
 
 
 class AllocationResult(NamedTuple):
@@ -91,14 +91,13 @@ def yaw_lever_arms(vp: VehicleParams, steer_rad: Quad) -> Quad:
     )
 
 
-def force_boxes(
+def force_bound(
     vp: VehicleParams, mp: MotorParams, torque_limit_nm: float, wheel_speed: Quad, fz: Quad, mu: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Intersection of the motor box and the adhesion box per wheel (N)."""
+) -> list[float]:
+    """Per wheel, the bound of the intersection of the motor box and the adhesion box, ±bound (N)."""
     r = vp.tyre_radius_m
-    ub = np.array([min(min(motor_torque_limit(mp, wheel_speed[i]), torque_limit_nm) / r, mu * max(fz[i], 0.0))
-                   for i in range(4)])
-    return -ub, ub
+    return [min(min(motor_torque_limit(mp, wheel_speed[i]), torque_limit_nm) / r, mu * max(fz[i], 0.0))
+            for i in range(4)]
 
 
 def equal_split_torques(vp: VehicleParams, mp: MotorParams, torque_limit_nm: float, a_x_req: float,
@@ -139,33 +138,33 @@ class TorqueAllocator:
         ap = self.params
         b = self._b
         # The matrix products stay numpy's: BLAS rounds differently from Python arithmetic (fused
-        # multiply-adds), and the runs are reproducible bit for bit.
+        # multiply-adds), and the runs are reproducible bit for bit. Elementwise steps on floats round
+        # exactly as numpy's do, and are cheaper on four values.
         b[1, :] = yaw_lever_arms(vp, steer_rad)
-        ws = np.array([slip_weight(ap, s) for s in slip])
         bw = b.T * self._w1
         h = bw @ b
-        h[_DIAG] += ws
-        target = np.array([fx_req_n, mz_req_nm]) * 1e-3
-        g = bw @ target
-        lo_n, hi_n = force_boxes(vp, mp, torque_limit_nm, wheel_speed, fz, mu)
-        lo, hi = lo_n * 1e-3, hi_n * 1e-3
+        g = bw @ np.array([fx_req_n * 1e-3, mz_req_nm * 1e-3])
+        hl = h.tolist()
+        for k, s in enumerate(slip):
+            hl[k][k] += slip_weight(ap, s)
+        hi_n = force_bound(vp, mp, torque_limit_nm, wheel_speed, fz, mu)
+        lo_n = [-u for u in hi_n]
+        lo = np.array([v * 1e-3 for v in lo_n])
+        hi = np.array([v * 1e-3 for v in hi_n])
         qp = self._qp
-        qp.update(q=-2.0 * g, l=lo, u=hi, Px=2.0 * h[_P_ROWS, _P_COLS])
+        qp.update(q=-2.0 * g, l=lo, u=hi, Px=np.array([2.0 * hl[i][j] for i, j in _P_PAIRS]))
         status, iters, x = qp.solve()
         fallback = status != _SOLVED or x is None or not np.isfinite(x).all()
         if fallback:
-            x = self.closed_form(h, g)
-        x = np.minimum(np.maximum(x, lo), hi)
-        f = x * 1e3
-        t = f * vp.tyre_radius_m
+            x = self.closed_form(np.array(hl), g)
+        f = np.minimum(np.maximum(x, lo), hi) * 1e3
         mz = float(b[1] @ f)
-        t0, t1, t2, t3 = t.tolist()
-        f0, f1, f2, f3 = f.tolist()
-        l0, l1, l2, l3 = lo_n.tolist()
-        u0, u1, u2, u3 = hi_n.tolist()
+        fl = f.tolist()
+        r = vp.tyre_radius_m
+        t0, t1, t2, t3 = (v * r for v in fl)
         return AllocationResult(
-            (t0, t1, t2, t3), (f0, f1, f2, f3), (l0, l1, l2, l3), (u0, u1, u2, u3),
-            status, iters, bool(fallback), mz, float(f.sum()),
+            (t0, t1, t2, t3), tuple(fl), tuple(lo_n), tuple(hi_n), status, iters, bool(fallback), mz,
+            float(f.sum()),
         )
 
     @staticmethod

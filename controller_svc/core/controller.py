@@ -22,7 +22,7 @@ from dataclasses import fields
 
 from controller_svc.core.allocation import equal_split_torques
 from controller_svc.core.config import ControllerParams
-from controller_svc.core.steering_ratio import steering_ratio
+from controller_svc.core.steering_ratio import ratio_law
 from controller_svc.core.strategies import ControlStrategy, CycleContext, strategy_class
 from controller_svc.core.types import ControllerCommands, ControllerInputs, ControllerTelemetry, FaultFlags, Quad
 from hil.core.types import CtrlMode, Strategy
@@ -41,10 +41,11 @@ for _f in fields(ControllerTelemetry):
     else:
         _TEL_DEFAULTS[_f.name] = 0.0
 _TEL_FIELDS = frozenset(_TEL_DEFAULTS)
+_REAL = (int, float)
 
 
 def _finite(x: float) -> bool:
-    return isinstance(x, int | float) and math.isfinite(x)
+    return isinstance(x, _REAL) and math.isfinite(x)
 
 
 def inputs_finite(i: ControllerInputs) -> bool:
@@ -72,6 +73,7 @@ class Controller:
         self.mode = CtrlMode.INIT
         self._valid_run = 0
         self._last_t_ns: int | None = None
+        self._ratio_law = (self.params, ratio_law(self.params.vehicle, self.params.steering_ratio))
 
     @property
     def strategy_id(self) -> Strategy:
@@ -134,9 +136,12 @@ class Controller:
             ctx = self._context(inputs, i_w, dt)
             res = self._strategy.compute(ctx)
             steer, torque = res.steer_rad, res.torque_nm
-            for k, v in res.telemetry.items():
-                if k in _TEL_FIELDS:
-                    tel[k] = v
+            if res.telemetry.keys() <= _TEL_FIELDS:
+                tel.update(res.telemetry)
+            else:
+                for k, v in res.telemetry.items():
+                    if k in _TEL_FIELDS:
+                        tel[k] = v
             if res.allocation_fallback:
                 flags |= FaultFlags.ALLOCATION_FALLBACK
                 tel["allocation_fallback"] = True
@@ -161,7 +166,9 @@ class Controller:
         """Pass-through steering and equal torque split, computed defensively from possibly bad inputs."""
         p = self.params
         v = i.v_x_mps if _finite(i.v_x_mps) else 0.0
-        i_w = steering_ratio(p.vehicle, p.steering_ratio, v)
+        if self._ratio_law[0] is not p:
+            self._ratio_law = (p, ratio_law(p.vehicle, p.steering_ratio))
+        i_w = self._ratio_law[1].ratio(v)
         d_sw = i.delta_sw_rad if _finite(i.delta_sw_rad) else 0.0
         lim = p.limits.front_steer_limit_rad
         d_f = min(max(d_sw / i_w, -lim), lim)

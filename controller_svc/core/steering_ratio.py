@@ -35,6 +35,11 @@ def _law(vp: VehicleParams, sp: SteeringRatioParams) -> VariableRatioLaw:
     )
 
 
+def ratio_law(vp: VehicleParams, sp: SteeringRatioParams) -> VariableRatioLaw:
+    """The law for a parameter set (cached; hold on to it in a per-cycle loop, the cache key hashes both)."""
+    return _law(vp, sp)
+
+
 def yaw_gain_ratio(vp: VehicleParams, sp: SteeringRatioParams, v_x: float) -> float:
     """i_wr of eq. (10), ERRATA reading."""
     return _law(vp, sp).yaw_gain_ratio(v_x)

@@ -111,6 +111,13 @@ class PassiveStrategy(ControlStrategy):
         return StrategyResult(_pass_through(ctx), t, tel, False)
 
 
+_POLICY = {
+    SteerModeRequest.AUTO: ObliquePolicy.AUTO,
+    SteerModeRequest.CONVENTIONAL: ObliquePolicy.NEVER,
+    SteerModeRequest.OBLIQUE: ObliquePolicy.ALWAYS,
+}
+
+
 class _TyreState:
     """Shared per-cycle tyre estimation: yaw acceleration, loads, lateral forces, slip ratios."""
 
@@ -148,14 +155,7 @@ class CoordinatedStrategy(ControlStrategy):
         p, i = ctx.params, ctx.inputs
         vp = p.vehicle
         v = ctx.v_eff_mps
-        if self.kinematic_intention:
-            policy = {
-                SteerModeRequest.AUTO: ObliquePolicy.AUTO,
-                SteerModeRequest.CONVENTIONAL: ObliquePolicy.NEVER,
-                SteerModeRequest.OBLIQUE: ObliquePolicy.ALWAYS,
-            }[SteerModeRequest(i.steer_mode_req)]
-        else:
-            policy = ObliquePolicy.NEVER
+        policy = _POLICY[SteerModeRequest(i.steer_mode_req)] if self.kinematic_intention else ObliquePolicy.NEVER
         ff = self.ff.step(
             p.feedforward, vp, v, ctx.delta_f_rad, ctx.delta_f_rate_radps, i.yaw_rate_radps, i.beta_rad,
             ctx.mu, policy, ctx.dt_s,
