@@ -30,6 +30,13 @@ PLANT_MESSAGES = ("VEH_MOTION_1", "VEH_MOTION_2", "DRIVER_INPUT", "WHEEL_SPEEDS"
 CYCLE_NS = 10_000_000
 _WHEELS = ("FL", "FR", "RL", "RR")
 _RAD = math.pi / 180.0
+_DEG = 180.0 / math.pi
+_WHLSPD = tuple(f"WhlSpd_{w}" for w in _WHEELS)
+_STRACT = tuple(f"StrAct_{w}" for w in _WHEELS)
+_TRQACT = tuple(f"TrqAct_{w}" for w in _WHEELS)
+_STRCMD = tuple(f"StrCmd_{w}" for w in _WHEELS)
+_TRQCMD = tuple(f"TrqCmd_{w}" for w in _WHEELS)
+_MODES = SteerModeRequest._value2member_map_
 
 
 def inputs_from_messages(values: dict[str, dict[str, float]]) -> ControllerInputs:
@@ -42,11 +49,10 @@ def inputs_from_messages(values: dict[str, dict[str, float]]) -> ControllerInput
         yaw_rate_radps=m2["YawRate"] * _RAD, beta_rad=m2["Sideslip"] * _RAD,
         delta_sw_rad=drv["SteerWheelAngle"] * _RAD, delta_sw_rate_radps=drv["SteerWheelRate"] * _RAD,
         a_x_req_mps2=drv["AccelReq"],
-        steer_mode_req=SteerModeRequest(mode) if mode in SteerModeRequest._value2member_map_ else
-        SteerModeRequest.AUTO,
-        wheel_speed_radps=tuple(ws[f"WhlSpd_{w}"] for w in _WHEELS), mu_est=m2["RoadMuEst"],
-        steer_actual_rad=tuple(sf[f"StrAct_{w}"] * _RAD for w in _WHEELS),
-        torque_actual_nm=tuple(tf[f"TrqAct_{w}"] for w in _WHEELS),
+        steer_mode_req=SteerModeRequest(mode) if mode in _MODES else SteerModeRequest.AUTO,
+        wheel_speed_radps=tuple(ws[k] for k in _WHLSPD), mu_est=m2["RoadMuEst"],
+        steer_actual_rad=tuple(sf[k] * _RAD for k in _STRACT),
+        torque_actual_nm=tuple(tf[k] for k in _TRQACT),
     )
 
 
@@ -54,9 +60,9 @@ _NEUTRAL = {
     "VEH_MOTION_1": {"VehSpeed": 0.0, "LongAccel": 0.0, "LatAccel": 0.0},
     "VEH_MOTION_2": {"YawRate": 0.0, "Sideslip": 0.0, "RoadMuEst": 0.85},
     "DRIVER_INPUT": {"SteerWheelAngle": 0.0, "SteerWheelRate": 0.0, "AccelReq": 0.0, "SteerModeReq": 0.0},
-    "WHEEL_SPEEDS": {f"WhlSpd_{w}": 0.0 for w in _WHEELS},
-    "STEER_FB": {f"StrAct_{w}": 0.0 for w in _WHEELS},
-    "TORQUE_FB": {f"TrqAct_{w}": 0.0 for w in _WHEELS},
+    "WHEEL_SPEEDS": dict.fromkeys(_WHLSPD, 0.0),
+    "STEER_FB": dict.fromkeys(_STRACT, 0.0),
+    "TORQUE_FB": dict.fromkeys(_TRQACT, 0.0),
 }
 
 
@@ -193,10 +199,10 @@ class ControllerNode:
         return self._frames(cycle, commands, telemetry, flags, compute_us, version)
 
     def _frames(self, cycle, commands, telemetry, flags, compute_us, version) -> list[tuple[int, bytes]]:
-        deg = 180.0 / math.pi
+        deg = _DEG
         messages = {
-            "STEER_CMD": {f"StrCmd_{w}": v * deg for w, v in zip(_WHEELS, commands.steer_rad, strict=True)},
-            "TORQUE_CMD": {f"TrqCmd_{w}": v for w, v in zip(_WHEELS, commands.torque_nm, strict=True)},
+            "STEER_CMD": {k: v * deg for k, v in zip(_STRCMD, commands.steer_rad, strict=True)},
+            "TORQUE_CMD": dict(zip(_TRQCMD, commands.torque_nm, strict=True)),
             "CTRL_COORD": {"Eta4WD": telemetry.eta_4wd, "EtaFWS": telemetry.eta_fws, "EtaRWS": telemetry.eta_rws,
                            "ComputeTime": float(min(round(compute_us), 4095))},
             "CTRL_STATUS": {"Strategy": float(int(telemetry.strategy)), "CtrlMode": float(int(telemetry.mode)),

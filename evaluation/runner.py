@@ -123,8 +123,7 @@ def run_in_process(config: RunConfig, *, stop_on_failure: bool = False) -> RunRe
         clog.add(ctrl_node.last)
         if plant_node.finished:
             break
-        status = plant_node.plant.course_status()
-        if stop_on_failure and (status.spun or status.cone_strikes or status.off_course):
+        if stop_on_failure and any(plant_node.plant.failure_flags()):
             break
         for frame_id, data in answer:
             plant_node.on_frame(frame_id, data, 0)

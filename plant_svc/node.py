@@ -32,6 +32,11 @@ from plant_svc.core.sensors import SensorSample
 COMMAND_MESSAGES = ("STEER_CMD", "TORQUE_CMD", "CTRL_COORD", "CTRL_STATUS")
 _WHEELS = ("FL", "FR", "RL", "RR")
 _DEG = 180.0 / math.pi
+_WHLSPD = tuple(f"WhlSpd_{w}" for w in _WHEELS)
+_STRACT = tuple(f"StrAct_{w}" for w in _WHEELS)
+_TRQACT = tuple(f"TrqAct_{w}" for w in _WHEELS)
+_STRCMD = tuple(f"StrCmd_{w}" for w in _WHEELS)
+_TRQCMD = tuple(f"TrqCmd_{w}" for w in _WHEELS)
 
 
 class PlantFlags(IntFlag):
@@ -64,9 +69,9 @@ def sensor_messages(sample: SensorSample) -> dict[str, dict[str, float]]:
         "DRIVER_INPUT": {"SteerWheelAngle": sample.delta_sw_rad * _DEG,
                          "SteerWheelRate": sample.delta_sw_rate_radps * _DEG,
                          "AccelReq": sample.a_x_req_mps2, "SteerModeReq": float(int(sample.steer_mode_req))},
-        "WHEEL_SPEEDS": {f"WhlSpd_{w}": v for w, v in zip(_WHEELS, sample.wheel_speed_radps, strict=True)},
-        "STEER_FB": {f"StrAct_{w}": v * _DEG for w, v in zip(_WHEELS, sample.steer_actual_rad, strict=True)},
-        "TORQUE_FB": {f"TrqAct_{w}": v for w, v in zip(_WHEELS, sample.torque_actual_nm, strict=True)},
+        "WHEEL_SPEEDS": dict(zip(_WHLSPD, sample.wheel_speed_radps, strict=True)),
+        "STEER_FB": {k: v * _DEG for k, v in zip(_STRACT, sample.steer_actual_rad, strict=True)},
+        "TORQUE_FB": dict(zip(_TRQACT, sample.torque_actual_nm, strict=True)),
     }
 
 
@@ -122,12 +127,12 @@ class PlantNode:
             flags |= PlantFlags.COMMAND_E2E_INVALID
         if self.last_sample is not None and self.last_sample.saturated:
             flags |= PlantFlags.SENSOR_SATURATED
-        status = self.plant.course_status()
-        if status.cone_strikes:
+        struck, spun, off_course = self.plant.failure_flags()
+        if struck:
             flags |= PlantFlags.CONE_STRIKE
-        if status.spun:
+        if spun:
             flags |= PlantFlags.SPIN
-        if status.off_course:
+        if off_course:
             flags |= PlantFlags.OFF_COURSE
         return flags
 
@@ -165,9 +170,9 @@ class PlantNode:
             return
         v = result.values
         if result.name == "STEER_CMD":
-            self._steer = tuple(v[f"StrCmd_{w}"] / _DEG for w in _WHEELS)
+            self._steer = tuple(v[k] / _DEG for k in _STRCMD)
         elif result.name == "TORQUE_CMD":
-            self._torque = tuple(v[f"TrqCmd_{w}"] for w in _WHEELS)
+            self._torque = tuple(v[k] for k in _TRQCMD)
         elif result.name == "CTRL_STATUS":
             self.last_echo = int(v["CycleEcho"])
             if self._steer is not None and self._torque is not None:
@@ -211,8 +216,7 @@ class PlantNode:
                 i += 1
             self.plant.step(self._safe_command() if self.safe else self.command)
         self.cycle += 1
-        status = self.plant.course_status()
-        if status.completed or self.plant.t_s >= self.plant.duration_s - 1e-9:
+        if self.plant.completed or self.plant.t_s >= self.plant.duration_s - 1e-9:
             self.mode = PlantMode.FINISHED
 
     def idle(self) -> None:

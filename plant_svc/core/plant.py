@@ -48,6 +48,10 @@ from plant_svc.core.sensors import (
 from plant_svc.core.vehicle import VehicleDynamics, VehicleState
 
 _WHEEL_NAMES = tuple(w.name for w in Wheel)
+_WHEEL_SPEED_SIGNALS = tuple(f"wheel_speed_{n}" for n in _WHEEL_NAMES)
+_STEER_SIGNALS = tuple(f"steer_{n}" for n in _WHEEL_NAMES)
+_TORQUE_SIGNALS = tuple(f"torque_{n}" for n in _WHEEL_NAMES)
+_STEER_RANGES = (RANGE_STEER_FRONT_RAD,) * 2 + (RANGE_STEER_REAR_RAD,) * 2
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -238,6 +242,14 @@ class Plant:
             delta_sw_rad=d.steer_wheel_rad, delta_sw_rate_radps=d.steer_wheel_rate_radps, a_x_req_mps2=d.accel_req_mps2
         )
 
+    @property
+    def completed(self) -> bool:
+        return self._completed
+
+    def failure_flags(self) -> tuple[bool, bool, bool]:
+        """(a cone struck, spun, off course) so far: the verdict bits of ``course_status`` without building it."""
+        return bool(self._struck), self._spun, self._off_course
+
     def course_status(self) -> CourseStatus:
         course = self.scenario.course
         if math.isfinite(course.end_x_m):
@@ -264,7 +276,7 @@ class Plant:
         beta = 0.0 if abs(veh.v_x) + abs(veh.v_y) < 1e-6 else math.atan2(veh.v_y, abs(veh.v_x))
         wheels = list(veh.omega)
         if self.noise:
-            z = self.rng.standard_normal(9)
+            z = self.rng.standard_normal(9).tolist()  # floats: the same arithmetic, without numpy scalars
             beta += sp.beta_sigma_rad * z[0]
             r += sp.yaw_rate_sigma_radps * z[1]
             a_y += sp.a_y_sigma_mps2 * z[2]
@@ -289,19 +301,11 @@ class Plant:
             a_x_req_mps2=clamp(d.accel_req_mps2, RANGE_ACCEL_REQ_MPS2, "a_x_req", sat),
             steer_mode_req=self.scenario.steer_mode_req,
             wheel_speed_radps=tuple(
-                clamp(float(wheels[i]), RANGE_WHEEL_SPEED_RADPS, f"wheel_speed_{_WHEEL_NAMES[i]}", sat)
-                for i in range(4)
+                clamp(float(wheels[i]), RANGE_WHEEL_SPEED_RADPS, _WHEEL_SPEED_SIGNALS[i], sat) for i in range(4)
             ),
             mu_est=clamp(mu_est, RANGE_MU_EST, "mu_est", sat),
-            steer_actual_rad=tuple(
-                clamp(
-                    steer[i], RANGE_STEER_FRONT_RAD if i < 2 else RANGE_STEER_REAR_RAD, f"steer_{_WHEEL_NAMES[i]}", sat
-                )
-                for i in range(4)
-            ),
-            torque_actual_nm=tuple(
-                clamp(torque[i], RANGE_TORQUE_NM, f"torque_{_WHEEL_NAMES[i]}", sat) for i in range(4)
-            ),
+            steer_actual_rad=tuple(clamp(steer[i], _STEER_RANGES[i], _STEER_SIGNALS[i], sat) for i in range(4)),
+            torque_actual_nm=tuple(clamp(torque[i], RANGE_TORQUE_NM, _TORQUE_SIGNALS[i], sat) for i in range(4)),
             saturated_signals=frozenset(sat),
         )
 
