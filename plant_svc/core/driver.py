@@ -323,16 +323,23 @@ class PreviewDriver:
             self._target = min(max(self._optimal_preview_target(x_m, y_m, psi_rad, v_x_mps), -lim), lim)
         self._steps += 1
         self._prev = (x_m, y_m, psi_rad)
+        dt = self._dt
+        # Clamps as conditionals: min(max(v, lo), hi) exactly (NaN and signed zeros included), minus the
+        # two builtin calls, in a 1 ms loop.
         old = self.steer_wheel_rad
         delta = self._alpha * (self._target - old)
-        max_step = p.max_steering_wheel_rate_radps * self._dt
-        delta = min(max(delta, -max_step), max_step)
-        self.steer_wheel_rad = old + delta
-        self.steer_wheel_rate_radps = delta / self._dt
-        self._road_est += self._road_beta * (self.steer_wheel_rad - self._road_est)
+        max_step = p.max_steering_wheel_rate_radps * dt
+        delta = -max_step if -max_step > delta else delta
+        delta = max_step if max_step < delta else delta
+        steer = self.steer_wheel_rad = old + delta
+        self.steer_wheel_rate_radps = delta / dt
+        self._road_est += self._road_beta * (steer - self._road_est)
         err = self._v_ref - v_x_mps
         a_lim = p.accel_limit_mps2
-        integral = self.integral_mps2 + p.speed_ki_per_s2 * err * self._dt
-        integral = min(max(integral, -a_lim), a_lim)
+        integral = self.integral_mps2 + p.speed_ki_per_s2 * err * dt
+        integral = -a_lim if -a_lim > integral else integral
+        integral = a_lim if a_lim < integral else integral
         self.integral_mps2 = integral
-        self.accel_req_mps2 = min(max(p.speed_kp_per_s * err + integral, -a_lim), a_lim)
+        accel = p.speed_kp_per_s * err + integral
+        accel = -a_lim if -a_lim > accel else accel
+        self.accel_req_mps2 = a_lim if a_lim < accel else accel

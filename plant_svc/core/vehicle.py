@@ -170,7 +170,7 @@ class VehicleDynamics:
 
     def step(self, steer_rad, torque_nm, mu: float) -> None:
         # The tyre law is MagicFormulaTyre.forces inlined with the same operation order (bit-identical,
-        # tests/plant/test_vehicle.py checks it): four calls per 1 ms step were a fifth of the plant's time.
+        # tests/plant/test_inlined_laws.py checks it): four calls per 1 ms step were a fifth of the plant's time.
         (dt, R, iw, long_transfer, kf_t, cf_t, ayf_t, kr_t, cr_t, ayr_t, fzs, xs, ys, vmin2, inv_sigma, frR,
          rr_gain, m, drag, msgh, kphi, cphi, msh, det, iroll, iz, t_ky, tyre) = self._k
         (fz0, kmu, pky2_fz0, cy, ey, cx, ex, kx_per_load, bxa, cxa, by_k, cy_k) = tyre
@@ -181,12 +181,19 @@ class VehicleDynamics:
         dlat_f = kf_t * phi + cf_t * phid + ayf_t * ay_prev
         dlat_r = kr_t * phi + cr_t * phid + ayr_t * ay_prev
         fz = self.fz
-        fz[0] = max(fzs[0] - dlong - dlat_f, 0.0)
-        fz[1] = max(fzs[1] - dlong + dlat_f, 0.0)
-        fz[2] = max(fzs[2] + dlong - dlat_r, 0.0)
-        fz[3] = max(fzs[3] + dlong + dlat_r, 0.0)
+        # max(f, 0.0) exactly (it keeps f unless f < 0.0), without four builtin calls per step.
+        f = fzs[0] - dlong - dlat_f
+        fz[0] = 0.0 if f < 0.0 else f
+        f = fzs[1] - dlong + dlat_f
+        fz[1] = 0.0 if f < 0.0 else f
+        f = fzs[2] + dlong - dlat_r
+        fz[2] = 0.0 if f < 0.0 else f
+        f = fzs[3] + dlong + dlat_r
+        fz[3] = 0.0 if f < 0.0 else f
         omega, alag, kap, fxl, fyl = self.omega, self.alpha_lag, self.kappa, self.fx, self.fy
         mu_t = max(mu, _MIN_MU)
+        dt_r2 = dt * R * R
+        min_load = _MIN_LOAD_N
         sum_fx = 0.0
         sum_fy = 0.0
         sum_mz = 0.0
@@ -207,22 +214,22 @@ class VehicleDynamics:
             al += (atan2(vcy, vden) - al) * (1.0 - exp(-vden * dt * inv_sigma))
             alag[i] = al
             fzi = fz[i]
-            if fzi <= _MIN_LOAD_N:
+            if fzi <= min_load:
                 fx = fy = secant = 0.0
             else:
                 d1 = fzi * (1.0 - kmu * fzi / fz0)
                 by = t_ky[i] * sin(2.0 * atan(fzi / pky2_fz0)) / (cy * d1)
                 x = al / mu_t
                 bx_ = by * x
-                fy0 = -mu_t * d1 * sin(cy * atan(bx_ - ey * (bx_ - atan(bx_))))
+                dmax = mu_t * d1
+                fy0 = -dmax * sin(cy * atan(bx_ - ey * (bx_ - atan(bx_))))  # (-μ)·d1 is -(μ·d1) exactly
                 bk = kx_per_load * fzi / (cx * d1)
                 z = k / mu_t
                 bz = bk * z
-                fx0 = mu_t * d1 * sin(cx * atan(bz - ex * (bz - atan(bz))))
+                fx0 = dmax * sin(cx * atan(bz - ex * (bz - atan(bz))))
                 gxa = cos(cxa * atan(bxa * x))
                 fx = gxa * fx0
                 fy = cos(cy_k * atan(by_k * z)) * fy0
-                dmax = mu_t * d1
                 ratio2 = (fx * fx + fy * fy) / (dmax * dmax)
                 if ratio2 > 1.0:
                     shrink = 1.0 / sqrt(ratio2)
@@ -238,7 +245,7 @@ class VehicleDynamics:
             sum_fy += fyb
             sum_mz += xi * fyb - yi * fxb
             t_rr = frR * fzi * tanh(w * rr_gain)
-            omega[i] = w + dt * (torque_nm[i] - R * fx - t_rr) / (iw + dt * R * R * secant / vden)
+            omega[i] = w + dt * (torque_nm[i] - R * fx - t_rr) / (iw + dt_r2 * secant / vden)
         ax = (sum_fx - drag * vx * abs(vx)) / m
         rhs_roll = msgh * sin(phi) - kphi * phi - cphi * phid
         ay = (iroll * sum_fy + msh * rhs_roll) / det
