@@ -22,7 +22,7 @@ import math
 from typing import NamedTuple
 
 from controller_svc.core.config import TyreModelParams, VehicleParams
-from controller_svc.core.tyre_zones import TyreZones, lateral_force
+from controller_svc.core.tyre_zones import TyreZones, lateral_force_from, peak_load_n, slip_angle_terms
 
 
 class Weights(NamedTuple):
@@ -56,12 +56,14 @@ def coordination_weights(
     delta_sw: float,
 ) -> Weights:
     """Eqs. (49)-(53)."""
-    a1 = zones.alpha1(mu)
-    a2 = zones.alpha2(mu)
+    # The zone boundaries are the same slip angles at every wheel; only the slip and the load differ.
+    t1, shape1 = slip_angle_terms(tp, zones.alpha1(mu), mu)
+    t2, shape2 = slip_angle_terms(tp, zones.alpha2(mu), mu)
     eta1 = 1.0
     for i in range(4):
-        f1 = abs(lateral_force(tp, a1, slip[i], f_z[i], mu))
-        f2 = abs(lateral_force(tp, a2, slip[i], f_z[i], mu))
+        peak = peak_load_n(tp, f_z[i])
+        f1 = abs(lateral_force_from(t1, shape1, slip[i], peak, mu))
+        f2 = abs(lateral_force_from(t2, shape2, slip[i], peak, mu))
         eta1 = min(eta1, wheel_weight(f_y[i], f1, f2))
     eta_4wd = min(max(min(eta1, mu), 0.0), 1.0)
     eta_fws = (1.0 - eta_4wd) * 0.5 * (math.tanh(omega_re * delta_sw / 2.0) + 1.0)

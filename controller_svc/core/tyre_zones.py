@@ -52,11 +52,21 @@ def peak_load_n(tp: TyreModelParams, fz_n: float) -> float:
 
 def lateral_force(tp: TyreModelParams, alpha: float, slip: float, fz_n: float, mu: float) -> float:
     """F_y of eqs. (46)-(48), N, sign of alpha."""
+    t, shape = slip_angle_terms(tp, alpha, mu)
+    return lateral_force_from(t, shape, slip, peak_load_n(tp, fz_n), mu)
+
+
+def slip_angle_terms(tp: TyreModelParams, alpha: float, mu: float) -> tuple[float, float]:
+    """The parts of (46)-(48) that depend on alpha and mu only: tan(alpha/mu) and the sine shape."""
     am = alpha / mu
-    t = math.tan(am)
+    return math.tan(am), _shape(tp, abs(am))
+
+
+def lateral_force_from(t: float, shape: float, slip: float, peak_n: float, mu: float) -> float:
+    """``lateral_force`` from its ``slip_angle_terms`` and ``peak_load_n``."""
     den = math.sqrt(slip * slip + t * t)
     combined = (t / den) if den > 0.0 else 0.0
-    return mu * combined * peak_load_n(tp, fz_n) * _shape(tp, abs(am))
+    return mu * combined * peak_n * shape
 
 
 class TyreZones:

@@ -316,7 +316,11 @@ class RxMonitor:
                 self.unknown_id += 1
             return RxResult(RxStatus.UNKNOWN_ID, None, None)
         spec = state.spec
-        status, values = self._check(state, spec, data)
+        decoder = self._decoders.get(spec.name)
+        if decoder is not None and len(data) == spec.length:
+            status, values = self._check_fast(state, spec, data, decoder)
+        else:
+            status, values = self._check(state, spec, data)
         if status is RxStatus.OK:
             state.values = values
             state.seen = True
@@ -335,6 +339,10 @@ class RxMonitor:
         decoder = self._decoders.get(spec.name)
         if decoder is None:
             return self._check_slow(state, spec, data)
+        return self._check_fast(state, spec, data, decoder)
+
+    def _check_fast(self, state: MessageState, spec: MessageSpec, data, decoder) -> tuple[RxStatus, dict | None]:
+        """`_check` after the DLC test, for a message with a decoder."""
         crc_seed, fields, counter_bits = decoder
         if spec.protected and e2e_crc_from(crc_seed, data[1:]) != data[0]:
             return RxStatus.CRC, None
@@ -352,8 +360,15 @@ class RxMonitor:
             counter = (word >> start) & mask
             if signed and counter >> (length - 1):
                 counter -= 1 << length
-            status = self._check_counter(state, counter)
-            return status, (values if status is RxStatus.OK else None)
+            previous = state.last_counter
+            if previous is not None and not state.timed_out:  # _check_counter, inlined
+                delta = (counter - previous) % COUNTER_MODULO
+                if delta == 0:
+                    return RxStatus.COUNTER_FREEZE, None
+                state.last_counter = counter
+                if delta != 1:
+                    return RxStatus.COUNTER_JUMP, None
+            state.last_counter = counter
         return RxStatus.OK, values
 
     def _check_slow(self, state: MessageState, spec: MessageSpec, data) -> tuple[RxStatus, dict | None]:
