@@ -188,7 +188,13 @@ class ServicePair:
         self.plant.order({"id": run_id, "run": _plant_argv(config, out, False)}, self.timeout_s)
         self.controller.order({"id": run_id, "end": str(out)}, 30)
         try:
-            return _result(config, out)
+            result = _result(config, out)
+            missed = result.extra["plant_summary"]["stats"]["lockstep_timeouts"]
+            if missed:
+                # The plant moved on without an answer: the trajectory is not the lockstep one.
+                raise ServiceError(f"the controller left {missed} cycle(s) of run {run_id} unanswered within the "
+                                   "plant's reply timeout")
+            return result
         finally:
             for f in out.glob("*"):
                 f.unlink()

@@ -3,8 +3,11 @@ each identical to its in-process run, and clear refusals of bad orders that leav
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -110,3 +113,28 @@ def test_batch_needs_lockstep(module):
     proc = subprocess.run([sys.executable, "-m", module, "--batch", "--bus", "virtual"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "--batch needs --lockstep" in proc.stderr
+
+
+def test_a_cycle_the_controller_left_unanswered_fails_the_run_loudly_and_the_pair_recovers():
+    long_run = RunConfig(manoeuvre="slalom", speed_kmh=40, strategy="proposed", seed=0)
+    with ServicePair() as pair:
+        pair.run(RunConfig(manoeuvre="hdlc", speed_kmh=60, seed=0))   # warm: the next run is mid-flight below
+        outcome = {}
+
+        def run():
+            try:
+                outcome["result"] = pair.run(long_run)
+            except ServiceError as exc:
+                outcome["error"] = str(exc)
+
+        t = threading.Thread(target=run)
+        t.start()
+        time.sleep(0.4)
+        controller_pid = pair.controller.proc.pid
+        os.kill(controller_pid, signal.SIGSTOP)   # longer than the plant's 1 s reply timeout
+        time.sleep(1.6)
+        os.kill(controller_pid, signal.SIGCONT)
+        t.join(120)
+        assert "unanswered" in outcome.get("error", ""), outcome.keys()
+        good = RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="dyn", seed=2)
+        assert_identical(pair.run(good), run_in_process(good))
