@@ -15,6 +15,7 @@ reported in CTRL_COORD, which the plant ignores.
 from __future__ import annotations
 
 import math
+import operator
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -80,6 +81,8 @@ class CycleRecord:
 RECORD_FIELDS = ("omega_r_ref_radps", "beta_ref_rad", "omega_rd_radps", "omega_r_max_radps", "eta_4wd", "eta_fws",
                  "eta_rws", "eta1", "eta2", "sliding_s", "delta_mz_nm", "delta_f_driver_rad")
 
+_RECORD_GETTER = operator.attrgetter(*RECORD_FIELDS)
+
 
 class CycleLog:
     """Per-cycle record of the controller's reference and coordination telemetry, as numpy columns."""
@@ -91,7 +94,7 @@ class CycleLog:
 
     def add(self, record: CycleRecord) -> None:
         tel = record.telemetry
-        self.rows.append((float(record.cycle), *(float(getattr(tel, f)) for f in RECORD_FIELDS),
+        self.rows.append((float(record.cycle), *map(float, _RECORD_GETTER(tel)),
                           float(int(tel.mode)), float(int(record.flags)), float(record.param_version)))
 
     def arrays(self) -> dict:

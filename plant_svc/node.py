@@ -210,11 +210,12 @@ class PlantNode:
         self._answered = bool(self._pending)
         n = self.plant.params.control_period_steps
         i = 0
+        plant_step, safe = self.plant.step, self.safe
         for step in range(n):
             while i < len(pending) and pending[i][0] <= step:
                 self.command = pending[i][1]
                 i += 1
-            self.plant.step(self._safe_command() if self.safe else self.command)
+            plant_step(self._safe_command() if safe else self.command)
         self.cycle += 1
         if self.plant.completed or self.plant.t_s >= self.plant.duration_s - 1e-9:
             self.mode = PlantMode.FINISHED
