@@ -1,7 +1,7 @@
 """OSQP's `update` and `solve` for the per-cycle QPs, without the Python wrapper's bookkeeping.
 
 `osqp.OSQP.update` caches every vector for its derivative support and `solve` copies the whole info struct
-into a namespace each call; at 100 Hz with a 4-variable QP that was a third of the allocation's cost. This
+into a namespace each call; at 100 Hz with a 4-variable QP that was about a quarter of the allocation's cost. This
 calls the extension object the wrapper holds with the same arguments (bounds clamped to ±OSQP_INFTY as
 the wrapper does), so the solver sees identical data and returns identical results. If a future osqp
 release drops that object, the public API is used.

@@ -170,7 +170,7 @@ class VehicleDynamics:
 
     def step(self, steer_rad, torque_nm, mu: float) -> None:
         # The tyre law is MagicFormulaTyre.forces inlined with the same operation order (bit-identical,
-        # tests/plant/test_inlined_laws.py checks it): four calls per 1 ms step were a fifth of the plant's time.
+        # tests/plant/test_inlined_laws.py checks it): the four calls per 1 ms step cost ~15 % of it.
         (dt, R, iw, long_transfer, kf_t, cf_t, ayf_t, kr_t, cr_t, ayr_t, fzs, xs, ys, vmin2, inv_sigma, frR,
          rr_gain, m, drag, msgh, kphi, cphi, msh, det, iroll, iz, t_ky, tyre) = self._k
         (fz0, kmu, pky2_fz0, cy, ey, cx, ex, kx_per_load, bxa, cxa, by_k, cy_k) = tyre
