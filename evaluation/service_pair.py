@@ -30,6 +30,9 @@ from hil.bus import BrokerProcess, BusConfig, ensure_broker, open_bus, resolve_b
 from hil.run_files import read_run_log, read_run_summary
 
 _PAIRS = itertools.count()
+# A lockstep answer comes within about half a millisecond; polling that long keeps each service's virtual CPU
+# from halting between cycles (measured: 0.63-0.73 s per HDLC 60 km/h run without, 0.42-0.49 s with).
+DEFAULT_SPIN_US = 1000
 
 
 def _plant_argv(config: RunConfig, out: Path, lockstep: bool) -> list[str]:
@@ -154,7 +157,8 @@ class ServicePair:
     def __init__(self, bus: BusConfig | None = None, *, timeout_s: float = 600.0,
                  workdir: str | Path | None = None, start_timeout_s: float = 60.0):
         if bus is None:
-            bus = BusConfig(backend="local", channel=f"pair-{os.getpid()}-{next(_PAIRS)}")
+            bus = BusConfig(backend="local", channel=f"pair-{os.getpid()}-{next(_PAIRS)}",
+                            receive_spin_us=DEFAULT_SPIN_US)
         self.bus = bus
         self.backend = resolve_backend(bus)
         self.timeout_s = timeout_s
@@ -166,7 +170,8 @@ class ServicePair:
         try:
             self._broker = ensure_broker(bus)
             common = ["--lockstep", "--batch", "--bus", self.backend, "--channel", bus.channel,
-                      "--hub-host", bus.hub_host, "--hub-port", str(bus.hub_port), "--no-autostart-hub"]
+                      "--hub-host", bus.hub_host, "--hub-port", str(bus.hub_port), "--no-autostart-hub",
+                      "--receive-spin-us", str(bus.receive_spin_us)]
             self.controller = self._start("controller", ["controller_svc", *common])
             self.plant = self._start("plant", ["plant_svc", *common])
             self.controller.wait_ready(start_timeout_s)

@@ -36,12 +36,15 @@ class BusConfig:
     hub_port: int = DEFAULT_PORT
     autostart_hub: bool = True
     bitrate_bps: int = 500_000
+    receive_spin_us: int = 0      # local bus: poll this long before blocking in a receive (lockstep)
 
     def __post_init__(self):
         if self.backend not in ("auto", *BACKENDS):
             raise ValueError(f"unknown bus backend {self.backend!r}; choose from auto, {', '.join(BACKENDS)}")
         if not 0 < self.hub_port < 65536:
             raise ValueError(f"hub_port {self.hub_port} is not a TCP port")
+        if not 0 <= self.receive_spin_us <= 100_000:
+            raise ValueError(f"receive_spin_us {self.receive_spin_us} not in [0, 100000]")
 
 
 def kernel_has_can() -> bool:
@@ -137,7 +140,7 @@ def _open_hub(config: BusConfig) -> can.BusABC:
 
 def _open_local(config: BusConfig) -> can.BusABC:
     try:
-        return localbus.LocalBus(config.channel)
+        return localbus.LocalBus(config.channel, receive_spin_s=config.receive_spin_us * 1e-6)
     except (ValueError, can.CanError) as exc:
         raise BusError(str(exc)) from exc
 
@@ -228,8 +231,11 @@ def add_bus_arguments(parser) -> None:
     parser.add_argument("--hub-port", type=int, default=DEFAULT_PORT, help=f"hub port (default {DEFAULT_PORT})")
     parser.add_argument("--no-autostart-hub", action="store_true",
                         help="fail instead of starting a hub or local broker when none answers")
+    parser.add_argument("--receive-spin-us", type=int, default=0, metavar="US",
+                        help="local bus: poll this long before blocking in a receive, which keeps a lockstep "
+                             "peer's CPU awake between answers at the cost of a busy core (default 0)")
 
 
 def bus_config_from_args(args) -> BusConfig:
     return BusConfig(backend=args.bus, channel=args.channel, hub_host=args.hub_host, hub_port=args.hub_port,
-                     autostart_hub=not args.no_autostart_hub)
+                     autostart_hub=not args.no_autostart_hub, receive_spin_us=args.receive_spin_us)

@@ -104,8 +104,14 @@ def broker_reachable(channel: str) -> bool:
 class LocalBus(can.BusABC):
     """A python-can bus on the local broker's socket."""
 
-    def __init__(self, channel: str = "vcan0", **kwargs):
+    def __init__(self, channel: str = "vcan0", receive_spin_s: float = 0.0, **kwargs):
+        """`receive_spin_s`: poll this long before blocking in a receive. In lockstep the peers answer within a
+        fraction of a millisecond, and on a VM a process that blocks lets its virtual CPU halt, which costs
+        more per wake-up than the answer takes; polling keeps it awake. Costs a core while it waits."""
+        if not 0.0 <= receive_spin_s <= 0.1:
+            raise ValueError(f"receive_spin_s {receive_spin_s} not in [0, 0.1] s")
         self.channel = channel
+        self._spin_s = float(receive_spin_s)
         self._path = socket_path(channel)
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
@@ -146,14 +152,31 @@ class LocalBus(can.BusABC):
         return self._sock.fileno()
 
     def _fill(self, timeout: float | None) -> None:
+        if self._spin_s and (timeout is None or timeout > 0):
+            window = self._spin_s if timeout is None else min(self._spin_s, timeout)
+            end = time.perf_counter() + window
+            while True:
+                try:
+                    self._take(self._sock.recv(_READ_SIZE))
+                    return
+                except BlockingIOError:
+                    if time.perf_counter() >= end:
+                        break
+                    os.sched_yield()  # lets the broker run on this core when it is the one to wake
+                except OSError as exc:
+                    raise can.CanOperationError(f"local bus {self._path}: {exc.strerror}") from exc
+            if timeout is not None:
+                timeout = max(timeout - window, 0.0)
         if not self._selector.select(timeout):
             return
         try:
-            chunk = self._sock.recv(_READ_SIZE)
+            self._take(self._sock.recv(_READ_SIZE))
         except BlockingIOError:
             return
         except OSError as exc:
             raise can.CanOperationError(f"local bus {self._path}: {exc.strerror}") from exc
+
+    def _take(self, chunk: bytes) -> None:
         if not chunk:
             raise can.CanOperationError(f"the local bus broker at {self._path} closed the connection")
         self._buf += chunk

@@ -262,3 +262,22 @@ def test_hil_bus_up_runs_the_local_broker_and_stops_on_sigterm(tmp_path):
     assert proc.returncode == 0
     assert not path.exists()
     assert os.path.basename(localbus.socket_path("vcan0")) == "can-vcan0.sock"
+
+
+def test_a_spinning_receiver_gets_frames_during_and_after_its_spin_and_still_times_out(broker, channel):
+    tx, rx = localbus.LocalBus(channel), localbus.LocalBus(channel, receive_spin_s=0.02)
+    try:
+        t0 = time.monotonic()
+        assert rx.recv(0.1) is None
+        assert time.monotonic() - t0 >= 0.09   # the spin counts against the timeout, it does not shorten it
+        for delay, i in ((0.005, 1), (0.05, 2)):   # inside the 20 ms spin, then after it (blocking)
+            threading.Timer(delay, tx.send, args=(frame(i),)).start()
+            msg = rx.recv(2)
+            assert msg is not None and seq(msg) == i
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+    with pytest.raises(ValueError, match="receive_spin_s"):
+        localbus.LocalBus(channel, receive_spin_s=1.0)
+    with pytest.raises(ValueError, match="receive_spin_us"):
+        BusConfig(backend="local", receive_spin_us=-1)
