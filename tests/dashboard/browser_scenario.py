@@ -10,6 +10,7 @@ Prints one JSON line with the observations; exit status 0 unless setup failed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import socket
 import sys
@@ -39,6 +40,7 @@ def main() -> int:
     args = ap.parse_args()
 
     import viser
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import sync_playwright
 
     from controller_svc.calibration import CalibrationClient
@@ -71,8 +73,12 @@ def main() -> int:
             page = browser.new_page()
             page.goto(f"http://127.0.0.1:{server.get_port()}/", wait_until="domcontentloaded")
             page.wait_for_selector("canvas", timeout=30_000)
-            out["canvas_count"] = page.locator("canvas").count()
             page.wait_for_selector(".uplot canvas", timeout=30_000)
+            # The plots mount one after another: wait for all of them (the counts are checked by the test).
+            with contextlib.suppress(PlaywrightTimeout):
+                page.wait_for_function("document.querySelectorAll('.uplot').length >= 7 && "
+                                       "document.querySelectorAll('canvas').length >= 8", timeout=30_000)
+            out["canvas_count"] = page.locator("canvas").count()
             out["uplot_count"] = page.locator(".uplot").count()
             time.sleep(3.0)  # let the plots fill and the car move
             out["plot_updates"] = dash.plot_updates

@@ -10,6 +10,7 @@ value must show a visible error and change nothing. Prints one JSON line with th
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -88,6 +89,7 @@ def main() -> int:
     ap.add_argument("--screenshot", required=True)
     ap.add_argument("--chromium", default="/usr/bin/chromium")
     args = ap.parse_args()
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import sync_playwright
 
     from controller_svc.calibration import CalibrationClient
@@ -122,6 +124,10 @@ def main() -> int:
             page.goto(f"http://127.0.0.1:{HTTP_PORT}/", wait_until="domcontentloaded")
             page.wait_for_selector("canvas", timeout=60_000)
             page.wait_for_selector(".uplot canvas", timeout=60_000)
+            # The plots mount one after another: wait for all of them (the counts are checked by the test).
+            with contextlib.suppress(PlaywrightTimeout):
+                page.wait_for_function("document.querySelectorAll('.uplot').length >= 7 && "
+                                       "document.querySelectorAll('canvas').length >= 8", timeout=30_000)
             out["canvas_count"] = page.locator("canvas").count()
             out["uplot_count"] = page.locator(".uplot").count()
             click(page.get_by_role("tab", name="Run"))
