@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import threading
 from dataclasses import asdict
@@ -29,16 +28,10 @@ from controller_svc.params.store import ParameterStore
 from controller_svc.service import ControllerService
 from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 from hil.contract import load_codec
+from hil.orders import ArgvParser, argv_of, serve_orders, stop_on_signals
 from hil.run_files import write_run_files
 
 STRATEGIES = ("proposed", "dyn", "mpc", "passive")
-
-
-class _RequestParser(argparse.ArgumentParser):
-    """Parses a batch request's arguments; raises instead of exiting."""
-
-    def error(self, message):
-        raise ValueError(message)
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
@@ -94,9 +87,7 @@ def run(args) -> int:
         return 2
     log = CycleLog()
     node = ControllerNode(Controller(store.snapshot(), args.strategy), load_codec(), store)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     telemetry = session = None
     if args.telemetry:
         from controller_svc.telemetry import ControllerTelemetry
@@ -144,14 +135,12 @@ class _BatchRun:
     """The controller of the current batch run and its log."""
 
     def __init__(self, args):
-        self.request_parser = _RequestParser(prog="arm", add_help=False)
+        self.request_parser = ArgvParser("arm")
         add_config_arguments(self.request_parser)
         self.codec = load_codec()
         self.node, self.log, self.strategy = None, CycleLog(), args.strategy
 
     def build(self, argv: list[str]) -> tuple[ControllerNode, str]:
-        if not isinstance(argv, list) or not all(isinstance(a, str) for a in argv):
-            raise ValueError("arm wants a list of argument strings")
         req = self.request_parser.parse_args(argv)
         store = build_store(req)
         return ControllerNode(Controller(store.snapshot(), req.strategy), self.codec, store), req.strategy
@@ -166,33 +155,27 @@ class _BatchRun:
                 "degraded_cycles": node.degraded_cycles if node else 0, "cycles": node.cycles if node else 0}
 
 
-def _serve_batch_orders(service: ControllerService, batch: _BatchRun, backend: str, stop: threading.Event) -> None:
-    for line in sys.stdin:
-        if not line.strip():
-            continue
-        order_id = None
-        try:
-            order = json.loads(line)
-            if not isinstance(order, dict):
-                raise ValueError("an order is a JSON object")
-            order_id = order.get("id")
-            if "arm" in order:
-                node, strategy = batch.build(order["arm"])
-                with service.lock:  # between two cycles: the next one is the fresh controller's first
-                    service.node = node
-                    batch.arm(node, strategy)
-                reply = {"armed": True}
-            elif "end" in order:
-                with service.lock:  # the run's last cycle is logged before this writes
-                    summary = batch.summary(backend)
-                    write_run_files(order["end"], "controller", batch.log.arrays(), summary)
-                reply = {"saved": order["end"], **summary}
-            else:
-                raise ValueError("an order has 'arm' or 'end'")
-        except (ValueError, KeyError, TypeError, OSError) as exc:
-            reply = {"error": f"{type(exc).__name__}: {exc}"}
-        print(json.dumps({"id": order_id, **reply}), flush=True)
-    stop.set()
+def _batch_order_handler(service: ControllerService, batch: _BatchRun, backend: str):
+    def handle(order: dict) -> dict:
+        if "arm" in order:
+            node, strategy = batch.build(argv_of(order, "arm"))
+            with service.lock:  # between two cycles: the next one is the fresh controller's first
+                service.node = node
+                batch.arm(node, strategy)
+            return {"armed": True}
+        if "end" in order:
+            with service.lock:  # the run's last cycle is logged before this writes
+                summary = batch.summary(backend)
+                write_run_files(order["end"], "controller", batch.log.arrays(), summary)
+            return {"saved": order["end"], **summary}
+        raise ValueError("an order has 'arm' or 'end'")
+
+    return handle
+
+
+def _serve_batch_orders(service: ControllerService, batch: _BatchRun, backend: str, stop) -> None:
+    serve_orders(_batch_order_handler(service, batch, backend))
+    stop.set()  # end of input ends the service
 
 
 def run_batch(args) -> int:
@@ -209,9 +192,7 @@ def run_batch(args) -> int:
     except (BusError, ValueError, KeyError) as exc:
         print(f"hil controller run: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     with handle:
         service = ControllerService(handle.bus, initial, lockstep=True, on_cycle=lambda n: batch.log.add(n.last))
         orders = threading.Thread(target=_serve_batch_orders, args=(service, batch, handle.backend, stop),

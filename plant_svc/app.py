@@ -11,15 +11,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import threading
 from dataclasses import asdict
 
 import numpy as np
 
 from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 from hil.contract import load_codec
+from hil.orders import ArgvParser, argv_of, serve_orders, stop_on_signals
 from hil.run_files import write_run_files
 from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
 from plant_svc.node import PlantNode, PlantNodeConfig
@@ -75,13 +74,6 @@ def build_node(args) -> PlantNode:
     return node
 
 
-class _RequestParser(argparse.ArgumentParser):
-    """Parses a batch order's arguments; raises instead of exiting."""
-
-    def error(self, message):
-        raise ValueError(message)
-
-
 def _summary(args, node: PlantNode, stats, backend: str) -> dict:
     status = node.plant.course_status()
     return {"manoeuvre": args.manoeuvre, "passed": status.passed, "completed": status.completed,
@@ -100,9 +92,7 @@ def run(args) -> int:
     except (BusError, ValueError) as exc:
         print(f"hil plant run: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     with handle:
         service = PlantService(handle.bus, node, lockstep=args.lockstep, mute=mute)
         stats = service.run(max_cycles=args.cycles, stop=stop)
@@ -124,7 +114,7 @@ def run_batch(args) -> int:
     if not args.lockstep:
         print("hil plant run: --batch needs --lockstep", file=sys.stderr)
         return 2
-    order_parser = _RequestParser(prog="run", add_help=False)
+    order_parser = ArgvParser("run")
     add_run_arguments(order_parser)
     order_parser.add_argument("--out")
     order_parser.add_argument("--command-timeout", type=int, default=3)
@@ -133,34 +123,22 @@ def run_batch(args) -> int:
     except (BusError, ValueError) as exc:
         print(f"hil plant run: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
+
+    def run_order(order: dict) -> dict:
+        req = order_parser.parse_args(argv_of(order, "run"))
+        req.lockstep, req.batch, req.mute = True, True, None
+        node = build_node(req)
+        stale = _drain(handle.bus)
+        stats = PlantService(handle.bus, node, lockstep=True).run(stop=stop)
+        summary = {**_summary(req, node, stats, handle.backend), "stale_frames_drained": stale}
+        if req.out:
+            write_run_files(req.out, "plant", node.log(), summary)
+        return summary
+
     with handle:
         print("READY", flush=True)
-        for line in sys.stdin:
-            if stop.is_set():
-                break
-            if not line.strip():
-                continue
-            order_id = None
-            try:
-                order = json.loads(line)
-                order_id = order.get("id") if isinstance(order, dict) else None
-                if not isinstance(order, dict) or not isinstance(order.get("run"), list):
-                    raise ValueError('an order is {"id": ..., "run": [ARGS...]}')
-                req = order_parser.parse_args([str(a) for a in order["run"]])
-                req.lockstep, req.batch, req.mute = True, True, None
-                node = build_node(req)
-            except (ValueError, KeyError, TypeError) as exc:
-                print(json.dumps({"id": order_id, "error": f"{type(exc).__name__}: {exc}"}), flush=True)
-                continue
-            stale = _drain(handle.bus)
-            stats = PlantService(handle.bus, node, lockstep=True).run(stop=stop)
-            summary = {**_summary(req, node, stats, handle.backend), "stale_frames_drained": stale}
-            if req.out:
-                write_run_files(req.out, "plant", node.log(), summary)
-            print(json.dumps({"id": order_id, **summary}), flush=True)
+        serve_orders(run_order, stop=stop)
     return 0
 
 
@@ -205,9 +183,7 @@ def serve(args) -> int:
         handle.close()
         print(f"hil plant serve: cannot open the Zenoh session: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     telemetry = PlantTelemetry(session, node, settings)
     with handle:
         service = PlantService(handle.bus, node, on_cycle=lambda n: telemetry.on_cycle(n, service.stats))
