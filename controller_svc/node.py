@@ -24,19 +24,14 @@ from controller_svc.core.controller import Controller
 from controller_svc.core.types import ControllerCommands, ControllerInputs, ControllerTelemetry, FaultFlags
 from controller_svc.params.store import CommitResult, ParameterStore
 from hil.core.codec import Codec, RxMonitor, RxStatus
+from hil.core.signals import STEER_ACTUAL, STEER_CMD, TORQUE_ACTUAL, TORQUE_CMD, WHEEL_SPEED
 from hil.core.types import SteerModeRequest
 
 PLANT_MESSAGES = ("VEH_MOTION_1", "VEH_MOTION_2", "DRIVER_INPUT", "WHEEL_SPEEDS", "STEER_FB", "TORQUE_FB",
                   "PLANT_STATUS")
 CYCLE_NS = 10_000_000
-_WHEELS = ("FL", "FR", "RL", "RR")
 _RAD = math.pi / 180.0
 _DEG = 180.0 / math.pi
-_WHLSPD = tuple(f"WhlSpd_{w}" for w in _WHEELS)
-_STRACT = tuple(f"StrAct_{w}" for w in _WHEELS)
-_TRQACT = tuple(f"TrqAct_{w}" for w in _WHEELS)
-_STRCMD = tuple(f"StrCmd_{w}" for w in _WHEELS)
-_TRQCMD = tuple(f"TrqCmd_{w}" for w in _WHEELS)
 _MODES = SteerModeRequest._value2member_map_
 
 
@@ -51,9 +46,9 @@ def inputs_from_messages(values: dict[str, dict[str, float]]) -> ControllerInput
         delta_sw_rad=drv["SteerWheelAngle"] * _RAD, delta_sw_rate_radps=drv["SteerWheelRate"] * _RAD,
         a_x_req_mps2=drv["AccelReq"],
         steer_mode_req=SteerModeRequest(mode) if mode in _MODES else SteerModeRequest.AUTO,
-        wheel_speed_radps=tuple(ws[k] for k in _WHLSPD), mu_est=m2["RoadMuEst"],
-        steer_actual_rad=tuple(sf[k] * _RAD for k in _STRACT),
-        torque_actual_nm=tuple(tf[k] for k in _TRQACT),
+        wheel_speed_radps=tuple(ws[k] for k in WHEEL_SPEED), mu_est=m2["RoadMuEst"],
+        steer_actual_rad=tuple(sf[k] * _RAD for k in STEER_ACTUAL),
+        torque_actual_nm=tuple(tf[k] for k in TORQUE_ACTUAL),
     )
 
 
@@ -61,9 +56,9 @@ _NEUTRAL = {
     "VEH_MOTION_1": {"VehSpeed": 0.0, "LongAccel": 0.0, "LatAccel": 0.0},
     "VEH_MOTION_2": {"YawRate": 0.0, "Sideslip": 0.0, "RoadMuEst": 0.85},
     "DRIVER_INPUT": {"SteerWheelAngle": 0.0, "SteerWheelRate": 0.0, "AccelReq": 0.0, "SteerModeReq": 0.0},
-    "WHEEL_SPEEDS": dict.fromkeys(_WHLSPD, 0.0),
-    "STEER_FB": dict.fromkeys(_STRACT, 0.0),
-    "TORQUE_FB": dict.fromkeys(_TRQACT, 0.0),
+    "WHEEL_SPEEDS": dict.fromkeys(WHEEL_SPEED, 0.0),
+    "STEER_FB": dict.fromkeys(STEER_ACTUAL, 0.0),
+    "TORQUE_FB": dict.fromkeys(TORQUE_ACTUAL, 0.0),
 }
 
 
@@ -204,8 +199,8 @@ class ControllerNode:
     def _frames(self, cycle, commands, telemetry, flags, compute_us, version) -> list[tuple[int, bytes]]:
         deg = _DEG
         messages = {
-            "STEER_CMD": {k: v * deg for k, v in zip(_STRCMD, commands.steer_rad, strict=True)},
-            "TORQUE_CMD": dict(zip(_TRQCMD, commands.torque_nm, strict=True)),
+            "STEER_CMD": {k: v * deg for k, v in zip(STEER_CMD, commands.steer_rad, strict=True)},
+            "TORQUE_CMD": dict(zip(TORQUE_CMD, commands.torque_nm, strict=True)),
             "CTRL_COORD": {"Eta4WD": telemetry.eta_4wd, "EtaFWS": telemetry.eta_fws, "EtaRWS": telemetry.eta_rws,
                            "ComputeTime": float(min(round(compute_us), 4095))},
             "CTRL_STATUS": {"Strategy": float(int(telemetry.strategy)), "CtrlMode": float(int(telemetry.mode)),

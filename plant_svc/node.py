@@ -25,18 +25,13 @@ from enum import IntFlag
 import numpy as np
 
 from hil.core.codec import Codec, RxMonitor, RxStatus
+from hil.core.signals import STEER_ACTUAL, STEER_CMD, TORQUE_ACTUAL, TORQUE_CMD, WHEEL_SPEED, WHEELS
 from hil.core.types import PlantMode
 from plant_svc.core.plant import ActuatorCommands, Plant
 from plant_svc.core.sensors import SensorSample
 
 COMMAND_MESSAGES = ("STEER_CMD", "TORQUE_CMD", "CTRL_COORD", "CTRL_STATUS")
-_WHEELS = ("FL", "FR", "RL", "RR")
 _DEG = 180.0 / math.pi
-_WHLSPD = tuple(f"WhlSpd_{w}" for w in _WHEELS)
-_STRACT = tuple(f"StrAct_{w}" for w in _WHEELS)
-_TRQACT = tuple(f"TrqAct_{w}" for w in _WHEELS)
-_STRCMD = tuple(f"StrCmd_{w}" for w in _WHEELS)
-_TRQCMD = tuple(f"TrqCmd_{w}" for w in _WHEELS)
 
 
 class PlantFlags(IntFlag):
@@ -69,9 +64,9 @@ def sensor_messages(sample: SensorSample) -> dict[str, dict[str, float]]:
         "DRIVER_INPUT": {"SteerWheelAngle": sample.delta_sw_rad * _DEG,
                          "SteerWheelRate": sample.delta_sw_rate_radps * _DEG,
                          "AccelReq": sample.a_x_req_mps2, "SteerModeReq": float(int(sample.steer_mode_req))},
-        "WHEEL_SPEEDS": dict(zip(_WHLSPD, sample.wheel_speed_radps, strict=True)),
-        "STEER_FB": {k: v * _DEG for k, v in zip(_STRACT, sample.steer_actual_rad, strict=True)},
-        "TORQUE_FB": dict(zip(_TRQACT, sample.torque_actual_nm, strict=True)),
+        "WHEEL_SPEEDS": dict(zip(WHEEL_SPEED, sample.wheel_speed_radps, strict=True)),
+        "STEER_FB": {k: v * _DEG for k, v in zip(STEER_ACTUAL, sample.steer_actual_rad, strict=True)},
+        "TORQUE_FB": dict(zip(TORQUE_ACTUAL, sample.torque_actual_nm, strict=True)),
     }
 
 
@@ -170,9 +165,9 @@ class PlantNode:
             return
         v = result.values
         if result.name == "STEER_CMD":
-            self._steer = tuple(v[k] / _DEG for k in _STRCMD)
+            self._steer = tuple(v[k] / _DEG for k in STEER_CMD)
         elif result.name == "TORQUE_CMD":
-            self._torque = tuple(v[k] for k in _TRQCMD)
+            self._torque = tuple(v[k] for k in TORQUE_CMD)
         elif result.name == "CTRL_STATUS":
             self.last_echo = int(v["CycleEcho"])
             if self._steer is not None and self._torque is not None:
@@ -243,8 +238,8 @@ class PlantNode:
 
     LOG_COLUMNS = ("t_s", "x_m", "y_m", "psi_rad", "v_x_mps", "v_y_mps", "yaw_rate_radps", "beta_rad", "a_x_mps2",
                    "a_y_mps2", "roll_rad", "delta_sw_rad", "delta_sw_rate_radps",
-                   *(f"steer_actual_{w}_rad" for w in _WHEELS), *(f"torque_actual_{w}_nm" for w in _WHEELS),
-                   *(f"steer_cmd_{w}_rad" for w in _WHEELS), *(f"torque_cmd_{w}_nm" for w in _WHEELS), "safe")
+                   *(f"steer_actual_{w}_rad" for w in WHEELS), *(f"torque_actual_{w}_nm" for w in WHEELS),
+                   *(f"steer_cmd_{w}_rad" for w in WHEELS), *(f"torque_cmd_{w}_nm" for w in WHEELS), "safe")
 
     def log(self) -> dict[str, np.ndarray]:
         """The per-cycle trajectory recorded at each sensor sample (true state, not the noisy sensors)."""

@@ -4,12 +4,22 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from hil.contract import load_codec
 from hil.hub import hub_reachable
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def assert_identical_runs(a, b) -> None:
+    """Two RunResults hold the same trajectories bit for bit (every plant array, every controller array of b)."""
+    assert a.log.keys() == b.log.keys()
+    for key in a.log:
+        assert np.array_equal(a.log[key], b.log[key]), f"plant {key} differs"
+    for key in b.controller:
+        assert np.array_equal(a.controller[key], b.controller[key]), f"controller {key} differs"
 
 
 def free_port() -> int:

@@ -16,17 +16,9 @@ from hil.bus import BusConfig, open_bus
 from hil.contract import load_codec
 from hil.core.codec import RxMonitor, RxStatus
 from hil.core.types import CtrlMode
-from tests.conftest import ROOT
+from tests.conftest import ROOT, assert_identical_runs
 
 pytestmark = pytest.mark.slow
-
-
-def assert_identical(a, b):
-    assert a.log.keys() == b.log.keys()
-    for key in a.log:
-        assert np.array_equal(a.log[key], b.log[key]), f"plant {key} differs"
-    for key in a.controller:
-        assert np.array_equal(a.controller[key], b.controller[key]), f"controller {key} differs"
 
 
 def test_lockstep_service_pair_is_bit_identical_to_in_process_and_to_itself(hub_port):
@@ -35,8 +27,8 @@ def test_lockstep_service_pair_is_bit_identical_to_in_process_and_to_itself(hub_
     config = RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="proposed", seed=7)
     pair = run_service_pair(config, bus=bus)
     assert pair.completed and pair.cycles > 500
-    assert_identical(pair, run_in_process(config))
-    assert_identical(pair, run_service_pair(config, bus=bus))
+    assert_identical_runs(pair, run_in_process(config))
+    assert_identical_runs(pair, run_service_pair(config, bus=bus))
 
 
 def test_plant_lockstep_against_passthrough_controller_is_reproducible(hub_port):
@@ -44,12 +36,12 @@ def test_plant_lockstep_against_passthrough_controller_is_reproducible(hub_port)
     bus = BusConfig(backend="hub", hub_port=port, autostart_hub=False)
     config = RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="passive", seed=11)
     first, second = run_service_pair(config, bus=bus), run_service_pair(config, bus=bus)
-    assert_identical(first, second)
+    assert_identical_runs(first, second)
     assert first.passed  # the driver completes ISO 3888-1 at 60 km/h without control, over the bus
     # Pass-through control reads no noisy sensor (only the driver's requests), so the seed changes nothing
     # here; under feedback control it must.
     other_seed = run_service_pair(RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="passive", seed=12), bus=bus)
-    assert_identical(first, other_seed)
+    assert_identical_runs(first, other_seed)
     closed = [run_service_pair(RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="proposed", seed=s), bus=bus)
               for s in (11, 12)]
     assert not np.array_equal(closed[0].log["y_m"], closed[1].log["y_m"])

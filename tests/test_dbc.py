@@ -112,3 +112,16 @@ def test_arbitration_priority_commands_then_sensors_then_status_then_xcp():
     # Each side's end-of-cycle frame has its highest ID, so sending in ID order sends it last.
     assert codec.sent_by("PLANT")[-1].name == "PLANT_STATUS"
     assert codec.sent_by("CONTROLLER")[-1].name == "CTRL_STATUS"
+
+
+def test_the_per_wheel_signal_names_both_nodes_use_are_the_contract_s():
+    from hil.contract import load_database
+    from hil.core import signals
+
+    db = load_database()
+    for message, names in (("WHEEL_SPEEDS", signals.WHEEL_SPEED), ("STEER_FB", signals.STEER_ACTUAL),
+                           ("TORQUE_FB", signals.TORQUE_ACTUAL), ("STEER_CMD", signals.STEER_CMD),
+                           ("TORQUE_CMD", signals.TORQUE_CMD)):
+        in_dbc = {s.name for s in db.get_message_by_name(message).signals}
+        assert set(names) <= in_dbc, message
+        assert [n.rsplit("_", 1)[1] for n in names] == list(signals.WHEELS)

@@ -16,17 +16,9 @@ from evaluation.runner import RunConfig, run_in_process
 from evaluation.service_pair import ServiceError, ServicePair
 from hil import localbus
 from hil.bus import LocalBrokerProcess
-from tests.conftest import ROOT
+from tests.conftest import ROOT, assert_identical_runs
 
 pytestmark = pytest.mark.slow
-
-
-def assert_identical(a, b):
-    assert a.log.keys() == b.log.keys()
-    for key in a.log:
-        assert np.array_equal(a.log[key], b.log[key]), f"plant {key} differs"
-    for key in b.controller:
-        assert np.array_equal(a.controller[key], b.controller[key]), f"controller {key} differs"
 
 
 def test_one_pair_runs_many_configurations_each_identical_to_its_in_process_run():
@@ -45,8 +37,8 @@ def test_one_pair_runs_many_configurations_each_identical_to_its_in_process_run(
         pids = [s.proc.pid for s in pair._services] + [pair._broker.pid]
     for config, result in zip(configs, results, strict=True):
         assert result.cycles > 300
-        assert_identical(result, run_in_process(config))
-    assert_identical(results[0], results[-1])  # no state leaks from one run into the next
+        assert_identical_runs(result, run_in_process(config))
+    assert_identical_runs(results[0], results[-1])  # no state leaks from one run into the next
     assert not np.array_equal(results[0].log["y_m"], results[4].log["y_m"]), "the parameter order took effect"
     assert not socket.exists()
     for pid in pids:
@@ -63,7 +55,7 @@ def test_a_refused_order_is_reported_and_the_pair_keeps_working():
             pair.run(RunConfig(manoeuvre="hdlc", speed_kmh=50,
                                controller_params=(("smc.reaching_gain_lambda_1ps", 150.0),)))
         result = pair.run(good)
-    assert_identical(result, run_in_process(good))
+    assert_identical_runs(result, run_in_process(good))
 
 
 def _batch(module, channel, lines):
@@ -137,4 +129,4 @@ def test_a_cycle_the_controller_left_unanswered_fails_the_run_loudly_and_the_pai
         t.join(120)
         assert "unanswered" in outcome.get("error", ""), outcome.keys()
         good = RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="dyn", seed=2)
-        assert_identical(pair.run(good), run_in_process(good))
+        assert_identical_runs(pair.run(good), run_in_process(good))
