@@ -13,6 +13,9 @@ fixed pattern (every entry that can be non-zero stored explicitly) and updated w
 warm start on, polishing off, adaptive_rho_interval = 25 (the automatic interval caused periodic
 millisecond refactorisations: p99 4.6 ms -> 0.5 ms), status checked every cycle (failure -> Delta M_z = 0, flagged).
 Q and R are the Table 4 values, taken as published: the PSO tuning of ref. [38] is not reproduced.
+Per cycle the powers A_d^t b and the free response run as scalar recurrences (numpy's per-step 2x2 products
+were ~70 us of Python) and Gamma, P, A are gathered from them by index arrays fixed at construction; what
+remains (~90 of ~120 us) is OSQP's matrix update (re-scaling + refactorisation) and its 25-iteration minimum.
 """
 
 from __future__ import annotations
@@ -63,14 +66,24 @@ class DycMpc:
             for j in range(min(k, nc)):
                 g_k.append(k)
                 g_j.append(j)
-        self._g_k = np.array(g_k)
-        self._g_j = np.array(g_j)
-        # Power index for j < Nc-1 entries; the last column accumulates powers 0..k-Nc.
-        self._g_t = self._g_k - 1 - self._g_j
-        self._g_last = self._g_j == nc - 1
+        # Per-cycle source vector, pairs (beta, omega): [A_d^t b (t < Np), their running sums, x_free(1..Np),
+        # x_free - r, 0, 1, -1]; Gamma (with the error as an extra column) and A's values are gathered from it.
+        # Entry (k, j) is A_d^(k-1-j) b for j < Nc-1; the last column accumulates powers 0..k-Nc.
+        self._cum_at, self._free_at, self._err_at = 2 * np_, 4 * np_, 6 * np_
+        zero_at, one_at, minus_one_at = 8 * np_, 8 * np_ + 1, 8 * np_ + 2
+        self._src = [0.0] * (8 * np_) + [0.0, 1.0, -1.0]
+        gamma_src = []  # per (entry, comp)
+        for k, j in zip(g_k, g_j, strict=True):
+            base = 2 * (k - 1 - j) if j < nc - 1 else self._cum_at + 2 * (k - nc)
+            gamma_src += [base, base + 1]
+        ge_idx = np.full((np_ * 2, nc + 1), zero_at, dtype=np.int64)
+        for e, (k, j) in enumerate(zip(g_k, g_j, strict=True)):
+            ge_idx[2 * (k - 1), j] = gamma_src[2 * e]
+            ge_idx[2 * (k - 1) + 1, j] = gamma_src[2 * e + 1]
+        ge_idx[:, nc] = np.arange(self._err_at, self._err_at + 2 * np_)
+        self._ge_idx = ge_idx
         # Constraint rows: for each k and comp: (x + sigma >= -lim), (x - sigma <= lim).
-        rows, cols = [], []
-        self._a_src = []  # (gamma entry index, comp, sign-of-slack or 0)
+        rows, cols, a_src = [], [], []
         n_state_rows = 4 * np_
         for e, (k, j) in enumerate(zip(g_k, g_j, strict=True)):
             for comp in (0, 1):
@@ -78,30 +91,33 @@ class DycMpc:
                 for r in (base, base + 1):
                     rows.append(r)
                     cols.append(j)
-                    self._a_src.append(e * 2 + comp)
-        slack_rows, slack_cols, slack_vals = [], [], []
+                    a_src.append(gamma_src[2 * e + comp])
+        slack_rows, slack_cols = [], []
         for k in range(1, np_ + 1):
             for comp in (0, 1):
                 base = 4 * (k - 1) + 2 * comp
                 slack_rows += [base, base + 1]
                 slack_cols += [nc + comp, nc + comp]
-                slack_vals += [1.0, -1.0]
+                a_src += [one_at, minus_one_at]
         box_rows = list(range(n_state_rows, n_state_rows + nz))
         box_cols = list(range(nz))
-        self._n_gamma_a = len(rows)
+        a_src += [one_at] * nz
         all_rows = np.array(rows + slack_rows + box_rows)
         all_cols = np.array(cols + slack_cols + box_cols)
         self._m = n_state_rows + nz
-        a_mat, self._a_order = _csc_with_order(all_rows, all_cols, (self._m, nz))
-        self._a_src = np.array(self._a_src)
-        self._a_fixed = np.array(slack_vals + [1.0] * nz)
-        self._a_vals = np.empty(all_rows.size)
-        self._a_vals[self._n_gamma_a:] = self._a_fixed
+        a_mat, a_order = _csc_with_order(all_rows, all_cols, (self._m, nz))
+        self._a_idx = np.array(a_src, dtype=np.int64)[a_order]
         pu_r, pu_c = np.triu_indices(nc)
         p_rows = np.concatenate([pu_r, [nc, nc + 1]])
         p_cols = np.concatenate([pu_c, [nc, nc + 1]])
-        _, self._p_order = _csc_with_order(p_rows, p_cols, (nz, nz))
-        self._pu = (pu_r, pu_c)
+        _, p_order = _csc_with_order(p_rows, p_cols, (nz, nz))
+        # The slack columns come last in CSC order: P's data is [2 H upper triangle, 2 rho, 2 rho], and
+        # 2 H = [Gamma^T (2 Q) Gamma] + 2 R I (the factor 2 is exact, so this is 2 * (Gamma^T Q Gamma + R I)).
+        n_h = pu_r.size
+        h_order = p_order[:n_h]
+        self._p_h_idx = (pu_r * (nc + 1) + pu_c)[h_order]
+        self._p_r = np.where(pu_r == pu_c, 2.0 * mp.r_yaw_moment_per_knm2, 0.0)[h_order]
+        self._px = np.full(n_h + 2, 2.0 * mp.slack_weight)
         self._solver = osqp.OSQP()
         l0 = np.full(self._m, -1.0)
         u0 = np.full(self._m, 1.0)
@@ -111,9 +127,15 @@ class DycMpc:
             eps_abs=1e-4, eps_rel=1e-4, adaptive_rho_interval=25,
         )
         self._qp = FastOsqp(self._solver)
-        self._gamma = np.zeros((np_, 2, nc))
-        self._qw = np.tile(np.array([mp.q_sideslip, mp.q_yaw_rate]), np_)
-        self._diag = np.diag_indices(nc)
+        self._qw2 = np.tile(np.array([2.0 * mp.q_sideslip, 2.0 * mp.q_yaw_rate]), np_)
+        self._q = np.zeros(nz)
+        self._mmax = mp.max_yaw_moment_nm * 1e-3
+        # Bounds: state rows alternate (lower-bounded, upper-bounded); moments boxed; slacks >= 0.
+        self._lo = np.concatenate([np.tile([0.0, -_INF], 2 * np_), np.full(nc, -self._mmax), [0.0, 0.0]])
+        self._up = np.concatenate([np.tile([_INF, 0.0], 2 * np_), np.full(nc, self._mmax), [_INF, _INF]])
+        self._lo_x = self._lo[0 : 4 * np_ : 2]
+        self._up_x = self._up[1 : 4 * np_ : 2]
+        self._lims = np.empty(2 * np_)
 
     def reset(self) -> None:
         self._solver.warm_start(x=np.zeros(self._nc + 2))
@@ -122,60 +144,49 @@ class DycMpc:
         self, vp: VehicleParams, fp: FeedforwardParams, v_x: float, beta: float, omega: float,
         delta_f: float, omega_ref: float, mu: float, ts: float,
     ) -> MpcOutput:
-        mp = self.params
-        np_, nc = self._np, self._nc
+        nc = self._nc
         a0 = system_matrix(vp, v_x)
         b0 = input_matrix(vp, v_x)
-        ad = np.array([[1.0 + a0.m11 * ts, a0.m12 * ts], [a0.m21 * ts, 1.0 + a0.m22 * ts]])
-        bm = np.array([0.0, ts / vp.yaw_inertia_kgm2 * 1e3])  # per kN*m
-        w = np.array([b0.m11 * delta_f * ts, b0.m21 * delta_f * ts])
-        powers = np.empty((np_, 2))
-        free = np.empty((np_, 2))
-        pb = bm.copy()
-        x = np.array([beta, omega])
-        for i in range(np_):
-            powers[i] = pb
-            pb = ad @ pb
-            x = ad @ x + w
-            free[i] = x
-        cum = np.cumsum(powers, axis=0)
-        vals = powers[self._g_t]
-        last = self._g_last
-        vals[last] = cum[self._g_k[last] - nc]
-        gamma = self._gamma
-        gamma[:] = 0.0
-        gamma[self._g_k - 1, :, self._g_j] = vals
-        ref = np.array([0.0, omega_ref])
-        g2 = gamma.reshape(np_ * 2, nc)
-        qw = self._qw
-        h = (g2.T * qw) @ g2
-        h[self._diag] += mp.r_yaw_moment_per_knm2
-        err = (free - ref).reshape(-1)
-        q_u = 2.0 * (g2.T @ (qw * err))
-        q = np.concatenate([q_u, [0.0, 0.0]])
-        px = np.concatenate([2.0 * h[self._pu], [2.0 * mp.slack_weight, 2.0 * mp.slack_weight]])
-        self._a_vals[: self._n_gamma_a] = vals.reshape(-1)[self._a_src]
-        ax = self._a_vals[self._a_order]
-        beta_lim = math.atan(fp.sideslip_limit_factor_s2pm * mu * GRAVITY_MPS2)
-        omega_lim = fp.yaw_limit_factor * mu * GRAVITY_MPS2 / v_x
-        lims = np.array([beta_lim, omega_lim] * np_)
-        fr = free.reshape(-1)
-        lo = np.empty(self._m)
-        up = np.empty(self._m)
-        lo[0 : 4 * np_ : 2] = -lims - fr
-        up[0 : 4 * np_ : 2] = _INF
-        lo[1 : 4 * np_ : 2] = -_INF
-        up[1 : 4 * np_ : 2] = lims - fr
-        mmax = mp.max_yaw_moment_nm * 1e-3
-        lo[4 * np_ : 4 * np_ + nc] = -mmax
-        up[4 * np_ : 4 * np_ + nc] = mmax
-        lo[4 * np_ + nc :] = 0.0
-        up[4 * np_ + nc :] = _INF
-        self._qp.update(q=q, l=lo, u=up, Px=px[self._p_order], Ax=ax)
+        # A_d = I + A0 T_s, b = [0, T_s/I_z] per kN*m, w = T_s B0 [delta_f, 0]: the 2x2 products as scalars.
+        a11, a12, a21, a22 = 1.0 + a0.m11 * ts, a0.m12 * ts, a0.m21 * ts, 1.0 + a0.m22 * ts
+        w0, w1 = b0.m11 * delta_f * ts, b0.m21 * delta_f * ts
+        p0, p1 = 0.0, ts / vp.yaw_inertia_kgm2 * 1e3
+        s0 = s1 = 0.0
+        x0, x1 = beta, omega
+        src = self._src
+        ci, fi, ei = self._cum_at, self._free_at, self._err_at
+        for i in range(0, 2 * self._np, 2):
+            src[i] = p0
+            src[i + 1] = p1
+            s0 += p0
+            s1 += p1
+            src[ci + i] = s0
+            src[ci + i + 1] = s1
+            p0, p1 = a11 * p0 + a12 * p1, a21 * p0 + a22 * p1
+            x0, x1 = a11 * x0 + a12 * x1 + w0, a21 * x0 + a22 * x1 + w1
+            src[fi + i] = src[ei + i] = x0
+            src[fi + i + 1] = x1
+            src[ei + i + 1] = x1 - omega_ref
+        sv = np.fromiter(src, float, len(src))
+        ge = sv[self._ge_idx]
+        # [Gamma e]^T 2Q [Gamma e]: 2 Gamma^T Q Gamma on the left, the gradient 2 Gamma^T Q e in the last column.
+        hq = (ge.T * self._qw2) @ ge
+        px = self._px
+        np.add(hq.take(self._p_h_idx), self._p_r, out=px[:-2])
+        q = self._q
+        q[:nc] = hq[:nc, nc]
+        fr = sv[fi:ei]
+        lims = self._lims
+        lims[0::2] = math.atan(fp.sideslip_limit_factor_s2pm * mu * GRAVITY_MPS2)
+        lims[1::2] = fp.yaw_limit_factor * mu * GRAVITY_MPS2 / v_x
+        np.subtract(-lims, fr, out=self._lo_x)
+        np.subtract(lims, fr, out=self._up_x)
+        self._qp.update(q=q, l=self._lo, u=self._up, Px=px, Ax=sv.take(self._a_idx))
         status, iters, x = self._qp.solve()
-        ok = status == _SOLVED and x is not None and bool(np.all(np.isfinite(x)))
-        mz = float(np.clip(x[0], -mmax, mmax)) * 1e3 if ok else 0.0
-        return MpcOutput(mz, status, iters, not ok)
+        if status == _SOLVED and x is not None and np.isfinite(x).all():
+            mmax = self._mmax
+            return MpcOutput(min(max(float(x[0]), -mmax), mmax) * 1e3, status, iters, False)
+        return MpcOutput(0.0, status, iters, True)
 
 
 def _pattern_like(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> sp.csc_matrix:
