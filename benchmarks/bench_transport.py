@@ -1,6 +1,7 @@
 """Transport round-trip benchmark: one 8-byte frame ping-ponged between two processes over the loopback hub
 and over the local bus, against a raw TCP ping-pong of the same size between two processes on loopback in
-the same run. Also a burst: the 7 + 4 frames of one lockstep cycle, 7 out and 4 back.
+the same run. Also a burst: the 7 + 4 frames of one lockstep cycle, 7 out and 4 back; and how late a 9 ms
+receive on a silent bus returns (what a real-time plant's deadline wait sees).
 vcan is measured too where the kernel has it (on a kernel without CAN it is reported as unavailable;
 under QEMU/TCG timing means nothing, so the guest is not used here).
 
@@ -99,6 +100,17 @@ def bench_tcp(n: int) -> list[float]:
     return rtts
 
 
+def timeout_overshoot(config: BusConfig, n: int = 200, timeout_s: float = 0.009) -> list[float]:
+    """How much later than asked a receive on a silent bus returns (ms): a real-time plant waits this way."""
+    with open_bus(config) as h:
+        out = []
+        for _ in range(n):
+            t0 = time.perf_counter_ns()
+            h.bus.recv(timeout_s)
+            out.append((time.perf_counter_ns() - t0) / 1e6 - timeout_s * 1e3)
+        return out
+
+
 def summary(label: str, rtts: list[float]) -> float:
     rtts = sorted(rtts)
     p50 = statistics.median(rtts)
@@ -127,11 +139,13 @@ def main() -> None:
         local_p50 = summary("local bus (Unix socket)", bench_can(local, args.n))
         print(f"ratio local/raw TCP p50: {local_p50 / ref:.1f}")
         local_cycle = summary("local bus, 7 out + 4 back", bench_can(local, args.n, 7, 4))
+        summary("local bus, 9 ms recv overshoot", timeout_overshoot(local))
     finally:
         broker.close()
     hub = HubProcess("127.0.0.1", port)
     try:
         hub_cycle = summary("hub, 7 out + 4 back", bench_can(BusConfig(backend="hub", hub_port=port), args.n, 7, 4))
+        summary("hub, 9 ms recv overshoot", timeout_overshoot(BusConfig(backend="hub", hub_port=port)))
     finally:
         hub.close()
     print(f"ratio of one lockstep cycle's transport, local/hub p50: {local_cycle / hub_cycle:.2f}")

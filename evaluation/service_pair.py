@@ -65,13 +65,27 @@ def _controller_argv(config: RunConfig, out: Path, lockstep: bool) -> list[str]:
     return argv
 
 
+def align_to_plant_cycles(clog: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
+    """One controller row per plant sample: row i is the controller's last answer to plant cycle i.
+
+    In lockstep that is simply the first n rows (the controller also answered the final FINISHED frames). In
+    real time a deadline cycle can answer a cycle early on held inputs and the real answer follow, or a cycle
+    go unanswered; an unanswered cycle repeats the previous answer, which is the command the plant held."""
+    rows = [-1] * n
+    for r, c in enumerate(clog["cycle"].astype(np.int64).tolist()):
+        if 0 <= c < n:
+            rows[c] = r
+    last = 0
+    for i, r in enumerate(rows):
+        rows[i] = last = r if r >= 0 else last
+    index = np.asarray(rows)
+    return {k: v[index] for k, v in clog.items()}
+
+
 def _result(config: RunConfig, out: Path) -> RunResult:
     summary = read_run_summary(out, "plant")
     log = read_run_log(out, "plant")
-    clog = read_run_log(out, "controller")
-    # The controller also answered the plant's final (FINISHED) frames; keep one row per plant sample.
-    n = len(log["t_s"])
-    clog = {k: v[:n] for k, v in clog.items()}
+    clog = align_to_plant_cycles(read_run_log(out, "controller"), len(log["t_s"]))
     return RunResult(config=config, log=log, controller=clog, passed=summary["passed"],
                      cone_strikes=summary["cone_strikes"], spun=summary["spun"], completed=summary["completed"],
                      max_abs_beta_rad=float(np.radians(summary["max_abs_beta_deg"])), cycles=summary["stats"]["cycles"],

@@ -20,6 +20,7 @@ import argparse
 import errno
 import logging
 import os
+import select
 import selectors
 import signal
 import socket
@@ -167,7 +168,7 @@ class LocalBus(can.BusABC):
                     raise can.CanOperationError(f"local bus {self._path}: {exc.strerror}") from exc
             if timeout is not None:
                 timeout = max(timeout - window, 0.0)
-        if not self._selector.select(timeout):
+        if not self._wait_readable(timeout):
             return
         try:
             self._take(self._sock.recv(_READ_SIZE))
@@ -175,6 +176,14 @@ class LocalBus(can.BusABC):
             return
         except OSError as exc:
             raise can.CanOperationError(f"local bus {self._path}: {exc.strerror}") from exc
+
+    def _wait_readable(self, timeout: float | None) -> bool:
+        # select(), not epoll: epoll rounds a timeout up to whole milliseconds, and python-can's recv() loop
+        # waits again for the remainder, so a 9 ms receive took 10-11 ms and a real-time plant missed its deadline.
+        try:
+            return bool(select.select((self._sock,), (), (), timeout)[0])
+        except ValueError:   # a descriptor beyond FD_SETSIZE: poll, at millisecond resolution
+            return bool(self._selector.select(timeout))
 
     def _take(self, chunk: bytes) -> None:
         if not chunk:
