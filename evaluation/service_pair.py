@@ -17,6 +17,7 @@ import itertools
 import json
 import os
 import queue
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -26,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from evaluation.runner import RunConfig, RunResult
-from hil.bus import BrokerProcess, BusConfig, ensure_broker, open_bus, resolve_backend
+from hil.bus import BrokerProcess, BusConfig, bus_argv, ensure_broker, open_bus, resolve_backend
 from hil.run_files import read_run_log, read_run_summary
 
 _PAIRS = itertools.count()
@@ -183,9 +184,7 @@ class ServicePair:
         self._services: list[_Service] = []
         try:
             self._broker = ensure_broker(bus)
-            common = ["--lockstep", "--batch", "--bus", self.backend, "--channel", bus.channel,
-                      "--hub-host", bus.hub_host, "--hub-port", str(bus.hub_port), "--no-autostart-hub",
-                      "--receive-spin-us", str(bus.receive_spin_us)]
+            common = ["--lockstep", "--batch", *bus_argv(bus, self.backend)]
             self.controller = self._start("controller", ["controller_svc", *common])
             self.plant = self._start("plant", ["plant_svc", *common])
             self.controller.wait_ready(start_timeout_s)
@@ -215,9 +214,7 @@ class ServicePair:
                                    "plant's reply timeout")
             return result
         finally:
-            for f in out.glob("*"):
-                f.unlink()
-            out.rmdir()
+            shutil.rmtree(out, ignore_errors=True)
 
     def close(self) -> None:
         for service in reversed(self._services):
@@ -242,8 +239,7 @@ def run_service_pair(config: RunConfig, *, bus: BusConfig | None = None, lockste
             return pair.run(config)
     bus = bus or BusConfig()
     with open_bus(bus) as handle:  # starts the hub when needed, and keeps it up for both processes
-        common = ["--bus", handle.backend, "--channel", bus.channel, "--hub-host", bus.hub_host,
-                  "--hub-port", str(bus.hub_port), "--no-autostart-hub"]
+        common = bus_argv(bus, handle.backend)
         with tempfile.TemporaryDirectory(prefix="hil-run-", dir=workdir) as tmp:
             out = Path(tmp)
             controller = subprocess.Popen(

@@ -236,6 +236,13 @@ def add_bus_arguments(parser) -> None:
                              "peer's CPU awake between answers at the cost of a busy core (default 0)")
 
 
+def bus_argv(config: BusConfig, backend: str) -> list[str]:
+    """The bus options that make a child service join `config`'s bus (resolved to `backend`) without starting
+    a broker of its own: the inverse of `bus_config_from_args`."""
+    return ["--bus", backend, "--channel", config.channel, "--hub-host", config.hub_host,
+            "--hub-port", str(config.hub_port), "--no-autostart-hub", "--receive-spin-us", str(config.receive_spin_us)]
+
+
 def bus_config_from_args(args) -> BusConfig:
     return BusConfig(backend=args.bus, channel=args.channel, hub_host=args.hub_host, hub_port=args.hub_port,
                      autostart_hub=not args.no_autostart_hub, receive_spin_us=args.receive_spin_us)

@@ -129,8 +129,6 @@ class LocalBus(can.BusABC):
             raise
         self._sock.setblocking(False)
         self._buf = bytearray()
-        self._selector = selectors.DefaultSelector()
-        self._selector.register(self._sock, selectors.EVENT_READ)
         self.invalid_records = 0
         self.channel_info = f"hil local bus {self._path}"
         super().__init__(channel, **kwargs)
@@ -157,38 +155,40 @@ class LocalBus(can.BusABC):
             window = self._spin_s if timeout is None else min(self._spin_s, timeout)
             end = time.perf_counter() + window
             while True:
-                try:
-                    self._take(self._sock.recv(_READ_SIZE))
+                if self._read_some():
                     return
-                except BlockingIOError:
-                    if time.perf_counter() >= end:
-                        break
-                    os.sched_yield()  # lets the broker run on this core when it is the one to wake
-                except OSError as exc:
-                    raise can.CanOperationError(f"local bus {self._path}: {exc.strerror}") from exc
+                if time.perf_counter() >= end:
+                    break
+                os.sched_yield()  # lets the broker run on this core when it is the one to wake
             if timeout is not None:
                 timeout = max(timeout - window, 0.0)
-        if not self._wait_readable(timeout):
-            return
+        if self._wait(select.POLLIN, timeout):
+            self._read_some()
+
+    def _read_some(self) -> bool:
+        """Append what the socket holds to the buffer; False when it holds nothing."""
         try:
-            self._take(self._sock.recv(_READ_SIZE))
+            chunk = self._sock.recv(_READ_SIZE)
         except BlockingIOError:
-            return
+            return False
         except OSError as exc:
             raise can.CanOperationError(f"local bus {self._path}: {exc.strerror}") from exc
-
-    def _wait_readable(self, timeout: float | None) -> bool:
-        # select(), not epoll: epoll rounds a timeout up to whole milliseconds, and python-can's recv() loop
-        # waits again for the remainder, so a 9 ms receive took 10-11 ms and a real-time plant missed its deadline.
-        try:
-            return bool(select.select((self._sock,), (), (), timeout)[0])
-        except ValueError:   # a descriptor beyond FD_SETSIZE: poll, at millisecond resolution
-            return bool(self._selector.select(timeout))
-
-    def _take(self, chunk: bytes) -> None:
         if not chunk:
             raise can.CanOperationError(f"the local bus broker at {self._path} closed the connection")
         self._buf += chunk
+        return True
+
+    def _wait(self, event: int, timeout: float | None) -> bool:
+        # select(), not epoll or poll: those round a timeout up to whole milliseconds, and python-can's recv()
+        # loop waits again for the remainder, so a 9 ms receive took 10-11 ms and a real-time plant was late.
+        sock, reading = (self._sock,), event == select.POLLIN
+        try:
+            r, w, _ = select.select(sock if reading else (), () if reading else sock, (), timeout)
+            return bool(r or w)
+        except ValueError:   # a descriptor beyond FD_SETSIZE: poll, at millisecond resolution
+            poller = select.poll()
+            poller.register(self._sock, event)
+            return bool(poller.poll(None if timeout is None else max(timeout, 0.0) * 1e3))
 
     def _recv_internal(self, timeout: float | None):
         if len(self._buf) < FRAME_SIZE:
@@ -224,25 +224,16 @@ class LocalBus(can.BusABC):
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
                     raise can.CanOperationError("local bus send timed out (the broker is not reading)") from None
-                self._wait_writable(left)
+                self._wait(select.POLLOUT, left)
                 continue
             except OSError as exc:
                 raise can.CanOperationError(f"local bus {self._path}: {exc.strerror}") from exc
             view = view[sent:]
 
-    def _wait_writable(self, timeout: float | None) -> None:
-        sel = selectors.DefaultSelector()
-        try:
-            sel.register(self._sock, selectors.EVENT_WRITE)
-            sel.select(timeout)
-        finally:
-            sel.close()
-
     def shutdown(self) -> None:
         if self._is_shutdown:
             return
         super().shutdown()
-        self._selector.close()
         self._sock.close()
 
 

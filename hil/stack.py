@@ -16,7 +16,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
+from hil.bus import BusError, add_bus_arguments, bus_argv, bus_config_from_args, open_bus
 
 
 @dataclass
@@ -83,8 +83,7 @@ def run(args) -> int:
         threading.Thread(target=_pump, args=(child, echo), daemon=True).start()
         return child
 
-    bus_args = ["--bus", handle.backend, "--channel", config.channel, "--hub-host", config.hub_host,
-                "--hub-port", str(config.hub_port), "--no-autostart-hub"]
+    bus_args = bus_argv(config, handle.backend)
     code = 0
     try:
         where = (f"hub ws://{config.hub_host}:{config.hub_port}/" if handle.backend == "hub"
