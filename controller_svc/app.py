@@ -75,18 +75,23 @@ def build_store(args) -> ParameterStore:
     return store
 
 
+def build_node(args, codec) -> ControllerNode:
+    """A controller with its parameter store, from --strategy/--param/--params-file."""
+    strategy_class(args.strategy)
+    store = build_store(args)
+    return ControllerNode(Controller(store.snapshot(), args.strategy), codec, store)
+
+
 def run(args) -> int:
     if args.batch:
         return run_batch(args)
     try:
-        strategy_class(args.strategy)
-        store = build_store(args)
+        node = build_node(args, load_codec())
         handle = open_bus(bus_config_from_args(args))
     except (BusError, ValueError, KeyError) as exc:
         print(f"hil controller run: {exc}", file=sys.stderr)
         return 2
     log = CycleLog()
-    node = ControllerNode(Controller(store.snapshot(), args.strategy), load_codec(), store)
     stop = stop_on_signals()
     telemetry = session = None
     if args.telemetry:
@@ -117,7 +122,7 @@ def run(args) -> int:
             if telemetry is not None:
                 telemetry.close()
                 session.close()
-    summary = {"strategy": args.strategy, "backend": handle.backend, "param_version": store.version,
+    summary = {"strategy": args.strategy, "backend": handle.backend, "param_version": node.param_version,
                "degraded_cycles": node.degraded_cycles, "stats": asdict(stats)}
     if args.out:
         write_run_files(args.out, "controller", log.arrays(), summary)
@@ -134,28 +139,26 @@ def main(argv=None) -> int:
 class _BatchRun:
     """The controller of the current batch run and its log."""
 
-    def __init__(self, args):
+    def __init__(self, node: ControllerNode, strategy: str):
         self.request_parser = ArgvParser("arm")
         add_config_arguments(self.request_parser)
-        self.codec = load_codec()
-        self.node, self.log, self.strategy = None, CycleLog(), args.strategy
+        self.codec = node.codec
+        self.arm(node, strategy)
 
     def build(self, argv: list[str]) -> tuple[ControllerNode, str]:
         req = self.request_parser.parse_args(argv)
-        store = build_store(req)
-        return ControllerNode(Controller(store.snapshot(), req.strategy), self.codec, store), req.strategy
+        return build_node(req, self.codec), req.strategy
 
     def arm(self, node: ControllerNode, strategy: str) -> None:
         self.node, self.log, self.strategy = node, CycleLog(), strategy
 
     def summary(self, backend: str) -> dict:
         node = self.node
-        return {"strategy": self.strategy, "backend": backend,
-                "param_version": node.param_version if node else 0,
-                "degraded_cycles": node.degraded_cycles if node else 0, "cycles": node.cycles if node else 0}
+        return {"strategy": self.strategy, "backend": backend, "param_version": node.param_version,
+                "degraded_cycles": node.degraded_cycles, "cycles": node.cycles}
 
 
-def _batch_order_handler(service: ControllerService, batch: _BatchRun, backend: str):
+def _serve_batch_orders(service: ControllerService, batch: _BatchRun, backend: str, stop) -> None:
     def handle(order: dict) -> dict:
         if "arm" in order:
             node, strategy = batch.build(argv_of(order, "arm"))
@@ -170,11 +173,7 @@ def _batch_order_handler(service: ControllerService, batch: _BatchRun, backend: 
             return {"saved": order["end"], **summary}
         raise ValueError("an order has 'arm' or 'end'")
 
-    return handle
-
-
-def _serve_batch_orders(service: ControllerService, batch: _BatchRun, backend: str, stop) -> None:
-    serve_orders(_batch_order_handler(service, batch, backend))
+    serve_orders(handle)
     stop.set()  # end of input ends the service
 
 
@@ -182,19 +181,15 @@ def run_batch(args) -> int:
     if not args.lockstep:
         print("hil controller run: --batch needs --lockstep", file=sys.stderr)
         return 2
-    batch = _BatchRun(args)
     try:
-        initial, strategy = batch.build(["--strategy", args.strategy,
-                                         *(a for p in args.param for a in ("--param", p)),
-                                         *(["--params-file", args.params_file] if args.params_file else [])])
-        batch.arm(initial, strategy)
+        batch = _BatchRun(build_node(args, load_codec()), args.strategy)
         handle = open_bus(bus_config_from_args(args))
     except (BusError, ValueError, KeyError) as exc:
         print(f"hil controller run: {exc}", file=sys.stderr)
         return 2
     stop = stop_on_signals()
     with handle:
-        service = ControllerService(handle.bus, initial, lockstep=True, on_cycle=lambda n: batch.log.add(n.last))
+        service = ControllerService(handle.bus, batch.node, lockstep=True, on_cycle=lambda n: batch.log.add(n.last))
         orders = threading.Thread(target=_serve_batch_orders, args=(service, batch, handle.backend, stop),
                                   name="batch-orders", daemon=True)
         print("READY", flush=True)

@@ -127,7 +127,7 @@ def run_batch(args) -> int:
 
     def run_order(order: dict) -> dict:
         req = order_parser.parse_args(argv_of(order, "run"))
-        req.lockstep, req.batch, req.mute = True, True, None
+        req.lockstep = True   # for the summary
         node = build_node(req)
         stale = _drain(handle.bus)
         stats = PlantService(handle.bus, node, lockstep=True).run(stop=stop)
