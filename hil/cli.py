@@ -174,11 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
                                        "Unix-domain socket, the fast path for lockstep).")
     b_up.add_argument("--bus", default="hub", choices=["hub", "local"], help="which broker (default hub)")
     hub.add_arguments(b_up)
-    b_up.add_argument("--channel", default="vcan0",
-                      help="local bus: name or socket path (default vcan0)")
-    b_up.add_argument("--max-backlog", type=int, default=localbus.DEFAULT_MAX_BACKLOG_FRAMES, metavar="FRAMES",
-                      help="local bus: frames held for a slow reader before its frames drop "
-                           f"(default {localbus.DEFAULT_MAX_BACKLOG_FRAMES})")
+    localbus.add_arguments(b_up)
     b_up.set_defaults(func=_cmd_bus_up)
 
     b_mon = bsub.add_parser("monitor", help="live table of frames, rates, signals and E2E errors",

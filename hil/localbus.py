@@ -414,10 +414,10 @@ class Broker:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--channel", default="vcan0",
-                        help="bus name (socket in $XDG_RUNTIME_DIR/hil or /tmp/hil-UID) or a socket path "
+                        help="local bus: name (socket in $XDG_RUNTIME_DIR/hil or /tmp/hil-UID) or a socket path "
                              "(default vcan0)")
     parser.add_argument("--max-backlog", type=int, default=DEFAULT_MAX_BACKLOG_FRAMES, metavar="FRAMES",
-                        help=f"frames held for a slow reader before its frames drop "
+                        help=f"local bus: frames held for a slow reader before its frames drop "
                              f"(default {DEFAULT_MAX_BACKLOG_FRAMES})")
     parser.add_argument("--stdin-lifeline", action="store_true",
                         help="exit when standard input closes (set by a process that starts the broker for itself)")
