@@ -122,7 +122,8 @@ def test_killing_the_sensor_stream_degrades_within_two_cycles_and_recovers_withi
     plant_cycles = [e[1] for e in events if e[0] == "plant"]
     assert 149 in plant_cycles and 190 in plant_cycles and not set(range(150, 190)) & set(plant_cycles)
     last_before = next(i for i, e in enumerate(events) if e == ("plant", 149))
-    after_gap = [e for e in events[last_before + 1:] if e[0] == "ctrl"]
+    # An answer to an earlier cycle that a VM stall delayed past PLANT_STATUS 149 is not after the gap.
+    after_gap = [e for e in events[last_before + 1:] if e[0] == "ctrl" and e[1] >= 149]
     assert after_gap[0][1] == 149  # the answer to cycle 149 itself (NORMAL unless a VM stall before it
     #                                already tripped the deadline timer: that is the same mechanism)
     # The stream stopped: within two cycles the controller answers on its deadline timer, DEGRADED and
