@@ -41,7 +41,7 @@ def inside(seconds: float) -> dict:
     import psutil
     from playwright.sync_api import sync_playwright
 
-    up = subprocess.Popen([sys.executable, "-m", "hil", "up", "--no-autostart"], cwd=ROOT, stdout=subprocess.PIPE,
+    up = subprocess.Popen([sys.executable, "-m", "hil_cli", "up", "--no-autostart"], cwd=ROOT, stdout=subprocess.PIPE,
                           stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     threading.Thread(target=lambda: [lines.append(x) for x in up.stdout], daemon=True).start()

@@ -68,7 +68,7 @@ def build_store(args) -> ParameterStore:
         if not sep:
             raise ValueError(f"--param wants NAME=VALUE, got {item!r}")
         spec = store.spec(name.strip())
-        store.stage(spec.name, int(value) if spec.type == "int" else float(value))
+        store.stage(spec.name, int(value) if spec.type == "int" else float(value), source="cli", op="startup")
     result = store.commit()
     if result.error:
         raise ValueError(result.error)

@@ -37,6 +37,7 @@ from hil.telemetry import rpc
 from hil.telemetry.topics import CALIB_OPS
 
 DEFAULT_COMMIT_TIMEOUT_S = 1.0
+DEFAULT_SOURCE = "calibration_plane"  # the calibration log's source when a request names none
 
 
 class CalibrationError(RuntimeError):
@@ -209,8 +210,9 @@ class CalibrationServer:
     def _set(self, req: p.CalibSetRequest) -> p.CalibSetReply:
         values = self._validate(dict(req.values))
         before = self.store.values()
+        source = req.source or DEFAULT_SOURCE
         for name, value in values.items():
-            self.store.stage(name, value)
+            self.store.stage(name, value, source=source)
         version, _ = self._wait_applied(values, "set")
         working = self.store.values()
         applied = {n: working[n] for n in values}
@@ -220,12 +222,14 @@ class CalibrationServer:
 
     def _page(self, req: p.CalibPageRequest) -> p.CalibPageReply:
         store = self.store
+        source = req.source or DEFAULT_SOURCE
         if req.action is p.PageAction.COPY_WORKING_TO_REFERENCE:
-            store.copy_working_to_reference()
-            self._notify_change("copy_working_to_reference", {})
+            changed = store.copy_working_to_reference()
+            self._notify_change("copy_working_to_reference", {"changes": changed, "source": source,
+                                                              "version": store.version})
         elif req.action is p.PageAction.COPY_REFERENCE_TO_WORKING:
             ref = store.values("reference")
-            store.copy_reference_to_working()
+            store.copy_reference_to_working(source=source)
             self._wait_applied(ref, "copy_reference_to_working")
             self._notify_change("copy_reference_to_working", {"version": store.version})
         elif req.action is p.PageAction.REVERT:
@@ -234,7 +238,7 @@ class CalibrationServer:
             for n in names:
                 store.spec(n)
             for n in names:
-                store.revert(n)
+                store.revert(n, source=source)
             self._wait_applied({n: ref[n] for n in names}, "revert")
             self._notify_change("revert", {"names": names, "version": store.version})
         diff = {n: (w, r) for n, (w, r) in store.diff().items()}
@@ -252,7 +256,7 @@ class CalibrationServer:
     def _load(self, req: p.CalibFileRequest) -> p.CalibFileReply:
         path = self._path(req.path)
         try:
-            count = self.store.load_json(path, page=req.page)
+            count = self.store.load_json(path, page=req.page, source=req.source or "file")
         except ValueError as exc:  # ParameterError, or an unknown page
             raise rpc.RequestRefused(str(exc)) from None
         if req.page == "working":
@@ -272,9 +276,11 @@ class CalibrationClient:
     ``CalibrationTimeout`` when nobody answers within ``timeout_s``.
     """
 
-    def __init__(self, session: zenoh.Session, *, timeout_s: float = 3.0) -> None:
+    def __init__(self, session: zenoh.Session, *, timeout_s: float = 3.0, source: str = "") -> None:
+        """``source`` names this client in the calibration log (dashboard, cli, ...)."""
         self._session = session
         self.timeout_s = timeout_s
+        self.source = source
 
     def _call(self, op: str, request):
         try:
@@ -306,10 +312,11 @@ class CalibrationClient:
         for name, v in values.items():  # fail fast on types msgpack cannot carry as a number
             if isinstance(v, bool) or not isinstance(v, int | float):
                 raise CalibrationError(f"{name}: {v!r} is not a number")
-        return self._call("set", p.CalibSetRequest(timestamp_ns=self._now(), values=dict(values)))
+        return self._call("set", p.CalibSetRequest(timestamp_ns=self._now(), values=dict(values), source=self.source))
 
     def _page(self, action: p.PageAction, names: Sequence[str] | None = None) -> p.CalibPageReply:
-        req = p.CalibPageRequest(timestamp_ns=self._now(), action=action, names=None if names is None else list(names))
+        req = p.CalibPageRequest(timestamp_ns=self._now(), action=action, names=None if names is None else list(names),
+                                 source=self.source)
         return self._call("page", req)
 
     def copy_working_to_reference(self) -> p.CalibPageReply:
@@ -326,10 +333,12 @@ class CalibrationClient:
         return dict(self._page(p.PageAction.DIFF).diff)
 
     def save(self, path: str | Path, page: str = "working") -> p.CalibFileReply:
-        return self._call("save", p.CalibFileRequest(timestamp_ns=self._now(), path=str(path), page=page))
+        return self._call("save", p.CalibFileRequest(timestamp_ns=self._now(), path=str(path), page=page,
+                                                     source=self.source))
 
     def load(self, path: str | Path, page: str = "working") -> p.CalibFileReply:
-        return self._call("load", p.CalibFileRequest(timestamp_ns=self._now(), path=str(path), page=page))
+        return self._call("load", p.CalibFileRequest(timestamp_ns=self._now(), path=str(path), page=page,
+                                                     source=self.source))
 
 
 __all__ = ["CalibrationClient", "CalibrationError", "CalibrationServer", "CalibrationTimeout", "CommitNotifier",

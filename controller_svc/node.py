@@ -102,7 +102,7 @@ class CycleLog:
 class ControllerNode:
     def __init__(self, controller: Controller, codec: Codec, store: ParameterStore | None = None, *,
                  perf_ns: Callable[[], int] = time.perf_counter_ns,
-                 on_commit: Callable[[CommitResult], None] | None = None):
+                 on_commit: Callable[[CommitResult, int], None] | None = None):
         self.controller = controller
         self.codec = codec
         self.store = store
@@ -182,7 +182,7 @@ class ControllerNode:
             elif commit.error:
                 flags |= FaultFlags.PARAM_COMMIT_REFUSED
             if self.on_commit is not None:
-                self.on_commit(commit)
+                self.on_commit(commit, cycle)
         held = {name: self.rx.values(name) or _NEUTRAL[name] for name in PLANT_MESSAGES[:-1]}
         inputs = inputs_from_messages(held)
         t0 = self.perf_ns()

@@ -13,20 +13,21 @@ import zenoh
 
 from controller_svc.calibration import CalibrationServer, CommitNotifier
 from controller_svc.node import ControllerNode
+from controller_svc.params.store import CommitResult
 from hil.core.types import Strategy
 from hil.telemetry import payloads as p
 from hil.telemetry import rpc
 from hil.telemetry.health import bus_load_pct, period_stats
 from hil.telemetry.publisher import TelemetryPublisher
-from hil.telemetry.topics import CONTROLLER_STATE, HEALTH, STRATEGY
+from hil.telemetry.topics import CALIB_LOG, CONTROLLER_STATE, HEALTH, STRATEGY
 
 
 class ControllerTelemetry:
     def __init__(self, session: zenoh.Session, node: ControllerNode, *, param_dir: str | None = None):
         self.node = node
         self.notifier = CommitNotifier()
-        node.on_commit = self.notifier.notify
         self.publisher = TelemetryPublisher(session, "controller")
+        node.on_commit = self._on_commit
         self.calibration = CalibrationServer(session, node.store, notifier=self.notifier, param_dir=param_dir,
                                              on_change=self._on_calibration)
         self._strategy_server = rpc.Server(session, STRATEGY, self._on_strategy)
@@ -45,7 +46,24 @@ class ControllerTelemetry:
         self.publisher.event(p.Severity.INFO, "strategy", f"strategy {name} from the next cycle")
         return p.StrategyReply(timestamp_ns=time.monotonic_ns(), accepted=True, reason="", strategy=req.strategy)
 
+    def _on_commit(self, result: CommitResult, cycle: int) -> None:
+        """Controller thread, after each commit: the calibration log entries of the applied changes."""
+        self.notifier.notify(result)
+        if result.applied:
+            now = time.monotonic_ns()
+            for c in result.changes:
+                self.publisher.publish(CALIB_LOG, p.CalibChange(
+                    timestamp_ns=now, parameter=c.name, old=c.old, new=c.new, page="working", source=c.source,
+                    version=result.version, cycle=cycle, op=c.op))
+
     def _on_calibration(self, op: str, detail: dict) -> None:
+        if op == "copy_working_to_reference":  # the only change that bypasses the commit: log it here
+            now = time.monotonic_ns()
+            for name, (old, new) in detail["changes"].items():
+                self.publisher.publish(CALIB_LOG, p.CalibChange(
+                    timestamp_ns=now, parameter=name, old=old, new=new, page="reference", source=detail["source"],
+                    version=detail["version"], cycle=-1, op=op))
+            detail = {"count": len(detail["changes"]), "source": detail["source"]}
         self.publisher.event(p.Severity.INFO, f"calib_{op}", str(detail)[:500])
 
     def on_cycle(self, node: ControllerNode, stats) -> None:

@@ -93,7 +93,7 @@ def run(args) -> int:
                                     *bus_args])
         if not _wait_for(ctrl, "READY", 30):
             raise RuntimeError("the controller did not start:\n" + "\n".join(ctrl.lines[-20:]))
-        plant_argv = ["-m", "hil", "plant", "serve", "--manoeuvre", args.manoeuvre, "--speed", str(args.speed),
+        plant_argv = ["-m", "hil_cli", "plant", "serve", "--manoeuvre", args.manoeuvre, "--speed", str(args.speed),
                       "--mu", str(args.mu), *bus_args]
         if not args.no_autostart:
             plant_argv.append("--autostart")

@@ -20,7 +20,7 @@ from hil.telemetry import rpc
 from hil.telemetry.health import bus_load_pct, period_stats
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.run import check_run_request
-from hil.telemetry.topics import HEALTH, PLANT_STATE, RUN, STRATEGY
+from hil.telemetry.topics import HEALTH, PLANT_STATE, RUN, RUN_INFO, STRATEGY
 from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
 from plant_svc.node import PlantNode
 
@@ -34,6 +34,25 @@ class RunSettings:
     noise: bool = True
     loop: bool = True
     loop_pause_cycles: int = 200
+
+
+def plant_state(node: PlantNode, timestamp_ns: int) -> p.PlantState:
+    """The ``hil/plant/state`` sample of the node's current cycle."""
+    plant, veh, drv = node.plant, node.plant.vehicle, node.plant.driver
+    sc = plant.scenario
+    beta = 0.0 if abs(veh.v_x) + abs(veh.v_y) < 1e-6 else math.atan2(veh.v_y, abs(veh.v_x))
+    preview_x = veh.x + max(veh.v_x, 0.0) * sc.preview_s
+    status = plant.course_status()
+    return p.PlantState(
+        timestamp_ns=timestamp_ns, cycle=node.cycle, t_ns=plant.t_ns, x_m=veh.x, y_m=veh.y, psi_rad=veh.psi,
+        v_x_mps=veh.v_x, v_y_mps=veh.v_y, yaw_rate_radps=veh.r, beta_rad=beta, a_x_mps2=veh.a_x,
+        a_y_mps2=veh.a_y, roll_rad=veh.phi, steer_actual_rad=tuple(float(x) for x in plant.steering.angle_rad),
+        wheel_speed_radps=tuple(float(x) for x in veh.omega),
+        torque_actual_nm=tuple(float(x) for x in plant.motors.torque_nm), delta_sw_rad=drv.steer_wheel_rad,
+        delta_sw_rate_radps=drv.steer_wheel_rate_radps, a_x_req_mps2=drv.accel_req_mps2,
+        preview_x_m=preview_x, preview_y_m=sc.course.y_ref(preview_x), cone_strikes=status.cone_strikes,
+        progress=status.progress, manoeuvre=sc.manoeuvre, plant_mode=node.mode, flags=int(node.flags()),
+        mu=plant.mu, scenario=sc.name)
 
 
 class PlantTelemetry:
@@ -79,6 +98,10 @@ class PlantTelemetry:
                         noise=s.noise)
         self.run_id += 1
         self._finished_cycles = 0
+        plant = self.node.plant
+        self.publisher.publish(RUN_INFO, p.RunInfo(
+            timestamp_ns=time.monotonic_ns(), run_id=self.run_id, manoeuvre=s.manoeuvre,
+            speed_mps=float(plant.entry_speed_mps), mu=float(plant.mu), seed=s.seed, noise=s.noise))
         self.publisher.event(p.Severity.INFO, "run_start",
                              f"run {self.run_id}: {s.manoeuvre} at {3.6 * (s.speed_mps or 0):.0f} km/h, mu {s.mu}")
 
@@ -123,21 +146,7 @@ class PlantTelemetry:
         if self._last_ns is not None:
             self._periods.append(now - self._last_ns)
         self._last_ns = now
-        plant, veh, drv = node.plant, node.plant.vehicle, node.plant.driver
-        sc = plant.scenario
-        beta = 0.0 if abs(veh.v_x) + abs(veh.v_y) < 1e-6 else math.atan2(veh.v_y, abs(veh.v_x))
-        preview_x = veh.x + max(veh.v_x, 0.0) * sc.preview_s
-        status = plant.course_status()
-        self.publisher.publish(PLANT_STATE, p.PlantState(
-            timestamp_ns=now, cycle=node.cycle, t_ns=plant.t_ns, x_m=veh.x, y_m=veh.y, psi_rad=veh.psi,
-            v_x_mps=veh.v_x, v_y_mps=veh.v_y, yaw_rate_radps=veh.r, beta_rad=beta, a_x_mps2=veh.a_x,
-            a_y_mps2=veh.a_y, roll_rad=veh.phi, steer_actual_rad=tuple(float(x) for x in plant.steering.angle_rad),
-            wheel_speed_radps=tuple(float(x) for x in veh.omega),
-            torque_actual_nm=tuple(float(x) for x in plant.motors.torque_nm), delta_sw_rad=drv.steer_wheel_rad,
-            delta_sw_rate_radps=drv.steer_wheel_rate_radps, a_x_req_mps2=drv.accel_req_mps2,
-            preview_x_m=preview_x, preview_y_m=sc.course.y_ref(preview_x), cone_strikes=status.cone_strikes,
-            progress=status.progress, manoeuvre=sc.manoeuvre, plant_mode=node.mode, flags=int(node.flags()),
-            mu=plant.mu, scenario=sc.name))
+        self.publisher.publish(PLANT_STATE, plant_state(node, now))
         if now - self._window_start_ns >= 1_000_000_000:
             self._health(now, stats)
 

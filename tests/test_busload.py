@@ -34,19 +34,19 @@ def test_measured_load():
 
 
 def test_hil_bus_load_cli_prints_per_message_and_total():
-    proc = subprocess.run([sys.executable, "-m", "hil", "bus", "load", "--json"], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "hil_cli", "bus", "load", "--json"], capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
     assert {m["name"] for m in report["messages"]} >= {"STEER_CMD", "PLANT_STATUS"}
     assert report["total_worst_pct"] == pytest.approx(29.7)
-    table = subprocess.run([sys.executable, "-m", "hil", "bus", "load"], capture_output=True, text=True,
+    table = subprocess.run([sys.executable, "-m", "hil_cli", "bus", "load"], capture_output=True, text=True,
                            timeout=60, env={"COLUMNS": "120", "PATH": ""})
     assert table.returncode == 0
     assert "TOTAL" in table.stdout and "29.70" in table.stdout and "within the 35 % budget" in table.stdout
 
 
 def test_hil_bus_load_over_budget_exits_3():
-    proc = subprocess.run([sys.executable, "-m", "hil", "bus", "load", "--budget", "20", "--json"],
+    proc = subprocess.run([sys.executable, "-m", "hil_cli", "bus", "load", "--budget", "20", "--json"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 3

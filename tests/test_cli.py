@@ -7,8 +7,8 @@ import time
 import can
 
 from hil.bus import BusConfig, open_bus
-from hil.cli import build_parser
 from hil.contract import load_codec
+from hil_cli.main import build_parser
 from tests.conftest import ROOT, free_port
 
 
@@ -25,19 +25,19 @@ def test_every_command_has_help():
     assert {("up",), ("bus",), ("bus", "up"), ("bus", "monitor"), ("bus", "load"), ("bus", "dump"),
             ("exchange",)} <= set(paths)
     for path in [(), *paths]:
-        proc = subprocess.run([sys.executable, "-m", "hil", *path, "--help"], capture_output=True, text=True,
+        proc = subprocess.run([sys.executable, "-m", "hil_cli", *path, "--help"], capture_output=True, text=True,
                               timeout=60, cwd=ROOT)
         assert proc.returncode == 0, (path, proc.stderr)
         assert proc.stdout.startswith("usage: hil"), path
 
 
 def test_bad_input_is_a_clear_error_not_a_traceback():
-    proc = subprocess.run([sys.executable, "-m", "hil", "bus", "monitor", "--bus", "hub", "--hub-port",
+    proc = subprocess.run([sys.executable, "-m", "hil_cli", "bus", "monitor", "--bus", "hub", "--hub-port",
                            str(free_port()), "--no-autostart-hub", "--once"], capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 2
     assert "hil bus up" in proc.stderr and "Traceback" not in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "hil", "bus", "load", "--bus", "nope"], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "hil_cli", "bus", "load", "--bus", "nope"], capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == 2 and "invalid choice" in proc.stderr
 
@@ -55,7 +55,7 @@ def _send_frames(port, n, stop):
 
 def test_dump_prints_candump_log_format(hub_port):
     port, _ = hub_port
-    proc = subprocess.Popen([sys.executable, "-m", "hil", "bus", "dump", "--bus", "hub", "--hub-port", str(port),
+    proc = subprocess.Popen([sys.executable, "-m", "hil_cli", "bus", "dump", "--bus", "hub", "--hub-port", str(port),
                              "--count", "5", "--duration", "20"], stdout=subprocess.PIPE, text=True)
     stop = threading.Event()
     try:
@@ -79,7 +79,7 @@ def test_monitor_shows_decoded_signals_rates_and_validity(hub_port):
     port, _ = hub_port
     stop = threading.Event()
     sender = threading.Thread(target=_send_frames, args=(port, 300, stop))
-    proc = subprocess.Popen([sys.executable, "-m", "hil", "bus", "monitor", "--bus", "hub", "--hub-port",
+    proc = subprocess.Popen([sys.executable, "-m", "hil_cli", "bus", "monitor", "--bus", "hub", "--hub-port",
                              str(port), "--once", "--duration", "2.5"], stdout=subprocess.PIPE, text=True,
                             env={"COLUMNS": "200", "PATH": ""})
     try:

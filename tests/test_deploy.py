@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.cli import build_parser
+from hil_cli.main import build_parser
 from tests.conftest import ROOT, free_port
 
 DEPLOY = Path(ROOT) / "deploy"

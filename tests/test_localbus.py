@@ -249,7 +249,7 @@ def test_python_can_finds_the_interface_by_name(broker, channel):
 
 def test_hil_bus_up_runs_the_local_broker_and_stops_on_sigterm(tmp_path):
     path = tmp_path / "cli.sock"
-    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "bus", "up", "--bus", "local", "--channel", str(path)],
+    proc = subprocess.Popen([sys.executable, "-m", "hil_cli", "bus", "up", "--bus", "local", "--channel", str(path)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 20

@@ -54,11 +54,23 @@ class ParameterSpec:
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
+class ParamChange:
+    """One applied change of the working page, for the calibration log."""
+
+    name: str
+    old: float | int
+    new: float | int
+    source: str  # who asked: dashboard, file, cli, xcp, ...
+    op: str      # how: set, load, revert, copy_reference_to_working, startup
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
 class CommitResult:
     applied: bool
     version: int
     changed: tuple[str, ...]
     error: str | None = None
+    changes: tuple[ParamChange, ...] = ()
 
 
 def _build_specs() -> tuple[ParameterSpec, ...]:
@@ -121,6 +133,7 @@ class ParameterStore:
         self._working = _values_from_params(p)
         self._reference = dict(self._working)
         self._staged: dict[str, float | int] = {}
+        self._sources: dict[str, tuple[str, str]] = {}  # (source, op) of each pending write: the calibration log
         self._snapshot = p
         self._version = 0
 
@@ -168,15 +181,18 @@ class ParameterStore:
             return getattr(self._snapshot, _ATTR_BY_BLOCK[cls.BLOCK])
 
     # --- writes --------------------------------------------------------------------------------
-    def stage(self, name: str, value: Any) -> None:
-        """Validate and stage one write; applied by the next ``commit``."""
+    def stage(self, name: str, value: Any, *, source: str = "", op: str = "set") -> None:
+        """Validate and stage one write; applied by the next ``commit``. ``source`` (dashboard, file, xcp, ...)
+        and ``op`` travel with the change into the calibration log."""
         v = _validate(name, value)
         with self._lock:
             self._staged[name] = v
+            self._sources[name] = (source, op)
 
     def discard_staged(self) -> None:
         with self._lock:
             self._staged.clear()
+            self._sources.clear()
 
     def commit(self) -> CommitResult:
         """Apply every staged write together, or none of them. Called at a cycle boundary."""
@@ -184,6 +200,7 @@ class ParameterStore:
             if not self._staged:
                 return CommitResult(applied=False, version=self._version, changed=())
             staged, self._staged = self._staged, {}
+            sources, self._sources = self._sources, {}
             candidate = dict(self._working)
             candidate.update(staged)
             try:
@@ -191,10 +208,13 @@ class ParameterStore:
             except ParameterError as exc:
                 return CommitResult(applied=False, version=self._version, changed=(), error=str(exc))
             changed = tuple(n for n in staged if self._working[n] != candidate[n])
+            changes = tuple(ParamChange(name=n, old=self._working[n], new=candidate[n],
+                                        source=sources.get(n, ("", "set"))[0], op=sources.get(n, ("", "set"))[1])
+                            for n in changed)
             self._working = candidate
             self._snapshot = params
             self._version = (self._version + 1) & 0xFFFF
-            return CommitResult(applied=True, version=self._version, changed=changed)
+            return CommitResult(applied=True, version=self._version, changed=changed, changes=changes)
 
     # --- pages ---------------------------------------------------------------------------------
     def _page(self, page: str) -> dict[str, float | int]:
@@ -204,20 +224,25 @@ class ParameterStore:
             return self._reference
         raise ValueError(f"unknown page {page!r}; pages are {PAGES}")
 
-    def copy_working_to_reference(self) -> None:
+    def copy_working_to_reference(self) -> dict[str, tuple[float | int, float | int]]:
+        """Copy the working page onto the reference page; returns name -> (old, new) reference values."""
         with self._lock:
+            changed = {n: (r, self._working[n]) for n, r in self._reference.items() if r != self._working[n]}
             self._reference = dict(self._working)
+            return changed
 
-    def copy_reference_to_working(self) -> None:
+    def copy_reference_to_working(self, *, source: str = "") -> None:
         """Stage the whole reference page onto the working page (applied by the next commit)."""
         with self._lock:
             self._staged = dict(self._reference)
+            self._sources = dict.fromkeys(self._staged, (source, "copy_reference_to_working"))
 
-    def revert(self, name: str) -> None:
+    def revert(self, name: str, *, source: str = "") -> None:
         """Stage the reference value of one parameter."""
         self.spec(name)
         with self._lock:
             self._staged[name] = self._reference[name]
+            self._sources[name] = (source, "revert")
 
     def diff(self) -> dict[str, tuple[float | int, float | int]]:
         """Parameters whose working value differs from the reference: name -> (working, reference)."""
@@ -244,7 +269,7 @@ class ParameterStore:
             Path(tmp).unlink(missing_ok=True)
             raise
 
-    def load_json(self, path: str | Path, page: str = "working") -> int:
+    def load_json(self, path: str | Path, page: str = "working", *, source: str = "file") -> int:
         """Load a file into a page after validating all of it; working-page values are staged.
 
         Returns the number of parameters in the file. Raises ParameterError (nothing changed) on any
@@ -267,6 +292,7 @@ class ParameterStore:
             _params_from_values(base)
             if page == "working":
                 self._staged = values
+                self._sources = dict.fromkeys(values, (source, "load"))
             else:
                 self._reference = base
         return len(values)

@@ -226,6 +226,20 @@ class RunRequest(_Payload):
     mirrored: bool = False
 
 
+class RunInfo(_Payload):
+    """``hil/plant/run_info``: what a run was started with, once per run start (recordings and replay use it
+    to run the same manoeuvre again). ``speed_mps``/``mu`` are the values in effect (never None)."""
+
+    run_id: int
+    manoeuvre: str
+    speed_mps: float
+    mu: float
+    seed: int
+    noise: bool
+    mu_est_bias: float = 0.0
+    mass_kg: float = 0.0  # 0: the plant's default vehicle
+
+
 class StrategyRequest(_Payload):
     """Query payload of ``hil/controller/strategy``: switch the strategy at the next cycle boundary."""
 
@@ -289,6 +303,7 @@ class CalibGetReply(_Payload):
 
 class CalibSetRequest(_Payload):
     values: dict[str, ParamValue]
+    source: str = ""  # who asks (dashboard, cli, ...): the calibration log's source; "" = calibration_plane
 
 
 class CalibSetReply(_Payload):
@@ -309,6 +324,7 @@ class PageAction(IntEnum):
 class CalibPageRequest(_Payload):
     action: PageAction
     names: list[str] | None = None
+    source: str = ""
 
 
 class CalibPageReply(_Payload):
@@ -321,6 +337,7 @@ class CalibFileRequest(_Payload):
 
     path: str
     page: str = "working"
+    source: str = ""
 
 
 class CalibFileReply(_Payload):
@@ -329,11 +346,96 @@ class CalibFileReply(_Payload):
     count: int
 
 
+class CalibChange(_Payload):
+    """``hil/controller/calib/log``: one applied change of one parameter, from any path.
+
+    ``cycle`` is the controller cycle whose step first used the new value (working page), or -1 for a
+    reference-page change (it does not reach the control loop). ``op``: set, load, copy_reference_to_working,
+    revert, copy_working_to_reference, startup; ``source``: who asked (dashboard, file, cli, xcp, ...)."""
+
+    parameter: str
+    old: ParamValue
+    new: ParamValue
+    page: str
+    source: str
+    version: int
+    cycle: int
+    op: str = ""
+
+
 class CalibError(_Payload):
     """Error reply of any calibration op; the running values are unchanged."""
 
     op: str
     error: str
+
+
+# --- recorder and replay (hil/recorder/*, hil/replay/*) ----------------------------------------------
+
+
+class RecorderAction(IntEnum):
+    START = 0   # open a new file (a no-op when recording)
+    STOP = 1    # finish the file (footer, index)
+    MARKER = 2  # a user marker with ``comment`` on /log
+    STATUS = 3
+
+
+class RecorderRequest(_Payload):
+    action: RecorderAction
+    comment: str = ""
+
+
+class RecorderStatus(_Payload):
+    """``hil/recorder/status``, 1 Hz and after every action: what the recorder is writing."""
+
+    recording: bool
+    path: str           # the current (or last) file
+    size_bytes: int
+    duration_s: float
+    messages: int       # written to the current file
+    dropped: int        # lost since the recorder started (queue full, disk error)
+    error: str          # the last error ("" when none), e.g. a full disk
+    files: int = 0      # files finished so far (rotation)
+    markers: int = 0
+
+
+class RecorderReply(_Payload):
+    accepted: bool
+    reason: str
+    status: RecorderStatus
+
+
+class ReplayAction(IntEnum):
+    PAUSE = 0
+    RESUME = 1
+    SEEK = 2    # to ``position_s`` from the recording's start
+    SPEED = 3   # replay at ``speed`` x real time
+    STATUS = 4
+
+
+class ReplayRequest(_Payload):
+    action: ReplayAction
+    position_s: float = 0.0
+    speed: float = 1.0
+
+
+class ReplayStatus(_Payload):
+    """``hil/replay/status``, 5 Hz while a replay runs: a dashboard shows it as a timeline and marks what it
+    displays as replayed."""
+
+    path: str
+    position_s: float
+    duration_s: float
+    speed: float
+    paused: bool
+    finished: bool
+    messages: int
+
+
+class ReplayReply(_Payload):
+    accepted: bool
+    reason: str
+    status: ReplayStatus
 
 
 T = TypeVar("T", bound=msgspec.Struct)

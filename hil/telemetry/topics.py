@@ -84,6 +84,10 @@ EVENTS = Topic(
     name="events", key="hil/{service}/events", kind=Kind.RELIABLE, rate_hz=None, payload=p.Event,
     priority=zenoh.Priority.DATA, description="human-readable events with severity",
 )
+RUN_INFO = Topic(
+    name="run_info", key="hil/plant/run_info", kind=Kind.RELIABLE, rate_hz=None, payload=p.RunInfo,
+    priority=zenoh.Priority.DATA, description="manoeuvre, speed, mu, seed and noise of each run, at its start",
+)
 RUN = Topic(
     name="run", key="hil/plant/run", kind=Kind.QUERY, rate_hz=None, payload=p.RunRequest, reply=p.RunReply,
     priority=zenoh.Priority.INTERACTIVE_HIGH, description="run control: start/stop/reset (plant's queryable)",
@@ -111,11 +115,37 @@ CALIB_PAGE = _calib("page", p.CalibPageRequest, p.CalibPageReply,
 CALIB_SAVE = _calib("save", p.CalibFileRequest, p.CalibFileReply, "save a page to a JSON parameter-set file")
 CALIB_LOAD = _calib("load", p.CalibFileRequest, p.CalibFileReply,
                     "load a validated JSON parameter set (working page: applied at the next commit)")
+CALIB_LOG = Topic(
+    name="calib_log", key=f"{CALIB_KEY_PREFIX}/log", kind=Kind.RELIABLE, rate_hz=None, payload=p.CalibChange,
+    priority=zenoh.Priority.DATA, description="every applied parameter change: old, new, page, source, version, cycle",
+)
+RECORDER_STATUS = Topic(
+    name="recorder_status", key="hil/recorder/status", kind=Kind.RELIABLE, rate_hz=1.0, payload=p.RecorderStatus,
+    priority=zenoh.Priority.DATA, description="recording file, size, duration, messages, drops, last error",
+)
+RECORDER_CONTROL = Topic(
+    name="recorder_control", key="hil/recorder/control", kind=Kind.QUERY, rate_hz=None, payload=p.RecorderRequest,
+    reply=p.RecorderReply, priority=zenoh.Priority.INTERACTIVE_HIGH,
+    description="recorder start / stop / marker with comment / status (recorder's queryable)",
+)
+REPLAY_STATUS = Topic(
+    name="replay_status", key="hil/replay/status", kind=Kind.RELIABLE, rate_hz=5.0, payload=p.ReplayStatus,
+    priority=zenoh.Priority.DATA, description="replay position, duration, speed, paused: the dashboard's timeline",
+)
+REPLAY_CONTROL = Topic(
+    name="replay_control", key="hil/replay/control", kind=Kind.QUERY, rate_hz=None, payload=p.ReplayRequest,
+    reply=p.ReplayReply, priority=zenoh.Priority.INTERACTIVE_HIGH,
+    description="replay pause / resume / seek / speed (the replayer's queryable)",
+)
 CALIB_OPS: dict[str, Topic] = {t.key.rsplit("/", 1)[1]: t for t in
                                (CALIB_LIST, CALIB_GET, CALIB_SET, CALIB_PAGE, CALIB_SAVE, CALIB_LOAD)}
 CALIB_ALL_KEY = f"{CALIB_KEY_PREFIX}/**"
 
-TOPICS: tuple[Topic, ...] = (PLANT_STATE, CONTROLLER_STATE, HEALTH, EVENTS, RUN, STRATEGY, *CALIB_OPS.values())
+TOPICS: tuple[Topic, ...] = (PLANT_STATE, CONTROLLER_STATE, HEALTH, EVENTS, RUN_INFO, RUN, STRATEGY,
+                             *CALIB_OPS.values(), CALIB_LOG, RECORDER_STATUS, RECORDER_CONTROL, REPLAY_STATUS,
+                             REPLAY_CONTROL)
+# What a recorder subscribes to and writes (everything published, nothing queried).
+RECORDED: tuple[Topic, ...] = (PLANT_STATE, CONTROLLER_STATE, HEALTH, EVENTS, RUN_INFO, CALIB_LOG)
 BY_NAME: dict[str, Topic] = {t.name: t for t in TOPICS}
 
 SERVICES: tuple[str, ...] = ("plant", "controller", "dashboard", "recorder")

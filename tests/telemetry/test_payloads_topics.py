@@ -19,7 +19,9 @@ from hil.telemetry import topics as T
 ROOT = Path(__file__).resolve().parents[2]
 STRUCTS = [p.PlantState, p.ControllerState, p.Health, p.Event, p.RunRequest, p.RunReply, p.CalibListReply,
            p.CalibGetRequest, p.CalibGetReply, p.CalibSetRequest, p.CalibSetReply, p.CalibPageRequest,
-           p.CalibPageReply, p.CalibFileRequest, p.CalibFileReply, p.CalibError, p.StrategyRequest, p.StrategyReply]
+           p.CalibPageReply, p.CalibFileRequest, p.CalibFileReply, p.CalibError, p.StrategyRequest, p.StrategyReply,
+           p.RunInfo, p.CalibChange, p.RecorderRequest, p.RecorderStatus, p.RecorderReply, p.ReplayRequest,
+           p.ReplayStatus, p.ReplayReply]
 
 
 def test_every_topic_key_is_unique_and_well_formed():

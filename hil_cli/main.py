@@ -239,6 +239,15 @@ def build_parser() -> argparse.ArgumentParser:
     _report_app().add_sweep_arguments(sw)
     sw.set_defaults(func=lambda a: _report_app().run(a))
 
+    from hil.recording import recorder
+
+    rec = sub.add_parser("record", help="record the bus and the telemetry to MCAP (like CANape's recorder)",
+                         description="Record every frame, the decoded signals, the telemetry, the calibration log "
+                                     "and markers to crash-safe MCAP files, as its own process on the bus and the "
+                                     "Zenoh mesh. Start/stop/marker also from the dashboard's Record panel.")
+    recorder.add_arguments(rec)
+    rec.set_defaults(func=recorder.run)
+
     ex = sub.add_parser("exchange", help="speak the contract as the plant or the controller (transport check)",
                         description=exchange.__doc__.splitlines()[0])
     exchange.add_arguments(ex)

@@ -1,0 +1,257 @@
+"""Crash-safe MCAP session files: one writer, channels registered on first use, rotation, a clear disk error.
+
+* **Crash safety** (DESIGN.md §5): the default 1 MiB chunk holds many seconds of a session, and a killed
+  process leaves no footer. ``maybe_flush`` closes the chunk in progress and flushes the stream every
+  ``flush_interval_s`` (0.5 s), so a SIGKILL loses at most that much; ``hil mcap recover`` rewrites the
+  complete chunks of a killed file into a valid one.
+* **Rotation** by size or duration starts a new file with the same attachments and metadata; names carry the
+  start time (``hil-20261216T205057.123Z.mcap``, and ``-001``, ``-002`` ... if two start in the same
+  millisecond).
+* **Disk errors** (a full disk, a directory that went read-only) raise ``RecordingDiskError`` once; the
+  writer is then failed and writes nothing more, so the caller keeps running and the file on disk stays what
+  it was at the last good flush: recoverable.
+
+Single-threaded: the recorder's writer thread owns it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from mcap.writer import CompressionType, Writer
+
+from hil.recording.format import MESSAGE_ENCODING, PROFILE, SCHEMA_ENCODING, Channel
+
+LIBRARY = "hil4ws"
+
+
+class RecordingError(RuntimeError):
+    """A recording cannot be written; the message says which file and why."""
+
+
+class RecordingDiskError(RecordingError):
+    """The file system refused a write (full, read-only, gone). What was flushed before stays recoverable."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class WriterOptions:
+    directory: Path
+    prefix: str = "hil"
+    split_size_bytes: int | None = None
+    split_duration_s: float | None = None
+    flush_interval_s: float = 0.5
+    compression: str = "zstd"   # zstd, lz4 or none
+    chunk_size_bytes: int = 1 << 20
+
+    def __post_init__(self):
+        if self.split_size_bytes is not None and self.split_size_bytes < 64 * 1024:
+            raise ValueError(f"split size {self.split_size_bytes} B is below 64 KiB")
+        if self.split_duration_s is not None and self.split_duration_s < 1.0:
+            raise ValueError(f"split duration {self.split_duration_s} s is below 1 s")
+        if not 0.01 <= self.flush_interval_s <= 1.0:
+            raise ValueError(f"flush interval {self.flush_interval_s} s not in [0.01, 1] (crash safety needs <= 1 s)")
+        if self.compression not in _COMPRESSION:
+            raise ValueError(f"compression {self.compression!r}: choose from {', '.join(_COMPRESSION)}")
+        if not self.prefix or "/" in self.prefix or self.prefix.startswith("."):
+            raise ValueError(f"file prefix {self.prefix!r}: a plain name without '/' or a leading '.'")
+
+
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+
+
+def file_name(prefix: str, start_ns: int) -> str:
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(start_ns // 1_000_000_000))
+    return f"{prefix}-{stamp}.{(start_ns // 1_000_000) % 1000:03d}Z.mcap"
+
+
+class SessionWriter:
+    """Writes messages to the current file and rotates; ``close()`` finishes the file (footer, summary)."""
+
+    def __init__(self, options: WriterOptions, *, metadata: dict[str, dict[str, str]] | None = None,
+                 attachments: list[tuple[str, str, bytes]] | None = None, clock_ns=time.time_ns):
+        self.options = options
+        self.metadata = dict(metadata or {})
+        self.attachments = list(attachments or [])
+        self._clock_ns = clock_ns
+        self._file = None
+        self._writer: Writer | None = None
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self.path: Path | None = None
+        self.finished: list[Path] = []
+        self.messages = 0            # in the current file
+        self.total_messages = 0
+        self.failed: str | None = None
+        self._start_ns = 0
+        self._first_log_ns: int | None = None
+        self._last_log_ns = 0
+        self._last_flush_ns = 0
+        self._pending_bytes = 0
+
+    # ------------------------------------------------------------------------------------------ files
+    def open(self) -> Path:
+        """Start a new file (the directory is created); raises RecordingDiskError if it cannot be."""
+        self.failed = None
+        self._start_ns = self._clock_ns()
+        directory = Path(self.options.directory)
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            path = directory / file_name(self.options.prefix, self._start_ns)
+            n = 0
+            while path.exists():
+                n += 1
+                path = directory / file_name(self.options.prefix, self._start_ns).replace(".mcap", f"-{n:03d}.mcap")
+            self._file = open(path, "wb")  # noqa: SIM115 (closed in _finish_file)
+            self.path = path
+            self._writer = Writer(self._file, chunk_size=self.options.chunk_size_bytes,
+                                  compression=_COMPRESSION[self.options.compression])
+            self._writer.start(profile=PROFILE, library=LIBRARY)
+            for name, media_type, data in self.attachments:
+                self._writer.add_attachment(create_time=self._start_ns, log_time=self._start_ns, name=name,
+                                            media_type=media_type, data=data)
+            for name, data in self.metadata.items():
+                self._writer.add_metadata(name, data)
+            self._file.flush()
+        except OSError as exc:
+            self._fail(f"cannot write a recording in {directory}: {exc.strerror or exc}")
+        self._schemas.clear()
+        self._channels.clear()
+        self.messages = 0
+        self._first_log_ns = None
+        self._last_flush_ns = self._clock_ns()
+        self._pending_bytes = 0
+        return self.path
+
+    @property
+    def is_open(self) -> bool:
+        return self._writer is not None
+
+    @property
+    def size_bytes(self) -> int:
+        if self._file is None:
+            return 0
+        try:
+            return self._file.tell() + self._pending_bytes
+        except (OSError, ValueError):
+            return 0
+
+    @property
+    def duration_s(self) -> float:
+        if self._first_log_ns is None:
+            return 0.0
+        return (self._last_log_ns - self._first_log_ns) / 1e9
+
+    def add_attachment(self, name: str, media_type: str, data: bytes) -> None:
+        """Attach to the current file and to every file rotation opens after it."""
+        self.attachments.append((name, media_type, data))
+        if self._writer is not None:
+            now = self._clock_ns()
+            self._guard(lambda: self._writer.add_attachment(create_time=now, log_time=now, name=name,
+                                                            media_type=media_type, data=data))
+
+    def set_metadata(self, name: str, data: dict[str, str]) -> None:
+        """Metadata record for this file (written now) and for files after a rotation."""
+        self.metadata[name] = dict(data)
+        if self._writer is not None:
+            self._guard(lambda: self._writer.add_metadata(name, dict(data)))
+
+    # --------------------------------------------------------------------------------------- messages
+    def write(self, channel: Channel, log_time_ns: int, data: bytes, *, publish_time_ns: int | None = None) -> None:
+        if self._writer is None:
+            raise RecordingError("no recording file is open")
+        if self._should_rotate(log_time_ns):
+            self.rotate()
+        cid = self._channels.get(channel.topic)
+        if cid is None:
+            cid = self._register(channel)
+        writer = self._writer
+        self._guard(lambda: writer.add_message(channel_id=cid, log_time=log_time_ns, data=data,
+                                               publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+                                               sequence=self.messages))
+        self.messages += 1
+        self.total_messages += 1
+        self._pending_bytes += len(data) // 4  # compressed size, roughly; exact again at the next flush
+        if self._first_log_ns is None:
+            self._first_log_ns = log_time_ns
+        self._last_log_ns = max(self._last_log_ns, log_time_ns)
+
+    def _register(self, channel: Channel) -> int:
+        sid = self._schemas.get(channel.schema_name)
+        if sid is None:
+            sid = self._guard(lambda: self._writer.register_schema(
+                name=channel.schema_name, encoding=SCHEMA_ENCODING, data=channel.schema_bytes))
+            self._schemas[channel.schema_name] = sid
+        cid = self._guard(lambda: self._writer.register_channel(
+            topic=channel.topic, message_encoding=MESSAGE_ENCODING, schema_id=sid))
+        self._channels[channel.topic] = cid
+        return cid
+
+    def maybe_flush(self, now_ns: int | None = None) -> bool:
+        """Flush when ``flush_interval_s`` has passed since the last flush; True if it flushed."""
+        now_ns = self._clock_ns() if now_ns is None else now_ns
+        if self._writer is None or now_ns - self._last_flush_ns < self.options.flush_interval_s * 1e9:
+            return False
+        self.flush()
+        self._last_flush_ns = now_ns
+        return True
+
+    def flush(self) -> None:
+        if self._writer is not None:
+            self._guard(self._writer.flush)
+            self._pending_bytes = 0
+
+    def _should_rotate(self, log_time_ns: int) -> bool:
+        o = self.options
+        if o.split_size_bytes is not None and self.size_bytes >= o.split_size_bytes:
+            return True
+        return (o.split_duration_s is not None and self._first_log_ns is not None
+                and log_time_ns - self._first_log_ns >= o.split_duration_s * 1e9)
+
+    def rotate(self) -> Path:
+        self._finish_file()
+        return self.open()
+
+    def close(self) -> Path | None:
+        """Finish the current file; returns its path (None if none was open)."""
+        path = self.path if self._writer is not None else None
+        self._finish_file()
+        return path
+
+    def _finish_file(self) -> None:
+        writer, fh = self._writer, self._file
+        self._writer = None
+        if writer is not None:
+            try:
+                writer.finish()
+                fh.flush()
+                os.fsync(fh.fileno())
+                self.finished.append(self.path)
+            except OSError as exc:
+                self._fail(f"{self.path}: {exc.strerror or exc} (the file is recoverable with `hil mcap recover`)",
+                           raise_=False)
+        if fh is not None:
+            with contextlib.suppress(OSError):
+                fh.close()
+        self._file = None
+
+    # ----------------------------------------------------------------------------------------- errors
+    def _guard(self, fn):
+        try:
+            return fn()
+        except OSError as exc:
+            self._fail(f"{self.path}: {exc.strerror or exc}; recording stopped (the file is recoverable with "
+                       "`hil mcap recover`)")
+
+    def _fail(self, message: str, *, raise_: bool = True) -> None:
+        self.failed = message
+        self._writer = None
+        if self._file is not None:
+            with contextlib.suppress(OSError):
+                self._file.close()
+            self._file = None
+        if raise_:
+            raise RecordingDiskError(message)

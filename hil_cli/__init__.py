@@ -1,0 +1,1 @@
+"""The `hil` command line: the top layer, above the services, the evaluation and the dashboard."""
