@@ -248,6 +248,28 @@ def build_parser() -> argparse.ArgumentParser:
     recorder.add_arguments(rec)
     rec.set_defaults(func=recorder.run)
 
+    from hil.recording import tools as mcap_tools
+
+    mc = sub.add_parser("mcap", help="inspect and recover recordings: info, cat, recover",
+                        description="Work with MCAP session recordings.")
+    mcap_tools.add_parsers(mc.add_subparsers(dest="mcap_command", required=True, metavar="SUBCOMMAND"))
+
+    from hil.recording import export
+
+    exp = sub.add_parser("export", help="export a recording: candump, asc, blf, csv, parquet, mf4",
+                         description="Export a recording's raw frames through python-can's writers (candump -L, "
+                                     "ASC, BLF, MF4) or its decoded signals as a table (CSV, Parquet; one column "
+                                     "per signal, time in s).")
+    export.add_arguments(exp)
+    exp.set_defaults(func=export.run)
+
+    from hil_cli import replay
+
+    rp = sub.add_parser("replay", help="replay a recording to the dashboard, the bus or the controller",
+                        description=replay.__doc__.split("\n\n")[0])
+    replay.add_arguments(rp)
+    rp.set_defaults(func=replay.run)
+
     ex = sub.add_parser("exchange", help="speak the contract as the plant or the controller (transport check)",
                         description=exchange.__doc__.splitlines()[0])
     exchange.add_arguments(ex)

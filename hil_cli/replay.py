@@ -1,0 +1,109 @@
+"""`hil replay FILE`: a recording back to the dashboard (`--to dashboard`), onto a bus (`--to bus`, like
+canplayer), through today's controller for regression (`--to controller`), or closed loop again
+(`--resimulate`).
+
+`--to controller` feeds the recorded sensor frames through a fresh controller core with the recorded
+parameter set, applies the recorded calibration changes at their cycles, and diffs its commands against the
+recorded ones per signal (exit 0: none beyond tolerance; 1: a difference). `--resimulate` runs the recorded
+run's manoeuvre, speed, mu and seed again in lockstep, optionally with other parameters or another strategy,
+and compares both runs' metrics and time series (PNG).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from hil.bus import add_bus_arguments
+
+
+def _speed(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 < v <= 1000:
+        raise argparse.ArgumentTypeError(f"speed {v:g} not in (0, 1000]")
+    return v
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", help="MCAP recording")
+    mode = parser.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--to", choices=["dashboard", "bus", "controller"], help="where the recording goes")
+    mode.add_argument("--resimulate", action="store_true",
+                      help="run the recorded manoeuvre again closed loop (lockstep) and compare")
+    parser.add_argument("--speed", type=_speed, default=1.0, metavar="X",
+                        help="dashboard/bus: replay at X times real time (default 1)")
+    parser.add_argument("--loop", action="store_true", help="dashboard/bus: start again at the end")
+    parser.add_argument("--paused", action="store_true", help="dashboard: start paused (Play on the timeline)")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="controller/resimulate: override a parameter (repeatable)")
+    parser.add_argument("--params-file", metavar="JSON", help="controller/resimulate: a parameter set to use instead")
+    parser.add_argument("--strategy", choices=["proposed", "dyn", "mpc", "passive"],
+                        help="controller/resimulate: another strategy than the recorded one")
+    parser.add_argument("--run", type=int, metavar="N", help="resimulate: which recorded run (default the first)")
+    parser.add_argument("--report", metavar="DIR", help="controller/resimulate: write the report (JSON, PNG) here")
+    parser.add_argument("--zenoh-config", metavar="JSON5", help="dashboard: Zenoh config (default: loopback plan)")
+    add_bus_arguments(parser)
+
+
+def run(args) -> int:
+    if not Path(args.file).is_file():
+        print(f"hil replay: no such file: {args.file}", file=sys.stderr)
+        return 2
+    if args.resimulate or args.to == "controller":
+        from evaluation import replay as controller_replay
+
+        return controller_replay.run(args)
+    if args.to == "bus":
+        return _to_bus(args)
+    return _to_dashboard(args)
+
+
+def _to_bus(args) -> int:
+    from hil.bus import BusError, bus_config_from_args, open_bus
+    from hil.orders import stop_on_signals
+    from hil.recording.reader import RecordingReadError
+    from hil.recording.replay_bus import replay_to_bus
+
+    stop = stop_on_signals()
+    try:
+        handle = open_bus(bus_config_from_args(args))
+    except (BusError, ValueError) as exc:
+        print(f"hil replay: {exc}", file=sys.stderr)
+        return 2
+    try:
+        with handle:
+            stats = replay_to_bus(args.file, handle.bus, speed=args.speed, loop=args.loop, stop=stop,
+                                  progress=sys.stderr.isatty())
+    except RecordingReadError as exc:
+        print(f"hil replay: {exc}", file=sys.stderr)
+        return 2
+    print(stats.to_json())
+    return 0
+
+
+def _to_dashboard(args) -> int:
+    from hil.orders import stop_on_signals
+    from hil.recording.reader import RecordingReadError
+    from hil.recording.replay_telemetry import replay_to_dashboard
+    from hil.telemetry.session import open_session
+
+    stop = stop_on_signals()
+    try:
+        session = open_session("replay", config_file=args.zenoh_config)
+    except Exception as exc:  # zenoh raises its own error type
+        print(f"hil replay: cannot open the Zenoh session: {exc}", file=sys.stderr)
+        return 2
+    try:
+        stats = replay_to_dashboard(args.file, session, speed=args.speed, loop=args.loop, stop=stop,
+                                    start_paused=args.paused)
+    except RecordingReadError as exc:
+        print(f"hil replay: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        session.close()
+    print(stats.to_json())
+    return 0
