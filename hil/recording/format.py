@@ -229,6 +229,17 @@ def _restore(v: Any, typ: Any) -> Any:
     return v
 
 
+# --- parameters.json attachment --------------------------------------------------------------------------
+
+PARAMS_FORMAT = "hil4ws-controller-pages"
+
+
+def params_attachment(*, version: int, working: dict, reference: dict, specs: list[dict] | None = None) -> bytes:
+    """Both calibration pages of the controller at the start of a recording, with the parameter version."""
+    return json.dumps({"format": PARAMS_FORMAT, "param_version": version, "working": working,
+                       "reference": reference, "specs": specs or []}, indent=1).encode()
+
+
 # --- /log: foxglove.Log ------------------------------------------------------------------------------------
 
 

@@ -65,6 +65,63 @@ def software_version() -> tuple[str, str]:
     return version, git
 
 
+class FrameChannels:
+    """Writes one bus frame: ``/can/raw`` and, for a contract message, ``/can/<MESSAGE>`` with the verdict of
+    this recorder's own receiver (an independent E2E check of every frame)."""
+
+    def __init__(self, codec: Codec, channel_name: str = ""):
+        self.codec = codec
+        self.channel_name = channel_name
+        self._rx = RxMonitor(codec)
+        self._sender = {s.frame_id: s.sender.lower() for s in codec.specs.values()}
+        self._channels = {s.frame_id: F.frame_channel(s) for s in codec.specs.values() if s.protected}
+
+    def observe(self, frame_id: int, data: bytes, ts_ns: int, *, is_extended: bool = False) -> None:
+        """Keep the E2E state current without writing (between two files)."""
+        if not is_extended and frame_id in self._channels:
+            self._rx.feed(frame_id, data, ts_ns)
+
+    def write(self, writer: SessionWriter, frame_id: int, data: bytes, ts_ns: int, *, is_extended: bool = False,
+              is_error: bool = False, is_rtr: bool = False, dlc: int | None = None) -> None:
+        writer.write(F.RAW_CHANNEL, ts_ns, F.raw_frame_json(
+            timestamp_ns=ts_ns, frame_id=frame_id, data=data, is_extended=is_extended, is_error=is_error,
+            is_rtr=is_rtr, dlc=dlc, sender="" if is_extended else self._sender.get(frame_id, ""),
+            channel=self.channel_name))
+        channel = None if is_extended else self._channels.get(frame_id)
+        if channel is None:
+            return
+        result = self._rx.feed(frame_id, data, ts_ns)
+        values = result.values
+        if result.status is not RxStatus.OK:
+            values = None
+            with contextlib.suppress(Exception):  # show what a bad frame decodes to, if anything
+                values = self.codec.db.decode_message(frame_id, data, decode_choices=False)
+        writer.write(channel, ts_ns, F.frame_json(ts_ns, result.status.value, values))
+
+
+class TelemetryChannels:
+    """Writes one telemetry payload on its channel (``/calibration/log`` for the calibration log), events also
+    on ``/log``, and each RunInfo as a ``run-<id>`` metadata record."""
+
+    def __init__(self):
+        self._channels: dict[str, F.Channel] = {}
+
+    def write(self, writer: SessionWriter, topic: Topic, key: str, payload, log_ns: int) -> None:
+        channel = self._channels.get(key)
+        if channel is None:
+            mcap_topic = F.CALIBRATION_TOPIC if topic is CALIB_LOG else F.telemetry_topic(key)
+            channel = self._channels[key] = F.Channel(mcap_topic, f"hil4ws.{topic.payload.__name__}",
+                                                      F.payload_schema(topic.payload))
+        writer.write(channel, log_ns, F.payload_json(payload))
+        if isinstance(payload, p.Event):
+            writer.write(F.LOG_CHANNEL, log_ns, F.log_json(
+                time_ns=log_ns, level=F.log_level_of_severity(payload.severity),
+                message=f"{payload.code}: {payload.message}", name=payload.service))
+        elif isinstance(payload, p.RunInfo):
+            writer.set_metadata(f"run-{payload.run_id}", {
+                k: str(v) for k, v in F.payload_dict(payload).items() if k != "timestamp_ns"})
+
+
 class Recorder:
     """Records one bus and the telemetry mesh into rotating MCAP files (see module doc)."""
 
@@ -91,10 +148,8 @@ class Recorder:
         self.writer = SessionWriter(options, metadata={F.METADATA_NAME: session_meta},
                                     attachments=[(F.DBC_ATTACHMENT, "text/x-dbc", Path(VEHICLE_DBC).read_bytes())],
                                     clock_ns=clock_ns)
-        self._rx = RxMonitor(self.codec)
-        self._sender = {s.frame_id: s.sender.lower() for s in self.codec.specs.values()}
-        self._frame_channels = {s.frame_id: (s, F.frame_channel(s)) for s in self.codec.specs.values() if s.protected}
-        self._telemetry_channels: dict[str, tuple[Topic, F.Channel]] = {}
+        self.frames = FrameChannels(self.codec, channel_name)
+        self.telemetry = TelemetryChannels()
         self._params_attached = False
         self._next_params_try_ns = 0
         self._subs: list = []
@@ -218,36 +273,20 @@ class Recorder:
                              timeout_s=self.params_timeout_s)
         except (rpc.RemoteError, rpc.RequestTimeout, p.PayloadError):
             return
-        doc = {"format": "hil4ws-controller-pages", "param_version": reply.version,
-               "working": {i.name: i.working for i in reply.params},
-               "reference": {i.name: i.reference for i in reply.params},
-               "specs": [{"index": i.index, "name": i.name, "unit": i.unit, "min": i.min, "max": i.max,
-                          "default": i.default} for i in reply.params]}
-        self._guard(lambda: self.writer.add_attachment(F.PARAMS_ATTACHMENT, "application/json",
-                                                       json.dumps(doc, indent=1).encode()))
+        data = F.params_attachment(
+            version=reply.version, working={i.name: i.working for i in reply.params},
+            reference={i.name: i.reference for i in reply.params},
+            specs=[{"index": i.index, "name": i.name, "unit": i.unit, "min": i.min, "max": i.max,
+                    "default": i.default} for i in reply.params])
+        self._guard(lambda: self.writer.add_attachment(F.PARAMS_ATTACHMENT, "application/json", data))
         self._params_attached = True
 
     # -------------------------------------------------------------------------------------- writing
     def _write_raw(self, msg: can.Message, rx_ns: int) -> None:
         ts = msg.timestamp
         ts_ns = int(ts * 1e9) if ts and abs(ts * 1e9 - rx_ns) < 60e9 else rx_ns
-        frame_id, data = msg.arbitration_id, bytes(msg.data)
-        w = self.writer
-        w.write(F.RAW_CHANNEL, ts_ns, F.raw_frame_json(
-            timestamp_ns=ts_ns, frame_id=frame_id, data=data, is_extended=msg.is_extended_id,
-            is_error=msg.is_error_frame, is_rtr=msg.is_remote_frame, dlc=msg.dlc,
-            sender=self._sender.get(frame_id, "") if not msg.is_extended_id else "", channel=self.channel_name))
-        entry = self._frame_channels.get(frame_id) if not msg.is_extended_id else None
-        if entry is None:
-            return
-        channel = entry[1]
-        result = self._rx.feed(frame_id, data, ts_ns)
-        values = result.values
-        if result.status is not RxStatus.OK:
-            values = None
-            with contextlib.suppress(Exception):  # show what a bad frame decodes to, if anything
-                values = self.codec.db.decode_message(frame_id, data, decode_choices=False)
-        w.write(channel, ts_ns, F.frame_json(ts_ns, result.status.value, values))
+        self.frames.write(self.writer, msg.arbitration_id, bytes(msg.data), ts_ns, is_extended=msg.is_extended_id,
+                          is_error=msg.is_error_frame, is_rtr=msg.is_remote_frame, dlc=msg.dlc)
 
     def _write_telemetry(self, topic: Topic, key: str, data: bytes, rx_ns: int) -> None:
         try:
@@ -255,19 +294,7 @@ class Recorder:
         except p.PayloadError as exc:
             self._log(F.LogLevel.WARNING, f"undecodable telemetry on {key}: {exc}", "recorder", rx_ns)
             return
-        entry = self._telemetry_channels.get(key)
-        if entry is None:
-            mcap_topic = F.CALIBRATION_TOPIC if topic is CALIB_LOG else F.telemetry_topic(key)
-            entry = self._telemetry_channels[key] = (topic, F.Channel(mcap_topic, f"hil4ws.{topic.payload.__name__}",
-                                                                      F.payload_schema(topic.payload)))
-        self.writer.write(entry[1], rx_ns, F.payload_json(payload))
-        if topic is EVENTS:
-            self.writer.write(F.LOG_CHANNEL, rx_ns, F.log_json(
-                time_ns=rx_ns, level=F.log_level_of_severity(payload.severity),
-                message=f"{payload.code}: {payload.message}", name=payload.service))
-        elif isinstance(payload, p.RunInfo):
-            self.writer.set_metadata(f"run-{payload.run_id}", {
-                k: str(v) for k, v in F.payload_dict(payload).items() if k != "timestamp_ns"})
+        self.telemetry.write(self.writer, topic, key, payload, rx_ns)
 
     def _handle(self, item) -> None:
         kind = item[0]
@@ -277,8 +304,7 @@ class Recorder:
         if not self.writer.is_open:
             if kind == _RAW:  # keep the E2E state current between files, so a new file's verdicts are right
                 msg = item[1]
-                if not msg.is_extended_id and msg.arbitration_id in self._frame_channels:
-                    self._rx.feed(msg.arbitration_id, bytes(msg.data), item[2])
+                self.frames.observe(msg.arbitration_id, bytes(msg.data), item[2], is_extended=msg.is_extended_id)
             return
         if kind == _RAW:
             self._guard(lambda: self._write_raw(item[1], item[2]))

@@ -9,7 +9,7 @@ from collections import Counter
 from pathlib import Path
 
 from hil.recording import format as F
-from hil.recording.reader import RecordingReadError, ReadResult, read, recover
+from hil.recording.reader import ReadResult, RecordingReadError, read, recover
 
 
 def summarize(path: str | Path) -> dict:
@@ -102,10 +102,8 @@ def cmd_cat(args) -> int:
     topics = args.topic or None
     try:
         out = sys.stdout
-        n = 0
-        for m in read(args.file, topics=topics, include_attachments=False):
+        for n, m in enumerate(read(args.file, topics=topics, include_attachments=False), 1):
             out.write(json.dumps({"topic": m.topic, "log_time_ns": m.log_time_ns, "message": m.json()}) + "\n")
-            n += 1
             if args.limit and n >= args.limit:
                 break
     except RecordingReadError as exc:
