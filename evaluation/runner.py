@@ -107,7 +107,15 @@ def finish(config: RunConfig, plant_node: PlantNode, controller_log: dict[str, n
                      cycles=plant_node.cycle, extra={"off_course": status.off_course})
 
 
-def run_in_process(config: RunConfig, *, stop_on_failure: bool = False) -> RunResult:
+def run_in_process(config: RunConfig, *, stop_on_failure: bool = False,
+                   calibration: tuple[tuple[int, str, float | int], ...] = (), max_cycles: int | None = None
+                   ) -> RunResult:
+    """``calibration``: (cycle, parameter, value) changes staged before that cycle, so the controller commits
+    them at its boundary as a live calibration would (a recorded session's log, replayed closed loop).
+    ``max_cycles``: stop after that many cycles (the result then describes the course so far)."""
+    pending: dict[int, list[tuple[str, float | int]]] = {}
+    for cycle, name, value in calibration:
+        pending.setdefault(int(cycle), []).append((name, value))
     codec_p, codec_c = load_codec(), load_codec()
     plant_node = PlantNode(make_plant(config), codec_p)
     controller, store = make_controller(config)
@@ -115,13 +123,15 @@ def run_in_process(config: RunConfig, *, stop_on_failure: bool = False) -> RunRe
     start_plant(plant_node, config)
     clog = CycleLog()
     while True:
+        for name, value in pending.pop(plant_node.cycle, ()):
+            store.stage(name, value, source="replay")
         answer = []
         for frame_id, data in plant_node.sensor_frames():
             out = ctrl_node.on_frame(frame_id, data, 0)
             if out:
                 answer = out
         clog.add(ctrl_node.last)
-        if plant_node.finished:
+        if plant_node.finished or (max_cycles is not None and plant_node.cycle + 1 >= max_cycles):
             break
         if stop_on_failure and any(plant_node.plant.failure_flags()):
             break

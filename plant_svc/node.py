@@ -20,30 +20,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import IntFlag
 
 import numpy as np
 
 from hil.core.codec import Codec, RxMonitor, RxStatus
 from hil.core.signals import STEER_ACTUAL, STEER_CMD, TORQUE_ACTUAL, TORQUE_CMD, WHEEL_SPEED, WHEELS
-from hil.core.types import PlantMode
+from hil.core.types import PlantFlags, PlantMode
 from plant_svc.core.plant import ActuatorCommands, Plant
 from plant_svc.core.sensors import SensorSample
 
 COMMAND_MESSAGES = ("STEER_CMD", "TORQUE_CMD", "CTRL_COORD", "CTRL_STATUS")
 _DEG = 180.0 / math.pi
-
-
-class PlantFlags(IntFlag):
-    """PLANT_STATUS.PlantFlags bits (dbc/vehicle.dbc)."""
-
-    NONE = 0
-    COMMAND_TIMEOUT = 1 << 0
-    COMMAND_E2E_INVALID = 1 << 1
-    SENSOR_SATURATED = 1 << 2
-    CONE_STRIKE = 1 << 3
-    SPIN = 1 << 4
-    OFF_COURSE = 1 << 5
 
 
 @dataclass(frozen=True, kw_only=True)

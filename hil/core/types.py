@@ -5,7 +5,7 @@ above and a positive steering angle turns left. Internally everything is SI (rad
 the DBC carries degrees for angles, and only the service edge converts.
 """
 
-from enum import IntEnum
+from enum import IntEnum, IntFlag
 
 
 class Wheel(IntEnum):
@@ -62,3 +62,15 @@ class Manoeuvre(IntEnum):
     SLALOM = 3
     STEP_STEER = 4
     SINE_DWELL = 5
+
+
+class PlantFlags(IntFlag):
+    """PLANT_STATUS.PlantFlags bits (dbc/vehicle.dbc)."""
+
+    NONE = 0
+    COMMAND_TIMEOUT = 1 << 0
+    COMMAND_E2E_INVALID = 1 << 1
+    SENSOR_SATURATED = 1 << 2
+    CONE_STRIKE = 1 << 3
+    SPIN = 1 << 4
+    OFF_COURSE = 1 << 5

@@ -36,17 +36,6 @@ class _Payload(msgspec.Struct, array_like=True, frozen=True, forbid_unknown_fiel
     timestamp_ns: int
 
 
-class PlantFlags(IntEnum):
-    """Bits of ``PlantState.flags``."""
-
-    LOCKSTEP = 1 << 0
-    CONTROLLER_TIMEOUT = 1 << 1
-    E2E_ERROR = 1 << 2
-    SPIN = 1 << 3
-    PASSED = 1 << 4
-    FAILED = 1 << 5
-
-
 class PlantState(_Payload):
     """``hil/plant/state``, 100 Hz: vehicle, driver and course progress, one record per plant cycle."""
 
@@ -74,7 +63,7 @@ class PlantState(_Payload):
     progress: float
     manoeuvre: Manoeuvre
     plant_mode: PlantMode
-    flags: int
+    flags: int  # PLANT_STATUS.PlantFlags bits (hil.core.types.PlantFlags)
     mu: float = 0.0
     scenario: str = ""
 

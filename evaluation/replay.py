@@ -1,0 +1,592 @@
+"""Regression replay of a recorded session: open loop through today's controller, or closed loop again.
+
+**Open loop (`hil replay FILE --to controller`, openpilot's process replay for us).** The recorded frames
+are fed, in the order the bus carried them, to a fresh `ControllerNode` built with the recorded parameter
+set (the `parameters.json` attachment, rolled back to the values of the recording's start with the
+calibration log) and the recorded strategy. Each recorded calibration change is staged just before the cycle
+the log says first used it, so the node commits it at that cycle's boundary, as the live controller did.
+A recorded answer with no PLANT_STATUS before it was a deadline cycle of the live controller (no plant cycle
+in time); the replay runs `on_deadline` at the same point of the stream. Every replayed answer is compared with
+the recorded one signal by signal (physical values of STEER_CMD, TORQUE_CMD, CTRL_COORD and CTRL_STATUS),
+with these tolerances:
+
+* one quantisation step of the signal (its DBC resolution) for the physical commands: identical inputs give
+  identical frames, so anything more is a change of behaviour;
+* exact for the enumerations and flags (Strategy, CtrlMode, FaultFlags, CycleEcho);
+* ParamVersion is compared as the change since the first answer (the replay's store counts its own versions);
+* ComputeTime and the E2E counter and CRC are not compared (timing, and the transmitter's own state).
+
+The replay is exact when the recording holds the controller's start (`hil up --record`, or `hil record`
+started before the controller); a recording that starts mid-session begins with a controller whose state
+was not recorded, which the report shows as differences over the first cycles.
+
+**Closed loop (`hil replay FILE --resimulate`).** The recorded run's manoeuvre, speed, μ, seed and noise
+(its RunInfo) are run again in process (bit for bit the lockstep trajectory of the service pair) with the
+recorded parameters, or with `--param` / `--params-file` / `--strategy`. Table 5 metrics of both runs, computed
+the same way from the recorded plant and controller states and from the new run's logs over the same cycles,
+are compared side by side, with the time series in a PNG. A lockstep recording resimulated with nothing
+changed reproduces its metrics exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from controller_svc.core.controller import Controller
+from controller_svc.node import PLANT_MESSAGES, ControllerNode
+from controller_svc.params.store import ParameterError, ParameterStore
+from hil.contract import load_codec
+from hil.core.types import PlantFlags, PlantMode, Strategy
+from hil.recording import format as F
+from hil.recording.reader import ReadResult, RecordingReadError, read
+
+CONTROLLER_MESSAGES = ("STEER_CMD", "TORQUE_CMD", "CTRL_COORD", "CTRL_STATUS")
+NOT_COMPARED = {"ComputeTime"}
+EXACT = {"Strategy", "CtrlMode", "FaultFlags", "CycleEcho", "ParamVersion"}
+
+
+class ReplayError(ValueError):
+    """The recording cannot be replayed (what is missing is said)."""
+
+
+@dataclass
+class Session:
+    """What a replay needs from a recording."""
+
+    frames: list[tuple[int, int, bytes]]                  # (bus time ns, id, data) in bus order
+    initial_working: dict[str, float | int] | None        # parameters at the recording's start
+    initial_version: int
+    changes: list[dict]                                   # working-page CalibChange dicts, version order
+    run_infos: list[dict]
+    plant_states: list[dict]
+    controller_states: list[dict]
+    notes: list[str] = field(default_factory=list)
+
+
+def load_session(path: str | Path, *, with_states: bool = False) -> Session:
+    res = ReadResult()
+    topics = [F.RAW_TOPIC, F.CALIBRATION_TOPIC, F.telemetry_topic("hil/plant/run_info")]
+    if with_states:
+        topics += [F.telemetry_topic("hil/plant/state"), F.telemetry_topic("hil/controller/state")]
+    frames, changes, runs, plant, ctrl = [], [], [], [], []
+    plant_topic, ctrl_topic = F.telemetry_topic("hil/plant/state"), F.telemetry_topic("hil/controller/state")
+    for m in read(path, topics=topics, result=res):
+        if m.topic == F.RAW_TOPIC:
+            doc = m.json()
+            if not doc["is_extended"] and not doc["is_error"] and not doc["is_rtr"]:
+                frames.append((doc["timestamp_ns"], doc["id"], F.raw_frame_data(doc)))
+        elif m.topic == F.CALIBRATION_TOPIC:
+            changes.append({**m.json(), "_log_time_ns": m.log_time_ns})
+        elif m.topic == plant_topic:
+            plant.append({**m.json(), "_log_time_ns": m.log_time_ns})
+        elif m.topic == ctrl_topic:
+            ctrl.append({**m.json(), "_log_time_ns": m.log_time_ns})
+        else:
+            runs.append({**m.json(), "_log_time_ns": m.log_time_ns})
+    if not frames:
+        raise ReplayError(f"{path}: no CAN frames recorded (/can/raw is empty)")
+    notes = []
+    if res.truncated:
+        notes.append(f"the file was not finished ({res.truncated}); replaying what it holds")
+    working, version = None, 0
+    att = next((a for a in res.attachments if a.name == F.PARAMS_ATTACHMENT), None)
+    if att is not None:
+        doc = json.loads(att.data)
+        working, version = dict(doc["working"]), int(doc["param_version"])
+    else:
+        notes.append("no parameters.json attachment (the controller never answered the recorder): "
+                     "starting from the default parameters")
+    working_changes = sorted((c for c in changes if c["page"] == "working"), key=lambda c: c["version"])
+    if working is not None:
+        for c in reversed([c for c in working_changes if c["version"] <= version]):
+            working[c["parameter"]] = c["old"]  # the attachment was taken after these: roll them back
+    return Session(frames, working, version, working_changes, runs, plant, ctrl, notes)
+
+
+# ----------------------------------------------------------------------------------------------- open loop
+
+
+@dataclass
+class SignalDiff:
+    message: str
+    signal: str
+    tolerance: float
+    compared: int = 0
+    max_abs: float = 0.0
+    sum_sq: float = 0.0
+    first_diff_answer: int | None = None
+    first_diff_cycle: int | None = None
+
+    @property
+    def rms(self) -> float:
+        return math.sqrt(self.sum_sq / self.compared) if self.compared else 0.0
+
+    @property
+    def failed(self) -> bool:
+        return self.first_diff_answer is not None
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("sum_sq")
+        d["rms"] = self.rms
+        d["failed"] = self.failed
+        return d
+
+
+@dataclass
+class ControllerReplayReport:
+    file: str
+    strategy: str
+    answers_recorded: int
+    answers_replayed: int
+    deadline_cycles: int
+    changes_applied: int
+    overrides: dict
+    signals: list[SignalDiff]
+    notes: list[str]
+    series: dict = field(default_factory=dict, repr=False)  # (recorded, replayed) per failed signal
+
+    @property
+    def passed(self) -> bool:
+        return self.answers_recorded == self.answers_replayed and not any(s.failed for s in self.signals)
+
+    def as_dict(self) -> dict:
+        return {"file": self.file, "passed": self.passed, "strategy": self.strategy,
+                "answers_recorded": self.answers_recorded, "answers_replayed": self.answers_replayed,
+                "deadline_cycles": self.deadline_cycles, "changes_applied": self.changes_applied,
+                "overrides": self.overrides, "notes": self.notes, "signals": [s.as_dict() for s in self.signals]}
+
+
+def _strategy_of(frames, codec) -> str:
+    status_id = codec.spec("CTRL_STATUS").frame_id
+    for _, fid, data in frames:
+        if fid == status_id:
+            try:
+                return Strategy(int(codec.db.decode_message(fid, data, decode_choices=False)["Strategy"])).name.lower()
+            except (KeyError, ValueError):
+                break
+    return "proposed"
+
+
+def _recorded_strategies(frames, codec) -> list[Strategy | None]:
+    """The strategy of each recorded answer (its CTRL_STATUS), in order."""
+    status_id = codec.spec("CTRL_STATUS").frame_id
+    out: list[Strategy | None] = []
+    for _, fid, data in frames:
+        if fid == status_id:
+            try:
+                out.append(Strategy(int(codec.db.decode_message(fid, data, decode_choices=False)["Strategy"])))
+            except (KeyError, ValueError):
+                out.append(None)
+    return out
+
+
+def replay_controller(session: Session, *, file: str = "", strategy: str | None = None,
+                      overrides: dict[str, float | int] | None = None, params_file: str | None = None
+                      ) -> ControllerReplayReport:
+    codec = load_codec()
+    recorded_strategy = _strategy_of(session.frames, codec)
+    store = ParameterStore()
+    if session.initial_working is not None:
+        known = {s.name for s in store.specs()}
+        for name, value in session.initial_working.items():
+            if name in known:
+                store.stage(name, value, source="replay", op="startup")
+    if params_file:
+        store.load_json(params_file)
+    for name, value in (overrides or {}).items():
+        store.stage(name, value, source="replay", op="startup")
+    result = store.commit()
+    if result.error:
+        raise ReplayError(f"the parameter set is refused: {result.error}")
+    node = ControllerNode(Controller(store.snapshot(), strategy or recorded_strategy), codec, store,
+                          perf_ns=lambda: 0)
+    plant_ids = {codec.spec(n).frame_id for n in PLANT_MESSAGES}
+    status_id = codec.spec("PLANT_STATUS").frame_id
+    ctrl_ids = {codec.spec(n).frame_id: n for n in CONTROLLER_MESSAGES}
+    last_ctrl_id = codec.spec("CTRL_STATUS").frame_id
+
+    # Recorded answers and their unwrapped cycle echo (the cycle a change's log entry names).
+    changes = deque(session.changes)
+    replayed: list[list[tuple[int, bytes]]] = []
+    recorded: list[dict[int, bytes]] = []
+    burst: dict[int, bytes] = {}
+    deadline_cycles = 0
+    applied = 0
+    strategies = _recorded_strategies(session.frames, codec) if strategy is None else []
+
+    def follow_strategy(answer: int) -> None:
+        # A switch of the live controller shows in the CTRL_STATUS of its first cycle: switch before that cycle.
+        if answer < len(strategies) and strategies[answer] is not None \
+                and strategies[answer] != node.controller.strategy_id:
+            node.request_strategy(strategies[answer].name.lower())
+
+    def stage_changes_for(cycle: int | None) -> None:
+        nonlocal applied
+        while changes and cycle is not None and changes[0]["cycle"] <= cycle:
+            c = changes.popleft()
+            if c["parameter"] in (overrides or {}):
+                continue  # a deliberate override wins over the recorded change
+            store.stage(c["parameter"], c["new"], source="replay", op=c.get("op") or "set")
+            applied += 1
+
+    def upcoming_cycle_from_status(data: bytes) -> int | None:
+        try:
+            counter = int(codec.db.decode_message(status_id, data, decode_choices=False)["CycleCounter"])
+        except (KeyError, ValueError):
+            return None
+        return node._unwrap(counter)
+
+    for ts, fid, data in session.frames:
+        if fid in plant_ids:
+            if fid == status_id:
+                stage_changes_for(upcoming_cycle_from_status(data))
+                follow_strategy(len(replayed))
+            out = node.on_frame(fid, data, ts)
+            if out:
+                replayed.append(out)
+        elif fid in ctrl_ids:
+            if not burst and len(replayed) <= len(recorded):
+                # The live controller answered without a plant cycle before it: its deadline timer fired.
+                stage_changes_for((node._cycle + 1) if node._cycle is not None else 0)
+                follow_strategy(len(replayed))
+                replayed.append(node.on_deadline(ts))
+                deadline_cycles += 1
+            burst[fid] = data
+            if fid == last_ctrl_id:
+                recorded.append(burst)
+                burst = {}
+    report = _compare(codec, recorded, replayed, ctrl_ids)
+    notes = list(session.notes)
+    if changes:
+        notes.append(f"{len(changes)} recorded change(s) after the last replayed cycle were not applied")
+    return ControllerReplayReport(
+        file=file, strategy=strategy or recorded_strategy, answers_recorded=len(recorded),
+        answers_replayed=len(replayed), deadline_cycles=deadline_cycles, changes_applied=applied,
+        overrides=dict(overrides or {}), signals=report[0], notes=notes, series=report[1])
+
+
+def _compare(codec, recorded, replayed, ctrl_ids):
+    diffs: dict[tuple[str, str], SignalDiff] = {}
+    for name in CONTROLLER_MESSAGES:
+        for sig in codec.spec(name).signals:
+            if sig.name in NOT_COMPARED:
+                continue
+            tol = 0.0 if sig.name in EXACT else sig.resolution * (1 + 1e-9)
+            diffs[(name, sig.name)] = SignalDiff(name, sig.name, tol)
+    series: dict[str, tuple[list, list]] = {}
+    version0 = {}
+    for i, (rec, rep) in enumerate(zip(recorded, replayed, strict=False)):
+        rep_by_id = dict(rep)
+        echo = None
+        for fid, name in ctrl_ids.items():
+            if fid not in rec or fid not in rep_by_id:
+                continue
+            a = codec.db.decode_message(fid, rec[fid], decode_choices=False)
+            b = codec.db.decode_message(fid, rep_by_id[fid], decode_choices=False)
+            if name == "CTRL_STATUS":
+                echo = int(a["CycleEcho"])
+                for side, vals in (("rec", a), ("rep", b)):
+                    version0.setdefault(side, vals["ParamVersion"])
+                a = {**a, "ParamVersion": (a["ParamVersion"] - version0["rec"]) % 65536}
+                b = {**b, "ParamVersion": (b["ParamVersion"] - version0["rep"]) % 65536}
+            for (msg, sig), d in diffs.items():
+                if msg != name:
+                    continue
+                delta = abs(float(b[sig]) - float(a[sig]))
+                d.compared += 1
+                d.max_abs = max(d.max_abs, delta)
+                d.sum_sq += delta * delta
+                key = f"{msg}.{sig}"
+                rs = series.setdefault(key, ([], []))
+                rs[0].append(float(a[sig]))
+                rs[1].append(float(b[sig]))
+                if delta > d.tolerance and d.first_diff_answer is None:
+                    d.first_diff_answer = i
+                    d.first_diff_cycle = echo
+        for d in diffs.values():  # the echo arrives with CTRL_STATUS, after the other messages
+            if d.first_diff_answer == i and d.first_diff_cycle is None:
+                d.first_diff_cycle = echo
+    failed = {f"{d.message}.{d.signal}" for d in diffs.values() if d.failed}
+    return list(diffs.values()), {k: v for k, v in series.items() if k in failed}
+
+
+def print_controller_report(rep: ControllerReplayReport, out=sys.stdout) -> None:
+    w = out.write
+    w(f"replay --to controller: {rep.file}\n")
+    w(f"strategy {rep.strategy}; answers recorded {rep.answers_recorded}, replayed {rep.answers_replayed} "
+      f"({rep.deadline_cycles} deadline cycles); calibration changes applied {rep.changes_applied}")
+    w(f"; overrides {rep.overrides}\n" if rep.overrides else "\n")
+    for n in rep.notes:
+        w(f"note: {n}\n")
+    w(f"{'signal':<26} {'tolerance':>10} {'max |diff|':>11} {'rms':>10} {'first diff (answer / cycle)':>28}\n")
+    for s in rep.signals:
+        first = "-" if s.first_diff_answer is None else f"{s.first_diff_answer} / {s.first_diff_cycle}"
+        w(f"{s.message + '.' + s.signal:<26} {s.tolerance:>10.4g} {s.max_abs:>11.4g} {s.rms:>10.4g} {first:>28}"
+          f"{'  DIFF' if s.failed else ''}\n")
+    w("PASS: no difference beyond tolerance\n" if rep.passed else "FAIL: the controller's commands changed\n")
+
+
+def _plot_controller(rep: ControllerReplayReport, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = list(rep.series)[:8]
+    fig, axes = plt.subplots(len(keys), 1, figsize=(10, 2.2 * len(keys)), squeeze=False, sharex=True)
+    for ax, key in zip(axes[:, 0], keys, strict=True):
+        rec, new = rep.series[key]
+        ax.plot(rec, label="recorded", lw=1.2)
+        ax.plot(new, label="replayed", lw=1.0, ls="--")
+        ax.set_ylabel(key, fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="upper right", fontsize=8)
+    axes[-1, 0].set_xlabel("answer (controller cycle of the recording)")
+    fig.suptitle(f"replay --to controller: signals that differ ({Path(rep.file).name})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------------------------- closed loop
+
+
+@dataclass
+class ResimulationReport:
+    file: str
+    config: dict
+    cycles: int
+    recorded: dict
+    resimulated: dict
+    notes: list[str]
+
+    @property
+    def identical(self) -> bool:
+        return all(_same(self.recorded[k], self.resimulated[k]) for k in self.recorded)
+
+    def as_dict(self) -> dict:
+        return {"file": self.file, "identical": self.identical, "config": self.config, "cycles": self.cycles,
+                "recorded": self.recorded, "resimulated": self.resimulated, "notes": self.notes}
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (math.isnan(a) and math.isnan(b))
+    return a == b
+
+
+def _run_states(session: Session, run: int | None) -> tuple[dict, list[dict], list[dict]]:
+    """The RunInfo of ``run`` (default the first) and its plant and controller states, cycle 0 to the finish."""
+    infos = session.run_infos
+    if not infos:
+        raise ReplayError("the recording has no RunInfo (hil/plant/run_info): it does not say which manoeuvre ran")
+    index = 0 if run is None else next((i for i, r in enumerate(infos) if r["run_id"] == run), None)
+    if index is None:
+        raise ReplayError(f"no run {run} in the recording (runs: {', '.join(str(r['run_id']) for r in infos)})")
+    info = infos[index]
+    after = info["_log_time_ns"]
+    until = infos[index + 1]["_log_time_ns"] if index + 1 < len(infos) else None
+    states: list[dict] = []
+    for s in session.plant_states:
+        t = s["_log_time_ns"]
+        if t < after or (until is not None and t >= until):
+            continue
+        if not states:
+            if s["cycle"] == 0:
+                states.append(s)
+            continue
+        if s["cycle"] != states[-1]["cycle"] + 1:
+            break
+        states.append(s)
+        if s["plant_mode"] == int(PlantMode.FINISHED):
+            break
+    cycles = {s["cycle"] for s in states}
+    ctrl: dict[int, dict] = {}
+    for c in session.controller_states:
+        if c["_log_time_ns"] >= after and (until is None or c["_log_time_ns"] < until) and c["cycle"] in cycles:
+            ctrl[c["cycle"]] = c  # the last answer to each cycle, as the plant applied it
+    return info, states, [ctrl[k] for k in sorted(cycles) if k in ctrl]
+
+
+def _next_run_time(session: Session, info: dict) -> int | None:
+    later = [r["_log_time_ns"] for r in session.run_infos if r["_log_time_ns"] > info["_log_time_ns"]]
+    return min(later) if later else None
+
+
+def _metrics_of(config, t_s, plant: dict[str, np.ndarray], yaw_ref: np.ndarray, status: dict):
+    from evaluation.metrics import compute_metrics
+
+    return compute_metrics(t_s=t_s, x_m=plant["x_m"], y_m=plant["y_m"], v_x_mps=plant["v_x_mps"],
+                           beta_rad=plant["beta_rad"], a_y_mps2=plant["a_y_mps2"],
+                           delta_sw_rate_radps=plant["delta_sw_rate_radps"], yaw_rate_radps=plant["yaw_rate_radps"],
+                           yaw_rate_ref_radps=yaw_ref, y_ref=config.scenario.course.y_ref, **status).as_dict()
+
+
+def resimulate(session: Session, *, file: str = "", run: int | None = None, strategy: str | None = None,
+               overrides: dict[str, float | int] | None = None, params_file: str | None = None,
+               plot: Path | None = None) -> ResimulationReport:
+    from evaluation.runner import RunConfig, run_in_process
+
+    info, states, ctrl_states = _run_states(session, run)
+    if not states:
+        raise ReplayError("the recording holds no plant states of that run (/hil/plant/state)")
+    recorded_strategy = (Strategy(ctrl_states[0]["strategy"]).name.lower() if ctrl_states
+                         else _strategy_of(session.frames, load_codec()))
+    defaults = ParameterStore().values()
+    params = {}
+    if session.initial_working is not None:
+        params = {k: v for k, v in session.initial_working.items() if k in defaults and defaults[k] != v}
+    if params_file:
+        tmp = ParameterStore()
+        tmp.load_json(params_file)
+        tmp.commit()
+        params = {k: v for k, v in tmp.values().items() if defaults[k] != v}
+    params.update(overrides or {})
+    notes = list(session.notes)
+    after, until = info["_log_time_ns"], _next_run_time(session, info)
+    during = [c for c in session.changes if c.get("_log_time_ns", 0) >= after and
+              (until is None or c.get("_log_time_ns", 0) < until)]
+    before = [c for c in session.changes if c.get("_log_time_ns", 0) < after]
+    for c in before:  # changes of earlier runs are the parameters this run started with
+        if c["parameter"] not in (overrides or {}):
+            params[c["parameter"]] = c["new"]
+    calibration = tuple((c["cycle"], c["parameter"], c["new"]) for c in during
+                        if c["parameter"] not in (overrides or {}) and c["page"] == "working")
+    # Speeds are entered in km/h and sent in m/s: round back, so the same km/h gives the same m/s bit for bit.
+    config = RunConfig(manoeuvre=info["manoeuvre"], speed_kmh=round(info["speed_mps"] * 3.6, 9), mu=info["mu"],
+                       mu_est_bias=info.get("mu_est_bias", 0.0), strategy=strategy or recorded_strategy,
+                       seed=info["seed"], noise=info["noise"], mass_kg=info.get("mass_kg") or None,
+                       controller_params=tuple(sorted(params.items())))
+    result = run_in_process(config, calibration=calibration, max_cycles=len(states))
+    if calibration:
+        notes.append(f"{len(calibration)} recorded calibration change(s) applied at their cycles")
+    n = min(len(states), len(result.log["t_s"]))
+    if len(states) < len(result.log["t_s"]):
+        notes.append(f"the recording holds {len(states)} of the run's cycles; metrics cover those on both sides")
+    rec_plant = {k: np.array([float(s[k]) if s[k] is not None else math.nan for s in states[:n]])
+                 for k in ("x_m", "y_m", "v_x_mps", "beta_rad", "a_y_mps2", "delta_sw_rate_radps", "yaw_rate_radps")}
+    rec_t = np.array([(s["t_ns"] // 1_000_000) * 0.001 for s in states[:n]])
+    rec_ref = np.array([float(c["omega_r_ref_radps"]) for c in ctrl_states[:n]])
+    last = states[n - 1]
+    rec_status = {"cone_strikes": last["cone_strikes"], "spun": bool(last["flags"] & int(PlantFlags.SPIN)),
+                  "completed": last["plant_mode"] == int(PlantMode.FINISHED) and last["progress"] >= 1.0}
+    new_plant = {k: v[:n] for k, v in result.log.items()}
+    new_ref = np.asarray(result.controller["omega_r_ref_radps"], dtype=float)[:n]
+    new_status = {"cone_strikes": int(result.cone_strikes), "spun": bool(result.spun),
+                  "completed": bool(result.completed)}
+    if len(rec_ref) < n:
+        raise ReplayError("the recording holds fewer controller states than plant states for that run")
+    recorded = _metrics_of(config, rec_t, rec_plant, rec_ref, rec_status)
+    resim = _metrics_of(config, new_plant["t_s"], new_plant, new_ref, new_status)
+    config_doc = {**asdict(config), "controller_params": dict(config.controller_params)}
+    report = ResimulationReport(file=file, config=config_doc, cycles=n, recorded=recorded, resimulated=resim,
+                                notes=notes)
+    if plot is not None:
+        _plot_resim(rec_t, rec_plant, rec_ref, new_plant, new_ref, plot, file)
+    return report
+
+
+def _plot_resim(t, rec, rec_ref, new, new_ref, path: Path, file: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = (("y_m", "y [m]", 1.0), ("yaw_rate_radps", "yaw rate [°/s]", 180 / math.pi),
+            ("beta_rad", "β [°]", 180 / math.pi), ("a_y_mps2", "a_y [m/s²]", 1.0),
+            ("delta_sw_rate_radps", "δ̇_sw [°/s]", 180 / math.pi))
+    fig, axes = plt.subplots(len(rows), 1, figsize=(10, 11), sharex=True)
+    for ax, (key, label, k) in zip(axes, rows, strict=True):
+        ax.plot(t, rec[key] * k, label="recorded", lw=1.4)
+        ax.plot(t, new[key][: len(t)] * k, label="resimulated", lw=1.0, ls="--")
+        if key == "yaw_rate_radps":
+            ax.plot(t, rec_ref * k, label="recorded reference", lw=0.8, color="grey")
+            ax.plot(t, new_ref[: len(t)] * k, label="resimulated reference", lw=0.8, ls=":", color="black")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper left", fontsize=8)
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(f"resimulation of {Path(file).name}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def print_resim_report(rep: ResimulationReport, out=sys.stdout) -> None:
+    w = out.write
+    c = rep.config
+    w(f"replay --resimulate: {rep.file}\n")
+    w(f"{c['manoeuvre']} at {c['speed_kmh']:.1f} km/h, mu {c['mu']}, seed {c['seed']}, noise {c['noise']}, "
+      f"{c['strategy']}; {rep.cycles} cycles; parameters {c['controller_params'] or 'defaults'}\n")
+    for n in rep.notes:
+        w(f"note: {n}\n")
+    w(f"{'metric':<32} {'recorded':>14} {'resimulated':>14} {'difference':>12}\n")
+    for k, a in rep.recorded.items():
+        b = rep.resimulated[k]
+        diff = (f"{b - a:+.4g}" if isinstance(a, float) and isinstance(b, float) and not isinstance(a, bool)
+                else ("" if a == b else "changed"))
+        w(f"{k:<32} {_fmt(a):>14} {_fmt(b):>14} {diff:>12}\n")
+    w("IDENTICAL: the run reproduces the recorded metrics exactly\n" if rep.identical
+      else "DIFFERENT: the metrics changed (see the table)\n")
+
+
+def _fmt(v) -> str:
+    return f"{v:.6g}" if isinstance(v, float) else str(v)
+
+
+# ------------------------------------------------------------------------------------------------------ CLI
+
+
+def _overrides(items: list[str]) -> dict[str, float | int]:
+    store = ParameterStore()
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ReplayError(f"--param wants NAME=VALUE, got {item!r}")
+        spec = store.spec(name.strip())
+        try:
+            out[spec.name] = int(value) if spec.type == "int" else float(value)
+        except ValueError:
+            raise ReplayError(f"--param {item!r}: {value!r} is not a number") from None
+        store.stage(spec.name, out[spec.name])
+    return out
+
+
+def run(args) -> int:
+    report_dir = Path(args.report) if args.report else None
+    try:
+        overrides = _overrides(args.param)
+        if report_dir is not None:
+            report_dir.mkdir(parents=True, exist_ok=True)
+        session = load_session(args.file, with_states=args.resimulate)
+        if args.resimulate:
+            rep = resimulate(session, file=args.file, run=args.run, strategy=args.strategy, overrides=overrides,
+                             params_file=args.params_file,
+                             plot=report_dir / "resimulation.png" if report_dir else None)
+            print_resim_report(rep)
+            if report_dir is not None:
+                (report_dir / "resimulation.json").write_text(json.dumps(rep.as_dict(), indent=1) + "\n")
+            return 0 if rep.identical else 1
+        rep = replay_controller(session, file=args.file, strategy=args.strategy, overrides=overrides,
+                                params_file=args.params_file)
+        print_controller_report(rep)
+        if report_dir is not None:
+            (report_dir / "replay_controller.json").write_text(json.dumps(rep.as_dict(), indent=1) + "\n")
+            if rep.series:
+                _plot_controller(rep, report_dir / "replay_controller.png")
+        return 0 if rep.passed else 1
+    except (ReplayError, RecordingReadError, ParameterError) as exc:
+        print(f"hil replay: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"hil replay: {exc.strerror or exc}: {exc.filename or ''}", file=sys.stderr)
+        return 2
