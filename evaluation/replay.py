@@ -175,17 +175,24 @@ def _strategy_of(frames, codec) -> str:
     return "proposed"
 
 
-def _recorded_strategies(frames, codec) -> list[Strategy | None]:
-    """The strategy of each recorded answer (its CTRL_STATUS), in order."""
+def _recorded_answers(frames, codec) -> tuple[list[Strategy | None], set[int]]:
+    """The strategy of each recorded answer (its CTRL_STATUS), in order, and the answers that were deadline
+    cycles pre-empting a late plant cycle: the live controller's timer fired before it had read cycle k's
+    frames (already on the bus, so the recording shows them first), then it answered cycle k again."""
     status_id = codec.spec("CTRL_STATUS").frame_id
-    out: list[Strategy | None] = []
+    strategies: list[Strategy | None] = []
+    echoes: list[int | None] = []
     for _, fid, data in frames:
         if fid == status_id:
             try:
-                out.append(Strategy(int(codec.db.decode_message(fid, data, decode_choices=False)["Strategy"])))
+                d = codec.db.decode_message(fid, data, decode_choices=False)
+                strategies.append(Strategy(int(d["Strategy"])))
+                echoes.append(int(d["CycleEcho"]))
             except (KeyError, ValueError):
-                out.append(None)
-    return out
+                strategies.append(None)
+                echoes.append(None)
+    pre_empted = {i for i in range(len(echoes) - 1) if echoes[i] is not None and echoes[i] == echoes[i + 1]}
+    return strategies, pre_empted
 
 
 def replay_controller(session: Session, *, file: str = "", strategy: str | None = None,
@@ -220,7 +227,9 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
     burst: dict[int, bytes] = {}
     deadline_cycles = 0
     applied = 0
-    strategies = _recorded_strategies(session.frames, codec) if strategy is None else []
+    strategies, pre_empted = _recorded_answers(session.frames, codec)
+    if strategy is not None:
+        strategies = []
 
     def follow_strategy(answer: int) -> None:
         # A switch of the live controller shows in the CTRL_STATUS of its first cycle: switch before that cycle.
@@ -244,27 +253,40 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
             return None
         return node._unwrap(counter)
 
+    last_trigger_after_last_answer = False
+
+    def deadline(ts: int) -> None:
+        nonlocal deadline_cycles
+        stage_changes_for((node._cycle + 1) if node._cycle is not None else 0)
+        follow_strategy(len(replayed))
+        replayed.append(node.on_deadline(ts))
+        deadline_cycles += 1
+
     for ts, fid, data in session.frames:
         if fid in plant_ids:
+            if len(replayed) in pre_empted and len(replayed) == len(recorded):
+                deadline(ts)
             if fid == status_id:
                 stage_changes_for(upcoming_cycle_from_status(data))
                 follow_strategy(len(replayed))
             out = node.on_frame(fid, data, ts)
             if out:
                 replayed.append(out)
+                last_trigger_after_last_answer = True
         elif fid in ctrl_ids:
             if not burst and len(replayed) <= len(recorded):
-                # The live controller answered without a plant cycle before it: its deadline timer fired.
-                stage_changes_for((node._cycle + 1) if node._cycle is not None else 0)
-                follow_strategy(len(replayed))
-                replayed.append(node.on_deadline(ts))
-                deadline_cycles += 1
+                deadline(ts)  # the live controller answered without a plant cycle before it: its timer fired
             burst[fid] = data
+            last_trigger_after_last_answer = False
             if fid == last_ctrl_id:
                 recorded.append(burst)
                 burst = {}
-    report = _compare(codec, recorded, replayed, ctrl_ids)
     notes = list(session.notes)
+    if len(replayed) == len(recorded) + 1 and (burst or last_trigger_after_last_answer):
+        replayed.pop()  # the recording stopped before the controller's last answer was complete
+        notes.append("the recording ends before the controller's last answer was complete: that cycle is not "
+                     "compared")
+    report = _compare(codec, recorded, replayed, ctrl_ids)
     if changes:
         notes.append(f"{len(changes)} recorded change(s) after the last replayed cycle were not applied")
     return ControllerReplayReport(

@@ -38,6 +38,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--no-dashboard", action="store_true", help="run without the web dashboard")
     parser.add_argument("--dashboard-hz", type=float, default=25.0, help="dashboard GUI push rate (default 25)")
     parser.add_argument("--duration", type=float, metavar="S", help="stop everything after S seconds")
+    parser.add_argument("--record", metavar="DIR", help="also record the session to MCAP files in DIR (hil record)")
     add_bus_arguments(parser)
 
 
@@ -61,6 +62,14 @@ def _wait_for(child: Child, marker: str, timeout_s: float) -> bool:
 
 def run(args) -> int:
     config = bus_config_from_args(args)
+    if args.record:
+        try:  # before anything starts: a directory we cannot write is the user's to fix first
+            os.makedirs(args.record, exist_ok=True)
+            if not os.access(args.record, os.W_OK):
+                raise PermissionError(f"{args.record} is not writable")
+        except OSError as exc:
+            print(f"hil up: --record {args.record}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -72,7 +81,8 @@ def run(args) -> int:
     verbose = os.environ.get("HIL_UP_VERBOSE") == "1"
 
     def echo(child: Child, line: str) -> None:
-        if verbose or "Traceback" in line or "Error" in line or line.startswith("dashboard on"):
+        if verbose or "Traceback" in line or "Error" in line or line.startswith("dashboard on") \
+                or line.startswith("hil record:"):
             print(f"[{child.name}] {line}", flush=True)
 
     def spawn(name: str, argv: list[str]) -> Child:
@@ -89,6 +99,16 @@ def run(args) -> int:
         where = (f"hub ws://{config.hub_host}:{config.hub_port}/" if handle.backend == "hub"
                  else f"{handle.backend} {config.channel}")
         print(f"hil up: bus on {where}{' (started)' if handle.hub else ''}", flush=True)
+        recorder = None
+        if args.record:
+            # First, so the recording holds the controller's start (replay --to controller is then exact).
+            recorder = spawn("recorder", ["-m", "hil_cli", "record", "--out", args.record, "--manoeuvre",
+                                          args.manoeuvre, "--strategy", args.strategy, "--speed", str(args.speed),
+                                          "--mu", str(args.mu), *bus_args])
+            if not _wait_for(recorder, "READY", 30):
+                raise RuntimeError("the recorder did not start:\n" + "\n".join(recorder.lines[-20:]))
+            ready = next(line for line in recorder.lines if line.startswith("READY"))
+            print(f"hil up: recording to {ready.removeprefix('READY').strip()}", flush=True)
         ctrl = spawn("controller", ["-m", "controller_svc", "--strategy", args.strategy, "--telemetry",
                                     *bus_args])
         if not _wait_for(ctrl, "READY", 30):
@@ -116,6 +136,12 @@ def run(args) -> int:
               flush=True)
         deadline = None if args.duration is None else time.monotonic() + args.duration
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            if recorder is not None and recorder.proc.poll() is not None:
+                # A recorder that failed must not take the stack down with it: say so and go on.
+                print(f"hil up: the recorder exited with {recorder.proc.returncode}; the stack keeps running:\n"
+                      + "\n".join(recorder.lines[-5:]), file=sys.stderr, flush=True)
+                children.remove(recorder)
+                recorder = None
             dead = [c for c in children if c.proc.poll() is not None]
             if dead:
                 c = dead[0]
