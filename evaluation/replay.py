@@ -340,8 +340,8 @@ def _compare(codec, recorded, replayed, ctrl_ids):
     return list(diffs.values()), {k: v for k, v in series.items() if k in failed}
 
 
-def print_controller_report(rep: ControllerReplayReport, out=sys.stdout) -> None:
-    w = out.write
+def print_controller_report(rep: ControllerReplayReport, out=None) -> None:
+    w = (out or sys.stdout).write
     w(f"replay --to controller: {rep.file}\n")
     w(f"strategy {rep.strategy}; answers recorded {rep.answers_recorded}, replayed {rep.answers_replayed} "
       f"({rep.deadline_cycles} deadline cycles); calibration changes applied {rep.changes_applied}")
@@ -542,8 +542,8 @@ def _plot_resim(t, rec, rec_ref, new, new_ref, path: Path, file: str) -> None:
     plt.close(fig)
 
 
-def print_resim_report(rep: ResimulationReport, out=sys.stdout) -> None:
-    w = out.write
+def print_resim_report(rep: ResimulationReport, out=None) -> None:
+    w = (out or sys.stdout).write
     c = rep.config
     w(f"replay --resimulate: {rep.file}\n")
     w(f"{c['manoeuvre']} at {c['speed_kmh']:.1f} km/h, mu {c['mu']}, seed {c['seed']}, noise {c['noise']}, "

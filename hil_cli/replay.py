@@ -86,10 +86,9 @@ def _to_bus(args) -> int:
 
 
 def _to_dashboard(args) -> int:
-    from hil.recording.replay_telemetry import replay_to_dashboard
-
     from hil.orders import stop_on_signals
     from hil.recording.reader import RecordingReadError
+    from hil.recording.replay_telemetry import replay_to_dashboard
     from hil.telemetry.session import open_session
 
     stop = stop_on_signals()

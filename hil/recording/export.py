@@ -1,15 +1,791 @@
-"""`hil export`: a recording's raw frames through python-can's writers, its decoded signals as tables."""
+"""`hil export`: a recording's raw frames through python-can's writers, its decoded signals as tables.
+
+Raw formats (every frame on ``/can/raw``, with its recorded bus timestamp):
+
+* ``candump``: ``candump -L`` log through ``can.CanutilsLogWriter`` (``canplayer``, ``log2asc``, python-can's
+  ``LogReader`` read it). The interface name is the recorded channel if it looks like a CAN interface
+  (``vcan0``, ``can1``, ``slcan0``: a Linux interface name ending in a digit), else ``can0``; ``--channel``
+  sets it.
+* ``asc``: Vector ASC through ``can.ASCWriter``, its ``date`` header the first frame's time (python-can writes
+  the export's wall-clock time there; the ASC reader takes absolute times from it).
+* ``blf``: Vector BLF through ``can.BLFWriter``.
+* ``mf4``: ASAM MDF 4 through ``can.MF4Writer``. It needs ``asammdf``, an optional extra
+  (``pip install 'hil4ws[mf4]'``): once installed, python-can imports it (and pandas) on every ``import can``,
+  about 0.4 s more start-up for every service and CLI call. The file's start time is the first frame's
+  (python-can would write the export's time) and data frames go into the writer's MDF in batches
+  (its per-frame path costs ~80 µs a frame, slower than 15x real time); ``can.MF4Reader`` reads it back.
+
+Table formats (``csv``, ``parquet`` via pyarrow), built from the decoded ``/can/<MESSAGE>`` topics:
+
+* columns: ``time_s``, then one per signal of each E2E-protected message of the recording's own DBC (the
+  ``vehicle.dbc`` attachment; the installed contract if the file has none), named ``MESSAGE.Signal``, messages
+  in CAN-ID order, signals in DBC order (the CRC and alive counter are not signals here). ``--e2e`` adds a
+  ``MESSAGE.e2e`` column (the recorder's verdict) after each message's signals. Parquet fields carry the
+  DBC unit as field metadata.
+* rows: **one per bus cycle**. A row takes the next frame of every message; it is closed when a message that
+  is already in it arrives again. With the stack's schedule (the plant's sensor frames, then the controller's
+  answer about 1 ms later, every 10 ms) a row is cycle k's plant frames together with the controller's answer
+  to them: the inputs and the outputs of one control step side by side, 100 rows a second, ready to plot.
+  ``time_s`` is the bus time of the row's first frame, in seconds from the recording's first message. A
+  message missing from a cycle (a lost frame) leaves its cells empty (null in Parquet): nothing is
+  forward-filled, so a gap shows as a gap. A frame that failed its E2E check still shows what it decoded to
+  (``--e2e`` tells which).
+
+``--topic`` restricts either kind to some ``/can/<MESSAGE>`` topics (raw formats: those messages' frames, by
+their DBC IDs); ``--start``/``--end`` to a window in seconds from the recording's first message.
+
+Errors are one line and exit 2: an input that is missing or not MCAP, an output that cannot be written, a
+recording without the topics the format needs. Output is written to a hidden ``.part`` file beside the target
+and renamed when complete, so a failed export leaves nothing behind. A recording that was not finished
+(SIGKILL, full disk) exports up to its last complete chunk, with a note.
+
+Speed: the file is read by a small streaming MCAP scanner here rather than ``hil.recording.reader.read``
+(whose pure-Python record parsing alone runs at ~65x real time on a 100 Hz session); frames and signals are
+decoded with msgspec. Same semantics as ``read``: file order, a torn chunk ends the pass quietly.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import csv
+import math
+import os
+import re
+import struct
+import sys
+import time
+import zlib
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import can
+import msgspec
+
+from hil.recording import format as F
+from hil.recording.reader import RecordingReadError
+
 FORMATS = ("candump", "asc", "blf", "csv", "parquet", "mf4")
+RAW_FORMATS = ("candump", "asc", "blf", "mf4")
+TABLE_FORMATS = ("csv", "parquet")
+EXTENSIONS = {"candump": ".log", "asc": ".asc", "blf": ".blf", "mf4": ".mf4", "csv": ".csv",
+              "parquet": ".parquet"}
+TIME_COLUMN = "time_s"
+DEFAULT_CHANNEL = "can0"
+EXIT_ERROR = 2
+
+
+class ExportError(Exception):
+    """Something the user can fix: the message says what (exit 2)."""
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("file", help="MCAP recording")
     parser.add_argument("--format", required=True, choices=FORMATS, help="output format")
     parser.add_argument("-o", "--output", help="output file (default: FILE with the format's extension)")
+    parser.add_argument("--topic", action="append", metavar="T",
+                        help="only this /can/<MESSAGE> topic (or message name; repeatable): raw formats export "
+                             "its frames, tables its columns")
+    parser.add_argument("--start", type=float, metavar="S", help="from S seconds after the recording's start")
+    parser.add_argument("--end", type=float, metavar="S", help="up to S seconds after the recording's start")
+    parser.add_argument("--channel", metavar="NAME",
+                        help="raw formats: the interface name to write (default: the recorded channel if it is "
+                             f"a CAN interface name such as vcan0, else {DEFAULT_CHANNEL})")
+    parser.add_argument("--e2e", action="store_true", help="tables: add a MESSAGE.e2e verdict column per message")
+
+
+# --- a streaming MCAP scanner ----------------------------------------------------------------------------
+
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_FOOTER, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_ATTACHMENT, _OP_DATA_END = 0x02, 0x04, 0x05, 0x06, 0x09, 0x0F
+_REC = struct.Struct("<BQ")          # opcode, length
+_MSG = struct.Struct("<HIQ")         # channel id, sequence, log time (then publish time, data)
+_MSG_DATA = 2 + 4 + 8 + 8
+_CHUNK = struct.Struct("<QQQI")      # message start time, end time, uncompressed size, uncompressed CRC
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+
+
+class _Damaged(Exception):
+    pass
+
+
+def _decompressor(name: str) -> Callable[[bytes, int], bytes]:
+    if name == "":
+        return lambda data, size: data
+    if name == "zstd":
+        import zstandard
+
+        dctx = zstandard.ZstdDecompressor()
+        return lambda data, size: dctx.decompress(data, max_output_size=size)
+    if name == "lz4":
+        import lz4.frame
+
+        return lambda data, size: lz4.frame.decompress(data)
+    raise _Damaged(f"unknown chunk compression {name!r}")
+
+
+@dataclass
+class _Scan:
+    """One pass over an MCAP file yielding ``(topic, log_time_ns, data)`` of the wanted topics in file order.
+
+    Like ``reader.read`` it needs no footer: it stops quietly at the first incomplete or damaged record and
+    says why in ``truncated``. ``t0_ns`` is the log time of the file's first message (any topic); ``window``
+    (seconds from it) filters on log time."""
+
+    path: Path
+    topics: Callable[[str], bool] | None = None    # which topics to yield (None: all)
+    window: tuple[float | None, float | None] = (None, None)
+    on_progress: Callable[[int], None] | None = None
+    keep_attachments: tuple[str, ...] = (F.DBC_ATTACHMENT,)
+    channels: dict[int, str] = field(default_factory=dict)
+    attachments: dict[str, bytes] = field(default_factory=dict)
+    t0_ns: int | None = None
+    finished: bool = False
+    truncated: str = ""
+    _wanted: dict[int, str] = field(default_factory=dict)
+    _lo: int = -1
+    _hi: int = 1 << 64
+    _decompressors: dict[str, Callable] = field(default_factory=dict)
+
+    def size(self) -> int:
+        try:
+            return self.path.stat().st_size
+        except OSError:
+            return 0
+
+    def __iter__(self) -> Iterator[tuple[str, int, bytes]]:
+        try:
+            fh = open(self.path, "rb")  # noqa: SIM115 (closed below)
+        except OSError as exc:
+            raise RecordingReadError(f"cannot open {self.path}: {exc.strerror or exc}") from None
+        with fh:
+            try:
+                magic = fh.read(8)
+            except OSError as exc:
+                raise RecordingReadError(f"cannot read {self.path}: {exc.strerror or exc}") from None
+            if magic != _MAGIC:
+                raise RecordingReadError(f"{self.path} is not an MCAP file (no MCAP magic)")
+            read = fh.read
+            progress = self.on_progress
+            while True:
+                try:
+                    head = read(9)
+                    if len(head) < 9:
+                        self.truncated = "the file ends without a footer" if not head else \
+                            "the file ends inside a record"
+                        return
+                    op, length = _REC.unpack(head)
+                    body = read(length)
+                except OSError as exc:
+                    raise RecordingReadError(f"cannot read {self.path}: {exc.strerror or exc}") from None
+                if len(body) < length:
+                    self.truncated = "the file ends inside a record"
+                    return
+                try:
+                    if op == _OP_CHUNK:
+                        start_ns = _CHUNK.unpack_from(body, 0)[0]
+                        if self.t0_ns is not None and start_ns > self._hi:
+                            return  # the window is over (chunks are in time order)
+                        yield from self._records(self._chunk_data(body))
+                    elif op in (_OP_MESSAGE, _OP_CHANNEL):
+                        yield from self._records(head + body)
+                    elif op == _OP_ATTACHMENT:
+                        self._attachment(body)
+                    elif op in (_OP_DATA_END, _OP_FOOTER):
+                        self.finished = True
+                        return
+                except (_Damaged, struct.error, UnicodeDecodeError) as exc:
+                    self.truncated = f"a damaged record at byte {fh.tell() - length - 9}: {exc}"
+                    return
+                if progress is not None:
+                    progress(fh.tell())
+
+    def _chunk_data(self, body: bytes) -> bytes:
+        _, _, size, crc = _CHUNK.unpack_from(body, 0)
+        (n,) = _U32.unpack_from(body, 28)
+        name = body[32:32 + n].decode()
+        p = 32 + n
+        (rlen,) = _U64.unpack_from(body, p)
+        compressed = body[p + 8:p + 8 + rlen]
+        if len(compressed) != rlen:
+            raise _Damaged("chunk shorter than its records")
+        dec = self._decompressors.get(name)
+        if dec is None:
+            dec = self._decompressors[name] = _decompressor(name)
+        try:
+            data = dec(compressed, size)
+        except Exception as exc:  # each decompressor has its own error type
+            raise _Damaged(f"chunk does not decompress ({type(exc).__name__}: {exc})") from None
+        if len(data) != size:
+            raise _Damaged(f"chunk decompresses to {len(data)} B, not {size} B")
+        if crc and zlib.crc32(data) != crc:
+            raise _Damaged("chunk CRC mismatch")
+        return data
+
+    def _records(self, buf: bytes) -> Iterator[tuple[str, int, bytes]]:
+        wanted = self._wanted
+        lo, hi = self._lo, self._hi
+        unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
+        pos, n = 0, len(buf)
+        while pos < n:
+            if pos + 9 > n:
+                raise _Damaged("a record runs past its chunk")
+            op, length = unpack_rec(buf, pos)
+            start = pos + 9
+            pos = start + length
+            if pos > n:
+                raise _Damaged("a record runs past its chunk")
+            if op == _OP_MESSAGE:
+                cid, _, log_ns = unpack_msg(buf, start)
+                if self.t0_ns is None:
+                    self._set_t0(log_ns)
+                    lo, hi = self._lo, self._hi
+                topic = wanted.get(cid)
+                if topic is not None and lo <= log_ns <= hi:
+                    yield topic, log_ns, buf[start + _MSG_DATA:pos]
+            elif op == _OP_CHANNEL:
+                self._channel(buf, start)
+
+    def _set_t0(self, log_ns: int) -> None:
+        self.t0_ns = log_ns
+        start_s, end_s = self.window
+        if start_s is not None:
+            self._lo = log_ns + round(start_s * 1e9)
+        if end_s is not None:
+            self._hi = log_ns + round(end_s * 1e9)
+
+    def _channel(self, buf: bytes, p: int) -> None:
+        (cid,) = struct.unpack_from("<H", buf, p)
+        (n,) = _U32.unpack_from(buf, p + 4)
+        topic = bytes(buf[p + 8:p + 8 + n]).decode()
+        if cid in self.channels:
+            return
+        self.channels[cid] = topic
+        if self.topics is None or self.topics(topic):
+            self._wanted[cid] = topic
+
+    def _attachment(self, body: bytes) -> None:
+        p = 16
+        (n,) = _U32.unpack_from(body, p)
+        name = body[p + 4:p + 4 + n].decode()
+        p += 4 + n
+        (n,) = _U32.unpack_from(body, p)
+        p += 4 + n
+        (n,) = _U64.unpack_from(body, p)
+        if name in self.keep_attachments:
+            self.attachments[name] = body[p + 8:p + 8 + n]
+
+    def topics_seen(self) -> set[str]:
+        return set(self.channels.values())
+
+
+# --- what the recording's DBC says -----------------------------------------------------------------------
+
+
+def _specs(scan: _Scan, notes: list[str]):
+    """The E2E-protected message specs (CAN-ID order) of the recording's DBC, else of the installed one."""
+    from hil.core.codec import Codec
+
+    text = scan.attachments.get(F.DBC_ATTACHMENT)
+    codec = None
+    if text is not None:
+        try:
+            import cantools
+
+            codec = Codec(cantools.database.load_string(text.decode(), database_format="dbc", strict=True))
+        except Exception as exc:
+            notes.append(f"the recording's {F.DBC_ATTACHMENT} does not load ({type(exc).__name__}: {exc}); "
+                         "using the installed contract")
+    else:
+        notes.append(f"the recording has no {F.DBC_ATTACHMENT} attachment; using the installed contract")
+    if codec is None:
+        from hil.contract import load_codec
+
+        codec = load_codec()
+    return sorted((s for s in codec.specs.values() if s.protected), key=lambda s: s.frame_id)
+
+
+def _is_frame_topic(topic: str) -> bool:
+    return topic.startswith(F.FRAME_TOPIC_PREFIX) and topic != F.RAW_TOPIC
+
+
+def _message_name(topic: str) -> str:
+    return topic[len(F.FRAME_TOPIC_PREFIX):] if topic.startswith(F.FRAME_TOPIC_PREFIX) else topic.lstrip("/")
+
+
+def _selected_specs(specs, topics: list[str] | None):
+    if not topics:
+        return specs
+    by_name = {s.name: s for s in specs}
+    out = []
+    for t in topics:
+        name = _message_name(t)
+        if name not in by_name:
+            raise ExportError(f"--topic {t}: not a /can/<MESSAGE> topic of this recording's DBC "
+                              f"(messages: {', '.join(by_name)})")
+        if by_name[name] not in out:
+            out.append(by_name[name])
+    return out
+
+
+def _check_topics(topics: list[str] | None, fmt: str) -> None:
+    for t in topics or ():
+        if t.startswith("/") and not t.startswith(F.FRAME_TOPIC_PREFIX):
+            raise ExportError(f"--topic {t}: only /can/<MESSAGE> topics export (telemetry, logs and the "
+                              "calibration log: `hil mcap cat`)")
+        if t == F.RAW_TOPIC and fmt in TABLE_FORMATS:
+            raise ExportError(f"--topic {t}: tables are built from the decoded /can/<MESSAGE> topics")
+
+
+# --- raw frames -------------------------------------------------------------------------------------------
+
+
+class _RawFrame(msgspec.Struct):
+    timestamp_ns: int
+    id: int
+    is_extended: bool = False
+    is_error: bool = False
+    is_rtr: bool = False
+    dlc: int | None = None
+    data: bytes = b""   # base64 in the JSON: msgspec decodes it
+    channel: str = ""
+
+
+_IFNAME = re.compile(r"[A-Za-z][A-Za-z0-9_.-]{0,14}")
+
+
+def interface_name(recorded: str) -> str:
+    """The recorded channel if it is a plausible CAN interface name (ends in a digit), else ``can0``."""
+    return recorded if _IFNAME.fullmatch(recorded) and recorded[-1].isdigit() else DEFAULT_CHANNEL
+
+
+class _AscWriter(can.ASCWriter):
+    """``can.ASCWriter`` whose ``date`` and ``Begin Triggerblock`` headers are the recording's time (python-can
+    writes the export's wall-clock time in ``date``), with the measurement starting on the whole millisecond the
+    headers can hold, so reading with absolute timestamps gives the bus times back to the microsecond."""
+
+    def __init__(self, file, start_ns: int):
+        self._start_s = (start_ns - start_ns % 1_000_000) / 1e9
+        self._start_dt = datetime.fromtimestamp(self._start_s)
+        super().__init__(file)
+
+    def _format_header_datetime(self, dt: datetime) -> str:
+        # python-can writes the milliseconds unpadded (".5" for 5 ms, which readers take as 500 ms)
+        d = self._start_dt
+        return d.strftime(f"%a %b %d %H:%M:%S.{d.microsecond // 1000:03d} %Y")
+
+    def log_event(self, message: str, timestamp: float | None = None) -> None:
+        if not self.header_written:
+            self.header_written = True
+            self.started = self.last_timestamp = self._start_s
+            self.file.write(f"Begin Triggerblock {self._format_header_datetime(self._start_dt)}\n")
+            super().log_event("Start of measurement", self._start_s)
+        super().log_event(message, timestamp)
+
+
+class _MF4Writer(can.MF4Writer):
+    """``can.MF4Writer`` starting at the first frame's time, with data frames added in batches."""
+
+    BATCH = 8192
+
+    def __init__(self, file, start_ns: int):
+        super().__init__(file)
+        self._start_ns = start_ns - start_ns % 1000  # MDF header times go through a datetime: whole µs
+        start_s = self._start_ns / 1e9
+        self._mdf.header.start_time = datetime.fromtimestamp(self._start_ns // 1000 / 1e6, tz=UTC)
+        self._start_time = self.last_timestamp = start_s
+        self._batch: list[tuple[int, int, bool, int, bytes, int]] = []
+
+    def add(self, ts_ns: int, frame: _RawFrame, channel: int) -> None:
+        if frame.is_error or frame.is_rtr or len(frame.data) > 8:
+            self._flush_batch()
+            self.on_message_received(_message(frame, ts_ns, channel))
+            return
+        self._batch.append((ts_ns, frame.id, frame.is_extended, frame.dlc, frame.data, channel))
+        if len(self._batch) >= self.BATCH:
+            self._flush_batch()
+
+    def _flush_batch(self) -> None:
+        if not self._batch:
+            return
+        import numpy as np
+        from can.io.mf4 import STD_DTYPE
+
+        batch, self._batch = self._batch, []
+        n = len(batch)
+        ts, ids, ide, dlc, data, chan = zip(*batch, strict=True)
+        rows = np.zeros(n, dtype=STD_DTYPE)
+        rows["CAN_DataFrame.BusChannel"] = chan
+        rows["CAN_DataFrame.ID"] = ids
+        rows["CAN_DataFrame.IDE"] = ide
+        rows["CAN_DataFrame.DLC"] = [len(d) if c is None else c for c, d in zip(dlc, data, strict=True)]
+        rows["CAN_DataFrame.DataLength"] = [len(d) for d in data]
+        rows["CAN_DataFrame.DataBytes"] = np.frombuffer(b"".join(d.ljust(64, b"\0") for d in data),
+                                                        dtype=np.uint8).reshape(n, 64)
+        rel = (np.array(ts, dtype=np.int64) - self._start_ns) / 1e9
+        self._mdf.extend(0, [(rel, None), (rows, None)])
+        self.last_timestamp = max(self.last_timestamp, ts[-1] / 1e9)
+
+    def stop(self) -> None:
+        self._flush_batch()
+        super().stop()
+
+
+def _message(frame: _RawFrame, ts_ns: int, channel) -> can.Message:
+    return can.Message(timestamp=ts_ns / 1e9, arbitration_id=frame.id, is_extended_id=frame.is_extended,
+                       is_error_frame=frame.is_error, is_remote_frame=frame.is_rtr,
+                       dlc=len(frame.data) if frame.dlc is None else frame.dlc, data=frame.data,
+                       is_fd=len(frame.data) > 8, channel=channel, check=False)
+
+
+def _mf4_missing() -> str:
+    from can.io import mf4
+
+    if getattr(mf4, "asammdf", None) is None:
+        return ("--format mf4 needs asammdf (python-can's MF4Writer uses it), which is not installed: "
+                "pip install 'hil4ws[mf4]'")
+    return ""
+
+
+def _export_raw(scan: _Scan, fmt: str, tmp: Path, args, notes: list[str]) -> dict:
+    ids: set[int] | None = None
+    if args.topic and not all(t == F.RAW_TOPIC for t in args.topic):
+        wanted = [t for t in args.topic if t != F.RAW_TOPIC]
+        # the DBC comes first in the file: the scan reads it before the first frame
+        first = _peek(scan)
+        ids = {s.frame_id for s in _selected_specs(_specs(scan, notes), wanted)}
+        frames_iter = first
+    else:
+        frames_iter = iter(scan)
+    decode = msgspec.json.Decoder(_RawFrame).decode
+    names: dict[str, str] = {}
+    fixed = args.channel
+    writer = None
+    n = skipped = 0
+    try:
+        for _, log_ns, data in frames_iter:
+            try:
+                frame = decode(data)
+            except msgspec.DecodeError:
+                skipped += 1
+                continue
+            if ids is not None and frame.id not in ids:
+                continue
+            ts_ns = frame.timestamp_ns or log_ns
+            chan = fixed or names.get(frame.channel)
+            if chan is None:
+                chan = names[frame.channel] = interface_name(frame.channel)
+            if writer is None:
+                writer = _open_raw_writer(fmt, tmp, ts_ns)
+            if fmt == "mf4":
+                writer.add(ts_ns, frame, can.util.channel2int(chan) or 0)
+            else:
+                writer.on_message_received(_message(frame, ts_ns, chan))
+            n += 1
+        if F.RAW_TOPIC not in scan.topics_seen():
+            raise ExportError(f"{scan.path} has no {F.RAW_TOPIC} channel: it recorded no CAN frames "
+                              f"({_what_is_there(scan)})")
+        if writer is None:
+            writer = _open_raw_writer(fmt, tmp, scan.t0_ns or time.time_ns())
+            notes.append("no frames in the selection: the file holds none")
+    except BaseException:
+        if writer is not None:
+            with contextlib.suppress(Exception):
+                writer.stop()
+        raise
+    writer.stop()
+    if skipped:
+        notes.append(f"{skipped} {F.RAW_TOPIC} messages were not CAN frames and were skipped")
+    return {"frames": n, "channels": sorted(set(names.values()) | ({fixed} if fixed else set()))}
+
+
+def _what_is_there(scan: _Scan) -> str:
+    topics = f"topics: {', '.join(sorted(scan.topics_seen())) or 'none'}"
+    if scan.truncated:
+        return f"{topics} in its complete chunks; the file was not finished: {scan.truncated}"
+    return topics
+
+
+def _peek(scan: _Scan) -> Iterator[tuple[str, int, bytes]]:
+    """Start the scan (so attachments before the first message are read) and give back the whole stream."""
+    it = iter(scan)
+    first = next(it, None)
+    if first is None:
+        return iter(())
+
+    def chain():
+        yield first
+        yield from it
+
+    return chain()
+
+
+def _open_raw_writer(fmt: str, tmp: Path, start_ns: int):
+    if fmt == "candump":
+        return can.CanutilsLogWriter(tmp, channel=DEFAULT_CHANNEL)
+    if fmt == "asc":
+        return _AscWriter(tmp, start_ns)
+    if fmt == "blf":
+        return can.BLFWriter(tmp)
+    return _MF4Writer(tmp, start_ns)
+
+
+# --- decoded signals as a table --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Layout:
+    columns: list[str]
+    units: list[str]
+    e2e_columns: set[int]
+    by_topic: dict[str, tuple[int, tuple[tuple[str, int], ...], int | None]]  # bit, (signal, column)s, e2e col
+
+
+def _layout(specs, with_e2e: bool) -> _Layout:
+    columns, units, e2e_cols, by_topic = [TIME_COLUMN], ["s"], set(), {}
+    for i, spec in enumerate(specs):
+        sigs = []
+        for sig in spec.signals:
+            sigs.append((sig.name, len(columns)))
+            columns.append(f"{spec.name}.{sig.name}")
+            units.append(sig.unit)
+        e2e = None
+        if with_e2e:
+            e2e = len(columns)
+            e2e_cols.add(e2e)
+            columns.append(f"{spec.name}.e2e")
+            units.append("")
+        by_topic[F.frame_topic(spec.name)] = (1 << i, tuple(sigs), e2e)
+    return _Layout(columns, units, e2e_cols, by_topic)
+
+
+class _CsvSink:
+    def __init__(self, path: Path, layout: _Layout):
+        self._fh = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115 (closed in close)
+        self._w = csv.writer(self._fh, lineterminator="\n")
+        self._w.writerow(layout.columns)
+        self.add = self._w.writerow
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+class _ParquetSink:
+    ROWS_PER_GROUP = 65536
+
+    def __init__(self, path: Path, layout: _Layout, source: str):
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        self._pa = pa
+        fields = [pa.field(name, pa.string() if i in layout.e2e_columns else pa.float64(),
+                           metadata={"unit": unit} if unit else None)
+                  for i, (name, unit) in enumerate(zip(layout.columns, layout.units, strict=True))]
+        self._schema = pa.schema(fields, metadata={"source": source, "rows": "one per bus cycle (hil export)"})
+        self._writer = pq.ParquetWriter(str(path), self._schema, compression="zstd")
+        self._rows: list[list] = []
+        self.add = self._rows.append
+
+    def _flush(self) -> None:
+        if not self._rows:
+            return
+        columns = list(zip(*self._rows, strict=True))
+        self._rows.clear()
+        arrays = [self._pa.array(col, type=f.type) for col, f in zip(columns, self._schema, strict=True)]
+        self._writer.write_batch(self._pa.record_batch(arrays, schema=self._schema))
+
+    def maybe_flush(self) -> None:
+        if len(self._rows) >= self.ROWS_PER_GROUP:
+            self._flush()
+
+    def close(self) -> None:
+        self._flush()
+        self._writer.close()
+
+
+def _export_table(scan: _Scan, fmt: str, tmp: Path, args, notes: list[str]) -> dict:
+    stream = _peek(scan)  # reads the DBC attachment at the file's start
+    layout = _layout(_selected_specs(_specs(scan, notes), args.topic), args.e2e)
+    by_topic = layout.by_topic
+    width = len(layout.columns)
+    sink = _CsvSink(tmp, layout) if fmt == "csv" else _ParquetSink(tmp, layout, scan.path.name)
+    flush = getattr(sink, "maybe_flush", None)
+    add = sink.add
+    decode = msgspec.json.Decoder().decode
+    unknown: Counter = Counter()
+    row: list | None = None
+    seen = 0
+    rows = frames = bad = 0
+    t0 = None
+    try:
+        for topic, log_ns, data in stream:
+            lay = by_topic.get(topic)
+            if lay is None:
+                unknown[topic] += 1
+                continue
+            try:
+                doc = decode(data)
+                ts_ns = doc.get("timestamp_ns", log_ns)
+            except (msgspec.DecodeError, AttributeError):
+                bad += 1
+                continue
+            if t0 is None:
+                t0 = scan.t0_ns
+            bit, sigs, e2e = lay
+            if row is None or seen & bit:
+                if row is not None:
+                    add(row)
+                    rows += 1
+                    if flush is not None:
+                        flush()
+                row = [None] * width
+                row[0] = (ts_ns - t0) / 1e9
+                seen = 0
+            seen |= bit
+            get = doc.get
+            for name, col in sigs:
+                row[col] = get(name)
+            if e2e is not None:
+                row[e2e] = get("e2e")
+            frames += 1
+        if row is not None:
+            add(row)
+            rows += 1
+    except BaseException:
+        with contextlib.suppress(Exception):
+            sink.close()
+        raise
+    sink.close()
+    if not any(_is_frame_topic(t) for t in scan.topics_seen()):
+        raise ExportError(f"{scan.path} has no decoded /can/<MESSAGE> topics: nothing to tabulate "
+                          f"({_what_is_there(scan)})")
+    if unknown:
+        notes.append(f"topics not in the DBC's protected messages, left out: {', '.join(sorted(unknown))}")
+    if bad:
+        notes.append(f"{bad} messages were not JSON objects and were skipped")
+    return {"rows": rows, "frames": frames, "columns": width}
+
+
+# --- the command -----------------------------------------------------------------------------------------
+
+
+def _output_path(args, source: Path, fmt: str) -> Path:
+    out = Path(args.output) if args.output else source.with_suffix(EXTENSIONS[fmt])
+    if out.exists() and out.is_dir():
+        raise ExportError(f"cannot write {out}: it is a directory")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise ExportError(f"cannot write {out}: {'no directory' if not parent.exists() else 'not a directory'} "
+                          f"{parent}")
+    with contextlib.suppress(OSError):
+        if source.exists() and out.resolve() == source.resolve():
+            raise ExportError(f"the output {out} is the recording itself: give another -o")
+    return out
+
+
+def _progress(scan: _Scan, enabled: bool):
+    if not enabled:
+        return contextlib.nullcontext()
+    from rich.console import Console
+    from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
+
+    progress = Progress(TextColumn("export"), BarColumn(), DownloadColumn(), TimeRemainingColumn(),
+                        console=Console(stderr=True), transient=True)
+    task = progress.add_task("export", total=scan.size() or None)
+    scan.on_progress = lambda pos: progress.update(task, completed=pos)
+    return progress
+
+
+def export(source: str | Path, fmt: str, output: str | Path | None = None, *, topics: list[str] | None = None,
+           start_s: float | None = None, end_s: float | None = None, channel: str | None = None,
+           e2e: bool = False, progress: bool = False, notes: list[str] | None = None) -> tuple[Path, dict]:
+    """Export ``source`` as ``fmt``; returns the written file and counts. Raises ExportError or
+    RecordingReadError (both with a message for the user)."""
+    if fmt not in FORMATS:
+        raise ExportError(f"unknown format {fmt!r}: choose from {', '.join(FORMATS)}")
+    notes = notes if notes is not None else []
+    args = _Args(output, topics, start_s, end_s, channel, e2e)
+    _check_topics(topics, fmt)
+    if start_s is not None and (start_s < 0 or not math.isfinite(start_s)):
+        raise ExportError(f"--start {start_s}: a time in seconds from the recording's start, >= 0")
+    if end_s is not None and (not math.isfinite(end_s) or (start_s is not None and end_s < start_s)):
+        raise ExportError(f"--end {end_s}: must not be before --start")
+    if channel is not None and not _IFNAME.fullmatch(channel):
+        raise ExportError(f"--channel {channel!r}: an interface name such as can0 (letters, digits, _ . -)")
+    if fmt == "mf4" and (why := _mf4_missing()):
+        raise ExportError(why)
+    if fmt == "parquet":
+        try:
+            import pyarrow  # noqa: F401
+        except ImportError:
+            raise ExportError("--format parquet needs pyarrow, which is not installed: pip install pyarrow") from None
+    src = _readable(Path(source))  # before anything is created: a bad input leaves no file behind
+    scan = _Scan(src, topics=_is_frame_topic if fmt in TABLE_FORMATS else F.RAW_TOPIC.__eq__,
+                 window=(start_s, end_s))
+    out = _output_path(args, src, fmt)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.part")
+    try:
+        with _progress(scan, progress):
+            if fmt in TABLE_FORMATS:
+                counts = _export_table(scan, fmt, tmp, args, notes)
+            else:
+                counts = _export_raw(scan, fmt, tmp, args, notes)
+        os.replace(tmp, out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise ExportError(f"cannot write {out}: {exc.strerror or exc}") from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    if scan.truncated:
+        notes.append(f"the recording was not finished ({scan.truncated}): exported up to its last complete chunk")
+    return out, counts
+
+
+@dataclass(frozen=True)
+class _Args:
+    output: str | Path | None
+    topic: list[str] | None
+    start: float | None
+    end: float | None
+    channel: str | None
+    e2e: bool
+
+
+def _readable(src: Path) -> Path:
+    try:
+        with open(src, "rb") as fh:
+            magic = fh.read(8)
+    except OSError as exc:
+        raise RecordingReadError(f"cannot open {src}: {exc.strerror or exc}") from None
+    if magic != _MAGIC:
+        raise RecordingReadError(f"{src} is not an MCAP file (no MCAP magic)")
+    return src
 
 
 def run(args) -> int:
-    raise NotImplementedError("hil export: being built")
+    notes: list[str] = []
+    t = time.perf_counter()
+    try:
+        out, counts = export(args.file, args.format, args.output, topics=args.topic, start_s=args.start,
+                             end_s=args.end, channel=args.channel, e2e=args.e2e, progress=sys.stderr.isatty(),
+                             notes=notes)
+    except (ExportError, RecordingReadError) as exc:
+        print(f"hil export: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print("hil export: interrupted; nothing written", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        if os.environ.get("HIL_DEBUG"):
+            raise
+        print(f"hil export: failed: {type(exc).__name__}: {exc} (HIL_DEBUG=1 shows the traceback)", file=sys.stderr)
+        return 1
+    for note in notes:
+        print(f"hil export: note: {note}", file=sys.stderr)
+    what = f"{counts['rows']} rows x {counts['columns']} columns" if "rows" in counts else f"{counts['frames']} frames"
+    print(f"hil export: {what} -> {out} ({time.perf_counter() - t:.2f} s)")
+    return 0

@@ -55,8 +55,8 @@ def _rate(n: int, t0: int, t1: int) -> float:
     return (n - 1) / ((t1 - t0) / 1e9) if n > 1 and t1 > t0 else 0.0
 
 
-def print_info(info: dict, out=sys.stdout) -> None:
-    w = out.write
+def print_info(info: dict, out=None) -> None:
+    w = (out or sys.stdout).write
     w(f"file:        {info['file']}\n")
     state = "finished" if info["finished"] else f"not finished ({info['truncated'] or 'no footer'}); " \
                                                  "`hil mcap recover` makes it a valid file"

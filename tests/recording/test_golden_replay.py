@@ -1,0 +1,109 @@
+"""The golden replay data (tests/data/golden_session.mcap, scripts/make_golden_recording.py): replayed through
+today's controller it gives the recorded commands; resimulated closed loop it gives the recorded metrics; a
+deliberate change shows and fails; the calibration change it carries is applied at its recorded cycle."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+from evaluation import replay as R
+from hil.recording import format as F
+from hil.recording.tools import summarize
+from hil_cli.main import main
+from scripts.make_golden_recording import CHANGES, CYCLES
+from scripts.make_golden_recording import main as regenerate
+from tests.conftest import ROOT
+from tests.recording.reclib import validate_all
+
+GOLDEN = Path(ROOT) / "tests" / "data" / "golden_session.mcap"
+
+
+def test_the_golden_file_is_small_and_current(tmp_path):
+    assert GOLDEN.stat().st_size < 500_000
+    regenerate(["--out", str(tmp_path / "now.mcap")])
+    # The plant, the controller and the format still produce this file byte for byte; after a deliberate
+    # change, rerun scripts/make_golden_recording.py and commit the new file with the change.
+    assert (tmp_path / "now.mcap").read_bytes() == GOLDEN.read_bytes()
+
+
+def test_every_message_validates_against_its_channels_schema():
+    counts = validate_all(GOLDEN)
+    assert counts[F.RAW_TOPIC] == CYCLES * 11
+    assert counts["/hil/plant/state"] == counts["/hil/controller/state"] == CYCLES
+    assert counts[F.CALIBRATION_TOPIC] == len(CHANGES) == 1
+
+
+def test_info_lists_the_calibration_change_with_old_new_source_and_version():
+    info = summarize(GOLDEN)
+    assert info["finished"] and {a["name"] for a in info["attachments"]} == {F.DBC_ATTACHMENT, F.PARAMS_ATTACHMENT}
+    (change,) = info["calibration_changes"]
+    step = CHANGES[0]
+    assert change["parameter"] == step.name and change["new"] == step.value and change["old"] == 10.0
+    assert change["source"] == step.source and change["page"] == "working" and change["cycle"] == step.cycle
+    assert change["version"] == 1
+
+
+def test_replay_to_controller_passes_and_applies_the_change(capsys, tmp_path):
+    assert main(["replay", str(GOLDEN), "--to", "controller", "--report", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "PASS" in out
+    report = json.loads((tmp_path / "replay_controller.json").read_text())
+    assert report["passed"] and report["answers_recorded"] == report["answers_replayed"] == CYCLES
+    assert report["changes_applied"] == 1 and report["deadline_cycles"] == 0
+
+
+def test_a_deliberate_parameter_change_shows_and_exits_1(capsys, tmp_path):
+    code = main(["replay", str(GOLDEN), "--to", "controller", "--param", "smc.switching_gain_epsilon_1ps=0.9",
+                 "--report", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert code == 1 and "FAIL" in out and "DIFF" in out
+    report = json.loads((tmp_path / "replay_controller.json").read_text())
+    torque = [s for s in report["signals"] if s["signal"].startswith("TrqCmd")]
+    assert all(s["failed"] and s["max_abs"] > s["tolerance"] for s in torque)
+    assert (tmp_path / "replay_controller.png").stat().st_size > 10_000
+
+
+def test_the_recorded_change_matters_at_exactly_its_cycle():
+    session = R.load_session(GOLDEN)
+    step = CHANGES[0]
+    without = R.replay_controller(dataclasses.replace(session, changes=[]))
+    late = R.replay_controller(dataclasses.replace(session, changes=[{**session.changes[0],
+                                                                      "cycle": step.cycle + 1}]))
+    for rep in (without, late):
+        assert not rep.passed
+        assert min(s.first_diff_cycle for s in rep.signals if s.failed) == step.cycle
+    assert R.replay_controller(session).passed
+
+
+def test_resimulate_reproduces_the_metrics_exactly_and_a_change_shows(capsys, tmp_path):
+    assert main(["replay", str(GOLDEN), "--resimulate", "--report", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "resimulation.json").read_text())
+    assert report["identical"] and report["cycles"] == CYCLES
+    assert report["recorded"] == report["resimulated"]
+    assert report["config"]["speed_kmh"] == 80.0 and report["config"]["strategy"] == "proposed"
+    assert (tmp_path / "resimulation.png").stat().st_size > 10_000
+    capsys.readouterr()
+    assert main(["replay", str(GOLDEN), "--resimulate", "--strategy", "passive"]) == 1
+    assert "DIFFERENT" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--to", "controller", "--param", "smc.nope=1"], "unknown parameter"),
+    (["--to", "controller", "--param", "smc.reaching_gain_lambda_1ps=500"], "500"),
+    (["--to", "controller", "--param", "smc.reaching_gain_lambda_1ps"], "NAME=VALUE"),
+])
+def test_bad_replay_arguments_are_refused_cleanly(argv, needle, capsys):
+    assert main(["replay", str(GOLDEN), *argv]) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_a_file_that_is_not_a_recording_is_refused_cleanly(tmp_path, capsys):
+    bogus = tmp_path / "x.mcap"
+    bogus.write_bytes(b"not an mcap file at all")
+    assert main(["replay", str(bogus), "--to", "controller"]) == 2
+    assert "not an MCAP file" in capsys.readouterr().err
+    assert main(["replay", str(tmp_path / "missing.mcap"), "--to", "controller"]) == 2
