@@ -1,0 +1,107 @@
+"""The recorder's control plane (hil/recorder/control, the dashboard's Record panel): start, stop, markers with
+comments, status; and the telemetry it records from the mesh, re-encoded as JSON with their schemas."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import can
+import pytest
+
+from hil.recording import format as F
+from hil.recording.reader import read, scan
+from hil.recording.recorder import Recorder
+from hil.recording.writer import WriterOptions
+from hil.telemetry import payloads as p
+from hil.telemetry import rpc
+from hil.telemetry.publisher import TelemetryPublisher
+from hil.telemetry.topics import CALIB_LOG, HEALTH, RECORDER_CONTROL
+from tests.recording.reclib import free_port_range, validate_all
+
+
+@pytest.fixture
+def mesh(monkeypatch):
+    monkeypatch.setenv("HIL_ZENOH_BASE_PORT", str(free_port_range(4)))
+    from hil.telemetry.session import open_session
+
+    rec_session, cli = open_session("recorder"), open_session("cli")
+    yield rec_session, cli
+    cli.close()
+    rec_session.close()
+
+
+def control(session, action, comment=""):
+    return rpc.call(session, RECORDER_CONTROL, p.RecorderRequest(timestamp_ns=time.monotonic_ns(), action=action,
+                                                                 comment=comment), timeout_s=10)
+
+
+def wait_until(pred, what, timeout_s=30.0):
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.02)
+
+
+def test_start_stop_marker_and_recorded_telemetry(mesh, tmp_path):
+    rec_session, cli = mesh
+    bus = can.Bus(interface="virtual", channel="ctl-test", receive_own_messages=False)
+    sender = can.Bus(interface="virtual", channel="ctl-test")
+    recorder = Recorder(bus=bus, session=rec_session, options=WriterOptions(directory=tmp_path),
+                        channel_name="ctl-test", params_timeout_s=0.2)
+    stop = threading.Event()
+    ready = threading.Event()
+    thread = threading.Thread(target=recorder.run, args=(stop,), kwargs={"record": False, "on_ready": ready.set},
+                              daemon=True)
+    thread.start()
+    publisher = TelemetryPublisher(cli, "plant")
+    try:
+        assert ready.wait(10)
+        status = control(cli, p.RecorderAction.STATUS).status
+        assert not status.recording
+        refused = control(cli, p.RecorderAction.MARKER, "too early")
+        assert not refused.accepted and "not recording" in refused.reason
+        started = control(cli, p.RecorderAction.START)
+        assert started.accepted and started.status.recording and started.status.path.endswith(".mcap")
+        again = control(cli, p.RecorderAction.START)
+        assert again.reason == "already recording"
+        # Telemetry from the mesh and frames from the bus go into the file.
+        for i in range(20):
+            sender.send(can.Message(arbitration_id=0x7FF, data=bytes([i]), is_extended_id=False))
+        wait_until(lambda: control(cli, p.RecorderAction.STATUS).status.messages >= 20, "frames not recorded")
+        health = p.Health(timestamp_ns=1, service="plant", window_s=1.0, cycle=5, period_mean_us=10_000.0,
+                          period_jitter_us=float("nan"), period_max_us=11_000.0, late_cycles=0, overruns=0,
+                          latency_us=float("nan"), bus_load_pct=29.7, frames_rx_per_s=400.0,
+                          frames_tx_per_s=700.0, e2e_errors=0, timeouts=0)
+        change = p.CalibChange(timestamp_ns=2, parameter="smc.boundary_layer_phi", old=0.05, new=0.08,
+                               page="working", source="dashboard", version=3, cycle=1234, op="set")
+        publisher.publish(HEALTH, health)
+        publisher.publish(CALIB_LOG, change)
+        assert publisher.flush(5)
+        wait_until(lambda: control(cli, p.RecorderAction.STATUS).status.messages >= 22, "telemetry not recorded")
+        marked = control(cli, p.RecorderAction.MARKER, "driver lifted off here")
+        assert marked.accepted and marked.status.markers == 1
+        stopped = control(cli, p.RecorderAction.STOP)
+        assert stopped.accepted and not stopped.status.recording and stopped.status.files == 1
+    finally:
+        publisher.close()
+        stop.set()
+        thread.join(10)
+        bus.shutdown()
+        sender.shutdown()
+    path = recorder.writer.finished[0]
+    assert scan(path).finished
+    counts = validate_all(path)
+    assert counts[F.RAW_TOPIC] == 20 and "/can/raw" in counts
+    by_topic = {}
+    for m in read(path):
+        by_topic.setdefault(m.topic, []).append(m.json())
+    (h,) = by_topic["/hil/plant/health"]
+    assert h["period_jitter_us"] is None and h["bus_load_pct"] == 29.7  # NaN travels as null
+    assert F.payload_from_json(h, p.Health).cycle == 5
+    (c,) = by_topic[F.CALIBRATION_TOPIC]
+    assert (c["parameter"], c["old"], c["new"], c["source"], c["version"], c["cycle"]) == (
+        "smc.boundary_layer_phi", 0.05, 0.08, "dashboard", 3, 1234)
+    messages = [m["message"] for m in by_topic[F.LOG_TOPIC]]
+    assert any("driver lifted off here" in m for m in messages)
+    assert all(f["sender"] == "" for f in by_topic[F.RAW_TOPIC])  # 0x7FF is not in the DBC
