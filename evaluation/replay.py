@@ -30,6 +30,7 @@ changed reproduces its metrics exactly.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sys
@@ -40,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from controller_svc.core.controller import Controller
+from controller_svc.core.types import FaultFlags
 from controller_svc.node import PLANT_MESSAGES, ControllerNode
 from controller_svc.params.store import ParameterError, ParameterStore
 from hil.contract import load_codec
@@ -175,24 +177,72 @@ def _strategy_of(frames, codec) -> str:
     return "proposed"
 
 
-def _recorded_answers(frames, codec) -> tuple[list[Strategy | None], set[int]]:
-    """The strategy of each recorded answer (its CTRL_STATUS), in order, and the answers that were deadline
-    cycles pre-empting a late plant cycle: the live controller's timer fired before it had read cycle k's
-    frames (already on the bus, so the recording shows them first), then it answered cycle k again."""
-    status_id = codec.spec("CTRL_STATUS").frame_id
-    strategies: list[Strategy | None] = []
-    echoes: list[int | None] = []
-    for _, fid, data in frames:
+@dataclass(frozen=True, slots=True)
+class _Answer:
+    index: int        # stream position of its first frame
+    ts: int           # bus time of its first frame
+    echo: int | None  # CTRL_STATUS.CycleEcho (None if the burst has no readable status)
+    timed_out: bool   # INPUT_TIMEOUT set
+    strategy: Strategy | None
+
+
+def _scan_answers(frames, codec) -> tuple[list[_Answer], list[tuple[int, int]]]:
+    """The recorded controller answers and the plant cycles ((stream position, counter) of each PLANT_STATUS)."""
+    status_id, answer_ids = codec.spec("PLANT_STATUS").frame_id, {codec.spec(n).frame_id for n in CONTROLLER_MESSAGES}
+    last_id = codec.spec("CTRL_STATUS").frame_id
+    answers: list[_Answer] = []
+    statuses: list[tuple[int, int]] = []
+    first: tuple[int, int] | None = None
+    for k, (ts, fid, data) in enumerate(frames):
         if fid == status_id:
-            try:
-                d = codec.db.decode_message(fid, data, decode_choices=False)
-                strategies.append(Strategy(int(d["Strategy"])))
-                echoes.append(int(d["CycleEcho"]))
-            except (KeyError, ValueError):
-                strategies.append(None)
-                echoes.append(None)
-    pre_empted = {i for i in range(len(echoes) - 1) if echoes[i] is not None and echoes[i] == echoes[i + 1]}
-    return strategies, pre_empted
+            with contextlib.suppress(KeyError, ValueError):
+                statuses.append((k, int(codec.db.decode_message(fid, data, decode_choices=False)["CycleCounter"])))
+        elif fid in answer_ids:
+            first = first or (k, ts)
+            if fid == last_id:
+                try:
+                    d = codec.db.decode_message(fid, data, decode_choices=False)
+                    answers.append(_Answer(first[0], first[1], int(d["CycleEcho"]),
+                                           bool(int(d["FaultFlags"]) & int(FaultFlags.INPUT_TIMEOUT)),
+                                           Strategy(int(d["Strategy"]))))
+                except (KeyError, ValueError):
+                    answers.append(_Answer(first[0], first[1], None, False, None))
+                first = None
+    return answers, statuses
+
+
+def _label_deadlines(answers: list[_Answer], statuses: list[tuple[int, int]]) -> list[bool]:
+    """Which recorded answers were deadline cycles of the live controller.
+
+    Every other answer answers the next plant cycle in bus order (its echo is that PLANT_STATUS's counter, and
+    the status was on the bus before it); a deadline answer echoes the previous answer's cycle + 1 and is
+    flagged INPUT_TIMEOUT. After a stall the two can interleave in several ways (the timer fires once or twice
+    before the controller reads cycles that were already waiting), so this keeps every labelling consistent
+    with the recording so far, answer by answer, preferring plant cycles, and returns one that explains all."""
+    # state: (statuses consumed, echo of the last answer) -> (previous state, deadline?) for the back-trace
+    frontier: dict[tuple[int, int | None], None] = {(0, None): None}
+    trace: list[dict[tuple[int, int | None], tuple[tuple[int, int | None], bool]]] = []
+    for a in answers:
+        step: dict[tuple[int, int | None], tuple[tuple[int, int | None], bool]] = {}
+        for j, last in frontier:
+            if a.echo is not None and j < len(statuses) and statuses[j][1] == a.echo and statuses[j][0] < a.index:
+                step.setdefault((j + 1, a.echo), ((j, last), False))
+            if a.timed_out and a.echo == ((last + 1) % 65536 if last is not None else 0):
+                step.setdefault((j, a.echo), ((j, last), True))
+        if not step:  # nothing explains this answer (a frame the controller lost?): take it as a plant cycle
+            j, last = max(frontier, key=lambda st: st[0])
+            step[(min(j + 1, len(statuses)), a.echo)] = ((j, last), False)
+        if len(step) > 64:
+            step = dict(sorted(step.items(), key=lambda kv: -kv[0][0])[:64])
+        trace.append(step)
+        frontier = dict.fromkeys(step)
+    labels: list[bool] = []
+    state = max(frontier, key=lambda st: st[0]) if frontier else None
+    for step in reversed(trace):
+        prev, is_deadline = step[state]
+        labels.append(is_deadline)
+        state = prev
+    return labels[::-1]
 
 
 def replay_controller(session: Session, *, file: str = "", strategy: str | None = None,
@@ -227,15 +277,15 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
     burst: dict[int, bytes] = {}
     deadline_cycles = 0
     applied = 0
-    strategies, pre_empted = _recorded_answers(session.frames, codec)
-    if strategy is not None:
-        strategies = []
+    answers, statuses = _scan_answers(session.frames, codec)
+    is_deadline = _label_deadlines(answers, statuses)
+    deadline_at = {a.index: i for i, a in enumerate(answers) if is_deadline[i]}
 
     def follow_strategy(answer: int) -> None:
         # A switch of the live controller shows in the CTRL_STATUS of its first cycle: switch before that cycle.
-        if answer < len(strategies) and strategies[answer] is not None \
-                and strategies[answer] != node.controller.strategy_id:
-            node.request_strategy(strategies[answer].name.lower())
+        if strategy is None and answer < len(answers) and answers[answer].strategy is not None \
+                and answers[answer].strategy != node.controller.strategy_id:
+            node.request_strategy(answers[answer].strategy.name.lower())
 
     def stage_changes_for(cycle: int | None) -> None:
         nonlocal applied
@@ -262,10 +312,14 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
         replayed.append(node.on_deadline(ts))
         deadline_cycles += 1
 
-    for ts, fid, data in session.frames:
+    def due_deadlines() -> None:
+        # The live controller's timer fired before it read what comes next on the bus.
+        while len(replayed) < len(answers) and is_deadline[len(replayed)]:
+            deadline(answers[len(replayed)].ts)
+
+    for k, (ts, fid, data) in enumerate(session.frames):
         if fid in plant_ids:
-            if len(replayed) in pre_empted and len(replayed) == len(recorded):
-                deadline(ts)
+            due_deadlines()
             if fid == status_id:
                 stage_changes_for(upcoming_cycle_from_status(data))
                 follow_strategy(len(replayed))
@@ -274,8 +328,8 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
                 replayed.append(out)
                 last_trigger_after_last_answer = True
         elif fid in ctrl_ids:
-            if not burst and len(replayed) <= len(recorded):
-                deadline(ts)  # the live controller answered without a plant cycle before it: its timer fired
+            if k in deadline_at and len(replayed) <= deadline_at[k]:
+                due_deadlines()
             burst[fid] = data
             last_trigger_after_last_answer = False
             if fid == last_ctrl_id:
