@@ -103,11 +103,10 @@ RAW_CHANNEL = Channel(RAW_TOPIC, "hil4ws.CanFrame", RAW_SCHEMA)
 def raw_frame_json(*, timestamp_ns: int, frame_id: int, data: bytes, is_extended: bool = False,
                    is_error: bool = False, is_rtr: bool = False, dlc: int | None = None, sender: str = "",
                    channel: str = "") -> bytes:
-    return json.dumps({
-        "timestamp_ns": timestamp_ns, "id": frame_id, "is_extended": is_extended, "is_error": is_error,
-        "is_rtr": is_rtr, "dlc": len(data) if dlc is None else dlc, "data": base64.b64encode(data).decode(),
-        "sender": sender, "channel": channel,
-    }, separators=(",", ":")).encode()
+    # msgspec writes bytes as base64, as the schema's contentEncoding says.
+    return _encode({"timestamp_ns": timestamp_ns, "id": frame_id, "is_extended": is_extended, "is_error": is_error,
+                    "is_rtr": is_rtr, "dlc": len(data) if dlc is None else dlc, "data": bytes(data),
+                    "sender": sender, "channel": channel})
 
 
 def raw_frame_data(message: dict) -> bytes:
@@ -139,9 +138,8 @@ def frame_channel(spec: MessageSpec) -> Channel:
 def frame_json(timestamp_ns: int, verdict: str, values: dict[str, float] | None) -> bytes:
     doc: dict[str, Any] = {"timestamp_ns": timestamp_ns, "e2e": verdict}
     if values:
-        for k, v in values.items():
-            doc[k] = float(v) if math.isfinite(v) else None
-    return json.dumps(doc, separators=(",", ":")).encode()
+        doc.update(values)  # msgspec writes NaN and infinities as null
+    return _encode(doc)
 
 
 # --- telemetry: msgspec structs as JSON objects ----------------------------------------------------------
@@ -159,6 +157,15 @@ def _nullable_numbers(node: Any) -> Any:
     return node
 
 
+_encode = msgspec.json.Encoder().encode
+_FLAT: set[type] = set()  # payload types without nested structs: encoded straight from their fields
+
+
+def _register_flat(cls: type[msgspec.Struct]) -> None:
+    if all(not (isinstance(f.type, type) and issubclass(f.type, msgspec.Struct)) for f in msgspec.structs.fields(cls)):
+        _FLAT.add(cls)
+
+
 @functools.cache
 def _object_struct(cls: type[msgspec.Struct]) -> type[msgspec.Struct]:
     """The same fields as ``cls`` as a JSON *object* struct (our wire structs are array-like)."""
@@ -174,6 +181,7 @@ def _object_struct(cls: type[msgspec.Struct]) -> type[msgspec.Struct]:
 
 
 def payload_schema(cls: type[msgspec.Struct]) -> dict:
+    _register_flat(cls)
     doc = msgspec.json.schema(_object_struct(cls))
     defs = doc.get("$defs", {})
     root = dict(defs.pop(cls.__name__))
@@ -187,6 +195,7 @@ def payload_schema(cls: type[msgspec.Struct]) -> dict:
 
 
 def payload_channel(zenoh_key: str, cls: type[msgspec.Struct]) -> Channel:
+    _register_flat(cls)
     return Channel(telemetry_topic(zenoh_key), f"hil4ws.{cls.__name__}", payload_schema(cls))
 
 
@@ -209,7 +218,9 @@ def payload_dict(payload: msgspec.Struct) -> dict:
 
 
 def payload_json(payload: msgspec.Struct) -> bytes:
-    return json.dumps(payload_dict(payload), separators=(",", ":"), allow_nan=False).encode()
+    if type(payload) in _FLAT:
+        return _encode(msgspec.structs.asdict(payload))  # enums as ints, tuples as arrays, NaN as null
+    return _encode(payload_dict(payload))
 
 
 def payload_from_json(data: bytes | str | dict, cls: type[msgspec.Struct]):

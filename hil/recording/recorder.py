@@ -39,7 +39,7 @@ from hil.telemetry.topics import CALIB_LIST, CALIB_LOG, EVENTS, RECORDED, RECORD
 
 log = logging.getLogger(__name__)
 
-_RAW, _TELEMETRY, _CONTROL, _LOG = range(4)
+_RAW, _TELEMETRY, _CONTROL, _ATTACH = range(4)
 
 
 @dataclass
@@ -150,8 +150,9 @@ class Recorder:
                                     clock_ns=clock_ns)
         self.frames = FrameChannels(self.codec, channel_name)
         self.telemetry = TelemetryChannels()
-        self._params_attached = False
+        self._params_for: Path | None = None  # the file that holds the parameter pages of its start
         self._next_params_try_ns = 0
+        self._params_query: threading.Thread | None = None
         self._subs: list = []
         self._threads: list[threading.Thread] = []
         self._server = None
@@ -174,8 +175,13 @@ class Recorder:
                 self._report(f"bus receive failed: {exc}")
                 time.sleep(0.5)
                 continue
-            if msg is not None:
-                self._enqueue((_RAW, msg, self.clock_ns()))
+            if msg is None:
+                continue
+            # Whatever else is already waiting goes over in the same hand-off (one queue operation per burst).
+            batch = [msg]
+            while len(batch) < 256 and (more := bus.recv(0.0)) is not None:
+                batch.append(more)
+            self._enqueue((_RAW, batch, self.clock_ns()))
 
     def _subscribe(self) -> None:
         for topic in RECORDED:
@@ -234,7 +240,6 @@ class Recorder:
             self._publish_status()
             raise
         self.error = ""
-        self._params_attached = False
         self._next_params_try_ns = 0
         self._try_attach_params()
         self._log(F.LogLevel.INFO, f"recording started: {path.name}", "recorder")
@@ -261,27 +266,38 @@ class Recorder:
                                                                                  message=message, name=name)))
 
     def _try_attach_params(self) -> None:
-        """Attach both parameter pages once the controller answers (it may start after the recorder)."""
-        if self._params_attached or self.session is None or not self.writer.is_open:
+        """Attach both parameter pages once the controller answers (it may start after the recorder). The query
+        runs on its own thread, so a slow controller never holds up writing and flushing."""
+        # Each file (a rotation too) gets the pages of its own start, so it replays on its own.
+        if self._params_for == self.writer.path or self.session is None or not self.writer.is_open:
             return
         now = time.monotonic_ns()
-        if now < self._next_params_try_ns:
+        if now < self._next_params_try_ns or (self._params_query is not None and self._params_query.is_alive()):
             return
         self._next_params_try_ns = now + 1_000_000_000
+        self._params_query = threading.Thread(target=self._query_params, name="recorder-params", daemon=True)
+        self._params_query.start()
+
+    def _query_params(self) -> None:
         try:
-            reply = rpc.call(self.session, CALIB_LIST, p.CalibListRequest(timestamp_ns=now),
+            reply = rpc.call(self.session, CALIB_LIST, p.CalibListRequest(timestamp_ns=time.monotonic_ns()),
                              timeout_s=self.params_timeout_s)
         except (rpc.RemoteError, rpc.RequestTimeout, p.PayloadError):
+            return
+        except Exception:  # a closed session at shutdown
             return
         data = F.params_attachment(
             version=reply.version, working={i.name: i.working for i in reply.params},
             reference={i.name: i.reference for i in reply.params},
             specs=[{"index": i.index, "name": i.name, "unit": i.unit, "min": i.min, "max": i.max,
                     "default": i.default} for i in reply.params])
-        self._guard(lambda: self.writer.add_attachment(F.PARAMS_ATTACHMENT, "application/json", data))
-        self._params_attached = True
+        self._enqueue((_ATTACH, data))
 
     # -------------------------------------------------------------------------------------- writing
+    def _write_raws(self, msgs: list[can.Message], rx_ns: int) -> None:
+        for msg in msgs:
+            self._write_raw(msg, rx_ns)
+
     def _write_raw(self, msg: can.Message, rx_ns: int) -> None:
         ts = msg.timestamp
         ts_ns = int(ts * 1e9) if ts and abs(ts * 1e9 - rx_ns) < 60e9 else rx_ns
@@ -301,13 +317,19 @@ class Recorder:
         if kind == _CONTROL:
             self._act(item[1])
             return
+        if kind == _ATTACH:
+            if self.writer.is_open and self._params_for != self.writer.path:
+                self._guard(lambda: self.writer.add_attachment(F.PARAMS_ATTACHMENT, "application/json", item[1],
+                                                               persistent=False))
+                self._params_for = self.writer.path
+            return
         if not self.writer.is_open:
             if kind == _RAW:  # keep the E2E state current between files, so a new file's verdicts are right
-                msg = item[1]
-                self.frames.observe(msg.arbitration_id, bytes(msg.data), item[2], is_extended=msg.is_extended_id)
+                for msg in item[1]:
+                    self.frames.observe(msg.arbitration_id, bytes(msg.data), item[2], is_extended=msg.is_extended_id)
             return
         if kind == _RAW:
-            self._guard(lambda: self._write_raw(item[1], item[2]))
+            self._guard(lambda: self._write_raws(item[1], item[2]))
         elif kind == _TELEMETRY:
             self._guard(lambda: self._write_telemetry(*item[1:]))
 

@@ -145,9 +145,10 @@ class SessionWriter:
             return 0.0
         return (self._last_log_ns - self._first_log_ns) / 1e9
 
-    def add_attachment(self, name: str, media_type: str, data: bytes) -> None:
-        """Attach to the current file and to every file rotation opens after it."""
-        self.attachments.append((name, media_type, data))
+    def add_attachment(self, name: str, media_type: str, data: bytes, *, persistent: bool = True) -> None:
+        """Attach to the current file and (``persistent``) to every file rotation opens after it."""
+        if persistent:
+            self.attachments.append((name, media_type, data))
         if self._writer is not None:
             now = self._clock_ns()
             self._guard(lambda: self._writer.add_attachment(create_time=now, log_time=now, name=name,

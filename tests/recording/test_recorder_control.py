@@ -36,6 +36,17 @@ def control(session, action, comment=""):
                                                                  comment=comment), timeout_s=10)
 
 
+def first_status(session, limit_s=30.0):
+    """A query sent before the recorder's queryable reached this peer finds nobody: ask until it answers."""
+    deadline = time.monotonic() + limit_s
+    while True:
+        try:
+            return rpc.call(session, RECORDER_CONTROL, p.RecorderRequest(
+                timestamp_ns=time.monotonic_ns(), action=p.RecorderAction.STATUS), timeout_s=0.5).status
+        except rpc.RequestTimeout:
+            assert time.monotonic() < deadline, "the recorder never answered"
+
+
 def wait_until(pred, what, timeout_s=30.0):
     deadline = time.monotonic() + timeout_s
     while not pred():
@@ -56,9 +67,8 @@ def test_start_stop_marker_and_recorded_telemetry(mesh, tmp_path):
     thread.start()
     publisher = TelemetryPublisher(cli, "plant")
     try:
-        assert ready.wait(10)
-        status = control(cli, p.RecorderAction.STATUS).status
-        assert not status.recording
+        assert ready.wait(30)
+        assert not first_status(cli).recording
         refused = control(cli, p.RecorderAction.MARKER, "too early")
         assert not refused.accepted and "not recording" in refused.reason
         started = control(cli, p.RecorderAction.START)
@@ -75,10 +85,13 @@ def test_start_stop_marker_and_recorded_telemetry(mesh, tmp_path):
                           frames_tx_per_s=700.0, e2e_errors=0, timeouts=0)
         change = p.CalibChange(timestamp_ns=2, parameter="smc.boundary_layer_phi", old=0.05, new=0.08,
                                page="working", source="dashboard", version=3, cycle=1234, op="set")
-        publisher.publish(HEALTH, health)
-        publisher.publish(CALIB_LOG, change)
-        assert publisher.flush(5)
-        wait_until(lambda: control(cli, p.RecorderAction.STATUS).status.messages >= 22, "telemetry not recorded")
+        # Until the recorder's subscriptions have reached this peer, publications find nobody: repeat them.
+        deadline = time.monotonic() + 30
+        while control(cli, p.RecorderAction.STATUS).status.messages < 22:
+            assert time.monotonic() < deadline, "telemetry not recorded"
+            publisher.publish(HEALTH, health)
+            publisher.publish(CALIB_LOG, change)
+            assert publisher.flush(5)
         marked = control(cli, p.RecorderAction.MARKER, "driver lifted off here")
         assert marked.accepted and marked.status.markers == 1
         stopped = control(cli, p.RecorderAction.STOP)
@@ -96,10 +109,10 @@ def test_start_stop_marker_and_recorded_telemetry(mesh, tmp_path):
     by_topic = {}
     for m in read(path):
         by_topic.setdefault(m.topic, []).append(m.json())
-    (h,) = by_topic["/hil/plant/health"]
+    h = by_topic["/hil/plant/health"][0]
     assert h["period_jitter_us"] is None and h["bus_load_pct"] == 29.7  # NaN travels as null
     assert F.payload_from_json(h, p.Health).cycle == 5
-    (c,) = by_topic[F.CALIBRATION_TOPIC]
+    c = by_topic[F.CALIBRATION_TOPIC][0]
     assert (c["parameter"], c["old"], c["new"], c["source"], c["version"], c["cycle"]) == (
         "smc.boundary_layer_phi", 0.05, 0.08, "dashboard", 3, 1234)
     messages = [m["message"] for m in by_topic[F.LOG_TOPIC]]

@@ -9,11 +9,12 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 import uuid
 
 import pytest
 
-from controller_svc.calibration import CalibrationClient
+from controller_svc.calibration import CalibrationClient, CalibrationTimeout
 from hil.recording import format as F
 from hil.recording.tools import summarize
 from hil_cli.main import main
@@ -51,6 +52,13 @@ def recorded_session(tmp_path_factory, monkeypatch):
         session = open_session("cli")
         try:
             client = CalibrationClient(session, source="test", timeout_s=10)
+            deadline = time.monotonic() + 30
+            while True:  # a query sent before the controller's queryable reached this peer finds nobody
+                try:
+                    client.list()
+                    break
+                except CalibrationTimeout:
+                    assert time.monotonic() < deadline, "the controller's calibration plane never answered"
             first = client.set(LAMBDA, 17.5)
             second = client.set(EPSILON, 0.42)
             client.copy_working_to_reference()
