@@ -38,6 +38,7 @@ from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from controller_svc.core.controller import Controller
@@ -52,6 +53,9 @@ from hil.recording.reader import ReadResult, RecordingReadError, read
 CONTROLLER_MESSAGES = ("STEER_CMD", "TORQUE_CMD", "CTRL_COORD", "CTRL_STATUS")
 NOT_COMPARED = {"ComputeTime"}
 EXACT = {"Strategy", "CtrlMode", "FaultFlags", "CycleEcho", "ParamVersion"}
+
+
+_json = msgspec.json.decode
 
 
 class ReplayError(ValueError):
@@ -81,17 +85,17 @@ def load_session(path: str | Path, *, with_states: bool = False) -> Session:
     plant_topic, ctrl_topic = F.telemetry_topic("hil/plant/state"), F.telemetry_topic("hil/controller/state")
     for m in read(path, topics=topics, result=res):
         if m.topic == F.RAW_TOPIC:
-            doc = m.json()
+            doc = _json(m.data)
             if not doc["is_extended"] and not doc["is_error"] and not doc["is_rtr"]:
                 frames.append((doc["timestamp_ns"], doc["id"], F.raw_frame_data(doc)))
         elif m.topic == F.CALIBRATION_TOPIC:
-            changes.append({**m.json(), "_log_time_ns": m.log_time_ns})
+            changes.append({**_json(m.data), "_log_time_ns": m.log_time_ns})
         elif m.topic == plant_topic:
-            plant.append({**m.json(), "_log_time_ns": m.log_time_ns})
+            plant.append({**_json(m.data), "_log_time_ns": m.log_time_ns})
         elif m.topic == ctrl_topic:
-            ctrl.append({**m.json(), "_log_time_ns": m.log_time_ns})
+            ctrl.append({**_json(m.data), "_log_time_ns": m.log_time_ns})
         else:
-            runs.append({**m.json(), "_log_time_ns": m.log_time_ns})
+            runs.append({**_json(m.data), "_log_time_ns": m.log_time_ns})
     if not frames:
         raise ReplayError(f"{path}: no CAN frames recorded (/can/raw is empty)")
     notes = []
@@ -349,7 +353,21 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
         overrides=dict(overrides or {}), signals=report[0], notes=notes, series=report[1])
 
 
+def _compared_bits(codec, name: str) -> int:
+    """Mask of a message's bits that carry compared signals (not the CRC, counter, ComputeTime, ParamVersion)."""
+    mask = 0
+    skip = {*NOT_COMPARED, "ParamVersion"}
+    for sig_name, start, length, _, _ in codec.layouts[name].fields:
+        spec = codec.spec(name)
+        if sig_name in (spec.crc_signal, spec.counter_signal) or sig_name in skip:
+            continue
+        mask |= ((1 << length) - 1) << start
+    return mask
+
+
 def _compare(codec, recorded, replayed, ctrl_ids):
+    """Per-signal differences. Frames whose compared bits are equal differ in no signal, so only the others
+    (and CTRL_STATUS, for the echo and the version steps) are decoded."""
     diffs: dict[tuple[str, str], SignalDiff] = {}
     for name in CONTROLLER_MESSAGES:
         for sig in codec.spec(name).signals:
@@ -357,41 +375,56 @@ def _compare(codec, recorded, replayed, ctrl_ids):
                 continue
             tol = 0.0 if sig.name in EXACT else sig.resolution * (1 + 1e-9)
             diffs[(name, sig.name)] = SignalDiff(name, sig.name, tol)
-    series: dict[str, tuple[list, list]] = {}
-    version0 = {}
+    by_message = {name: [d for (m, _), d in diffs.items() if m == name] for name in CONTROLLER_MESSAGES}
+    masks = {fid: _compared_bits(codec, name) for fid, name in ctrl_ids.items()}
+    status_id = codec.spec("CTRL_STATUS").frame_id
+    decode = codec.db.decode_message
+    pairs: list[tuple[int, int | None, dict, dict]] = []  # (answer, echo, recorded frames, replayed frames)
+    version0: dict[str, int] = {}
     for i, (rec, rep) in enumerate(zip(recorded, replayed, strict=False)):
         rep_by_id = dict(rep)
         echo = None
+        if status_id in rec and status_id in rep_by_id:
+            st_a = decode(status_id, rec[status_id], decode_choices=False)
+            st_b = decode(status_id, rep_by_id[status_id], decode_choices=False)
+            echo = int(st_a["CycleEcho"])
+            version0.setdefault("rec", st_a["ParamVersion"])
+            version0.setdefault("rep", st_b["ParamVersion"])
+            st_a["ParamVersion"] = (st_a["ParamVersion"] - version0["rec"]) % 65536
+            st_b["ParamVersion"] = (st_b["ParamVersion"] - version0["rep"]) % 65536
+        pairs.append((i, echo, rec, rep_by_id))
         for fid, name in ctrl_ids.items():
             if fid not in rec or fid not in rep_by_id:
                 continue
-            a = codec.db.decode_message(fid, rec[fid], decode_choices=False)
-            b = codec.db.decode_message(fid, rep_by_id[fid], decode_choices=False)
-            if name == "CTRL_STATUS":
-                echo = int(a["CycleEcho"])
-                for side, vals in (("rec", a), ("rep", b)):
-                    version0.setdefault(side, vals["ParamVersion"])
-                a = {**a, "ParamVersion": (a["ParamVersion"] - version0["rec"]) % 65536}
-                b = {**b, "ParamVersion": (b["ParamVersion"] - version0["rep"]) % 65536}
-            for (msg, sig), d in diffs.items():
-                if msg != name:
-                    continue
-                delta = abs(float(b[sig]) - float(a[sig]))
+            same = (int.from_bytes(rec[fid], "little") ^ int.from_bytes(rep_by_id[fid], "little")) & masks[fid] == 0
+            if same and name != "CTRL_STATUS":
+                for d in by_message[name]:
+                    d.compared += 1
+                continue
+            if fid == status_id:
+                a, b = st_a, st_b
+            else:
+                a = decode(fid, rec[fid], decode_choices=False)
+                b = decode(fid, rep_by_id[fid], decode_choices=False)
+            for d in by_message[name]:
+                delta = abs(float(b[d.signal]) - float(a[d.signal]))
                 d.compared += 1
                 d.max_abs = max(d.max_abs, delta)
                 d.sum_sq += delta * delta
-                key = f"{msg}.{sig}"
-                rs = series.setdefault(key, ([], []))
-                rs[0].append(float(a[sig]))
-                rs[1].append(float(b[sig]))
                 if delta > d.tolerance and d.first_diff_answer is None:
                     d.first_diff_answer = i
                     d.first_diff_cycle = echo
-        for d in diffs.values():  # the echo arrives with CTRL_STATUS, after the other messages
-            if d.first_diff_answer == i and d.first_diff_cycle is None:
-                d.first_diff_cycle = echo
-    failed = {f"{d.message}.{d.signal}" for d in diffs.values() if d.failed}
-    return list(diffs.values()), {k: v for k, v in series.items() if k in failed}
+    failed = [d for d in diffs.values() if d.failed]
+    series: dict[str, tuple[list, list]] = {}
+    for d in failed:  # the plots: every value of the signals that differ
+        fid = codec.spec(d.message).frame_id
+        rec_v, rep_v = [], []
+        for _, _, rec, rep in pairs:
+            if fid in rec and fid in rep:
+                rec_v.append(float(decode(fid, rec[fid], decode_choices=False)[d.signal]))
+                rep_v.append(float(decode(fid, rep[fid], decode_choices=False)[d.signal]))
+        series[f"{d.message}.{d.signal}"] = (rec_v, rep_v)
+    return list(diffs.values()), series
 
 
 def print_controller_report(rep: ControllerReplayReport, out=None) -> None:
