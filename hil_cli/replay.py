@@ -65,9 +65,14 @@ def run(args) -> int:
 def _to_bus(args) -> int:
     from hil.bus import BusError, bus_config_from_args, open_bus
     from hil.orders import stop_on_signals
-    from hil.recording.reader import RecordingReadError
+    from hil.recording.reader import RecordingReadError, read
     from hil.recording.replay_bus import replay_to_bus
 
+    try:  # a file that cannot be replayed is refused before a bus (or a broker) is started for it
+        next(iter(read(args.file, topics=["/can/raw"], include_attachments=False)), None)
+    except RecordingReadError as exc:
+        print(f"hil replay: {exc}", file=sys.stderr)
+        return 2
     stop = stop_on_signals()
     try:
         handle = open_bus(bus_config_from_args(args))
@@ -82,6 +87,9 @@ def _to_bus(args) -> int:
         print(f"hil replay: {exc}", file=sys.stderr)
         return 2
     print(stats.to_json())
+    if stats.error:
+        print(f"hil replay: {stats.error}", file=sys.stderr)
+        return 1
     return 0
 
 
