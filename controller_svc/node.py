@@ -4,8 +4,9 @@ The plant ends each cycle with PLANT_STATUS. When it arrives, `on_frame` checks 
 frames arrived since the previous PLANT_STATUS, each E2E-valid; then it commits any staged calibration at
 this cycle boundary, steps the controller and returns the four answer frames (CTRL_STATUS last, echoing the
 cycle). If a frame was missing or bad, the cycle runs with `inputs_valid=False` on the values held from the
-last good frames, so the controller drops to DEGRADED within that cycle. If no PLANT_STATUS comes at all,
-the real-time service calls `on_deadline`, which runs a degraded cycle flagged INPUT_TIMEOUT.
+last good frames (the controller bridges two such cycles, then degrades: CONTROL.md). If no PLANT_STATUS
+comes at all, the real-time service calls `on_deadline`, which runs a cycle on held inputs flagged
+INPUT_TIMEOUT.
 
 The controller's time is the plant's: t = cycle·10 ms, from the unwrapped 16-bit cycle counter, so lockstep
 and in-process runs are deterministic. The compute time is measured with the injected `perf_ns` clock and

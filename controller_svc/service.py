@@ -3,9 +3,9 @@
 Built from a bus, a clock and a `ControllerNode`. It reacts to each cycle's sensor frames: when the plant's
 PLANT_STATUS closes a cycle, the node steps the controller and the service sends the four answer frames at
 once. In real time it also keeps a deadline timer: when no cycle arrives within `deadline_ms` of the last
-one (a dead or muted plant), it runs a degraded cycle on held inputs and keeps answering every 10 ms, so the
-plant and the bus see the controller flag DEGRADED within two cycles. In lockstep the plant owns time and
-the timer is off.
+one (a dead or muted plant), it runs a cycle on held inputs flagged INPUT_TIMEOUT and keeps answering every
+10 ms, so the plant and the bus see the controller bridge two cycles and flag DEGRADED on the third. In
+lockstep the plant owns time and the timer is off.
 
 `lock` is held while a cycle is stepped, answered and logged, so another thread (the batch orders of
 `hil controller run --batch`) can swap in a fresh `node` between runs without splitting a cycle.

@@ -92,7 +92,7 @@ def test_real_time_plant_with_passthrough_controller_completes(hub_port, procs):
     assert summary["passed"], summary
 
 
-def test_killing_the_sensor_stream_degrades_within_two_cycles_and_recovers_within_ten(hub_port, procs):
+def test_killing_the_sensor_stream_degrades_within_three_cycles_and_recovers_within_ten(hub_port, procs):
     port, _ = hub_port
     listener = Listener(port)
     listener.start()
@@ -126,9 +126,11 @@ def test_killing_the_sensor_stream_degrades_within_two_cycles_and_recovers_withi
     after_gap = [e for e in events[last_before + 1:] if e[0] == "ctrl" and e[1] >= 149]
     assert after_gap[0][1] == 149  # the answer to cycle 149 itself (NORMAL unless a VM stall before it
     #                                already tripped the deadline timer: that is the same mechanism)
-    # The stream stopped: within two cycles the controller answers on its deadline timer, DEGRADED and
-    # flagged INPUT_TIMEOUT.
-    assert any(e[2] is CtrlMode.DEGRADED and e[3] & FaultFlags.INPUT_TIMEOUT for e in after_gap[1:3]), after_gap[:4]
+    # The stream stopped: the controller answers on its deadline timer, flagged INPUT_TIMEOUT; it bridges two
+    # cycles on the last valid inputs (NORMAL, INPUTS_HELD) and is DEGRADED by the third (CONTROL.md).
+    assert all(e[3] & FaultFlags.INPUT_TIMEOUT for e in after_gap[1:4]), after_gap[:5]
+    assert any(e[2] is CtrlMode.DEGRADED for e in after_gap[1:4]), after_gap[:5]
+    assert all(e[3] & FaultFlags.INPUTS_HELD for e in after_gap[1:4] if e[2] is CtrlMode.NORMAL), after_gap[:5]
     resume = next(i for i, e in enumerate(events) if e == ("plant", 190))
     answers = [e for e in events[resume:] if e[0] == "ctrl" and e[1] >= 190]
     first_normal = next(e[1] for e in answers if e[2] is CtrlMode.NORMAL)

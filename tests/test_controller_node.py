@@ -71,14 +71,12 @@ def test_answers_each_complete_cycle_with_the_echo():
         plant.advance()
 
 
-@pytest.mark.parametrize("fault", ["drop", "corrupt"])
-def test_a_missing_or_bad_input_frame_degrades_within_the_cycle_and_recovery_takes_five(fault):
+def _run_with_faults(fault, bad_cycles, n=14):
     plant = plant_node()
     ctrl = ControllerNode(Controller(strategy="proposed"), load_codec())
     modes, flags = [], []
-    for k in range(12):
-        bad = k == 3
-        kwargs = {fault: 2} if bad else {}
+    for k in range(n):
+        kwargs = {fault: 2} if k in bad_cycles else {}
         frames = feed_cycle(ctrl, plant.sensor_frames(), **kwargs)
         status = status_of(frames)
         modes.append(CtrlMode(int(status["CtrlMode"])))
@@ -86,25 +84,40 @@ def test_a_missing_or_bad_input_frame_degrades_within_the_cycle_and_recovery_tak
         for frame_id, data in frames:
             plant.on_frame(frame_id, data)
         plant.advance()
-    assert modes[:3] == [CtrlMode.NORMAL] * 3
-    assert modes[3] is CtrlMode.DEGRADED  # the same cycle
+    return modes, flags
+
+
+@pytest.mark.parametrize("fault", ["drop", "corrupt"])
+def test_one_missing_or_bad_input_frame_is_bridged_on_the_last_valid_inputs(fault):
+    modes, flags = _run_with_faults(fault, {3})
+    # Yaw control stays on: both invalid cycles are held and flagged, nothing degrades.
+    assert modes == [CtrlMode.NORMAL] * len(modes)
     expected_flag = FaultFlags.INPUT_TIMEOUT if fault == "drop" else FaultFlags.INPUT_E2E_INVALID
-    assert flags[3] & expected_flag
+    assert flags[3] & expected_flag and flags[3] & FaultFlags.INPUTS_HELD
     # Cycle 4's copy of that message carries an alive counter two steps on from the last good one: a
-    # counter jump, so cycle 4 is invalid too. Valid again from cycle 5: NORMAL on the 5th valid cycle (9).
-    assert flags[4] & FaultFlags.INPUT_E2E_INVALID
-    assert modes[4:9] == [CtrlMode.DEGRADED] * 5 and modes[9] is CtrlMode.NORMAL
-    assert not flags[9] & (FaultFlags.INPUT_E2E_INVALID | FaultFlags.INPUT_TIMEOUT)
+    # counter jump, so cycle 4 is invalid too (its values are still never used); valid again from cycle 5.
+    assert flags[4] & FaultFlags.INPUT_E2E_INVALID and flags[4] & FaultFlags.INPUTS_HELD
+    assert not flags[5] and not flags[2]
 
 
-def test_deadline_cycle_is_degraded_with_timeout_flag():
+@pytest.mark.parametrize("fault", ["drop", "corrupt"])
+def test_a_lasting_input_fault_degrades_on_the_third_cycle_and_recovery_takes_five(fault):
+    modes, flags = _run_with_faults(fault, {3, 4, 5})
+    assert modes[:5] == [CtrlMode.NORMAL] * 5 and flags[3] & flags[4] & FaultFlags.INPUTS_HELD
+    assert modes[5] is CtrlMode.DEGRADED and not flags[5] & FaultFlags.INPUTS_HELD
+    # Cycle 6 is invalid (the counter jump after the fault); valid from 7: NORMAL on the 5th valid cycle (11).
+    assert modes[6:11] == [CtrlMode.DEGRADED] * 5 and modes[11] is CtrlMode.NORMAL
+    assert not flags[11] & (FaultFlags.INPUT_E2E_INVALID | FaultFlags.INPUT_TIMEOUT | FaultFlags.INPUTS_HELD)
+
+
+def test_deadline_cycles_hold_two_cycles_then_degrade_with_the_timeout_flag():
     plant = plant_node()
     ctrl = ControllerNode(Controller(strategy="proposed"), load_codec())
     feed_cycle(ctrl, plant.sensor_frames())
-    frames = ctrl.on_deadline(15_000_000)
-    status = status_of(frames)
-    assert status["CtrlMode"] == CtrlMode.DEGRADED and status["CycleEcho"] == 1
-    assert FaultFlags(int(status["FaultFlags"])) & FaultFlags.INPUT_TIMEOUT
+    statuses = [status_of(ctrl.on_deadline(15_000_000 + k * 10_000_000)) for k in range(3)]
+    assert [s["CycleEcho"] for s in statuses] == [1, 2, 3]
+    assert all(FaultFlags(int(s["FaultFlags"])) & FaultFlags.INPUT_TIMEOUT for s in statuses)
+    assert [s["CtrlMode"] for s in statuses] == [CtrlMode.NORMAL, CtrlMode.NORMAL, CtrlMode.DEGRADED]
 
 
 def test_calibration_commits_at_the_cycle_boundary_and_the_status_reports_the_version():

@@ -1,9 +1,12 @@
 """The controller core: one ``step`` per 10 ms cycle, no I/O, no clock.
 
 ``Controller.step(inputs, t_ns, inputs_valid) -> (ControllerCommands, ControllerTelemetry)``:
-1. Supervision: invalid inputs (``inputs_valid`` False, from the CAN codec's E2E/timeout checks) or any
-   non-finite input drop the controller to DEGRADED in the same cycle; it returns to NORMAL on the
-   ``recovery_cycles``-th (5) consecutive valid cycle, with the strategy's internal state reset.
+1. Supervision (CONTROL.md, "Degraded mode"): a cycle whose inputs are invalid (``inputs_valid`` False: a
+   frame missing, late or failing its E2E check) is bridged on the last valid inputs, which the codec holds,
+   for up to ``hold_cycles`` (2) cycles in a row while NORMAL, flagged INPUTS_HELD with their age; the next
+   invalid cycle drops to DEGRADED. Non-finite inputs drop to DEGRADED at once (there is nothing valid to
+   hold), and so does an invalid cycle in INIT. DEGRADED returns to NORMAL on the ``recovery_cycles``-th (5)
+   consecutive valid cycle, with the strategy's internal state reset.
    DEGRADED output: front = delta_sw / i_w, rear 0, equal torques from a_x,req, yaw control off.
 2. Shared derivations: v_eff = max(v_x, v_min), i_w (8)-(11), delta_f, its rate, mu clamped, dt from t_ns.
    Yaw control fades in linearly between v_min and 2 v_min (the 1/v_x model terms are meaningless at rest).
@@ -72,6 +75,7 @@ class Controller:
         self._strategy: ControlStrategy = self._strategy_cls(self.params)
         self.mode = CtrlMode.INIT
         self._valid_run = 0
+        self._invalid_run = 0
         self._last_t_ns: int | None = None
         self._ratio_law = (self.params, ratio_law(self.params.vehicle, self.params.steering_ratio))
 
@@ -119,9 +123,15 @@ class Controller:
         dt = self._dt(t_ns)
         if valid:
             self._valid_run += 1
+            self._invalid_run = 0
         else:
             self._valid_run = 0
-        if not valid:
+            self._invalid_run += 1
+        held = (not valid and finite and self.mode is CtrlMode.NORMAL
+                and self._invalid_run <= p.supervisor.hold_cycles)
+        if held:
+            pass  # NORMAL on the last valid inputs (the codec never updates them from a bad frame)
+        elif not valid:
             self.mode = CtrlMode.DEGRADED
         elif self.mode in (CtrlMode.INIT, CtrlMode.NORMAL):
             self.mode = CtrlMode.NORMAL
@@ -130,7 +140,7 @@ class Controller:
             self.mode = CtrlMode.NORMAL
 
         i_w, safe_steer, safe_torque = self._safe_outputs(inputs)
-        flags = FaultFlags.NONE
+        flags = FaultFlags.INPUTS_HELD if held else FaultFlags.NONE
         tel: dict[str, object] = dict(_TEL_DEFAULTS)
         if self.mode is CtrlMode.NORMAL:
             ctx = self._context(inputs, i_w, dt)
@@ -153,6 +163,7 @@ class Controller:
         if clipped:
             flags |= FaultFlags.OUTPUT_CLIPPED
         tel["inputs_nonfinite"] = not finite
+        tel["input_age_cycles"] = self._invalid_run if held else 0
         tel["output_replaced"] = replaced
         tel["output_clipped"] = clipped
         tel["steering_ratio"] = i_w

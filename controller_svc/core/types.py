@@ -26,6 +26,7 @@ class FaultFlags(IntFlag):
     OUTPUT_CLIPPED = 1 << 4
     DEADLINE_OVERRUN = 1 << 5
     PARAM_COMMIT_REFUSED = 1 << 6
+    INPUTS_HELD = 1 << 7
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -108,3 +109,5 @@ class ControllerTelemetry:
     inputs_nonfinite: bool
     output_clipped: bool
     output_replaced: bool
+    # supervision: cycles in a row on held inputs (0: the inputs of this cycle are valid)
+    input_age_cycles: int

@@ -120,6 +120,7 @@ class ControllerState(_Payload):
     inputs_nonfinite: bool = False
     output_clipped: bool = False
     output_replaced: bool = False
+    input_age_cycles: int = 0
 
 
 # Fields of ControllerState that ControllerTelemetry does not carry (the service edge fills them).

@@ -1,5 +1,6 @@
 """Controller supervision (degraded mode), sanitiser, fault flags and the strategy registry."""
 
+import dataclasses
 import math
 import re
 from pathlib import Path
@@ -43,21 +44,27 @@ def test_fault_flag_bits_match_dbc_comment():
         "allocation fallback": FaultFlags.ALLOCATION_FALLBACK,
         "non-finite output replaced": FaultFlags.NONFINITE_OUTPUT_REPLACED,
         "output clipped": FaultFlags.OUTPUT_CLIPPED, "deadline overrun": FaultFlags.DEADLINE_OVERRUN,
-        "parameter commit refused": FaultFlags.PARAM_COMMIT_REFUSED,
+        "parameter commit refused": FaultFlags.PARAM_COMMIT_REFUSED, "inputs held": FaultFlags.INPUTS_HELD,
     }
     for text, flag in words.items():
         bit = int(re.search(rf"bit(\d) {text}", comment).group(1))
         assert flag == 1 << bit
 
 
-def test_invalid_inputs_degrade_in_the_same_step_with_pass_through():
+def test_invalid_inputs_are_bridged_two_cycles_then_degrade_with_pass_through():
     c = Controller()
     inp = _inputs()
     for k in range(3):
         _, tel = c.step(inp, k * 10_000_000)
     assert tel.mode is CtrlMode.NORMAL
-    cmd, tel = c.step(inp, 30_000_000, inputs_valid=False)
-    assert tel.mode is CtrlMode.DEGRADED
+    c.step(inp, 30_000_000)
+    for age in (1, 2):  # one late frame (a VM stall) must not switch yaw control off: held, flagged, aged
+        cmd, tel = c.step(inp, (30 + 10 * age) * 1_000_000, inputs_valid=False)
+        assert tel.mode is CtrlMode.NORMAL and tel.fault_flags & FaultFlags.INPUTS_HELD
+        assert tel.input_age_cycles == age and tel.delta_mz_nm != 0.0
+    cmd, tel = c.step(inp, 60_000_000, inputs_valid=False)  # the third invalid cycle in a row degrades
+    assert tel.mode is CtrlMode.DEGRADED and not tel.fault_flags & FaultFlags.INPUTS_HELD
+    assert tel.input_age_cycles == 0
     i_w = tel.steering_ratio
     assert i_w == pytest.approx(21.5, abs=0.05)
     assert cmd.steer_rad == pytest.approx((20 * DEG / i_w, 20 * DEG / i_w, 0.0, 0.0))
@@ -66,14 +73,48 @@ def test_invalid_inputs_degrade_in_the_same_step_with_pass_through():
     assert tel.delta_mz_nm == 0.0
 
 
+def test_a_held_cycle_followed_by_valid_inputs_stays_normal_and_the_age_resets():
+    c = Controller()
+    inp = _inputs()
+    for k in range(3):
+        c.step(inp, k * 10_000_000)
+    _, tel = c.step(inp, 30_000_000, inputs_valid=False)
+    assert tel.mode is CtrlMode.NORMAL and tel.input_age_cycles == 1
+    _, tel = c.step(inp, 40_000_000)
+    assert tel.mode is CtrlMode.NORMAL and tel.input_age_cycles == 0 and not tel.fault_flags
+    for age in (1, 2):  # the count starts again after a valid cycle
+        _, tel = c.step(inp, (40 + 10 * age) * 1_000_000, inputs_valid=False)
+        assert tel.mode is CtrlMode.NORMAL and tel.input_age_cycles == age
+
+
+def test_hold_cycles_zero_degrades_in_the_same_step():
+    params = ControllerParams()
+    params = dataclasses.replace(params, supervisor=dataclasses.replace(params.supervisor, hold_cycles=0))
+    c = Controller(params)
+    inp = _inputs()
+    c.step(inp, 0)
+    _, tel = c.step(inp, 10_000_000, inputs_valid=False)
+    assert tel.mode is CtrlMode.DEGRADED
+
+
+def test_non_finite_inputs_are_never_held():
+    c = Controller()
+    inp = _inputs()
+    for k in range(3):
+        c.step(inp, k * 10_000_000)
+    _, tel = c.step(_inputs(yaw_rate_radps=float("inf")), 30_000_000)
+    assert tel.mode is CtrlMode.DEGRADED and tel.inputs_nonfinite
+
+
 def test_recovery_after_exactly_five_valid_cycles():
     c = Controller()
     inp = _inputs()
     c.step(inp, 0, inputs_valid=False)
     modes = [c.step(inp, (k + 1) * 10_000_000)[1].mode for k in range(6)]
     assert modes == [CtrlMode.DEGRADED] * 4 + [CtrlMode.NORMAL] * 2
-    # an invalid cycle during recovery restarts the count
-    c.step(inp, 100_000_000, inputs_valid=False)
+    # an invalid cycle during recovery restarts the count (NORMAL bridges two, the third degrades)
+    for k in range(3):
+        c.step(inp, 70_000_000 + k * 10_000_000, inputs_valid=False)
     modes = [c.step(inp, 110_000_000 + k * 10_000_000)[1].mode for k in range(3)]
     c.step(inp, 200_000_000, inputs_valid=False)
     modes += [c.step(inp, 210_000_000 + k * 10_000_000)[1].mode for k in range(5)]
