@@ -30,6 +30,7 @@ from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 from hil.contract import load_codec
 from hil.orders import ArgvParser, argv_of, serve_orders, stop_on_signals
 from hil.run_files import write_run_files
+from hil.timing import add_realtime_arguments, apply_realtime_arguments
 
 STRATEGIES = ("proposed", "dyn", "mpc", "passive")
 
@@ -56,6 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="publish state and health over Zenoh and serve calibration and strategy queries")
     parser.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file (default: loopback port plan)")
     parser.add_argument("--param-dir", metavar="DIR", help="where calibration save/load may read and write")
+    add_realtime_arguments(parser)
     add_bus_arguments(parser)
 
 
@@ -112,16 +114,26 @@ def run(args) -> int:
         if telemetry is not None:
             telemetry.on_cycle(n, service.stats)
 
+    timing = collector = None
+    if not args.lockstep:
+        try:
+            _, timing, collector = apply_realtime_arguments(args, "controller")
+        except ValueError as exc:
+            handle.close()
+            print(f"hil controller run: {exc}", file=sys.stderr)
+            return 2
     print("READY", flush=True)
     with handle:
         service = ControllerService(handle.bus, node, lockstep=args.lockstep, deadline_ms=args.deadline_ms,
-                                    on_cycle=on_cycle)
+                                    on_cycle=on_cycle, timing=timing, collector=collector)
         try:
             stats = service.run(stop=stop, idle_timeout_s=args.idle_timeout, max_cycles=args.cycles)
         finally:
             if telemetry is not None:
                 telemetry.close()
                 session.close()
+            if timing is not None:
+                timing.save(args.timing_out, backend=handle.backend)
     summary = {"strategy": args.strategy, "backend": handle.backend, "param_version": node.param_version,
                "degraded_cycles": node.degraded_cycles, "stats": asdict(stats)}
     if args.out:

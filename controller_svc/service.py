@@ -22,6 +22,7 @@ import can
 from controller_svc.node import ControllerNode
 from hil.bus import send_burst
 from hil.clock import Clock, MonotonicClock
+from hil.timing import IdleCollector, TimingLog
 
 CYCLE_NS = 10_000_000
 
@@ -36,7 +37,8 @@ class ControllerRunStats:
 
 class ControllerService:
     def __init__(self, bus: can.BusABC, node: ControllerNode, *, clock: Clock | None = None, lockstep: bool = False,
-                 deadline_ms: float = 15.0, on_cycle: Callable[[ControllerNode], None] | None = None):
+                 deadline_ms: float = 15.0, on_cycle: Callable[[ControllerNode], None] | None = None,
+                 timing: TimingLog | None = None, collector: IdleCollector | None = None):
         self.bus = bus
         self.node = node
         self.clock = clock or MonotonicClock()
@@ -45,10 +47,17 @@ class ControllerService:
         self.on_cycle = on_cycle
         self.stats = ControllerRunStats()
         self.lock = threading.Lock()
+        self.timing = timing            # stage timestamps per answered cycle (hil.timing)
+        self.collector = collector      # garbage collection between cycles, where there is slack
 
-    def _send(self, frames) -> None:
+    def _send(self, frames, rx_ns: int = -1, start_ns: int = -1, deadline: bool = False) -> None:
+        end_ns = self.clock.now_ns()
         send_burst(self.bus, [can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
                               for frame_id, data in frames])
+        if self.timing is not None:
+            rec = self.node.last
+            self.timing.add((rec.cycle, rx_ns, start_ns, end_ns, self.clock.now_ns(), int(deadline),
+                             int(rec.telemetry.mode), int(rec.flags)))
         self.stats.frames_sent += len(frames)
         self.stats.cycles += 1
         if self.on_cycle is not None:
@@ -68,19 +77,22 @@ class ControllerService:
             timeout = 0.1
             if not self.lockstep and next_deadline is not None:
                 timeout = min(timeout, max(next_deadline - now, 0) / 1e9)
+                if self.collector is not None:  # the cycle's answer is out: collect in the wait, if it is long
+                    self.collector.maybe(next_deadline - now - 6_000_000)
             msg = self.bus.recv(timeout)
             now = clock.now_ns()
             if msg is not None:
                 last_rx = now
                 self.stats.frames_received += 1
                 with self.lock:
+                    start = clock.now_ns()
                     frames = self.node.on_frame(msg.arbitration_id, bytes(msg.data), now)
                     if frames:
-                        self._send(frames)
+                        self._send(frames, now, start)
                         next_deadline = now + self.deadline_ns
             elif not self.lockstep and next_deadline is not None and now >= next_deadline:
                 with self.lock:
-                    self._send(self.node.on_deadline(now))
+                    self._send(self.node.on_deadline(now), -1, now, deadline=True)
                 self.stats.deadline_cycles += 1
                 next_deadline += CYCLE_NS
         return self.stats

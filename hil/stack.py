@@ -39,6 +39,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--dashboard-hz", type=float, default=25.0, help="dashboard GUI push rate (default 25)")
     parser.add_argument("--duration", type=float, metavar="S", help="stop everything after S seconds")
     parser.add_argument("--record", metavar="DIR", help="also record the session to MCAP files in DIR (hil record)")
+    parser.add_argument("--timing-out", metavar="DIR", help="the services write their per-cycle stage timestamps "
+                        "here when they stop (hil bench reads them)")
+    parser.add_argument("--no-rt", action="store_true", help="run the services without SCHED_FIFO, mlockall and the "
+                        "gc freeze")
     add_bus_arguments(parser)
 
 
@@ -94,6 +98,7 @@ def run(args) -> int:
         return child
 
     bus_args = bus_argv(config, handle.backend)
+    rt_args = (["--timing-out", args.timing_out] if args.timing_out else []) + (["--no-rt"] if args.no_rt else [])
     code = 0
     try:
         where = (f"hub ws://{config.hub_host}:{config.hub_port}/" if handle.backend == "hub"
@@ -110,11 +115,11 @@ def run(args) -> int:
             ready = next(line for line in recorder.lines if line.startswith("READY"))
             print(f"hil up: recording to {ready.removeprefix('READY').strip()}", flush=True)
         ctrl = spawn("controller", ["-m", "controller_svc", "--strategy", args.strategy, "--telemetry",
-                                    *bus_args])
+                                    *rt_args, *bus_args])
         if not _wait_for(ctrl, "READY", 30):
             raise RuntimeError("the controller did not start:\n" + "\n".join(ctrl.lines[-20:]))
         plant_argv = ["-m", "hil_cli", "plant", "serve", "--manoeuvre", args.manoeuvre, "--speed", str(args.speed),
-                      "--mu", str(args.mu), *bus_args]
+                      "--mu", str(args.mu), *rt_args, *bus_args]
         if not args.no_autostart:
             plant_argv.append("--autostart")
         if args.once:

@@ -20,6 +20,7 @@ from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 from hil.contract import load_codec
 from hil.orders import ArgvParser, argv_of, serve_orders, stop_on_signals
 from hil.run_files import write_run_files
+from hil.timing import add_realtime_arguments, apply_realtime_arguments
 from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
 from plant_svc.node import PlantNode, PlantNodeConfig
 from plant_svc.service import PlantService
@@ -157,6 +158,7 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--autostart", action="store_true", help="start the first run at once")
     parser.add_argument("--no-loop", action="store_true", help="do not restart a finished run after 2 s")
     parser.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file (default: loopback port plan)")
+    add_realtime_arguments(parser)
     add_bus_arguments(parser)
 
 
@@ -185,8 +187,16 @@ def serve(args) -> int:
         return 2
     stop = stop_on_signals()
     telemetry = PlantTelemetry(session, node, settings)
+    try:
+        _, timing, collector = apply_realtime_arguments(args, "plant")
+    except ValueError as exc:
+        handle.close()
+        session.close()
+        print(f"hil plant serve: {exc}", file=sys.stderr)
+        return 2
     with handle:
-        service = PlantService(handle.bus, node, on_cycle=lambda n: telemetry.on_cycle(n, service.stats))
+        service = PlantService(handle.bus, node, on_cycle=lambda n: telemetry.on_cycle(n, service.stats),
+                               timing=timing, collector=collector)
         telemetry.round_trips_ns = service.round_trips_ns
         if args.autostart:
             telemetry.start_run()
@@ -196,6 +206,8 @@ def serve(args) -> int:
         finally:
             telemetry.close()
             session.close()
+            if timing is not None:
+                timing.save(args.timing_out, backend=handle.backend)
     print(json.dumps({"cycles": service.stats.cycles, "runs": telemetry.run_id}))
     return 0
 

@@ -27,6 +27,7 @@ import can
 from hil.bus import send_burst
 from hil.clock import Clock, MonotonicClock, RateKeeper
 from hil.core.types import PlantMode
+from hil.timing import IdleCollector, TimingLog
 from plant_svc.node import PlantNode
 
 CYCLE_NS = 10_000_000
@@ -49,7 +50,8 @@ class PlantRunStats:
 class PlantService:
     def __init__(self, bus: can.BusABC, node: PlantNode, *, clock: Clock | None = None, lockstep: bool = False,
                  reply_timeout_s: float = 1.0, on_cycle: Callable[[PlantNode], None] | None = None,
-                 mute: Callable[[int], bool] | None = None):
+                 mute: Callable[[int], bool] | None = None, timing: TimingLog | None = None,
+                 collector: IdleCollector | None = None):
         self.bus = bus
         self.node = node
         self.clock = clock or MonotonicClock()
@@ -62,6 +64,10 @@ class PlantService:
         self.round_trips_ns: list[int] = []  # sensor frames out -> the controller's CTRL_STATUS back (serve)
         self._sent_ns = 0
         self._rtt_cycle: int | None = None
+        self.timing = timing            # stage timestamps per real-time cycle (hil.timing)
+        self.collector = collector      # garbage collection in the interval's slack
+        self._cmd_rx: tuple[int, int] = (-1, -1)
+        self._wake_ns = 0
 
     def _send(self, frames) -> None:
         if self.mute(self.node.cycle):
@@ -83,9 +89,26 @@ class PlantService:
             step = max(0, math.ceil((self.clock.now_ns() - interval_start_ns) / self._step_ns))
         self.node.on_frame(msg.arbitration_id, bytes(msg.data), step)
         if self._rtt_cycle is not None and self.node.last_echo == self._rtt_cycle % 65536:
-            self.round_trips_ns.append(self.clock.now_ns() - self._sent_ns)
+            now = self.clock.now_ns()
+            self.round_trips_ns.append(now - self._sent_ns)
+            self._cmd_rx = (now, step)
             self._rtt_cycle = None
         return True
+
+    def _interval(self, rate: RateKeeper, cycle: int, deadline_ns: int, wake_ns: int) -> None:
+        """Receive the controller's answer until the next deadline; collect garbage in the slack once answered."""
+        interval_start = self.clock.now_ns()
+        while (remaining := rate.time_to_deadline_ns()) > RateKeeper.SPIN_NS:
+            if self.collector is not None and self._rtt_cycle is None:
+                self.collector.maybe(remaining)
+                remaining = rate.time_to_deadline_ns()
+                if remaining <= RateKeeper.SPIN_NS:
+                    break
+            self._receive((remaining - RateKeeper.SPIN_NS) / 1e9, interval_start)
+        rate.keep_time()
+        if self.timing is not None:
+            self.timing.add((cycle, deadline_ns, wake_ns, self._sent_ns, *self._cmd_rx))
+        self._wake_ns = self.clock.now_ns()  # the next cycle's wake-up (its physics and send follow)
 
     def serve(self, *, stop: threading.Event, before_cycle: Callable[[], None] | None = None) -> PlantRunStats:
         """Real time until `stop`: a parked plant (IDLE, FINISHED) keeps the 10 ms cycle and the bus alive;
@@ -93,17 +116,15 @@ class PlantService:
         node = self.node
         rate = RateKeeper(CYCLE_NS, self.clock)
         while not stop.is_set():
+            deadline_ns, wake_ns = rate.next_deadline_ns - rate.period_ns, self._wake_ns or self.clock.now_ns()
             if before_cycle is not None:
                 before_cycle()
             self._send(node.sensor_frames())
             cycle = node.cycle
-            self._sent_ns, self._rtt_cycle = self.clock.now_ns(), cycle
+            self._sent_ns, self._rtt_cycle, self._cmd_rx = self.clock.now_ns(), cycle, (-1, -1)
             if self.on_cycle is not None:
                 self.on_cycle(node)
-            interval_start = self.clock.now_ns()
-            while (remaining := rate.time_to_deadline_ns()) > RateKeeper.SPIN_NS:
-                self._receive((remaining - RateKeeper.SPIN_NS) / 1e9, interval_start)
-            rate.keep_time()
+            self._interval(rate, cycle, deadline_ns, wake_ns)
             if node.last_echo == cycle % 65536:
                 self.stats.answered_cycles += 1
             if node.mode is PlantMode.RUNNING:
@@ -120,8 +141,12 @@ class PlantService:
         node = self.node
         rate = RateKeeper(CYCLE_NS, self.clock)
         while True:
+            deadline_ns, wake_ns = rate.next_deadline_ns - rate.period_ns, self._wake_ns or self.clock.now_ns()
             self._send(node.sensor_frames())
             cycle = node.cycle
+            self._sent_ns, self._cmd_rx = self.clock.now_ns(), (-1, -1)
+            if not self.lockstep:
+                self._rtt_cycle = cycle
             if self.on_cycle is not None:
                 self.on_cycle(node)
             last = node.finished or (max_cycles is not None and self.stats.cycles >= max_cycles) or (
@@ -138,10 +163,7 @@ class PlantService:
             if last:
                 break
             if not self.lockstep:
-                interval_start = self.clock.now_ns()
-                while (remaining := rate.time_to_deadline_ns()) > RateKeeper.SPIN_NS:
-                    self._receive((remaining - RateKeeper.SPIN_NS) / 1e9, interval_start)
-                rate.keep_time()
+                self._interval(rate, cycle, deadline_ns, wake_ns)
                 if node.last_echo == cycle % 65536:
                     self.stats.answered_cycles += 1
             node.advance()
