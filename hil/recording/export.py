@@ -39,9 +39,9 @@ recording without the topics the format needs. Output is written to a hidden ``.
 and renamed when complete, so a failed export leaves nothing behind. A recording that was not finished
 (SIGKILL, full disk) exports up to its last complete chunk, with a note.
 
-Speed: the file is read by a small streaming MCAP scanner here rather than ``hil.recording.reader.read``
-(whose pure-Python record parsing alone runs at ~65x real time on a 100 Hz session); frames and signals are
-decoded with msgspec. Same semantics as ``read``: file order, a torn chunk ends the pass quietly.
+Speed: the file is read by ``hil.recording.reader.Walker`` (``read``'s walker: file order, a torn or damaged
+chunk ends the pass quietly), chunk by chunk so the time window can end the pass early; frames and signals are
+decoded with msgspec.
 """
 
 from __future__ import annotations
@@ -51,10 +51,8 @@ import csv
 import math
 import os
 import re
-import struct
 import sys
 import time
-import zlib
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -65,7 +63,7 @@ import can
 import msgspec
 
 from hil.recording import format as F
-from hil.recording.reader import RecordingReadError
+from hil.recording.reader import MAGIC, ReadResult, RecordedMessage, RecordingReadError, Walker
 
 FORMATS = ("candump", "asc", "blf", "csv", "parquet", "mf4")
 RAW_FORMATS = ("candump", "asc", "blf", "mf4")
@@ -96,59 +94,39 @@ def add_arguments(parser) -> None:
     parser.add_argument("--e2e", action="store_true", help="tables: add a MESSAGE.e2e verdict column per message")
 
 
-# --- a streaming MCAP scanner ----------------------------------------------------------------------------
-
-_MAGIC = b"\x89MCAP0\r\n"
-_OP_FOOTER, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_ATTACHMENT, _OP_DATA_END = 0x02, 0x04, 0x05, 0x06, 0x09, 0x0F
-_REC = struct.Struct("<BQ")          # opcode, length
-_MSG = struct.Struct("<HIQ")         # channel id, sequence, log time (then publish time, data)
-_MSG_DATA = 2 + 4 + 8 + 8
-_CHUNK = struct.Struct("<QQQI")      # message start time, end time, uncompressed size, uncompressed CRC
-_U32 = struct.Struct("<I")
-_U64 = struct.Struct("<Q")
-
-
-class _Damaged(Exception):
-    pass
-
-
-def _decompressor(name: str) -> Callable[[bytes, int], bytes]:
-    if name == "":
-        return lambda data, size: data
-    if name == "zstd":
-        import zstandard
-
-        dctx = zstandard.ZstdDecompressor()
-        return lambda data, size: dctx.decompress(data, max_output_size=size)
-    if name == "lz4":
-        import lz4.frame
-
-        return lambda data, size: lz4.frame.decompress(data)
-    raise _Damaged(f"unknown chunk compression {name!r}")
+# --- the recording, as export reads it --------------------------------------------------------------------
 
 
 @dataclass
 class _Scan:
-    """One pass over an MCAP file yielding ``(topic, log_time_ns, data)`` of the wanted topics in file order.
+    """One pass over the recording (``hil.recording.reader.Walker``) yielding the ``RecordedMessage`` s of the
+    wanted topics in file order.
 
-    Like ``reader.read`` it needs no footer: it stops quietly at the first incomplete or damaged record and
+    As ``reader.read``, it needs no footer: it stops quietly at the first incomplete or damaged record and
     says why in ``truncated``. ``t0_ns`` is the log time of the file's first message (any topic); ``window``
-    (seconds from it) filters on log time."""
+    (seconds from it) filters on log time, and the pass ends at the first chunk that starts after it."""
 
     path: Path
     topics: Callable[[str], bool] | None = None    # which topics to yield (None: all)
     window: tuple[float | None, float | None] = (None, None)
     on_progress: Callable[[int], None] | None = None
     keep_attachments: tuple[str, ...] = (F.DBC_ATTACHMENT,)
-    channels: dict[int, str] = field(default_factory=dict)
-    attachments: dict[str, bytes] = field(default_factory=dict)
     t0_ns: int | None = None
-    finished: bool = False
-    truncated: str = ""
-    _wanted: dict[int, str] = field(default_factory=dict)
+    result: ReadResult = field(default_factory=ReadResult)
     _lo: int = -1
     _hi: int = 1 << 64
-    _decompressors: dict[str, Callable] = field(default_factory=dict)
+
+    @property
+    def finished(self) -> bool:
+        return self.result.finished
+
+    @property
+    def truncated(self) -> str:
+        return self.result.truncated
+
+    @property
+    def attachments(self) -> dict[str, bytes]:
+        return {a.name: a.data for a in self.result.attachments}
 
     def size(self) -> int:
         try:
@@ -156,130 +134,38 @@ class _Scan:
         except OSError:
             return 0
 
-    def __iter__(self) -> Iterator[tuple[str, int, bytes]]:
-        try:
-            fh = open(self.path, "rb")  # noqa: SIM115 (closed below)
-        except OSError as exc:
-            raise RecordingReadError(f"cannot open {self.path}: {exc.strerror or exc}") from None
-        with fh:
-            try:
-                magic = fh.read(8)
-            except OSError as exc:
-                raise RecordingReadError(f"cannot read {self.path}: {exc.strerror or exc}") from None
-            if magic != _MAGIC:
-                raise RecordingReadError(f"{self.path} is not an MCAP file (no MCAP magic)")
-            read = fh.read
-            progress = self.on_progress
-            while True:
-                try:
-                    head = read(9)
-                    if len(head) < 9:
-                        self.truncated = "the file ends without a footer" if not head else \
-                            "the file ends inside a record"
-                        return
-                    op, length = _REC.unpack(head)
-                    body = read(length)
-                except OSError as exc:
-                    raise RecordingReadError(f"cannot read {self.path}: {exc.strerror or exc}") from None
-                if len(body) < length:
-                    self.truncated = "the file ends inside a record"
-                    return
-                try:
-                    if op == _OP_CHUNK:
-                        start_ns = _CHUNK.unpack_from(body, 0)[0]
-                        if self.t0_ns is not None and start_ns > self._hi:
-                            return  # the window is over (chunks are in time order)
-                        yield from self._records(self._chunk_data(body))
-                    elif op in (_OP_MESSAGE, _OP_CHANNEL):
-                        yield from self._records(head + body)
-                    elif op == _OP_ATTACHMENT:
-                        self._attachment(body)
-                    elif op in (_OP_DATA_END, _OP_FOOTER):
-                        self.finished = True
-                        return
-                except (_Damaged, struct.error, UnicodeDecodeError) as exc:
-                    self.truncated = f"a damaged record at byte {fh.tell() - length - 9}: {exc}"
-                    return
-                if progress is not None:
-                    progress(fh.tell())
-
-    def _chunk_data(self, body: bytes) -> bytes:
-        _, _, size, crc = _CHUNK.unpack_from(body, 0)
-        (n,) = _U32.unpack_from(body, 28)
-        name = body[32:32 + n].decode()
-        p = 32 + n
-        (rlen,) = _U64.unpack_from(body, p)
-        compressed = body[p + 8:p + 8 + rlen]
-        if len(compressed) != rlen:
-            raise _Damaged("chunk shorter than its records")
-        dec = self._decompressors.get(name)
-        if dec is None:
-            dec = self._decompressors[name] = _decompressor(name)
-        try:
-            data = dec(compressed, size)
-        except Exception as exc:  # each decompressor has its own error type
-            raise _Damaged(f"chunk does not decompress ({type(exc).__name__}: {exc})") from None
-        if len(data) != size:
-            raise _Damaged(f"chunk decompresses to {len(data)} B, not {size} B")
-        if crc and zlib.crc32(data) != crc:
-            raise _Damaged("chunk CRC mismatch")
-        return data
-
-    def _records(self, buf: bytes) -> Iterator[tuple[str, int, bytes]]:
-        wanted = self._wanted
+    def __iter__(self) -> Iterator[RecordedMessage]:
+        walker = Walker(self.path, topics=self.topics, result=self.result,
+                        attachments=self.keep_attachments.__contains__)
+        progress = self.on_progress
         lo, hi = self._lo, self._hi
-        unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
-        pos, n = 0, len(buf)
-        while pos < n:
-            if pos + 9 > n:
-                raise _Damaged("a record runs past its chunk")
-            op, length = unpack_rec(buf, pos)
-            start = pos + 9
-            pos = start + length
-            if pos > n:
-                raise _Damaged("a record runs past its chunk")
-            if op == _OP_MESSAGE:
-                cid, _, log_ns = unpack_msg(buf, start)
+        for block in walker.blocks():
+            if self.t0_ns is not None and block.start_ns > hi and block.is_chunk:
+                return  # the window is over (chunks are in time order)
+            for m in block:
                 if self.t0_ns is None:
-                    self._set_t0(log_ns)
-                    lo, hi = self._lo, self._hi
-                topic = wanted.get(cid)
-                if topic is not None and lo <= log_ns <= hi:
-                    yield topic, log_ns, buf[start + _MSG_DATA:pos]
-            elif op == _OP_CHANNEL:
-                self._channel(buf, start)
+                    lo, hi = self._set_t0(walker.first_log_ns)
+                if lo <= m.log_time_ns <= hi:
+                    yield m
+            if self.t0_ns is None and walker.first_log_ns is not None:
+                lo, hi = self._set_t0(walker.first_log_ns)
+            if progress is not None and block.is_chunk:
+                progress(walker.position)
+        if progress is not None:
+            progress(walker.position)
 
-    def _set_t0(self, log_ns: int) -> None:
+    def _set_t0(self, log_ns: int) -> tuple[int, int]:
+        """The file's first log time is known: the window in log times, (lo, hi)."""
         self.t0_ns = log_ns
         start_s, end_s = self.window
         if start_s is not None:
             self._lo = log_ns + round(start_s * 1e9)
         if end_s is not None:
             self._hi = log_ns + round(end_s * 1e9)
-
-    def _channel(self, buf: bytes, p: int) -> None:
-        (cid,) = struct.unpack_from("<H", buf, p)
-        (n,) = _U32.unpack_from(buf, p + 4)
-        topic = bytes(buf[p + 8:p + 8 + n]).decode()
-        if cid in self.channels:
-            return
-        self.channels[cid] = topic
-        if self.topics is None or self.topics(topic):
-            self._wanted[cid] = topic
-
-    def _attachment(self, body: bytes) -> None:
-        p = 16
-        (n,) = _U32.unpack_from(body, p)
-        name = body[p + 4:p + 4 + n].decode()
-        p += 4 + n
-        (n,) = _U32.unpack_from(body, p)
-        p += 4 + n
-        (n,) = _U64.unpack_from(body, p)
-        if name in self.keep_attachments:
-            self.attachments[name] = body[p + 8:p + 8 + n]
+        return self._lo, self._hi
 
     def topics_seen(self) -> set[str]:
-        return set(self.channels.values())
+        return {c.topic for c in self.result.channels.values()}
 
 
 # --- what the recording's DBC says -----------------------------------------------------------------------
@@ -466,9 +352,10 @@ def _export_raw(scan: _Scan, fmt: str, tmp: Path, args, notes: list[str]) -> dic
     writer = None
     n = skipped = 0
     try:
-        for _, log_ns, data in frames_iter:
+        for m in frames_iter:
+            log_ns = m.log_time_ns
             try:
-                frame = decode(data)
+                frame = decode(m.data)
             except msgspec.DecodeError:
                 skipped += 1
                 continue
@@ -509,7 +396,7 @@ def _what_is_there(scan: _Scan) -> str:
     return topics
 
 
-def _peek(scan: _Scan) -> Iterator[tuple[str, int, bytes]]:
+def _peek(scan: _Scan) -> Iterator[RecordedMessage]:
     """Start the scan (so attachments before the first message are read) and give back the whole stream."""
     it = iter(scan)
     first = next(it, None)
@@ -621,14 +508,14 @@ def _export_table(scan: _Scan, fmt: str, tmp: Path, args, notes: list[str]) -> d
     rows = frames = bad = 0
     t0 = None
     try:
-        for topic, log_ns, data in stream:
-            lay = by_topic.get(topic)
+        for m in stream:
+            lay = by_topic.get(m.topic)
             if lay is None:
-                unknown[topic] += 1
+                unknown[m.topic] += 1
                 continue
             try:
-                doc = decode(data)
-                ts_ns = doc.get("timestamp_ns", log_ns)
+                doc = decode(m.data)
+                ts_ns = doc.get("timestamp_ns", m.log_time_ns)
             except (msgspec.DecodeError, AttributeError):
                 bad += 1
                 continue
@@ -761,7 +648,7 @@ def _readable(src: Path) -> Path:
             magic = fh.read(8)
     except OSError as exc:
         raise RecordingReadError(f"cannot open {src}: {exc.strerror or exc}") from None
-    if magic != _MAGIC:
+    if magic != MAGIC:
         raise RecordingReadError(f"{src} is not an MCAP file (no MCAP magic)")
     return src
 

@@ -6,9 +6,9 @@ spin), so a late frame (a VM stall) never shifts the ones after it: the replay c
 drifting. A recorded time that goes backwards (a wall-clock step) is sent at once, never before a frame that
 was recorded earlier.
 
-The file is streamed chunk by chunk (a file without a footer too: its complete chunks are replayed, as
-``hil.recording.reader.read`` reads them), and the replay keeps at most ``READ_AHEAD_FRAMES`` frames decoded
-ahead, refilling only while the next deadline is comfortably far: a chunk (a few ms to decompress) is opened
+The file is streamed chunk by chunk by ``hil.recording.reader.Walker``, ``read``'s walker (a file without a
+footer too: its complete chunks are replayed), and the replay keeps at most ``READ_AHEAD_FRAMES`` frames decoded
+ahead, refilling only while the next deadline is comfortably far: a chunk (1-2 ms a MiB to decompress) is opened
 only in a gap longer than its measured cost, so it happens between two cycles, not inside a burst. The
 garbage collector is off while frames go out (DESIGN.md §8) and runs its young generations in such gaps.
 
@@ -22,31 +22,22 @@ up to 1 s, so a replay of any length keeps its p50/p99/max in constant memory.
 
 from __future__ import annotations
 
-import base64
-import binascii
 import gc
 import json
-import struct
 import sys
 import threading
 import time
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
-from io import BytesIO
 from pathlib import Path
 
 import can
-from mcap.data_stream import ReadDataStream
-from mcap.opcode import Opcode
-from mcap.records import Channel as McapChannel
-from mcap.records import Chunk
-from mcap.records import Message as McapMessage
-from mcap.stream_reader import get_chunk_data_stream
+import msgspec
 
 from hil.bus import send_burst
 from hil.recording import format as F
-from hil.recording.reader import RecordingReadError
+from hil.recording.reader import ReadResult, RecordingReadError, Walker
 
 READ_AHEAD_FRAMES = 4096        # decoded frames held ahead of the send loop at most
 SPIN_NS = 300_000               # sleep until this long before a deadline, then spin (DESIGN.md §8)
@@ -58,8 +49,6 @@ SLEEP_CHUNK_S = 0.05            # a long wait checks `stop` this often
 MIN_LOOP_NS = 1_000_000
 MAX_CONSECUTIVE_SEND_ERRORS = 100   # then the bus is gone: stop and say so
 MAX_BATCH_FRAMES = 64               # frames already due that go out in one write at most
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-MAX_RECORD_BYTES = 4 << 30          # mcap's own record size limit: anything longer is a corrupt length
 
 _PASS_END = None      # the schedule's marker between two passes
 _CHUNK = object()     # the schedule's marker: the next item costs a chunk's decompression
@@ -140,28 +129,27 @@ class _Lateness:
         return huge[min(rank - seen - 1, len(huge) - 1)] / 1e6
 
 
-def _message(doc: dict) -> can.Message:
-    data = base64.b64decode(doc["data"], validate=True)
-    rtr = bool(doc["is_rtr"])
-    return can.Message(arbitration_id=int(doc["id"]), is_extended_id=bool(doc["is_extended"]),
-                       is_remote_frame=rtr, is_error_frame=bool(doc["is_error"]), dlc=int(doc["dlc"]),
-                       data=None if rtr else data, is_fd=len(data) > 8)
+class _Frame(msgspec.Struct):
+    """The fields of a ``/can/raw`` message (``hil.recording.format.RAW_SCHEMA``) a replay needs; ``data`` is
+    base64 in the JSON (msgspec decodes it, strictly)."""
+
+    id: int
+    is_extended: bool
+    is_rtr: bool
+    is_error: bool
+    dlc: int
+    data: bytes
+    timestamp_ns: int | None = None
 
 
-def _open(path: str | Path):
-    try:
-        fh = open(path, "rb")  # noqa: SIM115 (closed by the caller's generator)
-    except OSError as exc:
-        raise RecordingReadError(f"cannot open {path}: {exc.strerror or exc}") from None
-    if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-        fh.close()
-        raise RecordingReadError(f"{path} is not an MCAP file (no MCAP magic)")
-    fh.seek(0)
-    return fh
+_decode_frame = msgspec.json.Decoder(_Frame).decode
 
 
-def _why(exc: Exception) -> str:
-    return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+def _message(frame: _Frame) -> can.Message:
+    rtr = frame.is_rtr
+    data = frame.data
+    return can.Message(arbitration_id=frame.id, is_extended_id=frame.is_extended, is_remote_frame=rtr,
+                       is_error_frame=frame.is_error, dlc=frame.dlc, data=None if rtr else data, is_fd=len(data) > 8)
 
 
 def _summary_frames(path: str | Path) -> tuple[int | None, bool | None]:
@@ -201,86 +189,29 @@ class _Schedule:
                 continue
             log_time_ns, data = item
             try:
-                doc = json.loads(data)
-                ts = doc.get("timestamp_ns", log_time_ns)
-                msg = _message(doc)
-            except (ValueError, KeyError, TypeError, binascii.Error):
+                frame = _decode_frame(data)
+                msg = _message(frame)
+            except (msgspec.DecodeError, ValueError, TypeError):   # not a frame: counted, skipped
                 self.skipped += 1
                 continue
-            yield int(ts), msg
+            yield log_time_ns if frame.timestamp_ns is None else frame.timestamp_ns, msg
 
     def _raw_messages(self) -> Iterator:
-        """(log time, JSON) of every ``/can/raw`` message in file order, as ``reader.read`` yields them, at a
-        cost the send loop can schedule. ``read`` (mcap's StreamReader) parses a whole chunk into a list at once
-        and then every message index after it, 15-25 ms for a 1 MiB chunk, which would hold a send that long.
-        Here the top-level records are walked directly (indexes, attachments and the summary are skipped by
-        seeking), a chunk costs its read, decompression and CRC (about 3 ms per MiB), each record inside it
-        its own microseconds, and ``_CHUNK`` comes just before each chunk, so the send loop can give it a gap
-        long enough. A torn record ends the pass quietly (``truncated`` says why), as ``read`` does."""
+        """(log time, JSON) of every ``/can/raw`` message in file order, as ``reader.read`` yields them (the same
+        walker, ``reader.Walker``), at a cost the send loop can schedule: ``_CHUNK`` comes just before each chunk,
+        and the ``next()`` after it pays the chunk's read, decompression and CRC (1-2 ms per MiB), each record
+        after that its own microseconds. Indexes and attachments are skipped over by their length. A torn or damaged
+        record ends the pass quietly (``truncated`` says why), as ``read`` does."""
+        res = ReadResult()
         self.truncated = ""
-        fh = _open(self.path)
-        raw_ids: set[int] = set()
-        header = struct.Struct("<BQ")
         try:
-            fh.seek(len(MCAP_MAGIC))
-            while True:
-                head = fh.read(header.size)
-                if len(head) < header.size:
-                    self.truncated = "the file ends without a footer" + (" (in a record)" if head else "")
-                    return
-                opcode, length = header.unpack(head)
-                if length > MAX_RECORD_BYTES:
-                    self.truncated = f"a record of {length} B (opcode 0x{opcode:02x}): corrupt"
-                    return
-                if opcode == Opcode.FOOTER:
-                    return
-                if opcode not in (Opcode.CHUNK, Opcode.CHANNEL, Opcode.MESSAGE):
-                    fh.seek(length, 1)
-                    continue
-                if opcode == Opcode.CHUNK:
+            for block in Walker(self.path, topics=(F.RAW_TOPIC,), result=res, attachments=False).blocks():
+                if block.is_chunk:
                     yield _CHUNK
-                body = fh.read(length)
-                if len(body) < length:
-                    self.truncated = f"the file ends in a record (opcode 0x{opcode:02x})"
-                    return
-                try:
-                    if opcode == Opcode.CHANNEL:
-                        ch = McapChannel.read(ReadDataStream(BytesIO(body)))
-                        if ch.topic == F.RAW_TOPIC:
-                            raw_ids.add(ch.id)
-                        continue
-                    if opcode == Opcode.MESSAGE:
-                        msg = McapMessage.read(ReadDataStream(BytesIO(body)), length)
-                        if msg.channel_id in raw_ids:
-                            yield msg.log_time, msg.data
-                        continue
-                    chunk = Chunk.read(ReadDataStream(BytesIO(body)))
-                    del body
-                    stream, size = get_chunk_data_stream(chunk, validate_crc=True)
-                    del chunk
-                    while stream.count < size:
-                        opcode = stream.read1()
-                        length = stream.read8()
-                        if opcode == Opcode.MESSAGE:
-                            channel_id = stream.read2()
-                            if channel_id in raw_ids:
-                                stream.read4()  # sequence
-                                log_time = stream.read8()
-                                stream.read8()  # publish time
-                                yield log_time, stream.read(length - 22)
-                            else:
-                                stream.read(length - 2)
-                        elif opcode == Opcode.CHANNEL:
-                            ch = McapChannel.read(stream)
-                            if ch.topic == F.RAW_TOPIC:
-                                raw_ids.add(ch.id)
-                        else:
-                            stream.read(length)
-                except Exception as exc:  # as reader.read: a torn or corrupt record ends the file
-                    self.truncated = _why(exc)
-                    return
+                for m in block:
+                    yield m.log_time_ns, m.data
         finally:
-            fh.close()
+            self.truncated = res.truncated
 
     def __iter__(self):
         t0 = None

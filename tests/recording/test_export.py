@@ -74,15 +74,22 @@ def _assert_same_frames(got: list[can.Message], want: list[dict], *, tol_s: floa
 
 
 def test_scanner_yields_what_the_reader_reads(recording, tmp_path):
-    whole = [(m.topic, m.log_time_ns, m.data) for m in read(recording)]
+    whole = list(read(recording))
     scan = X._Scan(recording)
     assert list(scan) == whole
     assert scan.finished and not scan.truncated
-    assert scan.t0_ns == whole[0][1]
+    assert scan.t0_ns == whole[0].log_time_ns
+    assert set(scan.attachments) == {F.DBC_ATTACHMENT}
+    # a window and a topic: the reader's messages of that topic in it (t0 is still the file's first message)
+    t0 = whole[0].log_time_ns
+    scan = X._Scan(recording, topics=F.RAW_TOPIC.__eq__, window=(0.5, 1.0))
+    assert list(scan) == [m for m in whole if m.topic == F.RAW_TOPIC
+                          and t0 + 500_000_000 <= m.log_time_ns <= t0 + 1_000_000_000]
+    assert scan.t0_ns == t0
     # a killed recording (no footer, a torn chunk): the same messages as the reader finds
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(recording.read_bytes()[: recording.stat().st_size * 2 // 3])
-    torn = [(m.topic, m.log_time_ns, m.data) for m in read(cut)]
+    torn = list(read(cut))
     scan = X._Scan(cut)
     assert list(scan) == torn
     assert not scan.finished and scan.truncated
