@@ -31,6 +31,7 @@ from hil.core.types import SteerModeRequest
 PLANT_MESSAGES = ("VEH_MOTION_1", "VEH_MOTION_2", "DRIVER_INPUT", "WHEEL_SPEEDS", "STEER_FB", "TORQUE_FB",
                   "PLANT_STATUS")
 CYCLE_NS = 10_000_000
+COMPUTE_BUDGET_US = 5000.0  # half the cycle: a step taking longer is flagged DEADLINE_OVERRUN in its own status
 _RAD = math.pi / 180.0
 _DEG = 180.0 / math.pi
 _MODES = SteerModeRequest._value2member_map_
@@ -119,6 +120,8 @@ class ControllerNode:
         self.last: CycleRecord | None = None
         self.cycles = 0
         self.degraded_cycles = 0
+        self.held_cycles = 0
+        self.overruns = 0
         self._pending_strategy: str | None = None
 
     @property
@@ -190,9 +193,13 @@ class ControllerNode:
         commands, telemetry = self.controller.step(inputs, cycle * CYCLE_NS, valid)
         compute_us = (self.perf_ns() - t0) / 1000.0
         flags |= telemetry.fault_flags
+        if compute_us > COMPUTE_BUDGET_US:
+            flags |= FaultFlags.DEADLINE_OVERRUN
+            self.overruns += 1
         self._cycle = cycle
         self.cycles += 1
         self.degraded_cycles += telemetry.mode.name == "DEGRADED"
+        self.held_cycles += bool(telemetry.fault_flags & FaultFlags.INPUTS_HELD)
         version = self.param_version
         self.last = CycleRecord(cycle, valid, commands, telemetry, flags, compute_us, version)
         return self._frames(cycle, commands, telemetry, flags, compute_us, version)

@@ -87,7 +87,8 @@ class ControllerTelemetry:
         self.publisher.publish(HEALTH, p.Health(
             timestamp_ns=now, service="controller", window_s=window_s, cycle=self.node.cycles,
             period_mean_us=ps.mean_us, period_jitter_us=ps.jitter_us, period_max_us=ps.max_us,
-            late_cycles=ps.late, overruns=stats.deadline_cycles,
+            late_cycles=ps.late, overruns=self.node.overruns, deadline_cycles=stats.deadline_cycles,
+            held_cycles=self.node.held_cycles, degraded_cycles=self.node.degraded_cycles,
             latency_us=float("nan"), bus_load_pct=bus_load_pct(rx + tx, window_s),
             frames_rx_per_s=rx / window_s, frames_tx_per_s=tx / window_s,
             e2e_errors=sum(v for k, v in totals.items() if k not in ("timeout", "unknown_id")),

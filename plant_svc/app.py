@@ -198,6 +198,8 @@ def serve(args) -> int:
         service = PlantService(handle.bus, node, on_cycle=lambda n: telemetry.on_cycle(n, service.stats),
                                timing=timing, collector=collector)
         telemetry.round_trips_ns = service.round_trips_ns
+        telemetry.lateness_ns = service.lateness_ns
+        telemetry.skipped_periods = lambda: service.rate.stats.skipped if service.rate is not None else 0
         if args.autostart:
             telemetry.start_run()
         print("READY", flush=True)

@@ -72,6 +72,7 @@ class PlantNode:
         self.last_sample: SensorSample | None = None
         self.last_echo: int | None = None
         self.saturated_clamps = 0
+        self.cycle_late = False  # set by the real-time service: this cycle woke > 1 ms after its deadline
         self._reset_command_state()
         self._rows: list[tuple] = []
 
@@ -116,6 +117,8 @@ class PlantNode:
             flags |= PlantFlags.SPIN
         if off_course:
             flags |= PlantFlags.OFF_COURSE
+        if self.cycle_late:
+            flags |= PlantFlags.CYCLE_LATE
         return flags
 
     def sensor_frames(self) -> list[tuple[int, bytes]]:

@@ -31,6 +31,7 @@ from hil.timing import IdleCollector, TimingLog
 from plant_svc.node import PlantNode
 
 CYCLE_NS = 10_000_000
+LATE_FLAG_NS = 1_000_000  # PLANT_STATUS.PlantFlags bit 6: the cycle started this much after its deadline
 
 
 @dataclass
@@ -62,12 +63,14 @@ class PlantService:
         self.stats = PlantRunStats()
         self._step_ns = round(node.plant.params.dt_s * 1e9)
         self.round_trips_ns: list[int] = []  # sensor frames out -> the controller's CTRL_STATUS back (serve)
+        self.lateness_ns: list[int] = []     # how late each real-time cycle woke (serve; the telemetry drains it)
         self._sent_ns = 0
         self._rtt_cycle: int | None = None
         self.timing = timing            # stage timestamps per real-time cycle (hil.timing)
         self.collector = collector      # garbage collection in the interval's slack
         self._cmd_rx: tuple[int, int] = (-1, -1)
         self._wake_ns = 0
+        self.rate: RateKeeper | None = None
 
     def _send(self, frames) -> None:
         if self.mute(self.node.cycle):
@@ -105,7 +108,10 @@ class PlantService:
                 if remaining <= RateKeeper.SPIN_NS:
                     break
             self._receive((remaining - RateKeeper.SPIN_NS) / 1e9, interval_start)
-        rate.keep_time()
+        lateness = rate.keep_time()
+        self.node.cycle_late = lateness > LATE_FLAG_NS
+        if len(self.lateness_ns) < 100_000:
+            self.lateness_ns.append(lateness)
         if self.timing is not None:
             self.timing.add((cycle, deadline_ns, wake_ns, self._sent_ns, *self._cmd_rx))
         self._wake_ns = self.clock.now_ns()  # the next cycle's wake-up (its physics and send follow)
@@ -114,7 +120,7 @@ class PlantService:
         """Real time until `stop`: a parked plant (IDLE, FINISHED) keeps the 10 ms cycle and the bus alive;
         `before_cycle` runs at each cycle boundary on this thread (run control applies there)."""
         node = self.node
-        rate = RateKeeper(CYCLE_NS, self.clock)
+        rate = self.rate = RateKeeper(CYCLE_NS, self.clock)
         while not stop.is_set():
             deadline_ns, wake_ns = rate.next_deadline_ns - rate.period_ns, self._wake_ns or self.clock.now_ns()
             if before_cycle is not None:
@@ -139,7 +145,7 @@ class PlantService:
 
     def run(self, *, max_cycles: int | None = None, stop: threading.Event | None = None) -> PlantRunStats:
         node = self.node
-        rate = RateKeeper(CYCLE_NS, self.clock)
+        rate = self.rate = RateKeeper(CYCLE_NS, self.clock)
         while True:
             deadline_ns, wake_ns = rate.next_deadline_ns - rate.period_ns, self._wake_ns or self.clock.now_ns()
             self._send(node.sensor_frames())

@@ -72,6 +72,8 @@ class PlantTelemetry:
         self._last_ns: int | None = None
         self._sent0 = self._rx0 = 0
         self.round_trips_ns: list[int] = []  # the service's list, shared (median per health window)
+        self.lateness_ns: list[int] = []     # the service's list, shared (percentiles per health window)
+        self.skipped_periods = lambda: 0     # the service's rate keeper's count (overruns)
 
     # ---------------------------------------------------------------------------------- run control
     def _on_run(self, req: p.RunRequest) -> p.RunReply:
@@ -158,7 +160,7 @@ class PlantTelemetry:
         self.publisher.publish(HEALTH, p.Health(
             timestamp_ns=now, service="plant", window_s=window_s, cycle=self.node.cycle,
             period_mean_us=ps.mean_us, period_jitter_us=ps.jitter_us, period_max_us=ps.max_us,
-            late_cycles=ps.late, overruns=0, latency_us=self._latency_us(),
+            late_cycles=ps.late, overruns=self.skipped_periods(), **self._timing_stats(),
             bus_load_pct=bus_load_pct(tx + rx, window_s), frames_rx_per_s=rx / window_s,
             frames_tx_per_s=tx / window_s,
             e2e_errors=sum(v for k, v in totals.items() if k not in ("timeout", "unknown_id")),
@@ -166,13 +168,19 @@ class PlantTelemetry:
         self._window_start_ns, self._periods = now, []
         self._sent0, self._rx0 = stats.frames_sent, stats.frames_received
 
-    def _latency_us(self) -> float:
-        rtts = self.round_trips_ns
-        if not rtts:
-            return float("nan")
-        value = sorted(rtts)[len(rtts) // 2] / 1000
-        rtts.clear()
-        return value
+    def _timing_stats(self) -> dict:
+        """Median and p99 round trip and the wake-up lateness percentiles of the window (then cleared)."""
+        out = {}
+        for values, keys in ((self.round_trips_ns, ("latency_us", "latency_p99_us")),
+                             (self.lateness_ns, ("lateness_p50_us", "lateness_p99_us"))):
+            if values:
+                v = sorted(values)
+                out[keys[0]] = v[len(v) // 2] / 1000
+                out[keys[1]] = v[min(len(v) - 1, int(0.99 * len(v)))] / 1000
+                values.clear()
+            else:
+                out[keys[0]] = out[keys[1]] = float("nan")
+        return out
 
     def close(self) -> None:
         self._server.close()

@@ -74,3 +74,4 @@ class PlantFlags(IntFlag):
     CONE_STRIKE = 1 << 3
     SPIN = 1 << 4
     OFF_COURSE = 1 << 5
+    CYCLE_LATE = 1 << 6

@@ -178,6 +178,14 @@ class Health(_Payload):
     e2e_errors: int
     timeouts: int
     telemetry_dropped: int = 0
+    # Timing suite fields (NaN / 0 where a service does not measure them). Lateness: how long after its
+    # deadline the loop woke, over the window; latency_p99_us: the window's p99 of latency_us's quantity.
+    lateness_p50_us: float = float("nan")
+    lateness_p99_us: float = float("nan")
+    latency_p99_us: float = float("nan")
+    deadline_cycles: int = 0   # controller: cycles its deadline timer ran (no plant cycle in time), cumulative
+    held_cycles: int = 0       # controller: cycles bridged on held inputs (INPUTS_HELD), cumulative
+    degraded_cycles: int = 0   # controller: DEGRADED cycles, cumulative
 
 
 class Severity(IntEnum):
