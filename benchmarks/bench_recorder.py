@@ -44,6 +44,8 @@ import psutil
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from hil.telemetry.session import free_base_port  # noqa: E402
+
 PING_ID = 0x1FFFFFFF   # extended: never in a recording of the contract
 PINGS = 300
 
@@ -77,24 +79,7 @@ def free_port() -> int:
 
 
 def free_port_range(n: int) -> int:
-    """A base port with `n` consecutive free loopback ports (checked by binding each)."""
-    for _ in range(200):
-        base = free_port()
-        if base + n > 65535:
-            continue
-        socks = []
-        try:
-            for port in range(base, base + n):
-                s = socket.socket()
-                socks.append(s)
-                s.bind(("127.0.0.1", port))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError(f"no {n} consecutive free loopback ports found")
+    return free_base_port(n)
 
 
 def pct_ms(values_ns, qs=(50, 99)) -> list[float]:

@@ -57,6 +57,30 @@ def base_port() -> int:
     return port
 
 
+def free_base_port(n: int = len(ROLES), *, attempts: int = 200) -> int:
+    """A base for ``HIL_ZENOH_BASE_PORT`` with ``n`` consecutive free loopback ports (each checked by binding
+    it), so a second stack, a test or a benchmark can run beside the default one."""
+    import random
+    import socket
+
+    rng = random.Random()
+    for _ in range(attempts):
+        base = rng.randrange(20000, 60000 - n)
+        socks = []
+        try:
+            for port in range(base, base + n):
+                s = socket.socket()
+                socks.append(s)
+                s.bind(("127.0.0.1", port))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise SessionConfigError(f"no {n} consecutive free loopback ports found")
+
+
 def role_endpoint(role: str, *, base: int | None = None) -> str:
     """Loopback listen endpoint of a long-lived role in the default port plan."""
     if role not in ROLES:

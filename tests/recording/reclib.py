@@ -5,9 +5,7 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -20,26 +18,12 @@ import jsonschema
 from hil.bus import BusConfig, open_bus
 from hil.recording import format as F
 from hil.recording.reader import ReadResult, read
+from hil.telemetry.session import free_base_port
 from tests.conftest import ROOT
 
 
 def free_port_range(n: int) -> int:
-    """A base port with n free consecutive loopback ports (for HIL_ZENOH_BASE_PORT)."""
-    for _ in range(200):
-        base = random.randint(20000, 60000 - n)
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
+    return free_base_port(n)
 
 
 class Reader:
