@@ -83,11 +83,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="allow a non-loopback --host (the hub has no authentication)")
 
 
+def _realtime() -> None:
+    """The hub relays every frame of the loop: it runs at the services' SCHED_FIFO priority where permitted
+    (as an ordinary process it delayed frames by up to ~30 ms under load while the services ran on time)."""
+    from hil.timing import realtime_setup
+
+    setup = realtime_setup(freeze_gc=False)
+    for notice in setup.notices:
+        log.warning("%s", notice)
+    log.info("real time: %s", setup.summary())
+
+
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     if hub_reachable(args.host, args.port):
         print(f"hil bus up: a hub already answers on {hub_url(args.host, args.port)}", file=sys.stderr)
         return 1
+    _realtime()
     try:
         serve(args.host, args.port, allow_remote=args.allow_remote)
     except ValueError as exc:

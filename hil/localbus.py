@@ -433,6 +433,12 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"hil bus up: {exc.strerror or exc}", file=sys.stderr)
         return 1
+    from hil.timing import realtime_setup
+
+    # The broker relays every frame of the loop: at the services' SCHED_FIFO priority where permitted.
+    setup = realtime_setup(freeze_gc=False)
+    for notice in setup.notices:
+        log.warning("%s", notice)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: broker.stop())
     if getattr(args, "stdin_lifeline", False):

@@ -270,6 +270,12 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_arguments(rp)
     rp.set_defaults(func=replay.run)
 
+    from hil_cli import bench
+
+    bn = sub.add_parser("bench", help="timing suites: cycle jitter and end-to-end latency against cyclictest",
+                        description=bench.__doc__.split("\n\n")[0])
+    bench.add_parsers(bn.add_subparsers(dest="bench_command", required=True, metavar="SUBCOMMAND"))
+
     ex = sub.add_parser("exchange", help="speak the contract as the plant or the controller (transport check)",
                         description=exchange.__doc__.splitlines()[0])
     exchange.add_arguments(ex)

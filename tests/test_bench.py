@@ -1,0 +1,336 @@
+"""`hil bench`: the analysis (hil.latency) on synthetic stage timestamps against numbers worked out by hand, and
+one short real bench whose report must be complete and self-consistent. No wall-clock assertions: timing
+numbers belong in the bench's output, not here."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import uuid
+
+import numpy as np
+import pytest
+
+from controller_svc.core.types import FaultFlags
+from hil import latency as L
+from hil.timing import CONTROLLER_COLUMNS, PLANT_COLUMNS, load_timing
+from hil_cli import bench
+from hil_cli.main import main
+from tests.conftest import ROOT
+
+MS = 1_000_000
+US = 1_000
+
+
+# --------------------------------------------------------------------------------------------- synthetic logs
+def plant_log(deadlines, lateness, tx_after=500 * US, cmd_rx=None, cycles=None):
+    deadlines = np.asarray(deadlines, dtype=np.int64)
+    wake = deadlines + np.asarray(lateness, dtype=np.int64)
+    n = len(deadlines)
+    log = {"cycle": np.arange(n, dtype=np.int64) if cycles is None else np.asarray(cycles, dtype=np.int64),
+           "deadline_ns": deadlines, "wake_ns": wake, "tx_ns": wake + tx_after,
+           "cmd_rx_ns": np.full(n, -1, dtype=np.int64) if cmd_rx is None else np.asarray(cmd_rx, dtype=np.int64),
+           "apply_step": np.full(n, -1, dtype=np.int64)}
+    assert set(log) == set(PLANT_COLUMNS)
+    return log
+
+
+def ctrl_log(rows):
+    """rows: (cycle, rx, start, end, tx, deadline, mode, flags)."""
+    table = np.asarray(rows, dtype=np.int64).reshape(len(rows), len(CONTROLLER_COLUMNS))
+    return {c: table[:, i] for i, c in enumerate(CONTROLLER_COLUMNS)}
+
+
+def test_inputs_held_bit_is_the_controllers():
+    assert FaultFlags.INPUTS_HELD == L.INPUTS_HELD
+    assert L.DEGRADED == 2
+
+
+def test_nearest_rank_percentiles_by_hand():
+    v = np.arange(1, 11) * MS          # 1..10 ms
+    s = L.stats_ms(v)
+    # ceil(0.5*10) = 5th -> 5 ms; ceil(0.99*10) = 10th -> 10 ms; ceil(0.999*10) = 10th
+    assert (s["n"], s["min"], s["p50"], s["p99"], s["p999"], s["max"]) == (10, 1.0, 5.0, 10.0, 10.0, 10.0)
+    assert s["mean"] == 5.5
+    big = np.arange(1, 1001) * US      # 1..1000 us: p99 = 990th = 0.99 ms, p99.9 = 999th
+    s = L.stats_ms(big)
+    assert (s["p50"], s["p99"], s["p999"], s["max"]) == (0.5, 0.99, 0.999, 1.0)
+    assert L.stats_ms([])["p50"] is None
+
+
+def test_plant_lateness_period_and_a_stall_by_hand():
+    # 10 cycles on a 10 ms grid; lateness in us; cycle 4 wakes 12 ms late (a stall)
+    late_us = [100, 200, 100, 100, 12_000, 2_500, 100, 100, 100, 300]
+    p = plant_log(np.arange(10) * 10 * MS, np.asarray(late_us) * US)
+    j = L.plant_jitter(p)
+    assert j["cycles"] == 10 and j["periods"] == 9
+    lat = j["lateness_ms"]
+    # sorted: 0.1 x6, 0.2, 0.3, 2.5, 12.0 -> p50 = 5th = 0.1, p99 = 10th = 12.0; mean 15.6 / 10
+    assert (lat["p50"], lat["p99"], lat["p999"], lat["max"], lat["min"]) == (0.1, 12.0, 12.0, 12.0, 0.1)
+    assert lat["mean"] == pytest.approx(1.56)
+    # periods 10 + diff(lateness): 10.1, 9.9, 10, 21.9, 0.5, 7.6, 10, 10, 10.2
+    assert j["period_ms"]["max"] == pytest.approx(21.9)
+    assert j["period_ms"]["min"] == pytest.approx(0.5)
+    assert j["period_error_ms"]["max"] == pytest.approx(11.9)
+    assert j["mean_period_ms"] == pytest.approx(90.2 / 9)
+    periods = np.array([10.1, 9.9, 10, 21.9, 0.5, 7.6, 10, 10, 10.2])
+    assert j["std_over_period"] == pytest.approx(periods.std() / 10, rel=1e-6)
+    assert j["overruns"] == 1                  # only 21.9 ms is late by more than one period
+    assert j["stall_samples"] == 1 and j["stall_events"] == 1
+    assert j["skipped_deadlines"] == 0
+    assert sum(j["lateness_histogram"]["counts"]) == 10
+
+
+def test_skipped_deadlines_and_stall_events():
+    deadlines = np.array([0, 10, 20, 60, 70, 80]) * MS           # the rate keeper dropped 30 and 40 and 50
+    lateness = np.array([0, 0, 6, 7, 0, 8]) * MS                  # two runs of > 5 ms late: 2 events, 3 samples
+    j = L.plant_jitter(plant_log(deadlines, lateness))
+    assert j["skipped_deadlines"] == 3
+    assert j["stall_samples"] == 3 and j["stall_events"] == 2
+    assert L.stall_events(np.array([True, True, False, True])) == 2
+    assert L.stall_events(np.array([], dtype=bool)) == 0
+
+
+def test_window_selects_by_wake_up():
+    p = plant_log(np.arange(10) * 10 * MS, np.zeros(10))
+    assert L.plant_jitter(p, (20 * MS, 50 * MS))["cycles"] == 4   # 20, 30, 40, 50 inclusive
+
+
+def _answered_cycle(p_tx, cycle, out=200, queue=10, compute=400, send=30, back=250):
+    rx = p_tx + out * US
+    start = rx + queue * US
+    end = start + compute * US
+    tx = end + send * US
+    return (cycle, rx, start, end, tx, 0, 1, 0), tx + back * US
+
+
+def test_end_to_end_breakdown_missing_late_and_held_answers_by_hand():
+    n = 6
+    p = plant_log(np.arange(n) * 10 * MS, np.zeros(n))
+    tx = p["tx_ns"]
+    rows, cmd = [], np.full(n, -1, dtype=np.int64)
+    # cycle 0: the reference case 0.2 + 0.01 + 0.4 + 0.03 + 0.25 = 0.89 ms
+    r, cmd[0] = _answered_cycle(tx[0], 0)
+    rows.append(r)
+    # cycle 1: a slow compute, 2.0 ms -> total 2.49 ms
+    r, cmd[1] = _answered_cycle(tx[1], 1, compute=2000)
+    rows.append(r)
+    # cycle 2: missing (the controller never reacted), its timer ran cycle 2 on held inputs after the
+    # plant's next deadline, so the plant took no answer either
+    rows.append((2, -1, tx[2] + 15 * MS, tx[2] + 15 * MS + 300 * US, tx[2] + 15 * MS + 320 * US, 1, 1,
+                 int(FaultFlags.INPUT_TIMEOUT | FaultFlags.INPUTS_HELD)))
+    # cycle 3: late: the controller reacted, but after the plant's next deadline (no receipt recorded)
+    rows.append(_answered_cycle(tx[3], 3, out=12_000)[0])
+    # cycle 4: answered on held inputs: the timer's row for cycle 4 left before the sensor frames arrived and
+    # is what the plant received; the reaction came after the plant's receipt
+    held_tx = tx[4] + 100 * US
+    rows.append((4, -1, held_tx - 300 * US, held_tx - 20 * US, held_tx, 1, 2, int(FaultFlags.INPUTS_HELD)))
+    cmd[4] = held_tx + 200 * US
+    rows.append(_answered_cycle(tx[4], 4, out=3000)[0])
+    # cycle 5: answered with a negative stamp difference (the controller's TX stamp after the plant's receipt)
+    r, cmd[5] = _answered_cycle(tx[5], 5, back=-20)
+    rows.append(r)
+    p["cmd_rx_ns"] = cmd
+    c = ctrl_log(rows)
+    status, match = L.join_cycles(p, c)
+    assert list(status) == [L.ANSWERED, L.ANSWERED, L.MISSING, L.LATE, L.ANSWERED_ON_HELD, L.ANSWERED]
+    assert match[0] == 0 and match[2] == -1 and match[3] == 3 and match[4] == 5
+    summary, parts = L.end_to_end(p, c)
+    assert (summary["answered"], summary["answered_on_held"], summary["late"], summary["missing"]) == (3, 1, 1, 1)
+    assert summary["unanswered"] == 2 and summary["plant_cycles"] == 6
+    assert list(parts["total"]) == [890 * US, 2490 * US, 620 * US]
+    assert list(parts["compute"]) == [400 * US, 2000 * US, 400 * US]
+    assert list(parts["transport_back"]) == [250 * US, 250 * US, -20 * US]
+    assert summary["negative_part_cycles"] == 1
+    assert summary["total_ms"]["p50"] == 0.89 and summary["total_ms"]["max"] == 2.49
+    assert summary["max_abs_residual_ns"] == 0
+    assert summary["p99_all_cycles_ms"] is None          # 3 of 6 cycles without a timely reaction
+    assert summary["mean_total_ms"] == pytest.approx(summary["sum_of_part_means_ms"])
+    ctrl = L.controller_jitter(c)
+    assert (ctrl["rows"], ctrl["deadline_cycles"], ctrl["held_cycles"], ctrl["degraded_cycles"]) == (7, 2, 2, 1)
+    assert ctrl["reaction_cycles"] == 5
+
+
+def test_join_survives_the_plant_restarting_its_counter():
+    # two runs back to back, cycles 0..2 twice; each answer belongs to the run it was sent in
+    p = plant_log(np.arange(6) * 10 * MS, np.zeros(6), cycles=[0, 1, 2, 0, 1, 2])
+    rows, cmd = [], []
+    for i in range(6):
+        r, rx = _answered_cycle(p["tx_ns"][i], int(p["cycle"][i]), compute=100 * (i + 1))
+        rows.append(r)
+        cmd.append(rx)
+    p["cmd_rx_ns"] = np.asarray(cmd)
+    status, match = L.join_cycles(p, ctrl_log(rows))
+    assert list(match) == [0, 1, 2, 3, 4, 5] and (status == L.ANSWERED).all()
+    summary, _ = L.end_to_end(p, ctrl_log(rows))
+    # compute 0.1..0.6 ms on top of 0.49 ms: the p99 of six is the largest, 0.6 + 0.49
+    assert summary["p99_all_cycles_ms"] == summary["total_ms"]["p99"] == pytest.approx(1.09)
+
+
+def test_reference_stall_and_checks_by_hand():
+    lat = np.array([10 * US] * 99 + [60 * MS])
+    ref = L.reference_summary(lat, "cyclictest")
+    assert ref["samples"] == 100 and ref["stalls"] == 1
+    assert ref["lateness_ms"]["p99"] == 0.01 and ref["lateness_ms"]["p999"] == 60.0
+    assert sum(ref["lateness_histogram"]["counts"]) == 100
+    limit, note = L.lateness_limit_ns(0.01 * MS)
+    assert limit == L.LATENESS_FLOOR_NS and "floor" in note
+    limit, note = L.lateness_limit_ns(0.4 * MS)
+    assert limit == pytest.approx(0.8 * MS) and note == ""
+    plant = L.plant_jitter(plant_log(np.arange(100) * 10 * MS, np.full(100, 100 * US)))
+    ctrl = {"degraded_cycles": 2}
+    e2e = {"total_ms": {"p99": 2.5}}
+    checks = {c["name"]: c for c in L.run_checks(plant, ctrl, e2e, ref)}
+    assert len(checks) == 5
+    assert checks["mean plant period within 1 % of 10 ms"]["passed"]
+    assert checks["plant period std/period"]["passed"]
+    assert checks["end-to-end latency p99"]["passed"]
+    assert not checks["degraded controller cycles <= reference stalls"]["passed"]   # 2 > 1
+    lateness = checks["wake-up lateness p99 <= max(2x reference p99, 0.5 ms)"]
+    assert lateness["passed"] and lateness["limit"] == 0.5 and lateness["note"]
+    assert L.ratios({"p50": 1.0, "p99": 2.0, "p999": 3.0, "max": 4.0},
+                    {"p50": 2.0, "p99": 0, "p999": None, "max": 1.0}) == {"p50": 0.5, "p99": None, "p999": None,
+                                                                          "max": 4.0}
+
+
+def test_cyclictest_output_parsing():
+    text = ("Max CPUs = 2\n# /dev/cpu_dma_latency set to 0us\nThread 0 Interval: 10000\n"
+            "       0:       0:      11\n       0:       1:      10\n       0:       2:   95768\n"
+            "       1:       0:       7\n")
+    assert list(L.parse_cyclictest_verbose(text)) == [11, 10, 95768]
+    report = {"thread": {"0": {"histogram": {"10": 1, "11": 1}, "cycles": 3, "min": 10, "max": 95768, "avg": 1}}}
+    h = L.cyclictest_histogram(report)
+    assert (h["cycles"], h["histogram_total"], h["overflows"], h["over_stall_threshold"]) == (3, 2, 1, 1)
+
+
+def test_bus_load_and_arbitration_by_hand():
+    # 100 cycles of 7 + 4 frames in 1 s: 1100 x 135 bit / 500 kbit = 29.7 %
+    b = L.bus_load({"plant": 700, "controller": 400}, 1.0)
+    assert b["total_pct"] == pytest.approx(29.7)
+    assert b["load_pct"]["plant"] == pytest.approx(18.9)
+    ours = [0x100, 0x101, 0x108, 0x109, 0x120, 0x121, 0x122, 0x123, 0x124, 0x125, 0x12F]
+    quiet = L.can_arbitration(ours, 7, 4)
+    assert quiet["frame_time_us"] == 270.0 and quiet["blocking_us"] == 0
+    assert quiet["wire_time_us"] == 11 * 270.0 and quiet["round_trip_added_us"] == 11 * 270.0
+    flood = L.can_arbitration(ours, 7, 4, range(0x700, 0x7E0))
+    assert flood["higher_priority_other_ids"] == 0 and flood["blocking_us"] == 270.0
+    assert flood["added_by_other_traffic_us"] == 540.0
+    assert flood["out_us"] == 270 + 7 * 270 and flood["back_us"] == 270 + 4 * 270
+    assert L.can_arbitration(ours, 7, 4, [0x050])["higher_priority_other_ids"] == 1
+
+
+# ----------------------------------------------------------------------------------------------- the runner
+def test_plan_runs_side_by_side():
+    def resolve(name):
+        return "hub" if name == "auto" else name
+
+    labels = [r.label for r in bench.plan_runs(["auto"], ["cpu", "bus"], resolve)]
+    assert labels == ["hub", "hub+cpu", "hub+bus", "hub+cpu+bus"]
+    labels = [r.label for r in bench.plan_runs(["local", "hub", "auto"], [], resolve)]
+    assert labels == ["local", "hub"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--duration", "-1"], "duration"),
+    (["--duration", "abc"], "not a number"),
+    (["--bus", "nope"], "unknown bus 'nope'"),
+    (["--bus", "local,virtual"], "in-process only"),
+    (["--load", "gpu"], "unknown load"),
+    (["--bus-load-pct", "150"], "not in (0, 100]"),
+])
+def test_bad_arguments_exit_2(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "latency", *argv])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_python_reference_loop_writes_its_window(tmp_path):
+    out = tmp_path / "ref.json"
+    proc = subprocess.run([sys.executable, "-m", "hil_cli.bench", "--worker", "pyref", "--n", "20", "--out",
+                           str(out)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert len(data["lateness_ns"]) == 20 and data["end_ns"] > data["start_ns"]
+
+
+def _stats_dicts(obj, path=""):
+    if isinstance(obj, dict):
+        if {"p50", "p99", "p999", "max", "n"} <= obj.keys():
+            yield path, obj
+        for k, v in obj.items():
+            yield from _stats_dicts(v, f"{path}.{k}")
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            yield from _stats_dicts(v, f"{path}[{i}]")
+
+
+@pytest.mark.slow
+def test_a_short_bench_report_is_complete_and_self_consistent(tmp_path):
+    out = tmp_path / "bench"
+    channel = f"bt-{uuid.uuid4().hex[:8]}"
+    proc = subprocess.run([sys.executable, "-m", "hil_cli", "bench", "latency", "--duration", "5", "--warmup", "1",
+                           "--bus", "local", "--channel", channel, "--pings", "50", "--out", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600, env=os.environ.copy())
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "End-to-end" in proc.stdout and "Traceback" not in proc.stderr
+    report = json.loads((out / "bench.json").read_text())
+    assert (out / "summary.txt").read_text() == proc.stdout
+    assert report["settings"]["duration_s"] == 5 and report["settings"]["warmup_s"] == 1
+    assert set(report["thresholds"]) >= {"e2e_p99_max_ms", "lateness_floor_ms", "std_over_period_max"}
+    (run,) = report["runs"]
+    assert run["label"] == "local"
+    for name in report["plots"]:
+        assert (out / name).stat().st_size > 1000
+    assert {"lateness_local.png", "latency_local.png"} <= set(report["plots"])
+
+    plant, ctrl, e2e, ref = run["plant"], run["controller"], run["end_to_end"], run["reference"]
+    # counts match the cycles
+    assert plant["cycles"] > 0
+    assert plant["periods"] == plant["cycles"] - 1
+    assert plant["lateness_ms"]["n"] == plant["cycles"] == sum(plant["lateness_histogram"]["counts"])
+    assert e2e["plant_cycles"] == plant["cycles"]
+    assert e2e["answered"] + e2e["answered_on_held"] + e2e["late"] + e2e["missing"] == plant["cycles"]
+    assert e2e["unanswered"] == e2e["late"] + e2e["missing"]
+    assert e2e["total_ms"]["n"] == e2e["answered"] > 0
+    assert all(part["n"] == e2e["answered"] for part in e2e["parts_ms"].values())
+    assert ctrl["rows"] == ctrl["reaction_cycles"] + ctrl["deadline_cycles"]
+    assert ctrl["degraded_cycles"] <= ctrl["rows"] and ctrl["held_cycles"] <= ctrl["rows"]
+    assert run["bus_load"]["frames"] == {"plant": 7 * plant["cycles"], "controller": 4 * ctrl["rows"]}
+    # percentiles ordered everywhere
+    found = list(_stats_dicts(report))
+    assert len(found) > 10
+    for path, s in found:
+        if s["n"]:
+            assert s["min"] <= s["p50"] <= s["p99"] <= s["p999"] <= s["max"], path
+    # the breakdown sums to the total within 5 %, per cycle (from the raw timing files) and in the mean
+    assert abs(e2e["sum_of_part_means_ms"] - e2e["mean_total_ms"]) <= L.BREAKDOWN_TOLERANCE * e2e["mean_total_ms"]
+    d = out / "local"
+    _, parts = L.end_to_end(load_timing(d, "plant"), load_timing(d, "controller"),
+                            (run["window"]["start_ns"], run["window"]["end_ns"]))
+    total = parts["total"].astype(float)
+    summed = sum(parts[p] for p in L.PARTS).astype(float)
+    assert len(total) == e2e["answered"]
+    assert np.all(np.abs(summed - total) <= L.BREAKDOWN_TOLERANCE * np.abs(total))
+    # the reference section
+    assert ref["kind"] in ("cyclictest", "python")
+    assert ref["samples"] == ref["expected_samples"] == 500 == sum(ref["lateness_histogram"]["counts"])
+    assert isinstance(ref["stalls"], int) and ref["stall_threshold_ms"] == 5.0
+    if ref["kind"] == "cyclictest":
+        assert ref["histogram_report"]["cycles"] == ref["samples"]
+        assert ref["histogram_report"]["over_stall_threshold"] == ref["stalls"]
+    assert set(run["ratios_lateness"]) == {"p50", "p99", "p999", "max"}
+    # the bare transport beside it, and the checks (their verdicts are timing, not asserted)
+    assert run["transport"]["backend"] == "local"
+    t = run["transport"]
+    assert t["rtt_1x1_ms"]["n"] <= 50 and t["rtt_7x4_ms"]["n"] <= 50
+    assert t["rtt_1x1_ms"]["n"] + t["rtt_7x4_ms"]["n"] + t["lost"] >= 2 * 50   # every recorded ping or lost
+    assert [c["name"] for c in run["checks"]] == [
+        "mean plant period within 1 % of 10 ms", "plant period std/period", "end-to-end latency p99",
+        "degraded controller cycles <= reference stalls", "wake-up lateness p99 <= max(2x reference p99, 0.5 ms)"]
+    assert all(isinstance(c["passed"], bool) for c in run["checks"])
+    assert all(run["consistency"].values()), run["consistency"]
+    assert math.isclose(run["arbitration"]["under_flood"]["added_by_other_traffic_us"], 540.0)
