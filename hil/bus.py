@@ -5,7 +5,8 @@
 - `local`: SocketCAN frame records over a Unix-domain socket (`hil.localbus`), started on demand: the
   fast path for lockstep on one machine;
 - `virtual`: python-can's in-process bus, for single-process runs and tests;
-- `auto`: socketcan when the interface exists and the kernel has CAN, else the hub.
+- `auto`: socketcan when the interface exists and the kernel has CAN, else the local bus (it holds the cycle;
+  the hub's websocket hop does not, see README "Timing").
 """
 
 from __future__ import annotations
@@ -63,7 +64,10 @@ def interface_exists(name: str) -> bool:
 def resolve_backend(config: BusConfig) -> str:
     if config.backend != "auto":
         return config.backend
-    return "socketcan" if kernel_has_can() and interface_exists(config.channel) else "hub"
+    # Without kernel CAN the local bus is the default: it holds the 10 ms cycle (hil bench latency: end-to-end
+    # p99 1.5 ms, no degraded cycle), where the hub's websocket hop does not (p99 5.8 ms). The hub stays for
+    # buses that span machines (TCP) and for tools that speak python-can-remote.
+    return "socketcan" if kernel_has_can() and interface_exists(config.channel) else "local"
 
 
 class BrokerProcess:
@@ -224,7 +228,7 @@ def send_burst(bus: can.BusABC, msgs: list[can.Message]) -> None:
 def add_bus_arguments(parser) -> None:
     """The bus options every command that touches the bus takes."""
     parser.add_argument("--bus", default="auto", choices=["auto", *BACKENDS],
-                        help="bus backend (default auto: socketcan if the interface exists, else the hub)")
+                        help="bus backend (default auto: socketcan if the interface exists, else the local bus)")
     parser.add_argument("--channel", default="vcan0",
                         help="socketcan interface, local bus name or socket path, or virtual channel (default vcan0)")
     parser.add_argument("--hub-host", default=DEFAULT_HOST, help=f"hub address (default {DEFAULT_HOST})")

@@ -425,6 +425,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    from hil.timing import realtime_setup
+
+    # The broker relays every frame of the loop: at the services' SCHED_FIFO priority where permitted (set up
+    # before the socket exists: a broker that answers must also be ready to stop cleanly).
+    setup = realtime_setup(freeze_gc=False)
+    for notice in setup.notices:
+        log.warning("%s", notice)
     try:
         broker = Broker(args.channel, max_backlog_frames=args.max_backlog)
     except ValueError as exc:
@@ -433,12 +440,6 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"hil bus up: {exc.strerror or exc}", file=sys.stderr)
         return 1
-    from hil.timing import realtime_setup
-
-    # The broker relays every frame of the loop: at the services' SCHED_FIFO priority where permitted.
-    setup = realtime_setup(freeze_gc=False)
-    for notice in setup.notices:
-        log.warning("%s", notice)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: broker.stop())
     if getattr(args, "stdin_lifeline", False):

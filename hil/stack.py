@@ -1,6 +1,6 @@
 """`hil up`: the main job. The bus, the controller, the plant and the dashboard, each its own process.
 
-Start order: the bus (vcan0 if present, else the loopback hub, started here), the controller (waits for
+Start order: the bus (vcan0 if present, else the local bus, started here), the controller (waits for
 frames), the plant (time master; runs the default HDLC at once, then again every few seconds unless told
 otherwise), the dashboard. The URL is printed once everything is up. Ctrl-C (or SIGTERM) stops the
 processes this command started, by PID, newest first, and waits for each.

@@ -47,10 +47,10 @@ def test_unknown_backend_rejected():
 
 
 @pytest.mark.skipif(kernel_has_can(), reason="this kernel has CAN")
-def test_socketcan_without_kernel_can_is_a_clear_error_and_auto_picks_the_hub():
+def test_socketcan_without_kernel_can_is_a_clear_error_and_auto_picks_the_local_bus():
     with pytest.raises(BusError, match="no CAN support"):
         open_bus(BusConfig(backend="socketcan"))
-    assert resolve_backend(BusConfig()) == "hub"
+    assert resolve_backend(BusConfig()) == "local"
 
 
 @pytest.mark.parametrize("corruption", ["crc", "dlc", "freeze", "jump", "unknown"])

@@ -14,17 +14,21 @@ monotonic clock of another boot and means nothing here. ``t_ns`` (the stack's ow
 travel as recorded.
 
 **The timeline** is the file's: position 0 is its first message (of any channel) and the duration runs to its
-last one, as ``hil mcap info`` and Foxglove show it.
+last one, as ``hil mcap info`` and Foxglove show it. A seek publishes each state topic's last sample before the
+target at once, so a paused dashboard shows the moment sought. At the end ``run`` publishes a last status
+(``finished``) and returns, and the dashboard's replay marker goes; with ``loop`` it starts again until ``stop``.
 
-**Memory and long files.** Nothing is held beyond one chunk. A session of an hour is about 0.6 GB of MCAP
-(CAN frames dominate: ~2200 of ~2400 messages/s) and 720 000 telemetry messages; kept in memory even as
-MessagePack that would be some 350 MB, and reading the whole file first would take about a minute before the
-first sample. Instead ``RecordingIndex`` walks the file's top-level records once, reading only each record's
-9-byte header and each chunk's time range and skipping over the data (well under a second for an hour): a list
-of (offset, first and last log time) per chunk. The recorder closes a chunk every 0.5 s, so playing decompresses
-one chunk at a time and a seek decompresses the one or two chunks around the target. Channel records live inside
-the chunks: a finished file lists them all again in its summary, which the walk reads; for a file without
-summary (a killed recorder) the chunks a seek jumps over are scanned for their channel records first.
+**Memory and long files.** Nothing is held beyond one chunk. A session of an hour is about 0.6 GB of MCAP and
+8.6 million messages (measured on a session_sim recording: 170 kB and 2400 messages per second, CAN frames
+~2200 of them) of which 720 000 are telemetry; kept in memory even as MessagePack that would be some 350 MB,
+and a full read before the first sample would take from about 15 s (``hil.recording.reader``) to a minute
+(mcap's ``StreamReader``). Instead ``RecordingIndex`` walks the file's top-level records once, reading only each
+record's 9-byte header and each chunk's time range and seeking over the rest (for an hour: some 7200 chunks and
+their message indexes, about 16 records per chunk): a list of (offset, first and last log time) per chunk.
+The recorder closes a chunk every 0.5 s, so playing decompresses one chunk at a time and a seek decompresses the
+one or two chunks around the target. Channel records live inside the chunks: a finished file lists them all
+again in its summary, which the walk reads; for a file without summary (a killed recorder) the chunks a seek
+jumps over are scanned for their channel records first.
 
 A killed recorder's file plays up to its last complete chunk (the walk stops at the first incomplete record, a
 chunk that fails its CRC or does not decompress ends the recording there); a file that is not MCAP at all raises

@@ -96,7 +96,8 @@ def main() -> int:
     from hil.telemetry.session import open_session
 
     # 10 Hz GUI pushes: software WebGL on a shared 2-core machine can fall seconds behind at 25 Hz.
-    up = subprocess.Popen([sys.executable, "-m", "hil_cli", "up", "--no-autostart", "--hub-port", str(HUB_PORT),
+    up = subprocess.Popen([sys.executable, "-m", "hil_cli", "up", "--no-autostart", "--bus", "hub",
+                           "--hub-port", str(HUB_PORT),
                            "--port", str(HTTP_PORT), "--dashboard-hz", "10"], cwd=ROOT, stdout=subprocess.PIPE,
                           stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []

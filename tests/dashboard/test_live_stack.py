@@ -48,7 +48,8 @@ class Up:
         self.http, self.hub = free_port(), free_port()
         # Its own Zenoh port plan, so a stack left running elsewhere on this machine cannot interfere.
         env = dict(os.environ, HIL_ZENOH_BASE_PORT=str(20000 + (os.getpid() % 2000) * 10))
-        self.proc = subprocess.Popen([sys.executable, "-m", "hil_cli", "up", "--hub-port", str(self.hub), "--port",
+        self.proc = subprocess.Popen([sys.executable, "-m", "hil_cli", "up", "--bus", "hub",
+                                      "--hub-port", str(self.hub), "--port",
                                       str(self.http), *extra], cwd=ROOT, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, env=env)
         self.lines = []
