@@ -8,10 +8,18 @@
 * Status: loop period and jitter, telemetry lag, bus load, frame rates, E2E errors, timeouts,
   controller mode, with warnings in colour.
 * Run control over ``hil/plant/run`` and a calibration panel over ``hil/controller/calib/**``.
+* Record panel over ``hil/recorder/control`` and ``hil/recorder/status``: start, stop, marker with a comment,
+  and what the recorder writes (file, size, duration, messages, drops, error), or "no recorder".
+* Replay mode: while a ``hil replay --to dashboard`` publishes ``hil/replay/status``, a red "REPLAY — <file>"
+  banner heads the panel, the same stays fixed at the top of the window over the 3D view, a "REPLAY" label
+  rides above the car and the status line says "not live", so nothing replayed passes for live; a timeline
+  (dragging seeks), Play/Pause and a speed choice drive ``hil/replay/control``. The marker goes when the
+  status stops coming (``dashboard.model.REPLAY_FRESH_S``).
 
 Threads: Zenoh callbacks only queue bytes (``TelemetrySubscriber``); one render thread drains, decodes
 and pushes batched updates inside ``server.atomic()``; calibration and run requests run in viser's
-callback threads or a worker, never on the render thread.
+callback threads or a worker, never on the render thread. Recorder and replay requests go to one control
+worker thread (viser's callback returns at once); a drag on the timeline queues only its latest position.
 """
 
 from __future__ import annotations
@@ -19,9 +27,12 @@ from __future__ import annotations
 import html
 import logging
 import math
+import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import PurePath
 
 import numpy as np
 import viser
@@ -29,19 +40,31 @@ import viser.uplot as vu
 import zenoh
 
 from controller_svc.calibration import CalibrationClient, CalibrationError, CalibrationTimeout
-from dashboard.model import PLOTS, DashboardModel, Finding, assess
+from dashboard.model import PLOTS, DashboardModel, Finding, assess, fmt_bytes, fmt_clock
 from hil.core.types import Strategy, Wheel
 from hil.telemetry import payloads as p
 from hil.telemetry import rpc
 from hil.telemetry.publisher import TelemetrySubscriber
 from hil.telemetry.run import RunClient
-from hil.telemetry.topics import CONTROLLER_STATE, EVENTS, HEALTH, PLANT_STATE
+from hil.telemetry.topics import (
+    CONTROLLER_STATE,
+    EVENTS,
+    HEALTH,
+    PLANT_STATE,
+    RECORDER_CONTROL,
+    RECORDER_STATUS,
+    REPLAY_CONTROL,
+    REPLAY_STATUS,
+)
 from plant_svc.core.manoeuvres import SCENARIOS, Course, get_scenario
 from plant_svc.core.params import VehicleParams
 
 log = logging.getLogger(__name__)
 
 COLOURS = {"ok": "#2b8a3e", "warn": "#e67700", "error": "#c92a2a"}
+REPLAY_COLOUR = "#c2255c"
+REPLAY_SPEEDS = ("0.25", "0.5", "1", "2", "5", "10")
+SEEK_HOLD_S = 1.5  # after a drag on the timeline (a speed choice), the replay's status leaves it alone this long
 WHEEL_RADIUS_M = 0.33
 WHEEL_WIDTH_M = 0.24
 
@@ -86,6 +109,7 @@ class Dashboard:
         plot_points: int = 250,
         scenario: str = "hdlc",
         calib_timeout_s: float = 3.0,
+        control_timeout_s: float = 3.0,
     ) -> None:
         self.server = server
         self.session = session
@@ -94,14 +118,26 @@ class Dashboard:
         self.plot_stride = max(1, int(window_s * 100 / plot_points))
         self.model = DashboardModel(window_s=window_s)
         self.vehicle = VehicleParams()
-        self.calib = CalibrationClient(session, timeout_s=calib_timeout_s)
+        self.calib = CalibrationClient(session, timeout_s=calib_timeout_s, source="dashboard")
         self.run_client = RunClient(session)
         self.subs = {
             "plant": TelemetrySubscriber(session, PLANT_STATE),
             "ctrl": TelemetrySubscriber(session, CONTROLLER_STATE),
             "health": TelemetrySubscriber(session, HEALTH, service="*"),
             "events": TelemetrySubscriber(session, EVENTS, service="*"),
+            "recorder": TelemetrySubscriber(session, RECORDER_STATUS, capacity=64),
+            "replay": TelemetrySubscriber(session, REPLAY_STATUS, capacity=64),
         }
+        self.control_timeout_s = control_timeout_s
+        self._jobs: queue.Queue[Callable[[], None] | None] = queue.Queue()
+        self._control_thread: threading.Thread | None = None
+        self._seek_lock = threading.Lock()
+        self._seek_target: float | None = None  # latest timeline position asked for, not yet sent
+        self._seek_touched = -math.inf           # time.monotonic() of the last drag on the timeline
+        self._speed_touched = -math.inf          # ... and of the last speed choice
+        self._replay_shown: str | None = None    # the file the replay marker shows (None: hidden)
+        self.last_recorder_reply: p.RecorderReply | None = None
+        self.last_replay_reply: p.ReplayReply | None = None
         self.frames = 0
         self.plot_updates = 0
         self.params: dict[str, ParamRow] = {}
@@ -125,6 +161,7 @@ class Dashboard:
     def _build_gui(self, scenario: str) -> None:
         gui = self.server.gui
         gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
+        self._build_replay()
         self.status_html = gui.add_html("<b>waiting for telemetry...</b>")
         tabs = gui.add_tab_group()
         with tabs.add_tab("Plots"):
@@ -146,6 +183,8 @@ class Dashboard:
             self._build_run(scenario)
         with tabs.add_tab("Calibration"):
             self._build_calibration()
+        with tabs.add_tab("Record"):
+            self._build_record()
         self.tabs = tabs
         self.follow = gui.add_checkbox("Camera follows the car", True)
 
@@ -170,6 +209,54 @@ class Dashboard:
         @buttons.on_click
         def _(_event) -> None:
             self.send_run(buttons.value)
+
+    def _build_replay(self) -> None:
+        """The replay marker and timeline, hidden until a replay's status arrives."""
+        gui = self.server.gui
+        self.replay_banner = gui.add_html("", visible=False)
+        self.replay_folder = gui.add_folder("Replay", visible=False)
+        with self.replay_folder:
+            self.replay_timeline = gui.add_slider("Position [s]", min=0.0, max=1.0, step=0.1, initial_value=0.0,
+                                                  hint="drag to seek in the recording")
+            self.replay_buttons = gui.add_button_group("Playback", ("Play", "Pause"))
+            self.replay_speed = gui.add_dropdown("Speed [x]", REPLAY_SPEEDS, initial_value="1")
+            self.replay_reply = gui.add_html("")
+
+        @self.replay_timeline.on_update
+        def _(event) -> None:
+            if event.client is None:  # the dashboard itself moved it to the replay's position
+                return
+            self.seek_replay(float(self.replay_timeline.value))
+
+        @self.replay_buttons.on_click
+        def _(_event) -> None:
+            action = p.ReplayAction.RESUME if self.replay_buttons.value == "Play" else p.ReplayAction.PAUSE
+            self._submit(lambda: self.replay_control(action))
+
+        @self.replay_speed.on_update
+        def _(event) -> None:
+            if event.client is None:
+                return
+            speed = float(self.replay_speed.value)
+            with self._seek_lock:
+                self._speed_touched = time.monotonic()
+            self._submit(lambda: self.replay_control(p.ReplayAction.SPEED, speed=speed))
+
+    def _build_record(self) -> None:
+        gui = self.server.gui
+        self.rec_status = gui.add_html(self._recorder_html(None))
+        self.rec_start = gui.add_button("Start recording", color="red")
+        self.rec_stop = gui.add_button("Stop recording")
+        self.rec_comment = gui.add_text("Marker comment", "")
+        self.rec_marker = gui.add_button("Marker")
+        self.rec_reply = gui.add_html("")
+        self.rec_start.on_click(lambda _e: self._submit(lambda: self.recorder_control(p.RecorderAction.START)))
+        self.rec_stop.on_click(lambda _e: self._submit(lambda: self.recorder_control(p.RecorderAction.STOP)))
+
+        @self.rec_marker.on_click
+        def _(_event) -> None:
+            comment = str(self.rec_comment.value)
+            self._submit(lambda: self.recorder_control(p.RecorderAction.MARKER, comment))
 
     def _build_calibration(self) -> None:
         gui = self.server.gui
@@ -243,6 +330,9 @@ class Dashboard:
             self.wheel_frames.append(wf)
             self.hub_frames.append(hub)
         self.preview = sc.add_icosphere("/preview", radius=0.25, color=(255, 200, 0), position=(0, 0, 0.3))
+        # At the scene root, moved with the car each frame (a label under /car lags the car's transform).
+        self.replay_label = sc.add_label("/replay_label", "REPLAY", position=(0.0, 0.0, 2.5), visible=False,
+                                         font_screen_scale=1.6, anchor="bottom-center")
         self.trail = None
         self._spin = [0.0] * 4
         self._last_spin_t: float | None = None
@@ -295,6 +385,8 @@ class Dashboard:
             self._spin[i] = (self._spin[i] + max(-2.5, min(2.5, st.wheel_speed_radps[w] * dt))) % (2 * math.pi)
             self.hub_frames[i].wxyz = _quat_y(self._spin[i])
         self.preview.position = (st.preview_x_m, st.preview_y_m, 0.3)
+        if self._replay_shown is not None:
+            self.replay_label.position = (st.x_m, st.y_m, 2.5)
 
     def _update_trail(self) -> None:
         pts = self.model.trail
@@ -336,6 +428,10 @@ class Dashboard:
         else:
             worst, head = "ok", f'<div style="color:{COLOURS["ok"]}">● all nominal</div>'
         parts = []
+        rp = self.model.replay(now)
+        if rp is not None:
+            parts.append(f'<b style="color:{REPLAY_COLOUR}">REPLAY of {html.escape(PurePath(rp.path).name)}: '
+                         "not live</b>")
         if st is not None:
             parts.append(f"{html.escape(st.scenario or st.manoeuvre.name)} · {st.plant_mode.name} · "
                          f"v {st.v_x_mps * 3.6:.0f} km/h · progress {st.progress * 100:.0f} % · "
@@ -378,6 +474,10 @@ class Dashboard:
             m.ingest_health(r.payload, r.receive_ns)
         for r in self.subs["events"].drain():
             m.events.append(r.payload)
+        for r in self.subs["recorder"].drain():
+            m.ingest_recorder(r.payload, r.receive_ns)
+        for r in self.subs["replay"].drain():
+            m.ingest_replay(r.payload, r.receive_ns)
         st = m.plant
         with self.server.atomic():
             if st is not None:
@@ -389,6 +489,8 @@ class Dashboard:
             if self.frames % 5 == 0:
                 self._update_trail()
                 self._update_status()
+                self._update_replay()
+                self._update_recorder()
         if m.ctrl is not None and m.ctrl.param_version != self._param_version and self.params:
             self._param_version = m.ctrl.param_version
             self._spawn(self.refresh_params)
@@ -431,11 +533,14 @@ class Dashboard:
         self._thread.start()
         self._calib_thread = threading.Thread(target=self._calib_loop, name="dashboard-calib", daemon=True)
         self._calib_thread.start()
+        self._control_thread = threading.Thread(target=self._control_loop, name="dashboard-control", daemon=True)
+        self._control_thread.start()
         return self
 
     def close(self) -> None:
         self._stop.set()
-        for t in (self._thread, self._calib_thread):
+        self._jobs.put(None)
+        for t in (self._thread, self._calib_thread, self._control_thread):
             if t is not None:
                 t.join(3.0)
         for s in self.subs.values():
@@ -512,6 +617,149 @@ class Dashboard:
                                      f"✖ refused: {html.escape(msg)}</div>")
         for client in self.server.get_clients().values():
             client.add_notification("Calibration refused", msg, color="red", auto_close_seconds=8.0)
+
+    # === recorder and replay control ==================================================================
+    def _submit(self, job: Callable[[], None]) -> None:
+        """Run ``job`` on the control worker (viser's callback thread returns at once)."""
+        self._jobs.put(job)
+
+    def _control_loop(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None or self._stop.is_set():
+                return
+            try:
+                job()
+            except Exception:
+                log.exception("dashboard control request failed")
+
+    def recorder_control(self, action: p.RecorderAction, comment: str = "") -> p.RecorderReply | None:
+        """One request to the recorder; shows its reply (or that none answered) under the buttons."""
+        what = {p.RecorderAction.START: "Start", p.RecorderAction.STOP: "Stop", p.RecorderAction.MARKER: "Marker",
+                p.RecorderAction.STATUS: "Status"}[action]
+        try:
+            reply = rpc.call(self.session, RECORDER_CONTROL,
+                             p.RecorderRequest(timestamp_ns=time.monotonic_ns(), action=action, comment=comment),
+                             timeout_s=self.control_timeout_s)
+        except rpc.RequestTimeout:
+            self.rec_reply.content = (f"<div id='hil-recorder-reply' data-accepted='false' style='color:"
+                                      f"{COLOURS['error']}'>{what}: no recorder answered (is `hil record` "
+                                      "running?)</div>")
+            return None
+        except (rpc.RemoteError, p.PayloadError) as exc:
+            self.rec_reply.content = (f"<div id='hil-recorder-reply' data-accepted='false' style='color:"
+                                      f"{COLOURS['error']}'>{what} refused: {html.escape(str(exc))}</div>")
+            return None
+        self.last_recorder_reply = reply
+        self.model.ingest_recorder(reply.status, time.monotonic_ns())
+        if reply.accepted:
+            text, colour = f"{what}: done" + (f" ({reply.reason})" if reply.reason else ""), COLOURS["ok"]
+        else:
+            text, colour = f"{what} refused: {reply.reason}", COLOURS["error"]
+        self.rec_reply.content = (f"<div id='hil-recorder-reply' data-accepted='{str(reply.accepted).lower()}' "
+                                  f"style='color:{colour}'>{html.escape(text)}</div>")
+        self.rec_status.content = self._recorder_html(reply.status)
+        return reply
+
+    @staticmethod
+    def _recorder_html(st: p.RecorderStatus | None) -> str:
+        if st is None:
+            return (f"<div id='hil-recorder' data-state='none' style='color:{COLOURS['warn']}'>no recorder "
+                    "(start one with <code>hil record --paused</code>)</div>")
+        name = html.escape(PurePath(st.path).name) if st.path else "–"
+        state = "error" if st.error else "recording" if st.recording else "idle"
+        head = (f"<b style='color:{COLOURS['error']}'>● REC</b> {name}" if st.recording
+                else "<b>not recording</b>" + (f" · last file {name}" if st.path else ""))
+        size = f"size {fmt_bytes(st.size_bytes)} · " if st.recording else ""  # a closed file reports 0
+        rows = (f"{size}duration {fmt_clock(st.duration_s)} · {st.messages} messages · drops {st.dropped} · "
+                f"files {st.files} · markers {st.markers}")
+        err = (f"<div style='color:{COLOURS['error']};font-weight:bold'>✖ {html.escape(st.error)}</div>"
+               if st.error else "")
+        return (f"<div id='hil-recorder' data-state='{state}' data-file='{name}' style='font-size:0.85em'>"
+                f"{head}<br>{rows}{err}</div>")
+
+    def _update_recorder(self) -> None:
+        self.rec_status.content = self._recorder_html(self.model.recorder(time.monotonic_ns()))
+
+    def replay_control(self, action: p.ReplayAction, *, position_s: float = 0.0,
+                       speed: float = 1.0) -> p.ReplayReply | None:
+        try:
+            reply = rpc.call(self.session, REPLAY_CONTROL,
+                             p.ReplayRequest(timestamp_ns=time.monotonic_ns(), action=action, position_s=position_s,
+                                             speed=speed), timeout_s=self.control_timeout_s)
+        except (rpc.RequestTimeout, rpc.RemoteError, p.PayloadError) as exc:
+            self.replay_reply.content = f"<span style='color:{COLOURS['error']}'>{html.escape(str(exc))}</span>"
+            return None
+        self.last_replay_reply = reply
+        self.model.ingest_replay(reply.status, time.monotonic_ns())
+        if reply.accepted and not reply.reason:
+            self.replay_reply.content = ""
+        else:
+            colour = COLOURS["warn"] if reply.accepted else COLOURS["error"]
+            text = reply.reason if reply.accepted else f"refused: {reply.reason}"
+            self.replay_reply.content = f"<span style='color:{colour}'>{html.escape(text)}</span>"
+        return reply
+
+    def seek_replay(self, position_s: float) -> None:
+        """Queue a seek; while the timeline is dragged only the latest position is sent."""
+        with self._seek_lock:
+            first = self._seek_target is None
+            self._seek_target = position_s
+            self._seek_touched = time.monotonic()
+        if first:
+            self._submit(self._send_seek)
+
+    def _send_seek(self) -> None:
+        with self._seek_lock:
+            target, self._seek_target = self._seek_target, None
+        if target is not None:
+            self.replay_control(p.ReplayAction.SEEK, position_s=target)
+
+    def _update_replay(self) -> None:
+        rp = self.model.replay(time.monotonic_ns())
+        if rp is None:
+            if self._replay_shown is not None:
+                self._replay_shown = None
+                self.replay_banner.visible = False
+                self.replay_folder.visible = False
+                self.replay_label.visible = False
+                self.replay_banner.content = ""
+            return
+        name = html.escape(PurePath(rp.path).name)
+        state = "finished" if rp.finished else "paused" if rp.paused else f"playing {rp.speed:g}×"
+        where = f"{fmt_clock(rp.position_s)} / {fmt_clock(rp.duration_s)} · {state}"
+        # The panel's block, and the same over the 3D view, fixed at the top of the window.
+        banner = (
+            f'<div id="hil-replay" data-file="{name}" data-paused="{str(rp.paused).lower()}" '
+            f'title="{html.escape(rp.path)}" style="background:{REPLAY_COLOUR};color:white;font-weight:bold;'
+            f'padding:6px 8px;border-radius:4px">'
+            f'<div style="font-size:1.15em">REPLAY — {name}</div>'
+            f'<div style="font-weight:normal;font-size:0.85em">{where} · not live</div></div>'
+            f'<div id="hil-replay-overlay" style="position:fixed;top:10px;left:50%;transform:translateX(-50%);'
+            f"z-index:1000;background:{REPLAY_COLOUR};color:white;font-weight:bold;padding:6px 16px;"
+            f'border-radius:4px;box-shadow:0 2px 6px rgba(0,0,0,0.3);pointer-events:none;white-space:nowrap">'
+            f'REPLAY — {name} <span style="font-weight:normal">· {where}</span></div>')
+        if banner != self.replay_banner.content:  # unchanged while paused: nothing to send
+            self.replay_banner.content = banner
+        if self._replay_shown != rp.path:
+            self._replay_shown = rp.path
+            self.replay_banner.visible = True
+            self.replay_folder.visible = True
+            self.replay_label.visible = True
+        duration = max(math.ceil(rp.duration_s * 10.0) / 10.0, 0.1)  # whole steps of the slider
+        if self.replay_timeline.max != duration:
+            self.replay_timeline.max = duration
+        with self._seek_lock:
+            now = time.monotonic()
+            dragging = self._seek_target is not None or now - self._seek_touched < SEEK_HOLD_S
+            choosing = now - self._speed_touched < SEEK_HOLD_S
+        if not dragging:
+            self.replay_timeline.value = min(max(0.0, round(rp.position_s, 1)), duration)
+        speed = f"{rp.speed:g}"
+        if speed not in self.replay_speed.options:
+            self.replay_speed.options = tuple(sorted({*self.replay_speed.options, speed}, key=float))
+        if not choosing and self.replay_speed.value != speed:
+            self.replay_speed.value = speed
 
     # === run control =================================================================================
     def send_run(self, action_name: str) -> p.RunReply | None:

@@ -4,11 +4,16 @@ The dashboard's GUI thread feeds decoded samples in (``ingest_plant`` / ``ingest
 reads decimated windows out (``window``) at its own frame rate. Plant and controller samples arrive
 separately; each plant sample is stored with the latest controller sample (sample-and-hold), so every
 plot has one shared time axis (the plant's ``t_ns``).
+
+The recorder's and a replay's status (``hil/recorder/status``, ``hil/replay/status``) arrive from the render
+thread and from control replies on a worker thread, so they sit behind a lock. A replay is *active* while its
+status is fresh (``REPLAY_FRESH_S``): the dashboard then marks everything it shows as replayed.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -18,6 +23,8 @@ from hil.core.types import CtrlMode
 from hil.telemetry import payloads as p
 
 DEG = 180.0 / math.pi
+REPLAY_FRESH_S = 1.5    # ReplayStatus comes at 5 Hz: older than this, the replay has stopped
+RECORDER_FRESH_S = 3.0  # RecorderStatus comes at 1 Hz: older than this, no recorder is up
 
 
 class Ch:
@@ -116,6 +123,34 @@ class DashboardModel:
         self.plant_count = 0
         self.ctrl_count = 0
         self._row = np.zeros(Ch.COUNT)
+        self._status_lock = threading.Lock()
+        self._replay: tuple[p.ReplayStatus, int] | None = None      # (status, receive_ns)
+        self._recorder: tuple[p.RecorderStatus, int] | None = None
+
+    # --- recorder and replay status (any thread) ----------------------------------------------------------
+    def ingest_replay(self, msg: p.ReplayStatus, receive_ns: int) -> None:
+        with self._status_lock:
+            self._replay = (msg, receive_ns)
+
+    def ingest_recorder(self, msg: p.RecorderStatus, receive_ns: int) -> None:
+        with self._status_lock:
+            self._recorder = (msg, receive_ns)
+
+    def replay(self, now_ns: int) -> p.ReplayStatus | None:
+        """The replay's last status while a replay runs (fresh within REPLAY_FRESH_S), else None."""
+        with self._status_lock:
+            entry = self._replay
+        if entry is None or now_ns - entry[1] > REPLAY_FRESH_S * 1e9:
+            return None
+        return entry[0]
+
+    def recorder(self, now_ns: int) -> p.RecorderStatus | None:
+        """The recorder's last status while one is up (fresh within RECORDER_FRESH_S), else None."""
+        with self._status_lock:
+            entry = self._recorder
+        if entry is None or now_ns - entry[1] > RECORDER_FRESH_S * 1e9:
+            return None
+        return entry[0]
 
     def ingest_controller(self, msg: p.ControllerState, receive_ns: int) -> None:
         self.ctrl = msg
@@ -166,8 +201,11 @@ def assess(model: DashboardModel, now_ns: int, *, nominal_period_us: float = 10_
     """What is wrong right now, worst first (openpilot's timing acceptance: mean period within 3 %,
     std/period <= 0.35; DESIGN.md §8). Empty when all is well."""
     out: list[Finding] = []
+    replaying = model.replay(now_ns) is not None
     for service, (h, rx_ns) in sorted(model.health.items()):
         age_s = (now_ns - rx_ns) / 1e9
+        if age_s > 3.0 and replaying:
+            continue  # a paused or sought replay: old health is the recording's, not a dead service
         if age_s > 3.0:
             out.append(Finding("error", f"{service}: no health for {age_s:.0f} s"))
             continue
@@ -197,3 +235,22 @@ def assess(model: DashboardModel, now_ns: int, *, nominal_period_us: float = 10_
         out.append(Finding("warn", f"telemetry lag p95 {lag95:.0f} ms"))
     order = {"error": 0, "warn": 1, "ok": 2}
     return sorted(out, key=lambda f: order[f.level])
+
+
+def fmt_bytes(n: int) -> str:
+    for unit, size in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= size:
+            return f"{n / size:.1f} {unit}"
+    return f"{n} B"
+
+
+def fmt_clock(seconds: float) -> str:
+    """m:ss.s (h:mm:ss beyond an hour)."""
+    if not math.isfinite(seconds):
+        return "–"
+    seconds = max(0.0, seconds)
+    if seconds >= 3600:
+        h, rest = divmod(int(seconds), 3600)
+        return f"{h}:{rest // 60:02d}:{rest % 60:02d}"
+    m, sec = divmod(seconds, 60.0)
+    return f"{int(m)}:{sec:04.1f}"
