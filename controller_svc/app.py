@@ -23,7 +23,7 @@ from dataclasses import asdict
 
 from controller_svc.core.controller import Controller
 from controller_svc.core.strategies import strategy_class
-from controller_svc.node import ControllerNode, CycleLog
+from controller_svc.node import COMPUTE_BUDGET_US, ControllerNode, CycleLog
 from controller_svc.params.store import ParameterStore
 from controller_svc.service import ControllerService
 from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
@@ -116,6 +116,7 @@ def run(args) -> int:
 
     timing = collector = None
     if not args.lockstep:
+        node.compute_budget_us = COMPUTE_BUDGET_US
         try:
             _, timing, collector = apply_realtime_arguments(args, "controller")
         except ValueError as exc:

@@ -31,7 +31,7 @@ from hil.core.types import SteerModeRequest
 PLANT_MESSAGES = ("VEH_MOTION_1", "VEH_MOTION_2", "DRIVER_INPUT", "WHEEL_SPEEDS", "STEER_FB", "TORQUE_FB",
                   "PLANT_STATUS")
 CYCLE_NS = 10_000_000
-COMPUTE_BUDGET_US = 5000.0  # half the cycle: a step taking longer is flagged DEADLINE_OVERRUN in its own status
+COMPUTE_BUDGET_US = 5000.0  # real time: half the cycle; a step taking longer is flagged DEADLINE_OVERRUN
 _RAD = math.pi / 180.0
 _DEG = 180.0 / math.pi
 _MODES = SteerModeRequest._value2member_map_
@@ -104,12 +104,16 @@ class CycleLog:
 class ControllerNode:
     def __init__(self, controller: Controller, codec: Codec, store: ParameterStore | None = None, *,
                  perf_ns: Callable[[], int] = time.perf_counter_ns,
-                 on_commit: Callable[[CommitResult, int], None] | None = None):
+                 on_commit: Callable[[CommitResult, int], None] | None = None,
+                 compute_budget_us: float | None = None):
+        """``compute_budget_us``: flag DEADLINE_OVERRUN on a step that took longer (real time only: the flag
+        depends on the wall clock, so lockstep and in-process runs leave it None and stay deterministic)."""
         self.controller = controller
         self.codec = codec
         self.store = store
         self.perf_ns = perf_ns
         self.on_commit = on_commit
+        self.compute_budget_us = compute_budget_us
         self.rx = RxMonitor(codec, PLANT_MESSAGES)
         self._order = [s.name for s in codec.sent_by("CONTROLLER")]
         if self._order[-1] != "CTRL_STATUS":
@@ -193,7 +197,7 @@ class ControllerNode:
         commands, telemetry = self.controller.step(inputs, cycle * CYCLE_NS, valid)
         compute_us = (self.perf_ns() - t0) / 1000.0
         flags |= telemetry.fault_flags
-        if compute_us > COMPUTE_BUDGET_US:
+        if self.compute_budget_us is not None and compute_us > self.compute_budget_us:
             flags |= FaultFlags.DEADLINE_OVERRUN
             self.overruns += 1
         self._cycle = cycle

@@ -14,7 +14,8 @@ with these tolerances:
   identical frames, so anything more is a change of behaviour;
 * exact for the enumerations and flags (Strategy, CtrlMode, FaultFlags, CycleEcho);
 * ParamVersion is compared as the change since the first answer (the replay's store counts its own versions);
-* ComputeTime and the E2E counter and CRC are not compared (timing, and the transmitter's own state).
+* ComputeTime, the DEADLINE_OVERRUN fault bit (a step over its wall-clock budget) and the E2E counter and CRC
+  are not compared (timing, and the transmitter's own state).
 
 The replay is exact when the recording holds the controller's start (`hil up --record`, or `hil record`
 started before the controller); a recording that starts mid-session begins with a controller whose state
@@ -403,6 +404,9 @@ def _compare(codec, recorded, replayed, ctrl_ids):
                 continue
             if fid == status_id:
                 a, b = st_a, st_b
+                timing_bit = int(FaultFlags.DEADLINE_OVERRUN)
+                a["FaultFlags"] = int(a["FaultFlags"]) & ~timing_bit
+                b["FaultFlags"] = int(b["FaultFlags"]) & ~timing_bit
             else:
                 a = decode(fid, rec[fid], decode_choices=False)
                 b = decode(fid, rep_by_id[fid], decode_choices=False)

@@ -259,7 +259,7 @@ class Broker:
         self.dropped = 0
         self._clients: dict[int, _Client] = {}
         self._sel = selectors.DefaultSelector()
-        self._running = False
+        self._running = True   # from the start: a stop() that comes before serve_forever() must hold
         self._next_name = 0
         self._lifeline: int | None = None
         self._listener = self._listen()
@@ -377,7 +377,6 @@ class Broker:
             self.stop()
 
     def serve_forever(self, ready=None) -> None:
-        self._running = True
         if ready is not None:
             ready()
         try:
@@ -432,6 +431,17 @@ def run(args: argparse.Namespace) -> int:
     setup = realtime_setup(freeze_gc=False)
     for notice in setup.notices:
         log.warning("%s", notice)
+    # The handlers come before the socket: a SIGTERM right after it answers must still clean it up.
+    stopping: list = []
+    brokers: list[Broker] = []
+
+    def on_signal(*_):
+        stopping.append(True)
+        for b in brokers:
+            b.stop()
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, on_signal)
     try:
         broker = Broker(args.channel, max_backlog_frames=args.max_backlog)
     except ValueError as exc:
@@ -440,8 +450,9 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"hil bus up: {exc.strerror or exc}", file=sys.stderr)
         return 1
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: broker.stop())
+    brokers.append(broker)
+    if stopping:
+        broker.stop()
     if getattr(args, "stdin_lifeline", False):
         broker.watch_lifeline(sys.stdin.fileno())
     log.info("local CAN bus at %s", broker.path)

@@ -154,3 +154,14 @@ def test_after_a_long_silence_the_first_cycle_back_resynchronises_instead_of_cou
         plant.advance()
     assert ctrl.rx.error_totals()["counter_jump"] == 0
     assert modes == [CtrlMode.DEGRADED] * 4 + [CtrlMode.NORMAL] * 2  # normal on the 5th valid cycle
+
+
+def test_a_step_over_its_compute_budget_is_flagged_only_where_a_budget_is_set():
+    ticks = iter(range(0, 10**12, 7_000_000))  # every clock read 7 ms later: each step "takes" 7 ms
+    for budget, expect in ((5000.0, True), (None, False)):
+        plant = plant_node()
+        ctrl = ControllerNode(Controller(strategy="proposed"), load_codec(), perf_ns=lambda: next(ticks),
+                              compute_budget_us=budget)
+        status = status_of(feed_cycle(ctrl, plant.sensor_frames()))
+        assert bool(FaultFlags(int(status["FaultFlags"])) & FaultFlags.DEADLINE_OVERRUN) is expect
+        assert ctrl.overruns == int(expect)
