@@ -28,7 +28,6 @@ import contextlib
 import json
 import math
 import os
-import random
 import re
 import shutil
 import signal
@@ -62,24 +61,27 @@ class BenchError(RuntimeError):
 
 
 # ---------------------------------------------------------------------------------------------- arguments
-def _duration(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not math.isfinite(v) or not 0 < v <= 86_400:
-        raise argparse.ArgumentTypeError(f"duration {text} s not in (0, 86400]")
-    return v
+def _number(conv, what: str, ok, out_of_range: str):
+    """An argparse type: ``conv(text)``, refused as not ``what`` when it does not parse and with
+    ``out_of_range`` (formatted with ``text`` and ``v``) when ``ok(v)`` is false."""
+    def parse(text: str):
+        try:
+            v = conv(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(out_of_range.format(text=text, v=v))
+        return v
+    return parse
 
 
-def _warmup(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not math.isfinite(v) or not 0 <= v <= 600:
-        raise argparse.ArgumentTypeError(f"warm-up {text} s not in [0, 600]")
-    return v
+_duration = _number(float, "a number of seconds", lambda v: math.isfinite(v) and 0 < v <= 86_400,
+                    "duration {text} s not in (0, 86400]")
+_warmup = _number(float, "a number of seconds", lambda v: math.isfinite(v) and 0 <= v <= 600,
+                  "warm-up {text} s not in [0, 600]")
+_pct = _number(float, "a percentage", lambda v: 0 < v <= 100, "bus load {text} % not in (0, 100]")
+_pings = _number(int, "a whole number", lambda v: 10 <= v <= 100_000, "pings {v} not in [10, 100000]")
+_port = _number(int, "a port", lambda v: 1024 <= v < 65536, "port {v} not in [1024, 65535]")
 
 
 def _bus_list(text: str) -> list[str]:
@@ -104,36 +106,6 @@ def _load_list(text: str) -> list[str]:
         if token not in out:
             out.append(token)
     return out
-
-
-def _pct(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a percentage") from None
-    if not 0 < v <= 100:
-        raise argparse.ArgumentTypeError(f"bus load {text} % not in (0, 100]")
-    return v
-
-
-def _pings(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if not 10 <= v <= 100_000:
-        raise argparse.ArgumentTypeError(f"pings {v} not in [10, 100000]")
-    return v
-
-
-def _port(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a port") from None
-    if not 1024 <= v < 65536:
-        raise argparse.ArgumentTypeError(f"port {v} not in [1024, 65535]")
-    return v
 
 
 VIEWS = {
@@ -279,21 +251,12 @@ def free_port() -> int:
 
 def free_port_range(n: int) -> int:
     """A base port with n free consecutive loopback ports (HIL_ZENOH_BASE_PORT)."""
-    for _ in range(500):
-        base = random.randint(20000, 60000 - n)
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket()
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise BenchError("no free range of loopback ports for Zenoh")
+    from hil.telemetry.session import SessionConfigError, free_base_port
+
+    try:
+        return free_base_port(n)
+    except SessionConfigError:
+        raise BenchError("no free range of loopback ports for Zenoh") from None
 
 
 # ------------------------------------------------------------------------------------------------- progress

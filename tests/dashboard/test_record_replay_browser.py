@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import signal
 import socket
 import subprocess
@@ -32,22 +31,9 @@ ZENOH_ROLES = 4  # plant, controller, dashboard, recorder: the port plan's size
 
 def free_base_port() -> int:
     """A base port whose whole Zenoh plan is free right now (others run tests in parallel)."""
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(20000, 60000 - ZENOH_ROLES)
-        socks = []
-        try:
-            for i in range(ZENOH_ROLES):
-                s = socket.socket()
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
+    from hil.telemetry.session import free_base_port as free
+
+    return free(ZENOH_ROLES)
 
 
 def free_port() -> int:

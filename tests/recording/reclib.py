@@ -26,6 +26,17 @@ def free_port_range(n: int) -> int:
     return free_base_port(n)
 
 
+def wait_for(cond, timeout_s=20.0, what="condition"):
+    """Poll ``cond`` until it returns something true (returned) or ``timeout_s`` passes (fails naming ``what``)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = cond()
+        if value:
+            return value
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.02)
+
+
 class Reader:
     """An independent bus reader (python-can's hil_local interface) that keeps (time, id, data) of every frame."""
 

@@ -17,7 +17,7 @@ from hil.telemetry import payloads as p
 from hil.telemetry import rpc
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.topics import CALIB_LOG, HEALTH, RECORDER_CONTROL
-from tests.recording.reclib import free_port_range, validate_all
+from tests.recording.reclib import free_port_range, validate_all, wait_for
 
 
 @pytest.fixture
@@ -47,12 +47,6 @@ def first_status(session, limit_s=30.0):
             assert time.monotonic() < deadline, "the recorder never answered"
 
 
-def wait_until(pred, what, timeout_s=30.0):
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        assert time.monotonic() < deadline, what
-        time.sleep(0.02)
-
 
 def test_start_stop_marker_and_recorded_telemetry(mesh, tmp_path):
     rec_session, cli = mesh
@@ -78,7 +72,7 @@ def test_start_stop_marker_and_recorded_telemetry(mesh, tmp_path):
         # Telemetry from the mesh and frames from the bus go into the file.
         for i in range(20):
             sender.send(can.Message(arbitration_id=0x7FF, data=bytes([i]), is_extended_id=False))
-        wait_until(lambda: control(cli, p.RecorderAction.STATUS).status.messages >= 20, "frames not recorded")
+        wait_for(lambda: control(cli, p.RecorderAction.STATUS).status.messages >= 20, 30, "frames recorded")
         health = p.Health(timestamp_ns=1, service="plant", window_s=1.0, cycle=5, period_mean_us=10_000.0,
                           period_jitter_us=float("nan"), period_max_us=11_000.0, late_cycles=0, overruns=0,
                           latency_us=float("nan"), bus_load_pct=29.7, frames_rx_per_s=400.0,

@@ -2,9 +2,7 @@
 replay control (pause, resume, seek, speed). Every wait is for a state (a message, a status), never a time."""
 
 import json
-import random
 import shutil
-import socket
 import threading
 import time
 from pathlib import Path
@@ -20,29 +18,16 @@ from hil.telemetry import payloads as p
 from hil.telemetry import rpc
 from hil.telemetry.publisher import TelemetrySubscriber
 from hil.telemetry.session import ROLES, open_session
+from hil.telemetry.session import free_base_port as free_plan
 from hil.telemetry.topics import CALIB_LOG, CONTROLLER_STATE, HEALTH, PLANT_STATE, REPLAY_CONTROL, REPLAY_STATUS
+from tests.recording.reclib import wait_for
 
 CYCLES = 300
 
 
 def free_base_port() -> int:
     """A base port whose whole plan (one port per role) is free right now."""
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(20000, 60000 - len(ROLES))
-        socks = []
-        try:
-            for i in range(len(ROLES)):
-                s = socket.socket()
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
+    return free_plan(len(ROLES))
 
 
 @pytest.fixture(scope="module")
@@ -90,15 +75,6 @@ def mesh(monkeypatch):
     replay.close()
     viewer.close()
 
-
-def wait_for(cond, timeout_s=20.0, what="condition"):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = cond()
-        if value:
-            return value
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.01)
 
 
 class Player:
