@@ -171,17 +171,6 @@ class ControllerReplayReport:
                 "overrides": self.overrides, "notes": self.notes, "signals": [s.as_dict() for s in self.signals]}
 
 
-def _strategy_of(frames, codec) -> str:
-    status_id = codec.spec("CTRL_STATUS").frame_id
-    for _, fid, data in frames:
-        if fid == status_id:
-            try:
-                return Strategy(int(codec.db.decode_message(fid, data, decode_choices=False)["Strategy"])).name.lower()
-            except (KeyError, ValueError):
-                break
-    return "proposed"
-
-
 @dataclass(frozen=True, slots=True)
 class _Answer:
     index: int        # stream position of its first frame
@@ -214,6 +203,11 @@ def _scan_answers(frames, codec) -> tuple[list[_Answer], list[tuple[int, int]]]:
                     answers.append(_Answer(first[0], first[1], None, False, None))
                 first = None
     return answers, statuses
+
+
+def _strategy_of(answers: list[_Answer]) -> str:
+    """The strategy of the first recorded answer ("proposed" if there is none or it is unreadable)."""
+    return answers[0].strategy.name.lower() if answers and answers[0].strategy is not None else "proposed"
 
 
 def _label_deadlines(answers: list[_Answer], statuses: list[tuple[int, int]]) -> list[bool]:
@@ -254,7 +248,8 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
                       overrides: dict[str, float | int] | None = None, params_file: str | None = None
                       ) -> ControllerReplayReport:
     codec = load_codec()
-    recorded_strategy = _strategy_of(session.frames, codec)
+    answers, statuses = _scan_answers(session.frames, codec)
+    recorded_strategy = _strategy_of(answers)
     store = ParameterStore()
     if session.initial_working is not None:
         known = {s.name for s in store.specs()}
@@ -275,14 +270,12 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
     ctrl_ids = {codec.spec(n).frame_id: n for n in CONTROLLER_MESSAGES}
     last_ctrl_id = codec.spec("CTRL_STATUS").frame_id
 
-    # Recorded answers and their unwrapped cycle echo (the cycle a change's log entry names).
     changes = deque(session.changes)
     replayed: list[list[tuple[int, bytes]]] = []
     recorded: list[dict[int, bytes]] = []
     burst: dict[int, bytes] = {}
     deadline_cycles = 0
     applied = 0
-    answers, statuses = _scan_answers(session.frames, codec)
     is_deadline = _label_deadlines(answers, statuses)
     deadline_at = {a.index: i for i, a in enumerate(answers) if is_deadline[i]}
 
@@ -552,7 +545,7 @@ def resimulate(session: Session, *, file: str = "", run: int | None = None, stra
     if not states:
         raise ReplayError("the recording holds no plant states of that run (/hil/plant/state)")
     recorded_strategy = (Strategy(ctrl_states[0]["strategy"]).name.lower() if ctrl_states
-                         else _strategy_of(session.frames, load_codec()))
+                         else _strategy_of(_scan_answers(session.frames, load_codec())[0]))
     defaults = ParameterStore().values()
     params = {}
     if session.initial_working is not None:
