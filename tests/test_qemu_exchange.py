@@ -2,8 +2,9 @@
 
 The kernel here has no CAN, so the exchange runs inside a QEMU guest booted on Debian's kernel with this
 machine's root shared read-only (hil.qemu_vcan). Under TCG the guest is about ten times slower, so the
-10 ms pace is not held there; what this checks is function: every frame arrives, decodes, passes E2E,
-in order, over the kernel's own CAN stack. Skipped without QEMU unless HIL_REQUIRE_QEMU=1 (CI).
+10 ms pace is not held there, and a paced plant overruns the controller's socket buffer whenever the host
+stalls the guest (CI saw 28 of 1000 cycles dropped that way). What this checks is function, so the plant runs
+in lockstep: every frame arrives, decodes, passes E2E, in order, over the kernel's own CAN stack. Skipped without QEMU unless HIL_REQUIRE_QEMU=1 (CI).
 """
 
 import json
@@ -42,7 +43,8 @@ i=0
 until grep -q READY /run/ctrl.out 2>/dev/null; do
   i=$((i+1)); [ $i -lt 1200 ] || {{ echo "controller never ready"; exit 9; }}; sleep 0.1
 done
-{py} -m hil.exchange --role plant --bus socketcan --channel vcan0 --cycles {CYCLES} > /run/plant.out || true
+{py} -m hil.exchange --role plant --bus socketcan --channel vcan0 --cycles {CYCLES} --lockstep \
+    > /run/plant.out || true
 wait $cpid || true
 echo "PLANT_REPORT $(tail -n 1 /run/plant.out)"
 echo "CTRL_REPORT $(tail -n 1 /run/ctrl.out)"
@@ -58,7 +60,7 @@ echo "CTRL_REPORT $(tail -n 1 /run/ctrl.out)"
     plant, ctrl = reports["PLANT_REPORT"], reports["CTRL_REPORT"]
     for r in (plant, ctrl):
         assert r["backend"] == "socketcan"
-        assert r["errors"] == [] and r["clean"], r
+        assert r["errors"] == [] and r["clean"], json.dumps(r, sort_keys=True)
         assert r["cycles_checked"] == CYCLES and r["cycles_sent"] == CYCLES
         assert r["incomplete_cycles"] == 0 and r["misordered"] == 0 and r["value_mismatches"] == 0
         assert not any(r["e2e_errors"].values())
