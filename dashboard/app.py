@@ -40,7 +40,7 @@ import viser.uplot as vu
 import zenoh
 
 from controller_svc.calibration import CalibrationClient, CalibrationError, CalibrationTimeout
-from dashboard.model import PLOTS, DashboardModel, Finding, assess, fmt_bytes, fmt_clock
+from dashboard.model import PLOTS, TIMING_RECENT_S, DashboardModel, Finding, TimingHistory, assess, fmt_bytes, fmt_clock
 from hil.core.types import Strategy, Wheel
 from hil.telemetry import payloads as p
 from hil.telemetry import rpc
@@ -56,6 +56,7 @@ from hil.telemetry.topics import (
     REPLAY_CONTROL,
     REPLAY_STATUS,
 )
+from hil.timing import HIST_EDGES_US
 from plant_svc.core.manoeuvres import SCENARIOS, Course, get_scenario
 from plant_svc.core.params import VehicleParams
 
@@ -179,6 +180,8 @@ class Dashboard:
         with tabs.add_tab("Status"):
             self.health_html = gui.add_html("<i>no health yet</i>")
             self.events_html = gui.add_html("")
+        with tabs.add_tab("Timing"):
+            self._build_timing()
         with tabs.add_tab("Run"):
             self._build_run(scenario)
         with tabs.add_tab("Calibration"):
@@ -187,6 +190,42 @@ class Dashboard:
             self._build_record()
         self.tabs = tabs
         self.follow = gui.add_checkbox("Camera follows the car", True)
+
+    def _build_timing(self) -> None:
+        gui = self.server.gui
+        self.timing_html = gui.add_html("<i>no timing yet: the plant reports it once a second in real time</i>")
+        series = (vu.Series(label="t [s]"),
+                  vu.Series(label="latency p50 [ms]", stroke="#1f77b4", width=1.5),
+                  vu.Series(label="latency p99 [ms]", stroke="#1f77b4", width=1.5, dash=(6, 3)),
+                  vu.Series(label="lateness p50 [ms]", stroke="#d62728", width=1.5),
+                  vu.Series(label="lateness p99 [ms]", stroke="#d62728", width=1.5, dash=(6, 3)))
+        self.timing_plot = gui.add_uplot(
+            data=tuple(np.zeros(0) for _ in series), series=series,
+            title="plant: end-to-end latency and wake-up lateness per 1 s window (t: s before now)",
+            scales={"x": vu.Scale(time=False, auto=True)}, aspect=2.2)
+
+    def _update_timing(self) -> None:
+        plant = self.model.timing.get("plant")
+        if plant is None or plant.last is None:
+            return
+        h = plant.last
+        parts = ['<div id="hil-timing" style="font-size:0.75em">']
+        for kind, title in (("latency", "End-to-end latency: sensor frames out → the controller's answer in"),
+                            ("lateness", "Wake-up lateness of the plant's 10 ms cycle")):
+            p50 = h.latency_us if kind == "latency" else h.lateness_p50_us
+            p99 = h.latency_p99_us if kind == "latency" else h.lateness_p99_us
+            parts.append(_hist_html(kind, title, plant, p50, p99))
+        ctrl = self.model.health.get("controller")
+        if ctrl is not None:
+            c = ctrl[0]
+            parts.append(f'<div id="hil-timing-controller">controller since start: {c.degraded_cycles} degraded, '
+                         f"{c.held_cycles} held, {c.deadline_cycles} deadline, {c.overruns} overrun cycles</div>")
+        parts.append("</div>")
+        self.timing_html.content = "".join(parts)
+        rows = np.array(plant.series, dtype=np.float64)
+        if len(rows) >= 2:
+            t = rows[:, 0] - rows[-1, 0]
+            self.timing_plot.data = (t, *(rows[:, i] / 1000 for i in range(1, 5)))
 
     def _build_run(self, scenario: str) -> None:
         gui = self.server.gui
@@ -491,6 +530,7 @@ class Dashboard:
                 self._update_status()
                 self._update_replay()
                 self._update_recorder()
+                self._update_timing()
         if m.ctrl is not None and m.ctrl.param_version != self._param_version and self.params:
             self._param_version = m.ctrl.param_version
             self._spawn(self.refresh_params)
@@ -776,6 +816,35 @@ class Dashboard:
         self.run_reply.content = (f"<span style='color:{colour}'>{action_name} {html.escape(text)} "
                                   f"(plant {reply.plant_mode.name}, run {reply.run_id})</span>")
         return reply
+
+
+def _us(x: float) -> str:
+    if not math.isfinite(x):
+        return "∞" if x > 0 else "–"
+    return f"{x / 1000:.2f} ms" if x >= 1000 else f"{x:.0f} µs"
+
+
+def _hist_html(kind: str, title: str, history: TimingHistory, p50_us: float, p99_us: float) -> str:
+    """A cyclictest-style histogram as HTML bars: the last minute's counts per bin, and since start."""
+    if not history.measured(kind):
+        return f'<div data-kind="{kind}"><b>{html.escape(title)}</b>: not measured</div>'
+    recent, total = history.recent(kind), history.total[kind]
+    peak = max(max(recent), 1)
+    rows = []
+    for i, (n_recent, n_total) in enumerate(zip(recent, total, strict=True)):
+        lo = HIST_EDGES_US[i]
+        label = f"≥ {_us(lo)}" if i + 1 == len(HIST_EDGES_US) else f"{_us(lo)} – {_us(HIST_EDGES_US[i + 1])}"
+        width = 100.0 * n_recent / peak
+        rows.append(f'<tr data-bin="{i}"><td style="white-space:nowrap">{label}</td>'
+                    f'<td style="width:55%"><div style="background:#1f77b4;height:0.8em;width:{width:.1f}%"></div></td>'
+                    f'<td data-recent="{n_recent}" style="text-align:right">{n_recent}</td>'
+                    f'<td data-total="{n_total}" style="text-align:right">{n_total}</td></tr>')
+    return (f'<div data-kind="{kind}" style="margin-bottom:0.6em"><b>{html.escape(title)}</b><br>'
+            f'last window: p50 <span data-p50>{_us(p50_us)}</span>, p99 <span data-p99>{_us(p99_us)}</span> · '
+            f"last {TIMING_RECENT_S:.0f} s: p99 ≤ {_us(history.bound_us(recent, 0.99))} · "
+            f"since start: p99 ≤ {_us(history.bound_us(total, 0.99))}"
+            '<table style="width:100%;border-collapse:collapse"><tr><th>bin</th><th></th>'
+            f'<th>last {TIMING_RECENT_S:.0f} s</th><th>since start</th></tr>' + "".join(rows) + "</table></div>")
 
 
 def _fmt(x: float, digits: int = 1) -> str:

@@ -21,6 +21,7 @@ import numpy as np
 
 from hil.core.types import CtrlMode
 from hil.telemetry import payloads as p
+from hil.timing import HIST_EDGES_US, hist_quantile_bound_us
 
 DEG = 180.0 / math.pi
 REPLAY_FRESH_S = 1.5    # ReplayStatus comes at 5 Hz: older than this, the replay has stopped
@@ -111,12 +112,66 @@ class LagStats:
         return float(np.percentile(np.fromiter(self.window, float), q)) / 1e6
 
 
+TIMING_RECENT_S = 60.0     # the Timing panel's "last minute" histograms
+TIMING_SERIES_S = 300.0    # ... and how far back its p50 / p99 plot reaches
+
+
+class TimingHistory:
+    """One service's lateness and latency from its 1 Hz health: histograms over the last minute and since the
+    service started (a cycle counter that goes back means it restarted), and the windows' p50 / p99 as series."""
+
+    KINDS = ("lateness", "latency")
+
+    def __init__(self) -> None:
+        self._reset()
+
+    def _reset(self) -> None:
+        self.windows: deque[tuple[int, dict[str, tuple[int, ...]]]] = deque()  # (receive_ns, kind -> counts)
+        self.total = {k: [0] * len(HIST_EDGES_US) for k in self.KINDS}
+        self.series: deque[tuple[float, float, float, float, float]] = deque()  # t_s, lat p50/p99, lateness p50/p99
+        self.last: p.Health | None = None
+        self._cycle = -1
+
+    def add(self, h: p.Health, receive_ns: int) -> None:
+        if h.cycle < self._cycle:
+            self._reset()
+        self.last = h
+        self._cycle = h.cycle
+        hists = {"lateness": h.lateness_hist, "latency": h.latency_hist}
+        for kind, counts in hists.items():
+            if len(counts) == len(HIST_EDGES_US):
+                self.total[kind] = [a + b for a, b in zip(self.total[kind], counts, strict=True)]
+        self.windows.append((receive_ns, hists))
+        while receive_ns - self.windows[0][0] > TIMING_RECENT_S * 1e9:
+            self.windows.popleft()
+        t_s = receive_ns / 1e9
+        self.series.append((t_s, h.latency_us, h.latency_p99_us, h.lateness_p50_us, h.lateness_p99_us))
+        while t_s - self.series[0][0] > TIMING_SERIES_S:
+            self.series.popleft()
+
+    def recent(self, kind: str) -> list[int]:
+        out = [0] * len(HIST_EDGES_US)
+        for _, hists in self.windows:
+            counts = hists[kind]
+            if len(counts) == len(out):
+                out = [a + b for a, b in zip(out, counts, strict=True)]
+        return out
+
+    def measured(self, kind: str) -> bool:
+        return sum(self.total[kind]) > 0
+
+    @staticmethod
+    def bound_us(counts, q: float) -> float:
+        return hist_quantile_bound_us(counts, q)
+
+
 class DashboardModel:
     def __init__(self, *, window_s: float = 10.0, rate_hz: float = 100.0) -> None:
         self.buffer = RollingBuffer(int(window_s * rate_hz), Ch.COUNT)
         self.plant: p.PlantState | None = None
         self.ctrl: p.ControllerState | None = None
         self.health: dict[str, tuple[p.Health, int]] = {}  # service -> (payload, receive_ns)
+        self.timing: dict[str, TimingHistory] = {}
         self.events: deque[p.Event] = deque(maxlen=50)
         self.lag = LagStats()
         self.trail: deque[tuple[float, float]] = deque(maxlen=600)
@@ -186,6 +241,7 @@ class DashboardModel:
 
     def ingest_health(self, msg: p.Health, receive_ns: int) -> None:
         self.health[msg.service] = (msg, receive_ns)
+        self.timing.setdefault(msg.service, TimingHistory()).add(msg, receive_ns)
 
     def window(self, stride: int) -> tuple[np.ndarray, np.ndarray]:
         return self.buffer.ordered(stride)

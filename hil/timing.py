@@ -22,9 +22,11 @@ not permit it.
 
 from __future__ import annotations
 
+import bisect
 import ctypes
 import ctypes.util
 import gc
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -34,7 +36,34 @@ import numpy as np
 
 PLANT_COLUMNS = ("cycle", "deadline_ns", "wake_ns", "tx_ns", "cmd_rx_ns", "apply_step")
 CONTROLLER_COLUMNS = ("cycle", "rx_ns", "start_ns", "end_ns", "tx_ns", "deadline", "mode", "flags")
+# Bins of the lateness and latency histograms in the health topic, µs, log-spaced as one reads a cyclictest
+# histogram: bin i counts [HIST_EDGES_US[i], HIST_EDGES_US[i + 1]); the first also takes anything below 20 µs
+# (an early wake-up), the last anything from 50 ms up (a stall of five cycles).
+HIST_EDGES_US = (0, 20, 50, 100, 200, 500, 1_000, 2_000, 5_000, 10_000, 20_000, 50_000)
 MAX_ROWS = 2_000_000  # ~5.5 h at 100 Hz; beyond that the oldest half is dropped
+
+
+def histogram_us(values_ns) -> tuple[int, ...]:
+    """Counts of ``values_ns`` (ns) in the bins of ``HIST_EDGES_US``."""
+    counts = [0] * len(HIST_EDGES_US)
+    for v in values_ns:
+        counts[max(0, bisect.bisect_right(HIST_EDGES_US, v / 1000) - 1)] += 1
+    return tuple(counts)
+
+
+def hist_quantile_bound_us(counts, q: float) -> float:
+    """An upper bound of the ``q`` quantile (0..1) of a ``histogram_us`` result: the upper edge of the bin that
+    holds it (inf for the last bin, NaN for an empty histogram)."""
+    total = sum(counts)
+    if total == 0:
+        return math.nan
+    rank = max(1, math.ceil(q * total))
+    seen = 0
+    for i, c in enumerate(counts):
+        seen += c
+        if seen >= rank:
+            return float(HIST_EDGES_US[i + 1]) if i + 1 < len(HIST_EDGES_US) else math.inf
+    return math.inf
 
 
 class TimingLog:

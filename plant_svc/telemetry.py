@@ -21,6 +21,7 @@ from hil.telemetry.health import bus_load_pct, period_stats
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.run import check_run_request
 from hil.telemetry.topics import HEALTH, PLANT_STATE, RUN, RUN_INFO, STRATEGY
+from hil.timing import histogram_us
 from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
 from plant_svc.node import PlantNode
 
@@ -169,14 +170,15 @@ class PlantTelemetry:
         self._sent0, self._rx0 = stats.frames_sent, stats.frames_received
 
     def _timing_stats(self) -> dict:
-        """Median and p99 round trip and the wake-up lateness percentiles of the window (then cleared)."""
+        """Median and p99 round trip and wake-up lateness of the window, and their histograms (then cleared)."""
         out = {}
-        for values, keys in ((self.round_trips_ns, ("latency_us", "latency_p99_us")),
-                             (self.lateness_ns, ("lateness_p50_us", "lateness_p99_us"))):
+        for values, keys in ((self.round_trips_ns, ("latency_us", "latency_p99_us", "latency_hist")),
+                             (self.lateness_ns, ("lateness_p50_us", "lateness_p99_us", "lateness_hist"))):
             if values:
                 v = sorted(values)
                 out[keys[0]] = v[len(v) // 2] / 1000
                 out[keys[1]] = v[min(len(v) - 1, int(0.99 * len(v)))] / 1000
+                out[keys[2]] = histogram_us(v)
                 values.clear()
             else:
                 out[keys[0]] = out[keys[1]] = float("nan")

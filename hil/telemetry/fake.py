@@ -27,6 +27,7 @@ from hil.telemetry import rpc
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.run import check_run_request
 from hil.telemetry.topics import CONTROLLER_STATE, HEALTH, PLANT_STATE, RUN
+from hil.timing import histogram_us
 from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
 
 WHEELBASE_M = 3.05
@@ -69,6 +70,7 @@ class FakeStack:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._periods: list[float] = []
+        self._lateness_ns: list[int] = []  # how late this loop woke after each deadline, since the last health
 
     def _reset_state(self) -> None:
         self.t_s = 0.0
@@ -192,13 +194,20 @@ class FakeStack:
         periods = self._periods[-int(self.rate_hz):] or [self.dt_s]
         mean = sum(periods) / len(periods)
         std = math.sqrt(sum((x - mean) ** 2 for x in periods) / len(periods))
+        late = sorted(self._lateness_ns)
+        self._lateness_ns = []
+        timing = {}
+        if late:
+            timing = dict(lateness_p50_us=late[len(late) // 2] / 1000,
+                          lateness_p99_us=late[min(len(late) - 1, int(0.99 * len(late)))] / 1000,
+                          lateness_hist=histogram_us(late))
         for pub in (self.plant_pub, self.ctrl_pub):
             pub.publish(HEALTH, p.Health(
                 timestamp_ns=now, service=pub.service, window_s=1.0, cycle=self.cycle, period_mean_us=mean * 1e6,
                 period_jitter_us=std * 1e6, period_max_us=max(periods) * 1e6,
                 late_cycles=sum(1 for x in periods if x > 1.5 * self.dt_s), overruns=0, latency_us=float("nan"),
                 bus_load_pct=31.0, frames_rx_per_s=800.0, frames_tx_per_s=800.0, e2e_errors=0, timeouts=0,
-                telemetry_dropped=pub.stats.dropped))
+                telemetry_dropped=pub.stats.dropped, **(timing if pub is self.plant_pub else {})))
 
     # --- loop --------------------------------------------------------------------------------------
     def _run(self) -> None:
@@ -207,6 +216,8 @@ class FakeStack:
         last_ns = next_ns
         next_health = next_ns
         while not self._stop.is_set():
+            woke = time.monotonic_ns()
+            self._lateness_ns.append(woke - next_ns)
             self.step()
             now = time.monotonic_ns()
             self._periods.append((now - last_ns) / 1e9)

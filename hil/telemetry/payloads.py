@@ -23,6 +23,7 @@ import msgspec
 from hil.core.types import CtrlMode, Manoeuvre, PlantMode, Strategy
 
 Quad = tuple[float, float, float, float]
+Hist = tuple[int, ...]  # counts per bin of hil.timing.HIST_EDGES_US
 ParamValue = float | int
 
 ZERO4: Quad = (0.0, 0.0, 0.0, 0.0)
@@ -186,6 +187,9 @@ class Health(_Payload):
     deadline_cycles: int = 0   # controller: cycles its deadline timer ran (no plant cycle in time), cumulative
     held_cycles: int = 0       # controller: cycles bridged on held inputs (INPUTS_HELD), cumulative
     degraded_cycles: int = 0   # controller: DEGRADED cycles, cumulative
+    # The window's lateness and latency as counts in the bins of hil.timing.HIST_EDGES_US (empty: not measured).
+    lateness_hist: Hist = ()
+    latency_hist: Hist = ()
 
 
 class Severity(IntEnum):

@@ -3,6 +3,7 @@ apply/refuse through the calibration plane, run control, health warnings."""
 
 import math
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -18,6 +19,7 @@ from hil.core.types import CtrlMode
 from hil.telemetry import payloads as p
 from hil.telemetry.fake import FakeStack
 from hil.telemetry.session import open_session
+from hil.timing import HIST_EDGES_US, histogram_us
 from tests.dashboard.browser_env import require_browser
 from tests.netcheck import listening_addresses, non_loopback
 
@@ -109,6 +111,18 @@ def test_status_shows_health(stack):
     assert 'id="hil-status"' in dash.status_html.content
 
 
+def test_timing_tab_shows_the_plants_lateness_histogram(stack):
+    _, dash, _ = stack
+    wait_for(lambda: "hil-timing" in dash.timing_html.content
+             and "data-total" in dash.timing_html.content, what="timing histogram")
+    content = dash.timing_html.content
+    lateness = content.split('data-kind="lateness"', 1)[1]
+    shown = sum(int(n) for n in re.findall(r'data-total="(\d+)"', lateness))
+    assert shown > 0
+    # The fake has no bus, so no round trip: the panel must say so rather than draw an empty histogram.
+    assert "not measured" in content.split('data-kind="latency"', 1)[1].split("</div>", 1)[0]
+
+
 def test_server_binds_only_loopback(stack):
     _, _, server = stack
     ports = {a[2] for a in listening_addresses([os.getpid()]) if a[2] == server.get_port()}
@@ -166,6 +180,35 @@ def test_assess_flags_what_is_wrong():
     found = assess(m, now)
     assert found[0].level == "error" and "FAULT" in found[0].what
     assert any("lag" in f.what for f in found)
+
+
+def _reference_hist(samples_ns):
+    # Independent of hil.timing's bisect: numpy's histogram over the same edges, below-first and open last bin.
+    edges = np.array([*HIST_EDGES_US, np.inf])
+    us = np.clip(np.asarray(samples_ns, dtype=float) / 1000, 0, None)
+    return np.histogram(us, bins=edges)[0].tolist()
+
+
+def test_timing_history_bins_windows_and_restarts():
+    rng = np.random.default_rng(7)
+    m = DashboardModel()
+    windows = [rng.lognormal(mean=11.0, sigma=1.5, size=100).astype(int) - 5_000 for _ in range(90)]
+    for k, w in enumerate(windows):
+        m.ingest_health(_health(cycle=100 * (k + 1), lateness_hist=histogram_us(w), latency_hist=()),
+                        k * 1_000_000_000)
+    th = m.timing["plant"]
+    assert th.total["lateness"] == _reference_hist(np.concatenate(windows))
+    # "last minute": the windows received within 60 s of the newest one (30 .. 89)
+    assert th.recent("lateness") == _reference_hist(np.concatenate(windows[29:]))
+    assert not th.measured("latency")
+    recent = np.concatenate(windows[29:]) / 1000
+    for q in (0.5, 0.99):
+        bound = th.bound_us(th.recent("lateness"), q)
+        true = np.quantile(recent, q, method="inverted_cdf")
+        lower = max(e for e in HIST_EDGES_US if e <= max(true, 0))
+        assert lower <= max(true, 0) < bound
+    m.ingest_health(_health(cycle=50, lateness_hist=histogram_us([1_000])), 91_000_000_000)  # restarted
+    assert sum(th.total["lateness"]) == 1 and len(th.series) == 1
 
 
 def test_model_converts_units_and_holds_the_controller_sample():
