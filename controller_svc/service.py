@@ -4,7 +4,8 @@ Built from a bus, a clock and a `ControllerNode`. It reacts to each cycle's sens
 PLANT_STATUS closes a cycle, the node steps the controller and the service sends the four answer frames at
 once. In real time it also keeps a deadline timer: when no cycle arrives within `deadline_ms` of the last
 one (a dead or muted plant), it runs a cycle on held inputs flagged INPUT_TIMEOUT and keeps answering every
-10 ms, so the plant and the bus see the controller bridge two cycles and flag DEGRADED on the third. In
+10 ms, so the plant and the bus see the controller bridge two cycles and flag DEGRADED on the third. A wake-up
+that finds several periods gone (this process was stalled) runs one deadline cycle, not one per period. In
 lockstep the plant owns time and the timer is off.
 
 `lock` is held while a cycle is stepped, answered and logged, so another thread (the batch orders of
@@ -31,6 +32,7 @@ CYCLE_NS = 10_000_000
 class ControllerRunStats:
     cycles: int = 0
     deadline_cycles: int = 0
+    deadline_periods_skipped: int = 0  # periods this process slept through itself (no catch-up answers)
     frames_sent: int = 0
     frames_received: int = 0
 
@@ -94,5 +96,11 @@ class ControllerService:
                 with self.lock:
                     self._send(self.node.on_deadline(now), -1, now, deadline=True)
                 self.stats.deadline_cycles += 1
-                next_deadline += CYCLE_NS
+                # Periods this process slept through itself (a stall of the machine, which stalls the plant too)
+                # get no catch-up cycles: a burst of them on waking counted the same silence up to five times,
+                # drove the controller DEGRADED a millisecond before the plant's queued frames arrived, and
+                # answered nobody.
+                missed = (now - next_deadline) // CYCLE_NS
+                self.stats.deadline_periods_skipped += missed
+                next_deadline += (missed + 1) * CYCLE_NS
         return self.stats

@@ -45,7 +45,12 @@ import numpy as np
 from hil import latency as L
 
 BUSES = ("auto", "socketcan", "hub", "local")
-LOADS = ("cpu", "bus")
+LOADS = ("cpu", "bus", "browser")
+CHROMIUM = "/usr/bin/chromium"            # Debian's; run only inside a private network namespace
+CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--enable-unsafe-swiftshader")
+NETNS_ENV = "HIL_BENCH_PRIVATE_NETNS"     # set in the re-executed bench inside `unshare -n`
 INTERVAL_US = 10_000
 FLOOD_IDS = tuple(range(0x700, 0x7E0))     # 0x700-0x7DF: lower priority than every contract ID; not XCP's
 PING_OUT_IDS = (0x120, 0x121, 0x122, 0x123, 0x124, 0x125, 0x12F)   # the plant's IDs, PLANT_STATUS last
@@ -102,7 +107,7 @@ def _load_list(text: str) -> list[str]:
     out = []
     for token in (t.strip() for t in text.split(",")):
         if token not in LOADS:
-            raise argparse.ArgumentTypeError(f"unknown load {token!r}; choose from cpu, bus, cpu,bus")
+            raise argparse.ArgumentTypeError(f"unknown load {token!r}; choose from cpu, bus, browser (comma-separated)")
         if token not in out:
             out.append(token)
     return out
@@ -148,7 +153,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "if vcan0 exists, else the hub), socketcan, hub, local (default auto)")
     p.add_argument("--load", type=_load_list, default=[], metavar="LIST",
                    help="also run under load: cpu (one busy process per core), bus (a frame flood on 0x700-0x7DF "
-                        "from a separate process), or cpu,bus (each alone and both); the unloaded run comes first")
+                        "from a separate process), browser (the dashboard with headless Debian Chromium viewing it; "
+                        "the whole bench then runs in a private network namespace), or a list such as cpu,bus "
+                        "(each alone and all together); the unloaded run comes first")
     p.add_argument("--bus-load-pct", type=_pct, default=50.0, metavar="P",
                    help="--load bus: the flood's worst-case load in %% of 500 kbit/s (default 50)")
     p.add_argument("--reference", choices=["auto", "cyclictest", "python"], default="auto",
@@ -431,7 +438,10 @@ def run_one(spec: RunSpec, index: int, args, out: Path, progress: Progress, refe
     flood_stats = None
     try:
         progress.phase(f"{spec.label}: starting the stack")
-        stack = procs.spawn("stack", [sys.executable, "-m", "hil_cli", "up", "--no-dashboard", *opts,
+        browser_load = "browser" in spec.loads
+        dash_port = free_port()
+        dashboard = ["--port", str(dash_port)] if browser_load else ["--no-dashboard"]
+        stack = procs.spawn("stack", [sys.executable, "-m", "hil_cli", "up", *dashboard, *opts,
                                       "--strategy", args.strategy, "--duration",
                                       f"{args.warmup + args.duration + 300:g}", "--timing-out", str(run_dir),
                                       *(["--no-rt"] if args.no_rt else [])], env=env)
@@ -445,6 +455,12 @@ def run_one(spec: RunSpec, index: int, args, out: Path, progress: Progress, refe
             for h in hogs:
                 if not h.wait_line("READY", 30):
                     raise BenchError("a CPU hog did not start:\n" + h.tail())
+        browser = None
+        if browser_load:
+            progress.phase(f"{spec.label}: attaching headless Chromium to the dashboard")
+            browser = procs.spawn("browser", _worker_argv("browser", "--url", f"http://127.0.0.1:{dash_port}/"))
+            if not browser.wait_line("READY", 120, tick=progress.tick):
+                raise BenchError("the browser did not show the live dashboard:\n" + browser.tail())
         flood = None
         if "bus" in spec.loads:
             progress.phase(f"{spec.label}: starting the bus flood ({args.bus_load_pct:g} %)")
@@ -492,6 +508,10 @@ def run_one(spec: RunSpec, index: int, args, out: Path, progress: Progress, refe
             Processes.stop(flood)
             time.sleep(0.1)
             flood_stats = next((json.loads(x) for x in reversed(flood.lines) if x.startswith("{")), None)
+        if browser is not None:
+            Processes.stop(browser)
+            time.sleep(0.1)
+            info["browser"] = next((json.loads(x) for x in reversed(browser.lines) if x.startswith("{")), None)
         progress.phase(f"{spec.label}: stopping the stack")
         Processes.stop(stack, signal.SIGINT, timeout_s=90)
         time.sleep(0.1)
@@ -609,6 +629,9 @@ def _pp(s: dict, a: str = "p50", b: str = "p99") -> str:
     return f"{_f(s[a])}/{_f(s[b])}"
 
 
+_BROWSER_ROW = ("Browser on the dashboard, rendered frames/s", lambda r: _f((r.get("browser") or {}).get("fps"), 1))
+
+
 def _rows_jitter() -> list:
     R = []
     R.append(("Plant cycle, 10 ms absolute deadlines (ms)", None))
@@ -639,6 +662,7 @@ def _rows_jitter() -> list:
     R.append(("  deadline / held / degraded cycles", lambda r: "/".join(
         str(r["controller"][k]) for k in ("deadline_cycles", "held_cycles", "degraded_cycles"))))
     R.append(("  unanswered plant cycles (late+missing)", lambda r: _f(r["end_to_end"]["unanswered"])))
+    R.append(_BROWSER_ROW)
     return R
 
 
@@ -677,6 +701,7 @@ def _rows_latency() -> list:
     R.append(("  reference lateness p99", lambda r: _f(r["reference"]["lateness_ms"]["p99"])))
     R.append(("  reference stalls / degraded cycles", lambda r: f"{r['reference']['stalls']}/"
               f"{r['controller']['degraded_cycles']}"))
+    R.append(_BROWSER_ROW)
     return R
 
 
@@ -813,6 +838,39 @@ def write_plots(report: dict, out: Path, parts_by_label: dict) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------------------- main
+def browser_missing() -> str | None:
+    """Why a browser cannot be attached here, or None."""
+    if not os.path.exists(CHROMIUM):
+        return f"Debian chromium is not installed ({CHROMIUM}; apt-get install chromium)"
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        return "the playwright package is not installed (pip install playwright; no browser download is needed)"
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return "unshare or ip (util-linux, iproute2) is missing"
+    return None
+
+
+def _rerun_in_private_netns(args, prog: str) -> int:
+    """The same command inside `unshare -n` with only loopback up: Chromium never sees a real network."""
+    why = browser_missing()
+    if why:
+        print(f"{prog}: --load browser: {why}", file=sys.stderr)
+        return 2
+    argv = getattr(args, "argv", None)
+    if argv is None:
+        print(f"{prog}: --load browser needs the command line (run it through `hil bench`)", file=sys.stderr)
+        return 2
+    print(f"{prog}: --load browser: running the bench in a private network namespace", file=sys.stderr, flush=True)
+    inner = [sys.executable, "-m", "hil_cli", *argv]
+    env = dict(os.environ, **{NETNS_ENV: "1"})
+    try:
+        return subprocess.call(["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$@"', "sh", *inner],
+                               env=env)
+    except KeyboardInterrupt:
+        return 130
+
+
 def _interrupt(*_) -> None:
     raise KeyboardInterrupt  # SIGTERM: stop like Ctrl-C, through every finally
 
@@ -825,6 +883,8 @@ def run(args) -> int:
     def resolve(name: str) -> str:
         return resolve_backend(BusConfig(backend=name))
 
+    if "browser" in args.load and os.environ.get(NETNS_ENV) != "1":
+        return _rerun_in_private_netns(args, prog)
     runs = plan_runs(args.bus, args.load, resolve)
     for spec in runs:
         if spec.bus == "socketcan" and not (kernel_has_can() and interface_exists("vcan0")):
@@ -1088,8 +1148,36 @@ def _worker_pyref(a) -> int:
     return 0
 
 
-WORKERS = {"hog": _worker_hog, "flood": _worker_flood, "echo": _worker_echo, "ping": _worker_ping,
-           "pyref": _worker_pyref}
+def _worker_browser(a) -> int:
+    """Headless Chromium on the dashboard's page until stopped; prints READY once live telemetry is drawn, and at
+    the end how often the page rendered (requestAnimationFrame per second), so an idle tab cannot pass for load."""
+    import tempfile
+
+    from playwright.sync_api import sync_playwright
+
+    stop = _stop_flag()
+    with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+        ctx = pw.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True,
+                                                    args=list(CHROMIUM_FLAGS), viewport={"width": 1500, "height": 950})
+        page = ctx.new_page()
+        page.goto(a.url, wait_until="domcontentloaded")
+        page.wait_for_selector("canvas", timeout=90_000)
+        page.wait_for_function("document.querySelector('#hil-status') !== null", timeout=90_000)
+        page.evaluate("window.__hilFrames = 0; (function f() { window.__hilFrames++; requestAnimationFrame(f); })()")
+        t0 = time.monotonic()
+        print("READY", flush=True)
+        while not stop.is_set():
+            page.wait_for_timeout(200)
+        frames = page.evaluate("window.__hilFrames")
+        elapsed = time.monotonic() - t0
+        ctx.close()
+    print(json.dumps({"frames": frames, "seconds": round(elapsed, 3),
+                      "fps": round(frames / elapsed, 2) if elapsed > 0 else 0.0}), flush=True)
+    return 0
+
+
+WORKERS = {"browser": _worker_browser, "hog": _worker_hog, "flood": _worker_flood, "echo": _worker_echo,
+           "ping": _worker_ping, "pyref": _worker_pyref}
 
 
 def worker_main(argv: list[str] | None = None) -> int:
@@ -1102,6 +1190,7 @@ def worker_main(argv: list[str] | None = None) -> int:
     p.add_argument("--n", type=int, default=200)
     p.add_argument("--interval-us", type=int, default=INTERVAL_US)
     p.add_argument("--out")
+    p.add_argument("--url")
     p.add_argument("--no-rt", action="store_true")
     a = p.parse_args(argv)
     return WORKERS[a.worker](a)

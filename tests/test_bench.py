@@ -229,6 +229,8 @@ def test_plan_runs_side_by_side():
 
     labels = [r.label for r in bench.plan_runs(["auto"], ["cpu", "bus"], resolve)]
     assert labels == ["hub", "hub+cpu", "hub+bus", "hub+cpu+bus"]
+    labels = [r.label for r in bench.plan_runs(["local"], ["browser"], resolve)]
+    assert labels == ["local", "local+browser"]
     labels = [r.label for r in bench.plan_runs(["local", "hub", "auto"], [], resolve)]
     assert labels == ["local", "hub"]
 
@@ -334,3 +336,24 @@ def test_a_short_bench_report_is_complete_and_self_consistent(tmp_path):
     assert all(isinstance(c["passed"], bool) for c in run["checks"])
     assert all(run["consistency"].values()), run["consistency"]
     assert math.isclose(run["arbitration"]["under_flood"]["added_by_other_traffic_us"], 540.0)
+
+
+@pytest.mark.slow
+def test_a_bench_with_the_browser_load_attaches_chromium_to_the_dashboard(tmp_path):
+    from tests.dashboard.browser_env import require_browser
+
+    require_browser()
+    out = tmp_path / "bench"
+    proc = subprocess.run([sys.executable, "-m", "hil_cli", "bench", "jitter", "--duration", "3", "--warmup", "1",
+                           "--bus", "local", "--load", "browser", "--pings", "20", "--out", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "private network namespace" in proc.stderr
+    report = json.loads((out / "bench.json").read_text())
+    plain, loaded = report["runs"]
+    assert (plain["label"], loaded["label"]) == ("local", "local+browser")
+    assert "browser" not in plain and all(plain["consistency"].values()) and all(loaded["consistency"].values())
+    # The page was open and drawing for the whole window (warm-up + window at least), not an idle tab.
+    b = loaded["browser"]
+    assert b["seconds"] >= 4.0 and b["frames"] > 0
+    assert "Browser on the dashboard" in proc.stdout

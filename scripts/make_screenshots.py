@@ -1,0 +1,88 @@
+"""The README's screenshots from a live `hil up` on its defaults: docs/dashboard.png (the Plots tab during a run) and
+docs/dashboard_timing.png (the Timing tab). Headless Debian Chromium; everything runs in a private network
+namespace (it re-executes itself under `unshare -n`).
+
+It waits for state, not time: the page must show live telemetry, the status must read "all nominal" and the run
+must be past the lane change (progress >= 55 %) before the first picture; the Timing tab must show histograms
+with counts before the second. If the loop is not healthy within `--timeout`, it writes nothing and says why.
+
+    .venv/bin/python scripts/make_screenshots.py [--out docs] [--timeout 120]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from hil_cli.bench import CHROMIUM, CHROMIUM_FLAGS, NETNS_ENV, Processes, browser_missing, free_port  # noqa: E402
+
+PROGRESS = re.compile(r"progress (\d+) %")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(ROOT / "docs"), help="directory of the PNGs (default docs/)")
+    ap.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for a healthy loop (default 120)")
+    args = ap.parse_args()
+    if os.environ.get(NETNS_ENV) != "1":
+        if why := browser_missing():
+            print(f"make_screenshots: {why}", file=sys.stderr)
+            return 2
+        return subprocess.call(["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$@"', "sh",
+                                sys.executable, *sys.argv], env=dict(os.environ, **{NETNS_ENV: "1"}))
+    from playwright.sync_api import sync_playwright
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    procs = Processes()
+    try:
+        stack = procs.spawn("stack", [sys.executable, "-m", "hil_cli", "up", "--port", str(port)])
+        if not stack.wait_line("Ctrl-C stops", 120):
+            print("hil up did not come up:\n" + stack.tail(), file=sys.stderr)
+            return 3
+        with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+            ctx = pw.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True,
+                                                        args=list(CHROMIUM_FLAGS),
+                                                        viewport={"width": 1500, "height": 950})
+            page = ctx.new_page()
+            page.goto(f"http://127.0.0.1:{port}/", wait_until="domcontentloaded")
+            page.wait_for_selector("#hil-status", timeout=90_000)
+            deadline = time.monotonic() + args.timeout
+            seen = ""
+            while time.monotonic() < deadline:
+                status = page.locator("#hil-status")
+                seen = status.inner_text()
+                m = PROGRESS.search(seen)
+                if status.get_attribute("data-level") == "ok" and "RUNNING" in seen and m and int(m.group(1)) >= 55:
+                    break
+                page.wait_for_timeout(100)
+            else:
+                print(f"no healthy running loop within {args.timeout:g} s; the status said:\n{seen}", file=sys.stderr)
+                return 1
+            page.screenshot(path=str(out / "dashboard.png"))
+            page.get_by_role("tab", name="Timing").click()
+            page.wait_for_function("document.querySelectorAll('#hil-timing td[data-total]').length > 0 && "
+                                   "[...document.querySelectorAll('#hil-timing td[data-total]')]"
+                                   ".some(td => Number(td.dataset.total) > 0)", timeout=60_000)
+            page.wait_for_selector(".uplot canvas", timeout=30_000)
+            page.screenshot(path=str(out / "dashboard_timing.png"))
+            ctx.close()
+        print(f"wrote {out / 'dashboard.png'} and {out / 'dashboard_timing.png'}; status at the first: "
+              f"{' · '.join(seen.splitlines())}")
+        return 0
+    finally:
+        procs.stop_all()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
