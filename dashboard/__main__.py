@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import time
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,6 +42,9 @@ def main(argv: list[str] | None = None) -> int:
     if not loopback and not args.allow_remote:
         print(f"refusing to bind {args.host}: the dashboard is loopback-only unless --allow-remote", file=sys.stderr)
         return 2
+    from hil.proc import stop_on_signals
+
+    stop = stop_on_signals()  # before logging, whose handler keeps the stream it finds
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
     import viser
@@ -65,13 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     dash = Dashboard(server, session, frame_hz=args.frame_hz, window_s=args.window_s, scenario=args.scenario).start()
     print(f"dashboard on http://{args.host}:{server.get_port()}/", flush=True)
     try:
-        if args.duration_s is None:
-            while True:
-                time.sleep(1.0)
-        else:
-            time.sleep(args.duration_s)
-    except KeyboardInterrupt:
-        pass
+        stop.wait(args.duration_s)
     finally:
         dash.close()
         if fake is not None:

@@ -31,6 +31,8 @@ from pathlib import Path
 
 import can
 
+from hil.proc import lifeline_closed
+
 log = logging.getLogger("hil.localbus")
 
 FRAME = struct.Struct("=IB3x8s")   # struct can_frame: can_id | flags, len, __pad, __res0, len8_dlc, data[8]
@@ -362,17 +364,14 @@ class Broker:
             self._sel.modify(client.sock, selectors.EVENT_READ, client)
 
     def watch_lifeline(self, fd: int) -> None:
-        """Stop when `fd` (the starter's pipe) reaches end of file: the process that started us is gone."""
+        """Stop when `fd` (the starter's pipe) reaches end of file: the process that started us is gone.
+        The lifeline of hil.proc, watched in this loop's selector rather than by a thread of its own."""
         os.set_blocking(fd, False)
         self._lifeline = fd
         self._sel.register(fd, selectors.EVENT_READ, "lifeline")
 
     def _check_lifeline(self) -> None:
-        try:
-            data = os.read(self._lifeline, 4096)
-        except BlockingIOError:
-            return
-        if not data:
+        if lifeline_closed(self._lifeline):
             log.info("the starting process is gone; stopping")
             self.stop()
 

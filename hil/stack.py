@@ -2,21 +2,25 @@
 
 Start order: the bus (vcan0 if present, else the local bus, started here), the controller (waits for
 frames), the plant (time master; runs the default HDLC at once, then again every few seconds unless told
-otherwise), the dashboard. The URL is printed once everything is up. Ctrl-C (or SIGTERM) stops the
-processes this command started, by PID, newest first, and waits for each.
+otherwise), the dashboard. The URL is printed once everything is up. Ctrl-C, SIGTERM or SIGHUP (a closed
+terminal) stops the processes this command started, by PID, newest first, and waits for each. Should this
+command itself die (SIGKILL), every process it started follows within seconds: each holds a lifeline pipe
+to it (hil.proc). A closed stdout loses the output, nothing else.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
 
-from hil.bus import BusError, add_bus_arguments, bus_argv, bus_config_from_args, open_bus
+from hil import proc
+from hil.bus import BusError, add_bus_arguments, bus_argv, bus_config_from_args, open_bus, resolve_backend
+from hil.hub import hub_reachable, is_loopback
 
 
 @dataclass
@@ -53,18 +57,39 @@ def _pump(child: Child, echo) -> None:
         echo(child, line.rstrip("\n"))
 
 
-def _wait_for(child: Child, marker: str, timeout_s: float) -> bool:
+class _Stopped(Exception):
+    """A stop signal came while a child was starting."""
+
+
+def _wait_for(child: Child, marker: str, timeout_s: float, stop: threading.Event) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if any(marker in line for line in child.lines):
             return True
         if child.proc.poll() is not None:
             return False
-        time.sleep(0.05)
+        if stop.wait(0.05):
+            raise _Stopped
     return False
 
 
+def _stop(children: list[Child]) -> None:
+    """SIGTERM to all, newest first, then wait for each (SIGKILL after 10 s); then cut the lifelines."""
+    for child in reversed(children):
+        if child.proc.poll() is None:
+            child.proc.send_signal(signal.SIGTERM)
+    for child in reversed(children):
+        try:
+            child.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            child.proc.kill()
+            child.proc.wait(5)
+        with contextlib.suppress(OSError):
+            child.proc.stdin.close()
+
+
 def run(args) -> int:
+    console = proc.Console()
     config = bus_config_from_args(args)
     if args.record:
         try:  # before anything starts: a directory we cannot write is the user's to fix first
@@ -72,104 +97,115 @@ def run(args) -> int:
             if not os.access(args.record, os.W_OK):
                 raise PermissionError(f"{args.record} is not writable")
         except OSError as exc:
-            print(f"hil up: --record {args.record}: {exc.strerror or exc}", file=sys.stderr)
+            console.err(f"hil up: --record {args.record}: {exc.strerror or exc}")
             return 2
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        handle = open_bus(config)
-    except (BusError, ValueError) as exc:
-        print(f"hil up: {exc}", file=sys.stderr)
-        return 2
+    stop = proc.StopEvent()
     children: list[Child] = []
+    hub: list[Child] = []   # the hub, when started here: stopped after the bus is closed
     verbose = os.environ.get("HIL_UP_VERBOSE") == "1"
 
     def echo(child: Child, line: str) -> None:
         if verbose or "Traceback" in line or "Error" in line or line.startswith("dashboard on") \
                 or line.startswith("hil record:"):
-            print(f"[{child.name}] {line}", flush=True)
+            console.say(f"[{child.name}] {line}")
 
-    def spawn(name: str, argv: list[str]) -> Child:
-        proc = subprocess.Popen([sys.executable, *argv], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, text=True, start_new_session=True)
-        child = Child(name, proc)
-        children.append(child)
+    def spawn(name: str, argv: list[str], into: list[Child] = children) -> Child:
+        # Its own session: a Ctrl-C in the terminal reaches this process only, which stops the children in
+        # order. The lifeline (stdin) ends them should this process die without stopping them.
+        child = Child(name, proc.spawn(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                       start_new_session=True))
+        into.append(child)
         threading.Thread(target=_pump, args=(child, echo), daemon=True).start()
         return child
 
-    bus_args = bus_argv(config, handle.backend)
-    rt_args = (["--timing-out", args.timing_out] if args.timing_out else []) + (["--no-rt"] if args.no_rt else [])
+    handle = None
     code = 0
     try:
+        try:
+            if (resolve_backend(config) == "hub" and config.autostart_hub
+                    and not hub_reachable(config.hub_host, config.hub_port)):
+                # Started here rather than by open_bus, so that it holds a lifeline to this process as well.
+                if not is_loopback(config.hub_host):
+                    raise BusError(f"hub host {config.hub_host!r} is not a loopback address")
+                started = spawn("hub", ["hil.hub", "--host", config.hub_host, "--port", str(config.hub_port)],
+                                into=hub)
+                deadline = time.monotonic() + 10
+                while not hub_reachable(config.hub_host, config.hub_port):
+                    if started.proc.poll() is not None or time.monotonic() > deadline:
+                        raise BusError(f"the CAN hub did not start at {config.hub_host}:{config.hub_port}:\n"
+                                       + "\n".join(started.lines[-10:]))
+                    time.sleep(0.02)
+            handle = open_bus(config)
+        except (BusError, ValueError) as exc:
+            console.err(f"hil up: {exc}")
+            code = 2
+            return code
+        bus_args = bus_argv(config, handle.backend)
+        rt_args = (["--timing-out", args.timing_out] if args.timing_out else []) + (["--no-rt"] if args.no_rt
+                                                                                     else [])
         where = (f"hub ws://{config.hub_host}:{config.hub_port}/" if handle.backend == "hub"
                  else f"{handle.backend} {config.channel}")
-        print(f"hil up: bus on {where}{' (started)' if handle.hub else ''}", flush=True)
+        console.say(f"hil up: bus on {where}{' (started)' if handle.hub or hub else ''}")
         recorder = None
         if args.record:
             # First, so the recording holds the controller's start (replay --to controller is then exact).
-            recorder = spawn("recorder", ["-m", "hil_cli", "record", "--out", args.record, "--manoeuvre",
+            recorder = spawn("recorder", ["hil_cli", "record", "--out", args.record, "--manoeuvre",
                                           args.manoeuvre, "--strategy", args.strategy, "--speed", str(args.speed),
                                           "--mu", str(args.mu), *bus_args])
-            if not _wait_for(recorder, "READY", 30):
+            if not _wait_for(recorder, "READY", 30, stop):
                 raise RuntimeError("the recorder did not start:\n" + "\n".join(recorder.lines[-20:]))
             ready = next(line for line in recorder.lines if line.startswith("READY"))
-            print(f"hil up: recording to {ready.removeprefix('READY').strip()}", flush=True)
-        ctrl = spawn("controller", ["-m", "controller_svc", "--strategy", args.strategy, "--telemetry",
+            console.say(f"hil up: recording to {ready.removeprefix('READY').strip()}")
+        ctrl = spawn("controller", ["controller_svc", "--strategy", args.strategy, "--telemetry",
                                     *rt_args, *bus_args])
-        if not _wait_for(ctrl, "READY", 30):
+        if not _wait_for(ctrl, "READY", 30, stop):
             raise RuntimeError("the controller did not start:\n" + "\n".join(ctrl.lines[-20:]))
-        plant_argv = ["-m", "hil_cli", "plant", "serve", "--manoeuvre", args.manoeuvre, "--speed", str(args.speed),
+        plant_argv = ["hil_cli", "plant", "serve", "--manoeuvre", args.manoeuvre, "--speed", str(args.speed),
                       "--mu", str(args.mu), *rt_args, *bus_args]
         if not args.no_autostart:
             plant_argv.append("--autostart")
         if args.once:
             plant_argv.append("--no-loop")
         plant = spawn("plant", plant_argv)
-        if not _wait_for(plant, "READY", 30):
+        if not _wait_for(plant, "READY", 30, stop):
             raise RuntimeError("the plant did not start:\n" + "\n".join(plant.lines[-20:]))
         url = None
         if not args.no_dashboard:
-            dash = spawn("dashboard", ["-m", "dashboard", "--port", str(args.port), "--scenario", args.manoeuvre,
+            dash = spawn("dashboard", ["dashboard", "--port", str(args.port), "--scenario", args.manoeuvre,
                                        "--frame-hz", str(args.dashboard_hz)])
-            if not _wait_for(dash, "dashboard on", 60):
+            if not _wait_for(dash, "dashboard on", 60, stop):
                 raise RuntimeError("the dashboard did not start:\n" + "\n".join(dash.lines[-20:]))
             url = f"http://127.0.0.1:{args.port}/"
-        print(f"hil up: controller pid {ctrl.proc.pid}, plant pid {plant.proc.pid}"
-              + (f", dashboard {url}" if url else ""), flush=True)
-        print(f"hil up: {args.manoeuvre} at {args.speed:g} km/h, mu {args.mu:g}, {args.strategy}"
-              + ("" if args.no_autostart else (", once" if args.once else ", repeating")) + "; Ctrl-C stops",
-              flush=True)
+        console.say(f"hil up: controller pid {ctrl.proc.pid}, plant pid {plant.proc.pid}"
+                    + (f", dashboard {url}" if url else ""))
+        console.say(f"hil up: {args.manoeuvre} at {args.speed:g} km/h, mu {args.mu:g}, {args.strategy}"
+                    + ("" if args.no_autostart else (", once" if args.once else ", repeating")) + "; Ctrl-C stops")
         deadline = None if args.duration is None else time.monotonic() + args.duration
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             if recorder is not None and recorder.proc.poll() is not None:
                 # A recorder that failed must not take the stack down with it: say so and go on.
-                print(f"hil up: the recorder exited with {recorder.proc.returncode}; the stack keeps running:\n"
-                      + "\n".join(recorder.lines[-5:]), file=sys.stderr, flush=True)
+                console.err(f"hil up: the recorder exited with {recorder.proc.returncode}; the stack keeps "
+                            "running:\n" + "\n".join(recorder.lines[-5:]))
                 children.remove(recorder)
                 recorder = None
-            dead = [c for c in children if c.proc.poll() is not None]
+            dead = [c for c in children + hub if c.proc.poll() is not None]
             if dead:
                 c = dead[0]
-                print(f"hil up: {c.name} exited with {c.proc.returncode}:\n" + "\n".join(c.lines[-20:]),
-                      file=sys.stderr)
+                console.err(f"hil up: {c.name} exited with {c.proc.returncode}:\n" + "\n".join(c.lines[-20:]))
                 code = 1
                 break
             stop.wait(0.2)
     except RuntimeError as exc:
-        print(f"hil up: {exc}", file=sys.stderr)
+        console.err(f"hil up: {exc}")
         code = 1
+    except _Stopped:
+        pass
     finally:
-        print("hil up: stopping", flush=True)
-        for child in reversed(children):
-            if child.proc.poll() is None:
-                child.proc.send_signal(signal.SIGTERM)
-        for child in reversed(children):
-            try:
-                child.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                child.proc.kill()
-                child.proc.wait(5)
-        handle.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        if children or handle is not None or hub:
+            console.say("hil up: stopping")
+        _stop(children)
+        if handle is not None:
+            handle.close()
+        _stop(hub)
+        stop.restore()
     return code

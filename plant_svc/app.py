@@ -18,7 +18,8 @@ import numpy as np
 
 from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 from hil.contract import load_codec
-from hil.orders import ArgvParser, argv_of, serve_orders, stop_on_signals
+from hil.orders import ArgvParser, argv_of, serve_orders
+from hil.proc import stop_on_signals
 from hil.run_files import write_run_files
 from hil.timing import add_realtime_arguments, apply_realtime_arguments
 from plant_svc.core.manoeuvres import SCENARIOS, get_scenario

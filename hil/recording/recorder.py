@@ -475,7 +475,7 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     """`hil record`: prints ``READY <file>`` (or ``READY paused``) once it records, a summary line at the end."""
     from hil.bus import BusError, bus_config_from_args, open_bus
-    from hil.orders import stop_on_signals
+    from hil.proc import stop_on_signals  # SIGHUP too, and a closed stdout is no error
 
     try:
         options = WriterOptions(
