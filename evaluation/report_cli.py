@@ -18,13 +18,17 @@ from pathlib import Path
 
 from evaluation.batch import DEFAULT_CACHE_DIR, Batch
 from evaluation.sweeps import SWEEP_NAMES, run_sweep, sweep_specs
+from hil import argtypes as at
 
 
 def _common(p: argparse.ArgumentParser, default_out: str) -> None:
-    p.add_argument("--out", default=default_out, help=f"output folder (default {default_out})")
-    p.add_argument("--workers", type=int, default=2, help="parallel worker processes (spawn; default 2)")
-    p.add_argument("--seed", type=int, default=0, help="noise seed for every run (default 0)")
-    p.add_argument("--cache-dir", default=str(DEFAULT_CACHE_DIR), help="run cache (default .cache/hil-runs)")
+    p.add_argument("--out", default=default_out, type=at.output_dir, help=f"output folder (default {default_out})")
+    p.add_argument("--workers", type=at.number(int, lo=1, hi=64), default=2, metavar="N",
+                   help="parallel worker processes (spawn; default 2)")
+    p.add_argument("--seed", type=at.number(int, lo=0, hi=2**32 - 1), default=0, metavar="S",
+                   help="noise seed for every run (default 0)")
+    p.add_argument("--cache-dir", default=str(DEFAULT_CACHE_DIR), type=at.output_dir,
+                   help="run cache (default .cache/hil-runs)")
     p.add_argument("--no-cache", action="store_true", help="run everything again, store nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -75,7 +79,13 @@ def _parse_axes(items: list[str]) -> dict[str, tuple[float, ...]]:
         name, sep, values = item.partition("=")
         if not sep:
             raise ValueError(f"--axis wants NAME=v1,v2,..., got {item!r}")
-        out[name.strip()] = tuple(float(v) for v in values.split(",") if v.strip())
+        try:
+            vals = tuple(float(v) for v in values.split(",") if v.strip())
+        except ValueError:
+            raise ValueError(f"--axis {item!r}: the values must be numbers, comma-separated") from None
+        if not vals:
+            raise ValueError(f"--axis {item!r}: no values")
+        out[name.strip()] = vals
     return out
 
 
@@ -93,7 +103,13 @@ def run_report(args) -> int:
 def run_sweeps(args) -> int:
     from evaluation.report import sweep_section
 
-    specs = sweep_specs(args.grid, _parse_axes(args.axis))
+    overrides = _parse_axes(args.axis)
+    specs = sweep_specs(args.grid, overrides)
+    used = {a.name for n in args.names for a in (specs[n].x, specs[n].y)}
+    unused = [k for k in overrides if k.removesuffix("_wide") not in used]
+    if unused:
+        raise ValueError(f"--axis {', '.join(unused)}: not an axis of {', '.join(args.names)} (their axes: "
+                         f"{', '.join(sorted(used))})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

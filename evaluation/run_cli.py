@@ -12,6 +12,7 @@ import numpy as np
 
 from controller_svc.app import STRATEGIES
 from evaluation.runner import RunConfig, RunResult, run_in_process
+from hil import argtypes
 from hil.bus import BusError, add_bus_arguments, bus_config_from_args
 from plant_svc.app import add_run_arguments
 
@@ -24,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--in-process", action="store_true", help="no processes, no bus: the same codec in one loop")
     mode.add_argument("--realtime", action="store_true", help="the service pair in real time (default lockstep)")
-    parser.add_argument("--out", metavar="NPZ", help="save the plant and controller logs")
+    parser.add_argument("--out", metavar="NPZ", type=argtypes.output_path, help="save the plant and controller logs")
     add_bus_arguments(parser)
 
 
@@ -49,7 +50,10 @@ def run(args) -> int:
             name, sep, value = item.partition("=")
             if not sep:
                 raise ValueError(f"--param wants NAME=VALUE, got {item!r}")
-            params.append((name.strip(), float(value)))
+            try:
+                params.append((name.strip(), float(value)))
+            except ValueError:
+                raise ValueError(f"--param {item!r}: {value!r} is not a number") from None
         config = RunConfig(manoeuvre=args.manoeuvre, speed_kmh=args.speed, mu=args.mu, mu_est_bias=args.mu_bias,
                            strategy=args.strategy, seed=args.seed, noise=not args.no_noise, mass_kg=args.mass,
                            controller_params=tuple(params))

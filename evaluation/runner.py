@@ -25,6 +25,8 @@ from plant_svc.node import PlantNode
 
 STRATEGIES = ("passive", "proposed", "dyn", "mpc")
 
+MU_HAT_MAX = 1.2  # the DBC's RoadMuEst range is [0, 1.2]
+
 
 @dataclass(frozen=True, kw_only=True)
 class RunConfig:
@@ -49,6 +51,12 @@ class RunConfig:
             raise ValueError(f"speed_kmh {self.speed_kmh} not in (0, 250]")
         if self.mu is not None and not 0 < self.mu <= 1.2:
             raise ValueError(f"mu {self.mu} not in (0, 1.2]")
+        mu_hat = (self.scenario.mu if self.mu is None else self.mu) + self.mu_est_bias
+        if not 0 <= mu_hat <= MU_HAT_MAX:  # what the DBC's RoadMuEst can carry; beyond, the codec would clip it
+            raise ValueError(f"mu-hat = mu + bias = {mu_hat:g} is outside the range RoadMuEst carries, "
+                             f"[0, {MU_HAT_MAX:g}]")
+        if self.controller_params:  # refused here, before any process starts, with the store's own message
+            parameter_store(self)
 
     def key(self) -> str:
         blob = json.dumps(asdict(self), sort_keys=True, default=str).encode()
@@ -84,13 +92,19 @@ def make_plant(config: RunConfig) -> Plant:
     return Plant(params, config.scenario, seed=config.seed)
 
 
-def make_controller(config: RunConfig) -> tuple[Controller, ParameterStore]:
+def parameter_store(config: RunConfig) -> ParameterStore:
+    """A store with the run's overrides committed; a refused one raises ValueError with the store's reason."""
     store = ParameterStore()
     for name, value in config.controller_params:
         store.stage(name, value)
     result = store.commit()
     if result.error:
         raise ValueError(f"controller parameters refused: {result.error}")
+    return store
+
+
+def make_controller(config: RunConfig) -> tuple[Controller, ParameterStore]:
+    store = parameter_store(config)
     return Controller(store.snapshot(), config.strategy), store
 
 

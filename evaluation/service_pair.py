@@ -145,7 +145,7 @@ class _Service:
             if reply.get("id") == order["id"]:
                 break
         if "error" in reply:
-            raise ServiceError(f"the {self.name} refused {order}: {reply['error']}")
+            raise ServiceError(f"the {self.name} refused the run: {reply['error']}")
         return reply
 
     def close(self, timeout_s: float = 10.0) -> None:

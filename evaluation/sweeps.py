@@ -150,6 +150,9 @@ def sweep_specs(grid: str = "quick", overrides: dict[str, tuple[float, ...]] | N
     """The paper's sweeps on the named grid; `overrides` replaces the values of any axis by name."""
     if grid not in GRIDS:
         raise ValueError(f"unknown grid {grid!r}; choose from {', '.join(GRIDS)}")
+    unknown = sorted(set(overrides or {}) - set(GRIDS[grid]))
+    if unknown:
+        raise ValueError(f"unknown sweep axis {', '.join(unknown)}; the axes are {', '.join(sorted(GRIDS[grid]))}")
     g = {**GRIDS[grid], **(overrides or {})}
 
     def ax(name: str, key: str | None = None) -> Axis:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import can
 
-from hil import localbus
+from hil import argtypes, localbus
 from hil.hub import DEFAULT_HOST, DEFAULT_PORT, hub_reachable, hub_url, is_loopback
 
 
@@ -229,13 +229,15 @@ def add_bus_arguments(parser) -> None:
     """The bus options every command that touches the bus takes."""
     parser.add_argument("--bus", default="auto", choices=["auto", *BACKENDS],
                         help="bus backend (default auto: socketcan if the interface exists, else the local bus)")
-    parser.add_argument("--channel", default="vcan0",
+    parser.add_argument("--channel", default="vcan0", type=argtypes.channel_name,
                         help="socketcan interface, local bus name or socket path, or virtual channel (default vcan0)")
     parser.add_argument("--hub-host", default=DEFAULT_HOST, help=f"hub address (default {DEFAULT_HOST})")
-    parser.add_argument("--hub-port", type=int, default=DEFAULT_PORT, help=f"hub port (default {DEFAULT_PORT})")
+    parser.add_argument("--hub-port", type=argtypes.port, default=DEFAULT_PORT,
+                        help=f"hub port (default {DEFAULT_PORT})")
     parser.add_argument("--no-autostart-hub", action="store_true",
                         help="fail instead of starting a hub or local broker when none answers")
-    parser.add_argument("--receive-spin-us", type=int, default=0, metavar="US",
+    parser.add_argument("--receive-spin-us", type=argtypes.number(int, lo=0, hi=10_000, unit="us"), default=0,
+                        metavar="US",
                         help="local bus: poll this long before blocking in a receive, which keeps a lockstep "
                              "peer's CPU awake between answers at the cost of a busy core (default 0)")
 

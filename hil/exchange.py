@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, field
 
 import can
 
+from hil import argtypes
 from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 from hil.clock import MonotonicClock, RateKeeper
 from hil.contract import load_codec
@@ -218,12 +219,13 @@ def run_controller(bus: can.BusABC, codec: Codec, *, cycles: int, idle_timeout_s
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--role", required=True, choices=["plant", "controller"], help="which side to speak as")
-    parser.add_argument("--cycles", type=int, default=1000, help="cycles of 10 ms to exchange (default 1000)")
+    parser.add_argument("--cycles", type=argtypes.count, default=1000, metavar="N",
+                        help="cycles of 10 ms to exchange (default 1000)")
     parser.add_argument("--lockstep", action="store_true",
                         help="plant waits for each answer instead of pacing at 10 ms (for slow guests)")
-    parser.add_argument("--idle-timeout", type=float, default=10.0,
+    parser.add_argument("--idle-timeout", type=argtypes.seconds, default=10.0, metavar="S",
                         help="controller gives up after this many seconds without a frame (default 10)")
-    parser.add_argument("--json", metavar="PATH", help="also write the summary to PATH")
+    parser.add_argument("--json", metavar="PATH", type=argtypes.output_path, help="also write the summary to PATH")
     add_bus_arguments(parser)
 
 

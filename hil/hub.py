@@ -18,6 +18,8 @@ import socket
 import sys
 import threading
 
+from hil import argtypes
+
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 54701
 
@@ -78,7 +80,7 @@ def serve(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: b
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default=DEFAULT_HOST, help=f"address to listen on (default {DEFAULT_HOST})")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"TCP port (default {DEFAULT_PORT})")
+    parser.add_argument("--port", type=argtypes.port, default=DEFAULT_PORT, help=f"TCP port (default {DEFAULT_PORT})")
     parser.add_argument("--allow-remote", action="store_true",
                         help="allow a non-loopback --host (the hub has no authentication)")
 

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import can
 
+from hil import argtypes
 from hil.proc import lifeline_closed
 
 log = logging.getLogger("hil.localbus")
@@ -411,10 +412,10 @@ class Broker:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--channel", default="vcan0",
+    parser.add_argument("--channel", default="vcan0", type=argtypes.channel_name,
                         help="local bus: name (socket in $XDG_RUNTIME_DIR/hil or /tmp/hil-UID) or a socket path "
                              "(default vcan0)")
-    parser.add_argument("--max-backlog", type=int, default=DEFAULT_MAX_BACKLOG_FRAMES, metavar="FRAMES",
+    parser.add_argument("--max-backlog", type=argtypes.count, default=DEFAULT_MAX_BACKLOG_FRAMES, metavar="FRAMES",
                         help=f"local bus: frames held for a slow reader before its frames drop "
                              f"(default {DEFAULT_MAX_BACKLOG_FRAMES})")
     parser.add_argument("--stdin-lifeline", action="store_true",

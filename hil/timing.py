@@ -185,13 +185,17 @@ class IdleCollector:
 
 def add_realtime_arguments(parser) -> None:
     """The real-time options of a service (`hil plant serve`, `hil controller run`, `hil up`)."""
-    parser.add_argument("--timing-out", metavar="DIR", help="write the per-cycle stage timestamps here at exit "
-                        "(timing_<role>.npz, for hil bench)")
-    parser.add_argument("--rt-priority", type=int, default=DEFAULT_FIFO_PRIORITY, metavar="P",
+    from hil import argtypes
+
+    parser.add_argument("--timing-out", metavar="DIR", type=argtypes.output_dir,
+                        help="write the per-cycle stage timestamps here at exit (timing_<role>.npz, for hil bench)")
+    parser.add_argument("--rt-priority", type=argtypes.number(int, lo=1, hi=98), default=DEFAULT_FIFO_PRIORITY,
+                        metavar="P",
                         help=f"real time: SCHED_FIFO priority 1-98 where permitted (default {DEFAULT_FIFO_PRIORITY})")
     parser.add_argument("--no-rt", action="store_true",
                         help="real time: no SCHED_FIFO, mlockall or gc freeze (the plain scheduler)")
-    parser.add_argument("--cpu", type=int, metavar="N", help="real time: pin the service to CPU N")
+    parser.add_argument("--cpu", type=argtypes.number(int, lo=0, hi=(os.cpu_count() or 1) - 1), metavar="N",
+                        help="real time: pin the service to CPU N")
 
 
 def apply_realtime_arguments(args, role: str) -> tuple[RealtimeSetup | None, TimingLog | None, IdleCollector | None]:

@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil import argtypes
 from hil import latency as L
 
 BUSES = ("auto", "socketcan", "hub", "local")
@@ -163,7 +164,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "installed (default auto)")
     p.add_argument("--pings", type=_pings, default=200, metavar="N",
                    help="bare transport round trips per burst shape, one per 10 ms (default 200)")
-    p.add_argument("--out", metavar="DIR", help="output directory (default out/bench/<timestamp>)")
+    p.add_argument("--out", metavar="DIR", type=argtypes.output_dir,
+                   help="output directory (default out/bench/<timestamp>)")
     p.add_argument("--check", action="store_true", help="exit 1 when a threshold fails (see below), printing which")
     p.add_argument("--channel", metavar="NAME",
                    help="local bus: channel name prefix of the private buses (default bench-<pid>)")

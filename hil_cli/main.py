@@ -7,6 +7,7 @@ import json
 import sys
 import time
 
+from hil import argtypes as at
 from hil import exchange, hub, localbus
 from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 
@@ -87,13 +88,16 @@ def _cmd_bus_dump(args) -> int:
     except (BusError, ValueError) as exc:
         print(f"hil bus dump: {exc}", file=sys.stderr)
         return 2
+    from hil.proc import stop_on_signals
+
     name = "hub0" if handle.backend == "hub" else args.channel if "/" not in args.channel else "local0"
     end = None if args.duration is None else time.monotonic() + args.duration
     count = 0
     out = sys.stdout
+    stop = stop_on_signals()  # SIGTERM and SIGHUP end the loop like Ctrl-C: what was received is written out
     try:
         with handle:
-            while end is None or time.monotonic() < end:
+            while not stop.is_set() and (end is None or time.monotonic() < end):
                 msg = handle.bus.recv(0.1)
                 if msg is None:
                     continue
@@ -105,6 +109,8 @@ def _cmd_bus_dump(args) -> int:
         pass
     except BrokenPipeError:
         return 0
+    finally:
+        stop.restore()
     out.flush()
     return 0
 
@@ -122,7 +128,7 @@ def _cmd_exchange(args) -> int:
 
 
 def _cmd_up(args) -> int:
-    from hil import stack
+    from hil_cli import stack
 
     return stack.run(args)
 
@@ -151,15 +157,25 @@ def _run_app():
     return run_cli
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("hil4ws")
+    except PackageNotFoundError:
+        return "(not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hil", description="Real-time HIL system for 4WS-4WD vehicles.")
+    parser.add_argument("--version", action="version", version=f"hil {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     up = sub.add_parser("up", help="start the whole stack and run the main job",
                         description="Start the bus (vcan0 if present, else the loopback hub), the controller, the "
                                     "plant and the dashboard, and run the default HDLC (90 km/h, mu 0.85, "
                                     "proposed) at once and in a loop. Ctrl-C stops everything.")
-    from hil import stack
+    from hil_cli import stack
 
     stack.add_arguments(up)
     up.set_defaults(func=_cmd_up)
@@ -179,25 +195,26 @@ def build_parser() -> argparse.ArgumentParser:
 
     b_mon = bsub.add_parser("monitor", help="live table of frames, rates, signals and E2E errors",
                             description="Show a live table of the frames on the bus (like cantools monitor).")
-    b_mon.add_argument("--duration", type=float, help="stop after this many seconds")
+    b_mon.add_argument("--duration", type=at.seconds, metavar="S", help="stop after this many seconds")
     b_mon.add_argument("--once", action="store_true", help="collect for --duration (default 2 s), print once")
     add_bus_arguments(b_mon)
     b_mon.set_defaults(func=_cmd_bus_monitor)
 
     b_load = bsub.add_parser("load", help="worst-case bus load of the contract at 500 kbit/s",
                              description="Compute the worst-case bus load of the DBC's cyclic message set.")
-    b_load.add_argument("--bitrate", type=int, default=500_000, help="bit rate in bit/s (default 500000)")
-    b_load.add_argument("--budget", type=float, default=35.0, help="budget in percent (default 35); "
-                        "exit code 3 when the total exceeds it")
+    b_load.add_argument("--bitrate", type=at.number(int, lo=10_000, hi=1_000_000, unit="bit/s"), default=500_000,
+                        metavar="BPS", help="bit rate of classic CAN in bit/s, 10000..1000000 (default 500000)")
+    b_load.add_argument("--budget", type=at.percent, default=35.0, metavar="PCT",
+                        help="budget in percent (default 35); exit code 3 when the total exceeds it")
     b_load.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    b_load.add_argument("--measure", type=float, metavar="S", help="also measure the bus for S seconds")
+    b_load.add_argument("--measure", type=at.seconds, metavar="S", help="also measure the bus for S seconds")
     add_bus_arguments(b_load)
     b_load.set_defaults(func=_cmd_bus_load)
 
     b_dump = bsub.add_parser("dump", help="print frames in candump -L format",
                              description="Print received frames in candump's -L log format.")
-    b_dump.add_argument("--duration", type=float, help="stop after this many seconds")
-    b_dump.add_argument("--count", type=int, help="stop after this many frames")
+    b_dump.add_argument("--duration", type=at.seconds, metavar="S", help="stop after this many seconds")
+    b_dump.add_argument("--count", type=at.count, metavar="N", help="stop after this many frames")
     add_bus_arguments(b_dump)
     b_dump.set_defaults(func=_cmd_bus_dump)
 
@@ -280,6 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
                         description=exchange.__doc__.splitlines()[0])
     exchange.add_arguments(ex)
     ex.set_defaults(func=_cmd_exchange)
+
     return parser
 
 

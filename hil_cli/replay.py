@@ -15,6 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from hil import argtypes
 from hil.bus import add_bus_arguments
 
 
@@ -40,11 +41,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--paused", action="store_true", help="dashboard: start paused (Play on the timeline)")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="controller/resimulate: override a parameter (repeatable)")
-    parser.add_argument("--params-file", metavar="JSON", help="controller/resimulate: a parameter set to use instead")
+    parser.add_argument("--params-file", metavar="JSON", type=argtypes.input_file,
+                        help="controller/resimulate: a parameter set to use instead")
     parser.add_argument("--strategy", choices=["proposed", "dyn", "mpc", "passive"],
                         help="controller/resimulate: another strategy than the recorded one")
-    parser.add_argument("--run", type=int, metavar="N", help="resimulate: which recorded run (default the first)")
-    parser.add_argument("--report", metavar="DIR", help="controller/resimulate: write the report (JSON, PNG) here")
+    parser.add_argument("--run", type=argtypes.number(int, lo=0, hi=10**9), metavar="N",
+                        help="resimulate: which recorded run (default the first)")
+    parser.add_argument("--report", metavar="DIR", type=argtypes.output_dir,
+                        help="controller/resimulate: write the report (JSON, PNG) here")
     parser.add_argument("--zenoh-config", metavar="JSON5", help="dashboard: Zenoh config (default: loopback plan)")
     add_bus_arguments(parser)
 

@@ -16,6 +16,7 @@ from dataclasses import asdict
 
 import numpy as np
 
+from hil import argtypes
 from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 from hil.contract import load_codec
 from hil.orders import ArgvParser, argv_of, serve_orders
@@ -26,16 +27,22 @@ from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
 from plant_svc.node import PlantNode, PlantNodeConfig
 from plant_svc.service import PlantService
 
+_MU = argtypes.number(float, lo=0, hi=1.2, lo_open=True)
+_SEED = argtypes.number(int, lo=0, hi=2**32 - 1)
+
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """Manoeuvre options shared by `hil plant run` and `hil run`."""
     parser.add_argument("--manoeuvre", default="hdlc", choices=sorted(SCENARIOS),
                         help="manoeuvre (default hdlc = ISO 3888-1)")
-    parser.add_argument("--speed", type=float, metavar="KMH", help="entry speed in km/h (default: the scenario's)")
-    parser.add_argument("--mu", type=float, help="road adhesion (default: the scenario's)")
-    parser.add_argument("--mu-bias", type=float, default=0.0, help="mu-hat = mu + bias (default 0)")
-    parser.add_argument("--mass", type=float, metavar="KG", help="plant vehicle mass (default 1830)")
-    parser.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    parser.add_argument("--speed", type=argtypes.kmh, metavar="KMH",
+                        help="entry speed in km/h, (0, 250] (default: the scenario's)")
+    parser.add_argument("--mu", type=_MU, metavar="MU", help="road adhesion, (0, 1.2] (default: the scenario's)")
+    parser.add_argument("--mu-bias", type=argtypes.number(float, lo=-1.2, hi=1.2), default=0.0, metavar="B",
+                        help="mu-hat = mu + bias, which must stay within [0, 1.2] (default 0)")
+    parser.add_argument("--mass", type=argtypes.number(float, lo=500, hi=5000, unit="kg"), metavar="KG",
+                        help="plant vehicle mass, 500..5000 kg (default 1830)")
+    parser.add_argument("--seed", type=_SEED, default=0, metavar="S", help="noise seed (default 0)")
     parser.add_argument("--no-noise", action="store_true", help="noise-free sensors")
 
 
@@ -46,12 +53,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", action="store_true",
                         help="with --lockstep: stay up and run the manoeuvres ordered as JSON lines on stdin "
                              "(see module doc)")
-    parser.add_argument("--cycles", type=int, help="stop after this many cycles")
-    parser.add_argument("--command-timeout", type=int, default=3, metavar="CYCLES",
+    parser.add_argument("--cycles", type=argtypes.count, metavar="N", help="stop after this many cycles")
+    parser.add_argument("--command-timeout", type=argtypes.number(int, lo=1, hi=1000), default=3, metavar="CYCLES",
                         help="hold the last command this many cycles, then go safe (default 3)")
     parser.add_argument("--mute", metavar="START:COUNT",
                         help="send no sensor frames for COUNT cycles from cycle START (fault injection)")
-    parser.add_argument("--out", metavar="DIR", help="write plant_log.npz and plant_summary.json here")
+    parser.add_argument("--out", metavar="DIR", type=argtypes.output_dir,
+                        help="write plant_log.npz and plant_summary.json here")
     add_bus_arguments(parser)
 
 
@@ -152,9 +160,10 @@ def main(argv=None) -> int:
 
 def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--manoeuvre", default="hdlc", choices=sorted(SCENARIOS), help="default hdlc")
-    parser.add_argument("--speed", type=float, default=90.0, metavar="KMH", help="entry speed (default 90)")
-    parser.add_argument("--mu", type=float, default=0.85, help="road adhesion (default 0.85)")
-    parser.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    parser.add_argument("--speed", type=argtypes.kmh, default=90.0, metavar="KMH",
+                        help="entry speed in km/h, (0, 250] (default 90)")
+    parser.add_argument("--mu", type=_MU, default=0.85, metavar="MU", help="road adhesion, (0, 1.2] (default 0.85)")
+    parser.add_argument("--seed", type=_SEED, default=0, metavar="S", help="noise seed (default 0)")
     parser.add_argument("--no-noise", action="store_true", help="noise-free sensors")
     parser.add_argument("--autostart", action="store_true", help="start the first run at once")
     parser.add_argument("--no-loop", action="store_true", help="do not restart a finished run after 2 s")

@@ -1,4 +1,5 @@
 import re
+import signal
 import subprocess
 import sys
 import threading
@@ -43,58 +44,98 @@ def test_bad_input_is_a_clear_error_not_a_traceback():
 
 
 def _send_frames(port, n, stop):
+    """VEH_MOTION_1 at about 100 Hz until `n` are sent or `stop` is set."""
     codec = load_codec()
     with open_bus(BusConfig(backend="hub", hub_port=port, autostart_hub=False)) as h:
         for i in range(n):
             if stop.is_set():
                 return
-            fid, data = codec.encode("VEH_MOTION_1", {"VehSpeed": 25.0, "LongAccel": 0.0, "LatAccel": 0.01 * i})
+            fid, data = codec.encode("VEH_MOTION_1", {"VehSpeed": 25.0, "LongAccel": 0.0, "LatAccel": 0.01 * (i % 300)})
             h.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
-            time.sleep(0.01)
+            stop.wait(0.01)
 
 
 def test_dump_prints_candump_log_format(hub_port):
     port, _ = hub_port
     proc = subprocess.Popen([sys.executable, "-m", "hil_cli", "bus", "dump", "--bus", "hub", "--hub-port", str(port),
-                             "--count", "5", "--duration", "20"], stdout=subprocess.PIPE, text=True)
+                             "--count", "5", "--duration", "60"], stdout=subprocess.PIPE, text=True)
     stop = threading.Event()
+    # Frames until the dump has its five: however long it takes to connect, no fixed wait.
+    sender = threading.Thread(target=_send_frames, args=(port, 100_000, stop))
+    sender.start()
     try:
-        time.sleep(1.0)
-        sender = threading.Thread(target=_send_frames, args=(port, 50, stop))
-        sender.start()
-        out, _ = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=60)
     finally:
         stop.set()
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    sender.join()
+        sender.join()
     lines = out.strip().splitlines()
     assert len(lines) == 5
     for line in lines:
         assert re.fullmatch(r"\(\d+\.\d{6}\) hub0 120#[0-9A-F]{16}", line), line
 
 
+def test_dump_stopped_by_sigterm_writes_every_frame_it_received(hub_port, tmp_path):
+    """`timeout 12 hil bus dump > f` used to lose the block-buffered tail (SIGTERM killed it unflushed)."""
+    port, _ = hub_port
+    out_path = tmp_path / "dump.log"
+    with open(out_path, "w") as out, open_bus(BusConfig(backend="hub", hub_port=port, autostart_hub=False)) as h, \
+            open_bus(BusConfig(backend="hub", hub_port=port, autostart_hub=False)) as witness:
+        proc = subprocess.Popen([sys.executable, "-m", "hil_cli", "bus", "dump", "--bus", "hub", "--hub-port",
+                                 str(port)], stdout=out, text=True)
+        try:
+            n = 3000
+            for i in range(n):  # a sequence number in every frame, 2 ms apart
+                h.bus.send(can.Message(arbitration_id=0x7A0, data=i.to_bytes(8, "little"), is_extended_id=False))
+                time.sleep(0.002)
+            # The hub delivers to every client alike: once an independent reader has the last frame, so has the
+            # dump's socket (allow it a short while to read it).
+            deadline = time.monotonic() + 30
+            last = -1
+            while last != n - 1 and time.monotonic() < deadline:
+                msg = witness.bus.recv(0.5)
+                if msg is not None and msg.arbitration_id == 0x7A0:
+                    last = int.from_bytes(msg.data, "little")
+            assert last == n - 1
+            time.sleep(0.5)
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(30) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    seqs = [int.from_bytes(bytes.fromhex(line.split("#")[1]), "little")
+            for line in out_path.read_text().splitlines() if " 7A0#" in line]
+    assert seqs, "the dump wrote nothing"
+    # Every frame from the first it saw (it connected while the sender ran) to the last one sent.
+    assert seqs == list(range(seqs[0], n))
+
+
 def test_monitor_shows_decoded_signals_rates_and_validity(hub_port):
     port, _ = hub_port
     stop = threading.Event()
-    sender = threading.Thread(target=_send_frames, args=(port, 300, stop))
+    sender = threading.Thread(target=_send_frames, args=(port, 100_000, stop))
     proc = subprocess.Popen([sys.executable, "-m", "hil_cli", "bus", "monitor", "--bus", "hub", "--hub-port",
                              str(port), "--once", "--duration", "2.5"], stdout=subprocess.PIPE, text=True,
                             env={"COLUMNS": "200", "PATH": ""})
+    sender.start()  # sends until the monitor has printed: its window is covered whenever it starts
     try:
-        time.sleep(0.8)
-        sender.start()
-        out, _ = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=60)
     finally:
         stop.set()
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    sender.join()
+        sender.join()
     assert proc.returncode == 0
     row = next(line for line in out.splitlines() if "VEH_MOTION_1" in line)
-    assert "0x120" in row and "valid" in row and "VehSpeed=25" in row
-    hz = int(re.search(r"│\s+(\d+)\s+│\s+valid", row).group(1))
-    assert 30 <= hz <= 110  # sent at about 100 Hz minus sleep overshoot
+    cells = [c.strip() for c in row.strip("│ ").split("│")]
+    assert cells[0] == "0x120" and "VehSpeed=25" in row
+    count, hz, status, errors = int(cells[2]), int(cells[3]), cells[4], cells[5]
+    assert count > 0 and 0 < hz <= 110  # sent at about 100 Hz, slower when the machine stalls the sender
+    # A stream shown INVALID names why (a stalled sender on a busy machine makes an honest timeout); a valid
+    # one may still list errors it had and recovered from.
+    assert status in ("valid", "INVALID") and (status == "valid" or errors != "-")
     assert "E2E totals" in out

@@ -62,8 +62,11 @@ from pathlib import Path
 import can
 import msgspec
 
+from hil import argtypes
 from hil.recording import format as F
 from hil.recording.reader import MAGIC, ReadResult, RecordedMessage, RecordingReadError, Walker
+
+_OFFSET = argtypes.number(float, lo=0, hi=10**7, unit="s", what="a number of seconds")
 
 FORMATS = ("candump", "asc", "blf", "csv", "parquet", "mf4")
 RAW_FORMATS = ("candump", "asc", "blf", "mf4")
@@ -82,12 +85,13 @@ class ExportError(Exception):
 def add_arguments(parser) -> None:
     parser.add_argument("file", help="MCAP recording")
     parser.add_argument("--format", required=True, choices=FORMATS, help="output format")
-    parser.add_argument("-o", "--output", help="output file (default: FILE with the format's extension)")
+    parser.add_argument("-o", "--output",
+                        help="output file (default: FILE with the format's extension)")
     parser.add_argument("--topic", action="append", metavar="T",
                         help="only this /can/<MESSAGE> topic (or message name; repeatable): raw formats export "
                              "its frames, tables its columns")
-    parser.add_argument("--start", type=float, metavar="S", help="from S seconds after the recording's start")
-    parser.add_argument("--end", type=float, metavar="S", help="up to S seconds after the recording's start")
+    parser.add_argument("--start", type=_OFFSET, metavar="S", help="from S seconds after the recording's start")
+    parser.add_argument("--end", type=_OFFSET, metavar="S", help="up to S seconds after the recording's start")
     parser.add_argument("--channel", metavar="NAME",
                         help="raw formats: the interface name to write (default: the recorded channel if it is "
                              f"a CAN interface name such as vcan0, else {DEFAULT_CHANNEL})")

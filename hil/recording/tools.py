@@ -8,6 +8,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+from hil import argtypes
 from hil.recording import format as F
 from hil.recording.reader import ReadResult, RecordingReadError, read, recover
 
@@ -137,11 +138,13 @@ def add_parsers(sub) -> None:
                          "as JSON lines: {topic, log_time_ns, message}.")
     cat.add_argument("file", help="MCAP file")
     cat.add_argument("--topic", action="append", metavar="T", help="only this topic (repeatable), e.g. /can/raw")
-    cat.add_argument("--limit", type=int, default=0, metavar="N", help="stop after N messages")
+    cat.add_argument("--limit", type=argtypes.number(int, lo=0, hi=10**12), default=0, metavar="N",
+                     help="stop after N messages (default 0: all)")
     cat.set_defaults(func=cmd_cat)
     rec = sub.add_parser("recover", help="rewrite a killed recording (no footer) into a valid file",
                          description="Rewrite every complete chunk, attachment and metadata record of a recording "
                                      "that was not finished (SIGKILL, full disk) into a new, valid, indexed file.")
     rec.add_argument("file", help="MCAP file to recover (not modified)")
-    rec.add_argument("-o", "--output", help="output file (default: FILE's name with .recovered.mcap)")
+    rec.add_argument("-o", "--output", type=argtypes.output_path,
+                        help="output file (default: FILE's name with .recovered.mcap)")
     rec.set_defaults(func=cmd_recover)

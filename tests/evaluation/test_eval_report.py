@@ -76,10 +76,10 @@ def test_actuator_usage_measures_rear_steer_and_torque_yaw_moment():
     assert u["oblique_fraction"] == 0.0
 
 
-def test_cli_parses_both_commands():
+def test_cli_parses_both_commands(tmp_path):
     p = argparse.ArgumentParser()
     add_arguments(p)
-    a = p.parse_args(["report", "paper", "--quick", "--out", "/tmp/x", "--sweeps", ""])
+    a = p.parse_args(["report", "paper", "--quick", "--out", str(tmp_path / "x"), "--sweeps", ""])
     assert a.eval_command == "report" and a.quick and a.sweeps == ()
     a = p.parse_args(["sweep", "fig10-lambda-epsilon,fig14-mass-muerr", "--grid", "full"])
     assert a.names == ("fig10-lambda-epsilon", "fig14-mass-muerr") and a.grid == "full"

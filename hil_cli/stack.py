@@ -18,6 +18,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from hil import argtypes as at
 from hil import proc
 from hil.bus import BusError, add_bus_arguments, bus_argv, bus_config_from_args, open_bus, resolve_backend
 from hil.hub import hub_reachable, is_loopback
@@ -31,20 +32,28 @@ class Child:
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--manoeuvre", default="hdlc", help="manoeuvre of the runs (default hdlc = ISO 3888-1)")
-    parser.add_argument("--speed", type=float, default=90.0, metavar="KMH", help="entry speed (default 90)")
-    parser.add_argument("--mu", type=float, default=0.85, help="road adhesion (default 0.85)")
+    from plant_svc.core.manoeuvres import SCENARIOS  # checked here, before any process starts
+
+    parser.add_argument("--manoeuvre", default="hdlc", choices=sorted(SCENARIOS),
+                        help="manoeuvre of the runs (default hdlc = ISO 3888-1)")
+    parser.add_argument("--speed", type=at.kmh, default=90.0, metavar="KMH", help="entry speed in km/h, (0, 250] "
+                        "(default 90)")
+    parser.add_argument("--mu", type=at.number(float, lo=0, hi=1.2, lo_open=True), default=0.85, metavar="MU",
+                        help="road adhesion, (0, 1.2] (default 0.85)")
     parser.add_argument("--strategy", default="proposed", choices=["proposed", "dyn", "mpc", "passive"],
                         help="control strategy (default proposed)")
     parser.add_argument("--no-autostart", action="store_true", help="wait for Start on the dashboard")
     parser.add_argument("--once", action="store_true", help="do not repeat the run when it finishes")
-    parser.add_argument("--port", type=int, default=8080, help="dashboard HTTP port on 127.0.0.1 (default 8080)")
+    parser.add_argument("--port", type=at.port, default=8080, help="dashboard HTTP port on 127.0.0.1 (default 8080)")
     parser.add_argument("--no-dashboard", action="store_true", help="run without the web dashboard")
-    parser.add_argument("--dashboard-hz", type=float, default=25.0, help="dashboard GUI push rate (default 25)")
-    parser.add_argument("--duration", type=float, metavar="S", help="stop everything after S seconds")
-    parser.add_argument("--record", metavar="DIR", help="also record the session to MCAP files in DIR (hil record)")
-    parser.add_argument("--timing-out", metavar="DIR", help="the services write their per-cycle stage timestamps "
-                        "here when they stop (hil bench reads them)")
+    parser.add_argument("--dashboard-hz", type=at.number(float, lo=1, hi=60, unit="Hz"), default=25.0, metavar="HZ",
+                        help="dashboard GUI push rate, 1..60 (default 25)")
+    parser.add_argument("--duration", type=at.seconds, metavar="S", help="stop everything after S seconds")
+    parser.add_argument("--record", metavar="DIR", type=at.output_dir,
+                        help="also record the session to MCAP files in DIR (hil record)")
+    parser.add_argument("--timing-out", metavar="DIR", type=at.output_dir,
+                        help="the services write their per-cycle stage timestamps here when they stop (hil bench "
+                             "reads them)")
     parser.add_argument("--no-rt", action="store_true", help="run the services without SCHED_FIFO, mlockall and the "
                         "gc freeze")
     add_bus_arguments(parser)

@@ -1,0 +1,123 @@
+"""argparse types for every `hil` option: values are checked where they are parsed, in the user's units, so a bad
+option is refused at once with exit code 2 and a message naming it, before any process starts or any run is
+computed.
+
+`number(...)` makes a type for a bounded int or float (NaN and infinities are never numbers here);
+`port`, `seconds`, `kmh`, `percent` are the common ones; `output_path` and `output_dir` check at parse time that
+the path can be written (by trying, since root passes every permission check), `channel_name` keeps bus channel
+names from walking the file system.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+ArgType = Callable[[str], object]
+
+
+def _fmt(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"
+
+
+def number(kind: type = float, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
+           hi_open: bool = False, unit: str = "", what: str | None = None) -> ArgType:
+    """A type accepting a finite ``kind`` (int or float) within [lo, hi] (open ends where said)."""
+    noun = what or ("a whole number" if kind is int else "a number")
+    unit_s = f" {unit}" if unit else ""
+    left, right = ("(" if lo_open else "["), (")" if hi_open else "]")
+    span = f"{left}{'-inf' if lo is None else _fmt(lo)}, {'inf' if hi is None else _fmt(hi)}{right}{unit_s}"
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except (TypeError, ValueError):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {noun}") from None
+        if isinstance(v, float) and not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {noun}")
+        low_bad = lo is not None and (v <= lo if lo_open else v < lo)
+        high_bad = hi is not None and (v >= hi if hi_open else v > hi)
+        if low_bad or high_bad:
+            raise argparse.ArgumentTypeError(f"{text}{unit_s} is not in {span}")
+        return v
+
+    parse.__name__ = noun.replace(" ", "_")  # argparse names the type in some messages
+    parse.span = span  # for --help texts and tests
+    return parse
+
+
+port = number(int, lo=1, hi=65535, what="a port number")
+seconds = number(float, lo=0, hi=86_400 * 7, lo_open=True, unit="s", what="a number of seconds")
+kmh = number(float, lo=0, hi=250, lo_open=True, unit="km/h", what="a speed in km/h")
+percent = number(float, lo=0, hi=100, lo_open=True, unit="%", what="a percentage")
+count = number(int, lo=1, hi=10**9, what="a whole number")
+
+
+def channel_name(text: str) -> str:
+    """A bus channel: an interface or broker name (letters, digits, '-', '_', '.'), or an absolute socket path in
+    an existing directory; never a relative path or one with '..'."""
+    if "/" in text:
+        p = Path(text)
+        if not p.is_absolute() or ".." in p.parts:
+            raise argparse.ArgumentTypeError(f"{text!r}: a socket path must be absolute and without '..'")
+        if not p.parent.is_dir():
+            raise argparse.ArgumentTypeError(f"{text!r}: directory {p.parent} does not exist")
+        return text
+    if not text or text in (".", "..") or not all(c.isalnum() or c in "-_." for c in text) or len(text) > 64:
+        raise argparse.ArgumentTypeError(f"{text!r}: a channel is a name of letters, digits, '-', '_', '.' (at most "
+                                         "64), or an absolute socket path")
+    return text
+
+
+def _writable_dir(directory: Path, text: str) -> None:
+    try:
+        with tempfile.NamedTemporaryFile(dir=directory, prefix=".hil-write-check-"):
+            pass
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"{text}: cannot write in {directory}: {exc.strerror or exc}") from None
+
+
+def _nearest_existing(p: Path) -> Path:
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def output_path(text: str) -> str:
+    """A file to be written: its directory exists and is writable, or can be created (checked by trying)."""
+    p = Path(text).expanduser()
+    if p.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: is a directory, not a file")
+    base = _nearest_existing(p.parent.resolve())
+    if not base.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: {base} is not a directory")
+    _writable_dir(base, text)
+    return text
+
+
+def output_dir(text: str) -> str:
+    """A directory to write into: it exists and is writable, or can be created under a writable one."""
+    p = Path(text).expanduser()
+    if p.exists() and not p.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: exists and is not a directory")
+    base = _nearest_existing(p.resolve())
+    if not base.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: {base} is not a directory")
+    _writable_dir(base, text)
+    return text
+
+
+def input_file(text: str) -> str:
+    """A file to be read: it exists, is a file and can be opened."""
+    p = Path(text).expanduser()
+    if not p.exists():
+        raise argparse.ArgumentTypeError(f"{text}: no such file")
+    if not p.is_file():
+        raise argparse.ArgumentTypeError(f"{text}: not a file")
+    if not os.access(p, os.R_OK):
+        raise argparse.ArgumentTypeError(f"{text}: not readable")
+    return text
