@@ -73,18 +73,19 @@ def channel_name(text: str) -> str:
     return text
 
 
-def _writable_dir(directory: Path, text: str) -> None:
+def _writable_below(directory: Path, text: str) -> str:
+    """Refuse ``text`` unless a file can be created in the nearest existing ancestor of ``directory``."""
+    base = directory
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: {base} is not a directory")
     try:
-        with tempfile.NamedTemporaryFile(dir=directory, prefix=".hil-write-check-"):
+        with tempfile.NamedTemporaryFile(dir=base, prefix=".hil-write-check-"):
             pass
     except OSError as exc:
-        raise argparse.ArgumentTypeError(f"{text}: cannot write in {directory}: {exc.strerror or exc}") from None
-
-
-def _nearest_existing(p: Path) -> Path:
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    return p
+        raise argparse.ArgumentTypeError(f"{text}: cannot write in {base}: {exc.strerror or exc}") from None
+    return text
 
 
 def output_path(text: str) -> str:
@@ -92,11 +93,7 @@ def output_path(text: str) -> str:
     p = Path(text).expanduser()
     if p.is_dir():
         raise argparse.ArgumentTypeError(f"{text}: is a directory, not a file")
-    base = _nearest_existing(p.parent.resolve())
-    if not base.is_dir():
-        raise argparse.ArgumentTypeError(f"{text}: {base} is not a directory")
-    _writable_dir(base, text)
-    return text
+    return _writable_below(p.parent.resolve(), text)
 
 
 def output_dir(text: str) -> str:
@@ -104,11 +101,7 @@ def output_dir(text: str) -> str:
     p = Path(text).expanduser()
     if p.exists() and not p.is_dir():
         raise argparse.ArgumentTypeError(f"{text}: exists and is not a directory")
-    base = _nearest_existing(p.resolve())
-    if not base.is_dir():
-        raise argparse.ArgumentTypeError(f"{text}: {base} is not a directory")
-    _writable_dir(base, text)
-    return text
+    return _writable_below(p.resolve(), text)
 
 
 def input_file(text: str) -> str:
