@@ -26,6 +26,7 @@ from controller_svc.core.strategies import strategy_class
 from controller_svc.node import COMPUTE_BUDGET_US, ControllerNode, CycleLog
 from controller_svc.params.store import ParameterStore
 from controller_svc.service import ControllerService
+from controller_svc.xcp.endpoint import add_xcp_arguments, xcp_from_args
 from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 from hil.contract import load_codec
 from hil.orders import ArgvParser, argv_of, serve_orders
@@ -60,6 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--param-dir", metavar="DIR", help="where calibration save/load may read and write")
     add_realtime_arguments(parser)
     add_bus_arguments(parser)
+    add_xcp_arguments(parser)  # XCP on CAN (issue 13): on by default, --no-xcp turns it off
 
 
 def build_store(args) -> ParameterStore:
@@ -90,6 +92,7 @@ def run(args) -> int:
         return run_batch(args)
     try:
         node = build_node(args, load_codec())
+        xcp = xcp_from_args(args, node.codec)
         handle = open_bus(bus_config_from_args(args))
     except (BusError, ValueError, KeyError) as exc:
         print(f"hil controller run: {exc}", file=sys.stderr)
@@ -127,6 +130,7 @@ def run(args) -> int:
     print("READY", flush=True)
     with handle:
         service = ControllerService(handle.bus, node, lockstep=args.lockstep, deadline_ms=args.deadline_ms,
+                                    xcp=xcp,
                                     on_cycle=on_cycle, timing=timing, collector=collector)
         try:
             stats = service.run(stop=stop, idle_timeout_s=args.idle_timeout, max_cycles=args.cycles)
@@ -197,13 +201,15 @@ def run_batch(args) -> int:
         return 2
     try:
         batch = _BatchRun(build_node(args, load_codec()), args.strategy)
+        xcp = xcp_from_args(args, batch.codec)
         handle = open_bus(bus_config_from_args(args))
     except (BusError, ValueError, KeyError) as exc:
         print(f"hil controller run: {exc}", file=sys.stderr)
         return 2
     stop = stop_on_signals()
     with handle:
-        service = ControllerService(handle.bus, batch.node, lockstep=True, on_cycle=lambda n: batch.log.add(n.last))
+        service = ControllerService(handle.bus, batch.node, lockstep=True, on_cycle=lambda n: batch.log.add(n.last),
+                                    xcp=xcp)
         orders = threading.Thread(target=_serve_batch_orders, args=(service, batch, handle.backend, stop),
                                   name="batch-orders", daemon=True)
         print("READY", flush=True)

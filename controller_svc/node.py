@@ -73,6 +73,7 @@ class CycleRecord:
     flags: FaultFlags
     compute_us: float
     param_version: int
+    inputs: ControllerInputs | None = None  # the decoded inputs of this cycle (XCP measurement: errors, states)
 
 
 RECORD_FIELDS = ("omega_r_ref_radps", "beta_ref_rad", "omega_rd_radps", "omega_r_max_radps", "eta_4wd", "eta_fws",
@@ -205,7 +206,7 @@ class ControllerNode:
         self.degraded_cycles += telemetry.mode.name == "DEGRADED"
         self.held_cycles += bool(telemetry.fault_flags & FaultFlags.INPUTS_HELD)
         version = self.param_version
-        self.last = CycleRecord(cycle, valid, commands, telemetry, flags, compute_us, version)
+        self.last = CycleRecord(cycle, valid, commands, telemetry, flags, compute_us, version, inputs)
         return self._frames(cycle, commands, telemetry, flags, compute_us, version)
 
     def _frames(self, cycle, commands, telemetry, flags, compute_us, version) -> list[tuple[int, bytes]]:

@@ -8,6 +8,10 @@ one (a dead or muted plant), it runs a cycle on held inputs flagged INPUT_TIMEOU
 that finds several periods gone (this process was stalled) runs one deadline cycle, not one per period. In
 lockstep the plant owns time and the timer is off.
 
+With an XCP endpoint (`controller_svc.xcp.endpoint`, on by default in `hil controller run`) the frames with the XCP
+command ID go to it instead of the node; they are answered one at a time only while no other frame waits, and DAQ
+is sampled after each cycle's frames are sent.
+
 `lock` is held while a cycle is stepped, answered and logged, so another thread (the batch orders of
 `hil controller run --batch`) can swap in a fresh `node` between runs without splitting a cycle.
 """
@@ -40,7 +44,7 @@ class ControllerRunStats:
 class ControllerService:
     def __init__(self, bus: can.BusABC, node: ControllerNode, *, clock: Clock | None = None, lockstep: bool = False,
                  deadline_ms: float = 15.0, on_cycle: Callable[[ControllerNode], None] | None = None,
-                 timing: TimingLog | None = None, collector: IdleCollector | None = None):
+                 timing: TimingLog | None = None, collector: IdleCollector | None = None, xcp=None):
         self.bus = bus
         self.node = node
         self.clock = clock or MonotonicClock()
@@ -51,6 +55,7 @@ class ControllerService:
         self.lock = threading.Lock()
         self.timing = timing            # stage timestamps per answered cycle (hil.timing)
         self.collector = collector      # garbage collection between cycles, where there is slack
+        self.xcp = xcp                  # XCP slave (controller_svc.xcp.endpoint.XcpEndpoint), answered between cycles
 
     def _send(self, frames, rx_ns: int = -1, start_ns: int = -1, deadline: bool = False) -> None:
         end_ns = self.clock.now_ns()
@@ -62,8 +67,15 @@ class ControllerService:
                              int(rec.telemetry.mode), int(rec.flags)))
         self.stats.frames_sent += len(frames)
         self.stats.cycles += 1
+        if self.xcp is not None:  # XCP: DAQ sampled at the cycle's end, after its frames are out
+            self._send_xcp(self.xcp.after_cycle(self.node))
         if self.on_cycle is not None:
             self.on_cycle(self.node)
+
+    def _send_xcp(self, frames) -> None:
+        if frames:
+            send_burst(self.bus, [can.Message(arbitration_id=i, data=d, is_extended_id=False) for i, d in frames])
+            self.stats.frames_sent += len(frames)
 
     def run(self, *, stop: threading.Event | None = None, idle_timeout_s: float | None = None,
             max_cycles: int | None = None) -> ControllerRunStats:
@@ -81,8 +93,19 @@ class ControllerService:
                 timeout = min(timeout, max(next_deadline - now, 0) / 1e9)
                 if self.collector is not None:  # the cycle's answer is out: collect in the wait, if it is long
                     self.collector.maybe(next_deadline - now - 6_000_000)
-            msg = self.bus.recv(timeout)
+            xcp = self.xcp
+            msg = self.bus.recv(0.0 if xcp is not None and xcp.pending else timeout)
             now = clock.now_ns()
+            if msg is not None and xcp is not None and xcp.accepts(msg.arbitration_id, msg.is_extended_id):
+                last_rx = now       # XCP: queued, answered below once no other frame waits
+                self.stats.frames_received += 1
+                xcp.enqueue(msg.data)
+                continue
+            if msg is None and xcp is not None and xcp.pending and (
+                    self.lockstep or next_deadline is None or now < next_deadline):  # a due deadline cycle first
+                with self.lock:
+                    self._send_xcp(xcp.answer_next(self.node))
+                continue
             if msg is not None:
                 last_rx = now
                 self.stats.frames_received += 1

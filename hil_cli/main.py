@@ -298,6 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
     exchange.add_arguments(ex)
     ex.set_defaults(func=_cmd_exchange)
 
+    from controller_svc.xcp import cli as xcp_cli  # `hil a2l`, `hil dcm` (issue 13)
+
+    xcp_cli.add_parsers(sub)
     return parser
 
 

@@ -48,12 +48,17 @@ def test_one_pair_runs_many_configurations_each_identical_to_its_in_process_run(
 
 def test_a_refused_order_is_reported_and_the_pair_keeps_working():
     good = RunConfig(manoeuvre="hdlc", speed_kmh=50, strategy="proposed", seed=0)
+    # A run configuration with a bad parameter is refused before any order is sent ...
+    with pytest.raises(ValueError, match=r"no\.such\.param"):
+        RunConfig(manoeuvre="hdlc", speed_kmh=50, controller_params=(("no.such.param", 1.0),))
     with ServicePair() as pair:
+        # ... and an order that still carries one (another client of the batch protocol) is refused by the
+        # controller process itself, reported with the store's reason, and the pair keeps working.
         with pytest.raises(ServiceError, match=r"no\.such\.param"):
-            pair.run(RunConfig(manoeuvre="hdlc", speed_kmh=50, controller_params=(("no.such.param", 1.0),)))
+            pair.controller.order({"id": "bad1", "arm": ["--strategy", "proposed", "--param", "no.such.param=1"]}, 30)
         with pytest.raises(ServiceError, match="out of range"):
-            pair.run(RunConfig(manoeuvre="hdlc", speed_kmh=50,
-                               controller_params=(("smc.reaching_gain_lambda_1ps", 150.0),)))
+            pair.controller.order({"id": "bad2", "arm": ["--strategy", "proposed", "--param",
+                                                         "smc.reaching_gain_lambda_1ps=150"]}, 30)
         result = pair.run(good)
     assert_identical_runs(result, run_in_process(good))
 

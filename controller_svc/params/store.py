@@ -189,6 +189,46 @@ class ParameterStore:
             self._staged[name] = v
             self._sources[name] = (source, op)
 
+    # --- XCP (issue 13): whole-set validation for a calibration tool's writes and page copies ------------
+    def stage_many(self, values: dict[str, Any], *, source: str = "", op: str = "set") -> None:
+        """Validate ``values`` together and stage all of them, or raise ``ParameterError`` and stage none.
+
+        Each value is checked (name, type, range) and then every block is built from the working page with the
+        staged and the new values, so a cross-field rule is refused here rather than at the next commit."""
+        checked = {name: _validate(name, value) for name, value in values.items()}
+        with self._lock:
+            candidate = dict(self._working)
+            candidate.update(self._staged)
+            candidate.update(checked)
+            # Only the blocks the candidate changes are rebuilt (a calibration tool writes one value at a time
+            # between cycles); the others are the committed ones, and from_blocks sees the whole set.
+            touched = {_BY_NAME[n].block for n in (*self._staged, *checked)}
+            blocks = {attr: getattr(self._snapshot, attr) for attr in _ATTR_BY_BLOCK.values()}
+            for block in touched:
+                cls = _BLOCK_BY_NAME[block]
+                blocks[_ATTR_BY_BLOCK[block]] = cls(**{f.name: candidate[f"{block}.{f.name}"] for f in fields(cls)})
+            ControllerParams.from_blocks(blocks)
+            self._staged.update(checked)
+            self._sources.update(dict.fromkeys(checked, (source, op)))
+
+    @staticmethod
+    def check_page(values: dict[str, Any]) -> None:
+        """Raise ``ParameterError`` unless ``values`` (every parameter) is a valid, consistent page."""
+        _params_from_values({name: _validate(name, value) for name, value in values.items()})
+
+    def set_reference_values(self, values: dict[str, Any]) -> dict[str, tuple[float | int, float | int]]:
+        """Validate a whole page and make it the reference page (all or nothing; the working page is untouched).
+        Returns name -> (old, new) of the reference values that changed."""
+        checked = {name: _validate(name, value) for name, value in values.items()}
+        with self._lock:
+            candidate = dict(self._reference)
+            candidate.update(checked)
+            _params_from_values(candidate)
+            changed = {n: (self._reference[n], v) for n, v in candidate.items() if self._reference[n] != v}
+            self._reference = candidate
+            return changed
+    # --- end XCP additions -------------------------------------------------------------------------------
+
     def discard_staged(self) -> None:
         with self._lock:
             self._staged.clear()

@@ -1,0 +1,141 @@
+"""The XCP slave on the controller's bus: the edge between ``ControllerService`` and the pure ``XcpSlave``.
+
+The service's receive loop hands over every frame with the XCP command ID (``accepts``), so the contract's
+monitor never sees them. They wait in a bounded queue and are answered one at a time, and only while no
+other frame is waiting on the bus (the service polls the bus with a zero timeout before each), so a plant
+frame is never queued behind XCP work: an XCP command delays a control cycle by at most the one command
+being answered when the cycle's last frame arrives. Answers go out on the response ID (0x7E1) with the
+packet's own length. DAQ is sampled by ``after_cycle``, called after the cycle's four frames were sent.
+
+Everything runs on the service's thread, so the slave, the node's commit and the DAQ sampling never race;
+the slave stages writes in the node's ``ParameterStore`` and the node commits them at its next cycle start.
+A fresh node (``--batch`` re-arm) brings a fresh store: the slave serves that one from its next command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from collections import deque
+from dataclasses import dataclass
+
+from controller_svc.params.store import ParameterStore, parameter_specs
+from controller_svc.xcp import XCP_CMD_ID, XCP_RES_ID
+from controller_svc.xcp.core.daq import DaqConfig, frame_bits_worst_case
+from controller_svc.xcp.core.memory import MemoryMap
+from controller_svc.xcp.core.signals import record_values
+from controller_svc.xcp.core.slave import SlaveConfig, XcpSlave
+from hil import argtypes
+from hil.core.codec import Codec
+
+log = logging.getLogger("controller_svc.xcp")
+
+CYCLE_NS = 10_000_000
+DEFAULT_BUDGET_PCT = 60.0
+DEFAULT_QUEUE_FRAMES = 512
+
+
+def contract_bits_per_s(codec: Codec) -> float:
+    """Worst-case bits per second of the contract's cyclic frames (both directions): the bus the DAQ shares."""
+    return sum(frame_bits_worst_case(s.length) * 1e9 / s.cycle_ns
+               for s in codec.specs.values() if s.cycle_ns and s.protected)
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class XcpOptions:
+    enabled: bool = True
+    budget_pct: float = DEFAULT_BUDGET_PCT
+    bitrate_bps: int = 500_000
+    cmd_id: int = XCP_CMD_ID
+    res_id: int = XCP_RES_ID
+    queue_frames: int = DEFAULT_QUEUE_FRAMES
+
+    def __post_init__(self):
+        if not 0.0 < self.budget_pct <= 100.0:
+            raise ValueError(f"--xcp-budget {self.budget_pct} not in (0, 100] percent")
+        if not (0 <= self.cmd_id <= 0x7FF and 0 <= self.res_id <= 0x7FF) or self.cmd_id == self.res_id:
+            raise ValueError("the XCP CAN IDs must be two different 11-bit identifiers")
+        if self.queue_frames < 1:
+            raise ValueError("queue_frames must be positive")
+
+
+class XcpEndpoint:
+    def __init__(self, codec: Codec, options: XcpOptions | None = None):
+        self.options = options or XcpOptions()
+        self.memory = MemoryMap(parameter_specs())
+        daq = DaqConfig(bitrate_bps=self.options.bitrate_bps, contract_bits_per_s=contract_bits_per_s(codec),
+                        budget_pct=self.options.budget_pct, event_cycle_ns=CYCLE_NS)
+        self._spare_store = ParameterStore()    # served when a node has no store: writes reach no controller
+        self.slave = XcpSlave(self.memory, self._spare_store, SlaveConfig(daq=daq), measurement=self._measurement)
+        self._queue: deque[bytes] = deque()
+        self.dropped = 0
+        self._record = None
+        self._image: tuple[object, bytes] | None = None
+
+    # --- the service's side ------------------------------------------------------------------------------
+    def accepts(self, frame_id: int, is_extended: bool = False) -> bool:
+        return frame_id == self.options.cmd_id and not is_extended
+
+    def enqueue(self, data: bytes) -> None:
+        if len(self._queue) >= self.options.queue_frames:
+            self.dropped += 1       # a flood: XCP on CAN has no flow control, the master's timeout recovers
+            return
+        self._queue.append(bytes(data))
+
+    @property
+    def pending(self) -> bool:
+        return bool(self._queue)
+
+    def answer_next(self, node) -> list[tuple[int, bytes]]:
+        """Answer the oldest queued command (``node``: the service's current ControllerNode)."""
+        if not self._queue:
+            return []
+        packet = self._queue.popleft()
+        self._bind(node)
+        errors = self.slave.stats.internal_errors
+        out = self.slave.command(packet, self._time_ns(node))
+        if self.slave.stats.internal_errors != errors:   # a bug in the slave, answered ERR_GENERIC: say so
+            log.error("XCP slave: %s", self.slave.last_refusal)
+        return [(self.options.res_id, p) for p in out]
+
+    def after_cycle(self, node) -> list[tuple[int, bytes]]:
+        """The cycle's DAQ packets (called once the cycle's frames are sent)."""
+        self._record = node.last
+        if not self.slave.daq.running or node.last is None:
+            return []
+        self._bind(node)
+        return [(self.options.res_id, p) for p in self.slave.on_event(0, self._time_ns(node))]
+
+    # --- helpers ---------------------------------------------------------------------------------------
+    def _bind(self, node) -> None:
+        self.slave.bind_store(node.store if node.store is not None else self._spare_store)
+        if self._record is None:
+            self._record = node.last
+
+    @staticmethod
+    def _time_ns(node) -> int:
+        """The controller's time: the plant's, cycle x 10 ms of the last cycle (deterministic in lockstep)."""
+        return node.last.cycle * CYCLE_NS if node.last is not None else 0
+
+    def _measurement(self) -> bytes:
+        rec = self._record
+        if rec is None:
+            return b""
+        if self._image is None or self._image[0] is not rec:
+            self._image = (rec, self.memory.pack_meas(record_values(rec, self.memory.signals)))
+        return self._image[1]
+
+
+def add_xcp_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("XCP on CAN (calibration and measurement; on by default)")
+    group.add_argument("--no-xcp", action="store_true",
+                       help="do not answer XCP (CAN IDs 0x7E0/0x7E1); by default the controller is an XCP slave")
+    group.add_argument("--xcp-budget", type=argtypes.percent, default=DEFAULT_BUDGET_PCT, metavar="PCT",
+                       help="refuse DAQ lists that would take the bus above PCT %% of 500 kbit/s, contract "
+                            f"included (default {DEFAULT_BUDGET_PCT:g})")
+
+
+def xcp_from_args(args, codec: Codec) -> XcpEndpoint | None:
+    if getattr(args, "no_xcp", False):
+        return None
+    return XcpEndpoint(codec, XcpOptions(budget_pct=getattr(args, "xcp_budget", DEFAULT_BUDGET_PCT)))
