@@ -27,6 +27,7 @@ from controller_svc.node import COMPUTE_BUDGET_US, ControllerNode, CycleLog
 from controller_svc.params.store import ParameterStore
 from controller_svc.service import ControllerService
 from controller_svc.xcp.endpoint import add_xcp_arguments, xcp_from_args
+from hil import argtypes
 from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 from hil.contract import load_codec
 from hil.orders import ArgvParser, argv_of, serve_orders
@@ -50,15 +51,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lockstep", action="store_true", help="the plant owns time: no deadline timer")
     parser.add_argument("--batch", action="store_true",
                         help="with --lockstep: stay up across runs, taking JSON-line orders on stdin (see module doc)")
-    parser.add_argument("--deadline-ms", type=float, default=15.0,
+    parser.add_argument("--deadline-ms", type=argtypes.number(float, lo=1, hi=1000, unit="ms"), default=15.0,
+                        metavar="MS",
                         help="real time: run a degraded cycle when no plant cycle came for this long (default 15)")
-    parser.add_argument("--idle-timeout", type=float, metavar="S", help="exit after S seconds without a frame")
-    parser.add_argument("--cycles", type=int, help="exit after this many cycles")
-    parser.add_argument("--out", metavar="DIR", help="write controller_log.npz and controller_summary.json here")
+    parser.add_argument("--idle-timeout", type=argtypes.seconds, metavar="S",
+                        help="exit after S seconds without a frame")
+    parser.add_argument("--cycles", type=argtypes.count, metavar="N", help="exit after this many cycles")
+    parser.add_argument("--out", metavar="DIR", type=argtypes.output_dir,
+                        help="write controller_log.npz and controller_summary.json here")
     parser.add_argument("--telemetry", action="store_true",
                         help="publish state and health over Zenoh and serve calibration and strategy queries")
     parser.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file (default: loopback port plan)")
-    parser.add_argument("--param-dir", metavar="DIR", help="where calibration save/load may read and write")
+    parser.add_argument("--param-dir", metavar="DIR", type=argtypes.output_dir,
+                        help="where calibration save/load may read and write")
     add_realtime_arguments(parser)
     add_bus_arguments(parser)
     add_xcp_arguments(parser)  # XCP on CAN (issue 13): on by default, --no-xcp turns it off
