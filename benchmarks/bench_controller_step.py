@@ -1,16 +1,28 @@
-"""Controller step time per strategy, p50/p99, against references measured in the same run.
+"""Controller step time per strategy (p50/p99) and replay speed through the controller, against references
+measured in the same run.
 
-References: a bare OSQP solve of the same 4-variable allocation problem (update + solve), and a
-no-op step (the controller's supervision + sanitiser with the passive strategy). Targets: proposed
-p99 <= 0.3 ms, mpc p99 <= 1.5 ms. Run: .venv/bin/python benchmarks/bench_controller_step.py [cycles]
+Prints:
+* per strategy, ``Controller.step`` p50/p99/max in µs on a synthetic 25 m/s sine steer (warm-up dropped);
+* the replay speed of ``hil replay FILE --to controller`` (``load_session`` + ``replay_controller``: decode,
+  step, encode, compare) in × real time, best of 3, wall clock and this thread's CPU time, against the
+  target of 50× (≤ 200 µs a 10 ms cycle, all in). FILE is a recording given on the command line, or else an
+  ISO 3888-2 run (mu 0.3, proposed, ~8.9 s) recorded in process into a temporary directory first;
+* ratios against fixed reference workloads timed in the same run, so runs on different (or busy) machines
+  compare: a bare OSQP solve of the same 4-variable allocation problem, and a 2-DOF bicycle Euler step in
+  the controller's scalar Python style (as bench_plant_physics.py).
+
+Targets: proposed p99 <= 300 µs, mpc p99 <= 1500 µs, replay >= 50x real time.
+Run: .venv/bin/python benchmarks/bench_controller_step.py [--cycles N] [--recording FILE.mcap]
 """
 
 from __future__ import annotations
 
+import argparse
 import gc
 import math
-import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -18,6 +30,9 @@ from controller_svc.core import Controller, ControllerInputs
 from controller_svc.core.allocation import TorqueAllocator
 from controller_svc.core.config import AllocationParams, MotorParams, VehicleParams
 from hil.core.types import SteerModeRequest
+
+REPLAY_TARGET_X = 50.0
+CYCLE_S = 0.01
 
 
 def _inputs(k: int, rng: np.random.Generator) -> ControllerInputs:
@@ -42,8 +57,49 @@ def _measure(fn, n: int) -> np.ndarray:
     return out[n // 10 :] * 1e-3  # us, warm-up dropped
 
 
+def _bicycle_step(k: int, state: list[float]) -> None:
+    """Reference workload: one Euler step of the 2-DOF model, scalar Python (as bench_plant_physics.py)."""
+    m, a, b, iz, kf, kr, v, dt = 1830.0, 1.4, 1.65, 3234.0, -127800.0, -109200.0, 25.0, 0.001
+    beta, r = state
+    d = 0.01 * math.sin(k * 0.001)
+    bd = (kf + kr) / (m * v) * beta + ((a * kf - b * kr) / (m * v * v) - 1.0) * r - kf / (m * v) * d
+    rd = (a * kf - b * kr) / iz * beta + (a * a * kf + b * b * kr) / (iz * v) * r - a * kf / iz * d
+    state[0], state[1] = beta + dt * bd, r + dt * rd
+
+
+def _record_default(directory: str) -> Path:
+    from evaluation.runner import RunConfig
+    from evaluation.session_sim import record_in_process
+
+    path, _ = record_in_process(RunConfig(manoeuvre="ldlc", mu=0.3, strategy="proposed", seed=2), directory,
+                                prefix="bench")
+    return path
+
+
+def _replay_speed(path: Path, repeats: int = 3) -> tuple[int, float, float, float, bool]:
+    """(answers, recording seconds, best wall s, best thread-CPU s, passed) of load + replay through the
+    controller, as `hil replay FILE --to controller` does after its imports."""
+    from evaluation import replay as R
+
+    best_wall = best_cpu = math.inf
+    rep = None
+    for _ in range(repeats):
+        gc.collect()
+        w0, c0 = time.perf_counter(), time.thread_time()
+        session = R.load_session(path)
+        rep = R.replay_controller(session, file=str(path))
+        best_wall = min(best_wall, time.perf_counter() - w0)
+        best_cpu = min(best_cpu, time.thread_time() - c0)
+    assert rep is not None
+    return rep.answers_replayed, rep.answers_replayed * CYCLE_S, best_wall, best_cpu, rep.passed
+
+
 def main() -> None:
-    n = int(sys.argv[1]) if len(sys.argv) > 1 else 5000
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycles", type=int, default=5000, help="controller steps per strategy")
+    ap.add_argument("--recording", help="recording to replay (default: record one in process first)")
+    args = ap.parse_args()
+    n = args.cycles
     rng = np.random.default_rng(0)
     inputs = [_inputs(k, rng) for k in range(n)]
     vp, mp = VehicleParams(), MotorParams()
@@ -54,24 +110,40 @@ def main() -> None:
         alloc.solve(vp, mp, 1000.0, 550.0, 300.0 * math.sin(k * 0.03), (0.03, 0.03, 0.0, 0.0), fz,
                     (0.01, 0.01, 0.01, 0.01), (75.7,) * 4, 0.85)
 
+    state = [0.0, 0.0]
     results = {}
     gc.collect()
     gc.freeze()
     gc.disable()
     try:
+        results["ref: bicycle Euler step"] = _measure(lambda k: _bicycle_step(k, state), n)
         results["ref: bare allocation QP"] = _measure(bare_qp, n)
         for name in ("passive", "proposed", "dyn", "mpc"):
             c = Controller(strategy=name)
             results[f"step: {name}"] = _measure(lambda k, c=c: c.step(inputs[k], k * 10_000_000), n)
     finally:
         gc.enable()
-    ref_noop = np.percentile(results["step: passive"], 50)
-    ref_qp = np.percentile(results["ref: bare allocation QP"], 50)
-    print(f"{'case':28s} {'p50 us':>9s} {'p99 us':>9s} {'max us':>9s} {'p50/noop':>9s} {'p50/QP':>8s}")
+        gc.unfreeze()
+    ref_bike = float(np.percentile(results["ref: bicycle Euler step"], 50))
+    ref_qp = float(np.percentile(results["ref: bare allocation QP"], 50))
+    print(f"{'case':28s} {'p50 us':>9s} {'p99 us':>9s} {'max us':>9s} {'p50/bike':>9s} {'p50/QP':>8s}")
     for name, t in results.items():
         p50, p99 = np.percentile(t, 50), np.percentile(t, 99)
-        print(f"{name:28s} {p50:9.1f} {p99:9.1f} {t.max():9.1f} {p50 / ref_noop:9.2f} {p50 / ref_qp:8.2f}")
+        print(f"{name:28s} {p50:9.1f} {p99:9.1f} {t.max():9.1f} {p50 / ref_bike:9.1f} {p50 / ref_qp:8.2f}")
     print("targets: proposed p99 <= 300 us, mpc p99 <= 1500 us (VM stalls make max meaningless)")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(args.recording) if args.recording else _record_default(tmp)
+        cycles, rec_s, wall, cpu, passed = _replay_speed(path)
+    print(f"\nreplay --to controller: {path.name}, {cycles} cycles ({rec_s:.2f} s recorded), "
+          f"{'PASS' if passed else 'FAIL'}")
+    for label, secs in (("wall clock", wall), ("thread CPU", cpu)):
+        per_cycle_us = secs / cycles * 1e6
+        speed = rec_s / secs
+        verdict = "met" if speed >= REPLAY_TARGET_X else "NOT met"
+        print(f"  {label:10s}: {speed:6.1f}x real time, {per_cycle_us:6.1f} us/cycle all in "
+              f"({per_cycle_us / ref_bike:6.0f} bicycle steps); target >= {REPLAY_TARGET_X:.0f}x "
+              f"(<= {CYCLE_S / REPLAY_TARGET_X * 1e6:.0f} us/cycle): {verdict}")
 
 
 if __name__ == "__main__":

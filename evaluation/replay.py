@@ -59,6 +59,51 @@ EXACT = {"Strategy", "CtrlMode", "FaultFlags", "CycleEcho", "ParamVersion"}
 _json = msgspec.json.decode
 
 
+class _RawFrame(msgspec.Struct):
+    """The fields of a /can/raw message that the replay reads (msgspec turns the base64 data into bytes)."""
+
+    timestamp_ns: int
+    id: int
+    is_extended: bool
+    is_error: bool
+    is_rtr: bool
+    data: bytes
+
+
+_raw_frame = msgspec.json.Decoder(_RawFrame).decode
+
+
+class _IntSignals:
+    """Some signals of one message read with the codec's bit layout (``Codec.layouts``), as
+    ``decode_message(..., decode_choices=False)`` gives them, at a fraction of its cost (the replay reads
+    PLANT_STATUS and CTRL_STATUS several times a cycle). Only for signals of scale 1 and offset 0, whose
+    decoded values are the raw integers; a frame of another length, or a message without a layout, goes to
+    cantools, which decides what it is (so errors stay cantools' errors)."""
+
+    def __init__(self, codec, name: str, signals: tuple[str, ...] | None = None) -> None:
+        spec = codec.spec(name)
+        self.frame_id, self._length, self._decode = spec.frame_id, spec.length, codec.db.decode_message
+        wanted = {sig.name for sig in spec.signals} if signals is None else set(signals)
+        layout = codec.layouts.get(name)
+        integer = all(sig.scale == 1 and sig.offset == 0 for sig in spec.signals if sig.name in wanted)
+        self._fields = None if layout is None or not integer else tuple(
+            (sig_name, start, length, mask, signed)
+            for sig_name, start, length, mask, signed in layout.fields if sig_name in wanted)
+
+    def __call__(self, data: bytes) -> dict:
+        fields = self._fields
+        if fields is None or len(data) != self._length:
+            return self._decode(self.frame_id, data, decode_choices=False)
+        word = int.from_bytes(data, "little")
+        out = {}
+        for name, start, length, mask, signed in fields:
+            raw = (word >> start) & mask
+            if signed and raw >> (length - 1):
+                raw -= 1 << length
+            out[name] = raw
+        return out
+
+
 class ReplayError(ValueError):
     """The recording cannot be replayed (what is missing is said)."""
 
@@ -84,11 +129,18 @@ def load_session(path: str | Path, *, with_states: bool = False) -> Session:
         topics += [F.telemetry_topic("hil/plant/state"), F.telemetry_topic("hil/controller/state")]
     frames, changes, runs, plant, ctrl = [], [], [], [], []
     plant_topic, ctrl_topic = F.telemetry_topic("hil/plant/state"), F.telemetry_topic("hil/controller/state")
+    raw_topic = F.RAW_TOPIC
     for m in read(path, topics=topics, result=res):
-        if m.topic == F.RAW_TOPIC:
-            doc = _json(m.data)
-            if not doc["is_extended"] and not doc["is_error"] and not doc["is_rtr"]:
-                frames.append((doc["timestamp_ns"], doc["id"], F.raw_frame_data(doc)))
+        if m.topic == raw_topic:
+            try:
+                fr = _raw_frame(m.data)
+            except (msgspec.ValidationError, msgspec.DecodeError):
+                doc = _json(m.data)  # not as the recorder writes it: read it as before, errors and all
+                if not doc["is_extended"] and not doc["is_error"] and not doc["is_rtr"]:
+                    frames.append((doc["timestamp_ns"], doc["id"], F.raw_frame_data(doc)))
+                continue
+            if not fr.is_extended and not fr.is_error and not fr.is_rtr:
+                frames.append((fr.timestamp_ns, fr.id, fr.data))
         elif m.topic == F.CALIBRATION_TOPIC:
             changes.append({**_json(m.data), "_log_time_ns": m.log_time_ns})
         elif m.topic == plant_topic:
@@ -184,18 +236,20 @@ def _scan_answers(frames, codec) -> tuple[list[_Answer], list[tuple[int, int]]]:
     """The recorded controller answers and the plant cycles ((stream position, counter) of each PLANT_STATUS)."""
     status_id, answer_ids = codec.spec("PLANT_STATUS").frame_id, {codec.spec(n).frame_id for n in CONTROLLER_MESSAGES}
     last_id = codec.spec("CTRL_STATUS").frame_id
+    plant_status = _IntSignals(codec, "PLANT_STATUS", ("CycleCounter",))
+    ctrl_status = _IntSignals(codec, "CTRL_STATUS", ("CycleEcho", "FaultFlags", "Strategy"))
     answers: list[_Answer] = []
     statuses: list[tuple[int, int]] = []
     first: tuple[int, int] | None = None
     for k, (ts, fid, data) in enumerate(frames):
         if fid == status_id:
             with contextlib.suppress(KeyError, ValueError):
-                statuses.append((k, int(codec.db.decode_message(fid, data, decode_choices=False)["CycleCounter"])))
+                statuses.append((k, int(plant_status(data)["CycleCounter"])))
         elif fid in answer_ids:
             first = first or (k, ts)
             if fid == last_id:
                 try:
-                    d = codec.db.decode_message(fid, data, decode_choices=False)
+                    d = ctrl_status(data)
                     answers.append(_Answer(first[0], first[1], int(d["CycleEcho"]),
                                            bool(int(d["FaultFlags"]) & int(FaultFlags.INPUT_TIMEOUT)),
                                            Strategy(int(d["Strategy"]))))
@@ -294,9 +348,11 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
             store.stage(c["parameter"], c["new"], source="replay", op=c.get("op") or "set")
             applied += 1
 
+    plant_status = _IntSignals(codec, "PLANT_STATUS", ("CycleCounter",))
+
     def upcoming_cycle_from_status(data: bytes) -> int | None:
         try:
-            counter = int(codec.db.decode_message(status_id, data, decode_choices=False)["CycleCounter"])
+            counter = int(plant_status(data)["CycleCounter"])
         except (KeyError, ValueError):
             return None
         return node._unwrap(counter)
@@ -373,14 +429,16 @@ def _compare(codec, recorded, replayed, ctrl_ids):
     masks = {fid: _compared_bits(codec, name) for fid, name in ctrl_ids.items()}
     status_id = codec.spec("CTRL_STATUS").frame_id
     decode = codec.db.decode_message
+    ctrl_status = _IntSignals(codec, "CTRL_STATUS")
     pairs: list[tuple[int, int | None, dict, dict]] = []  # (answer, echo, recorded frames, replayed frames)
     version0: dict[str, int] = {}
+    same_frames = dict.fromkeys(CONTROLLER_MESSAGES, 0)
     for i, (rec, rep) in enumerate(zip(recorded, replayed, strict=False)):
         rep_by_id = dict(rep)
         echo = None
         if status_id in rec and status_id in rep_by_id:
-            st_a = decode(status_id, rec[status_id], decode_choices=False)
-            st_b = decode(status_id, rep_by_id[status_id], decode_choices=False)
+            st_a = ctrl_status(rec[status_id])
+            st_b = ctrl_status(rep_by_id[status_id])
             echo = int(st_a["CycleEcho"])
             version0.setdefault("rec", st_a["ParamVersion"])
             version0.setdefault("rep", st_b["ParamVersion"])
@@ -392,8 +450,7 @@ def _compare(codec, recorded, replayed, ctrl_ids):
                 continue
             same = (int.from_bytes(rec[fid], "little") ^ int.from_bytes(rep_by_id[fid], "little")) & masks[fid] == 0
             if same and name != "CTRL_STATUS":
-                for d in by_message[name]:
-                    d.compared += 1
+                same_frames[name] += 1  # every signal compared, none differs: counted once per frame
                 continue
             if fid == status_id:
                 a, b = st_a, st_b
@@ -411,6 +468,9 @@ def _compare(codec, recorded, replayed, ctrl_ids):
                 if delta > d.tolerance and d.first_diff_answer is None:
                     d.first_diff_answer = i
                     d.first_diff_cycle = echo
+    for name, count in same_frames.items():
+        for d in by_message[name]:
+            d.compared += count
     failed = [d for d in diffs.values() if d.failed]
     series: dict[str, tuple[list, list]] = {}
     for d in failed:  # the plots: every value of the signals that differ

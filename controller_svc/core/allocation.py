@@ -96,19 +96,31 @@ def force_bound(
 ) -> list[float]:
     """Per wheel, the bound of the intersection of the motor box and the adhesion box, ±bound (N)."""
     r = vp.tyre_radius_m
-    return [min(min(motor_torque_limit(mp, wheel_speed[i]), torque_limit_nm) / r, mu * max(fz[i], 0.0))
-            for i in range(4)]
+    base, peak_t, peak_p = mp.base_speed_radps, mp.peak_torque_nm, mp.peak_power_w
+    out = []
+    for w, f in zip(wheel_speed, fz, strict=True):
+        # motor_torque_limit inlined (it runs four times a cycle); same expressions, same rounding.
+        aw = abs(w)
+        t_max = peak_t if aw <= base else peak_p / aw
+        out.append(min(min(t_max, torque_limit_nm) / r, mu * max(f, 0.0)))
+    return out
 
 
 def equal_split_torques(vp: VehicleParams, mp: MotorParams, torque_limit_nm: float, a_x_req: float,
                         wheel_speed: Quad) -> Quad:
     """Equal torque per wheel from F_x = m a_x,req (passive strategy and degraded mode), N*m."""
     t = vp.mass_kg * a_x_req * vp.tyre_radius_m / 4.0
+    base, peak_t, peak_p = mp.base_speed_radps, mp.peak_torque_nm, mp.peak_power_w
     out = []
     for w in wheel_speed:
-        lim = min(motor_torque_limit(mp, w if math.isfinite(w) else 0.0), torque_limit_nm)
+        aw = abs(w) if math.isfinite(w) else 0.0  # motor_torque_limit inlined, as in force_bound
+        lim = min(peak_t if aw <= base else peak_p / aw, torque_limit_nm)
         out.append(min(max(t, -lim), lim))
     return (out[0], out[1], out[2], out[3])
+
+
+def _all_finite(values: list[float]) -> bool:
+    return all(map(math.isfinite, values))
 
 
 class TorqueAllocator:
@@ -127,44 +139,55 @@ class TorqueAllocator:
             eps_abs=ap.osqp_eps, eps_rel=ap.osqp_eps, max_iter=ap.osqp_max_iter,
         )
         self._qp = FastOsqp(self._solver)
+        # B_d (row 0 ones, row 1 the lever arms) and B_d^T W_1, kept across cycles: only the lever arms change.
+        # _bw has the memory layout of ``B_d.T * W_1`` (Fortran order) so the products below call BLAS exactly
+        # as that expression's result would; its first column is 1 * W_1[0] for good.
         self._b = np.empty((2, 4))
         self._b[0, :] = 1.0
-        self._w1 = np.array([ap.w1_force_per_kn2, ap.w1_moment_per_knm2])
+        self._levers = self._b[1]
+        self._w1_moment = ap.w1_moment_per_knm2
+        self._bw = np.empty((4, 2), order="F")
+        self._bw[:, 0] = 1.0 * ap.w1_force_per_kn2
+        self._bw_moment = self._bw[:, 1]
 
     def solve(
         self, vp: VehicleParams, mp: MotorParams, torque_limit_nm: float, fx_req_n: float, mz_req_nm: float,
         steer_rad: Quad, fz: Quad, slip: Quad, wheel_speed: Quad, mu: float,
     ) -> AllocationResult:
         ap = self.params
-        b = self._b
         # The matrix products stay numpy's: BLAS rounds differently from Python arithmetic (fused
         # multiply-adds), and the runs are reproducible bit for bit. Elementwise steps on floats round
-        # exactly as numpy's do, and are cheaper on four values.
-        b[1, :] = yaw_lever_arms(vp, steer_rad)
-        bw = b.T * self._w1
-        h = bw @ b
-        g = bw @ np.array([fx_req_n * 1e-3, mz_req_nm * 1e-3])
+        # exactly as numpy's do, and are cheaper on four values. ``a.dot(b)`` reaches the same BLAS routine
+        # as ``a @ b`` (gemm, gemv, dot) without the matmul ufunc's overhead (a third of the cost here).
+        levers = yaw_lever_arms(vp, steer_rad)
+        self._levers[:] = levers
+        w1m = self._w1_moment
+        self._bw_moment[:] = [v * w1m for v in levers]
+        bw = self._bw
+        h = bw.dot(self._b)
+        g = bw.dot(np.array((fx_req_n * 1e-3, mz_req_nm * 1e-3)))
         hl = h.tolist()
         for k, s in enumerate(slip):
             hl[k][k] += slip_weight(ap, s)
         hi_n = force_bound(vp, mp, torque_limit_nm, wheel_speed, fz, mu)
         lo_n = [-u for u in hi_n]
-        lo = np.array([v * 1e-3 for v in lo_n])
-        hi = np.array([v * 1e-3 for v in hi_n])
+        boxes = np.array([v * 1e-3 for v in lo_n] + [v * 1e-3 for v in hi_n])  # one array, two views (kN)
+        lo, hi = boxes[:4], boxes[4:]
         qp = self._qp
-        qp.update(q=-2.0 * g, l=lo, u=hi, Px=np.array([2.0 * hl[i][j] for i, j in _P_PAIRS]))
+        # The boxes are finite by construction (the motor box is), so they go to OSQP as they are.
+        qp.update_finite_bounds(q=-2.0 * g, l=lo, u=hi, Px=np.array([2.0 * hl[i][j] for i, j in _P_PAIRS]))
         status, iters, x = qp.solve()
-        fallback = status != _SOLVED or x is None or not np.isfinite(x).all()
+        fallback = status != _SOLVED or x is None or not _all_finite(x.tolist())
         if fallback:
             x = self.closed_form(np.array(hl), g)
         f = np.minimum(np.maximum(x, lo), hi) * 1e3
-        mz = float(b[1] @ f)
+        mz = float(self._levers.dot(f))
         fl = f.tolist()
         r = vp.tyre_radius_m
-        t0, t1, t2, t3 = (v * r for v in fl)
+        f0, f1, f2, f3 = fl
         return AllocationResult(
-            (t0, t1, t2, t3), tuple(fl), tuple(lo_n), tuple(hi_n), status, iters, bool(fallback), mz,
-            float(f.sum()),
+            (f0 * r, f1 * r, f2 * r, f3 * r), tuple(fl), tuple(lo_n), tuple(hi_n), status, iters, bool(fallback),
+            mz, 0.0 + f0 + f1 + f2 + f3,  # numpy's sum of four: sequential from 0.0, the same bits
         )
 
     @staticmethod

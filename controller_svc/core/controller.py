@@ -27,7 +27,15 @@ from controller_svc.core.allocation import equal_split_torques
 from controller_svc.core.config import ControllerParams
 from controller_svc.core.steering_ratio import ratio_law
 from controller_svc.core.strategies import ControlStrategy, CycleContext, strategy_class
-from controller_svc.core.types import ControllerCommands, ControllerInputs, ControllerTelemetry, FaultFlags, Quad
+from controller_svc.core.types import (
+    TELEMETRY_FIELDS,
+    ControllerCommands,
+    ControllerInputs,
+    ControllerTelemetry,
+    FaultFlags,
+    Quad,
+    telemetry_from_values,
+)
 from hil.core.types import CtrlMode, Strategy
 
 _NAN = float("nan")
@@ -44,7 +52,11 @@ for _f in fields(ControllerTelemetry):
     else:
         _TEL_DEFAULTS[_f.name] = 0.0
 _TEL_FIELDS = frozenset(_TEL_DEFAULTS)
+# Every field in declaration order (the four set per cycle first hold None): a copy filled in place keeps
+# that order, so its values() are what ``telemetry_from_values`` takes.
+_TEL_TEMPLATE: dict[str, object] = {name: _TEL_DEFAULTS.get(name) for name in TELEMETRY_FIELDS}
 _REAL = (int, float)
+_NORMAL = CtrlMode.NORMAL
 
 
 def _finite(x: float) -> bool:
@@ -139,10 +151,10 @@ class Controller:
             self._strategy.reset()
             self.mode = CtrlMode.NORMAL
 
-        i_w, safe_steer, safe_torque = self._safe_outputs(inputs)
+        i_w, safe_steer, safe_torque = self._safe_outputs(inputs, finite)
         flags = FaultFlags.INPUTS_HELD if held else FaultFlags.NONE
-        tel: dict[str, object] = dict(_TEL_DEFAULTS)
-        if self.mode is CtrlMode.NORMAL:
+        tel: dict[str, object] = _TEL_TEMPLATE.copy()
+        if self.mode is _NORMAL:
             ctx = self._context(inputs, i_w, dt)
             res = self._strategy.compute(ctx)
             steer, torque = res.steer_rad, res.torque_nm
@@ -162,33 +174,42 @@ class Controller:
             flags |= FaultFlags.NONFINITE_OUTPUT_REPLACED
         if clipped:
             flags |= FaultFlags.OUTPUT_CLIPPED
+        tel["t_ns"] = int(t_ns)
+        tel["mode"] = self.mode
+        tel["strategy"] = self.strategy_id
+        tel["fault_flags"] = flags
         tel["inputs_nonfinite"] = not finite
         tel["input_age_cycles"] = self._invalid_run if held else 0
         tel["output_replaced"] = replaced
         tel["output_clipped"] = clipped
         tel["steering_ratio"] = i_w
         tel["delta_f_driver_rad"] = safe_steer[0]
-        telemetry = ControllerTelemetry(
-            t_ns=int(t_ns), mode=self.mode, strategy=self.strategy_id, fault_flags=flags, **tel
-        )
+        telemetry = telemetry_from_values(tuple(tel.values()))
         return ControllerCommands(steer_rad=steer, torque_nm=torque), telemetry
 
-    def _safe_outputs(self, i: ControllerInputs) -> tuple[float, Quad, Quad]:
-        """Pass-through steering and equal torque split, computed defensively from possibly bad inputs."""
+    def _safe_outputs(self, i: ControllerInputs, finite: bool = False) -> tuple[float, Quad, Quad]:
+        """Pass-through steering and equal torque split, computed defensively from possibly bad inputs.
+
+        ``finite``: ``inputs_finite(i)`` holds, so every value is used as it is (the checks below would keep
+        them all); a real number that is not an int or a float still takes the defensive path."""
         p = self.params
-        v = i.v_x_mps if _finite(i.v_x_mps) else 0.0
         if self._ratio_law[0] is not p:
             self._ratio_law = (p, ratio_law(p.vehicle, p.steering_ratio))
+        v, d_sw, a_req, ws = i.v_x_mps, i.delta_sw_rad, i.a_x_req_mps2, i.wheel_speed_radps
+        if not (finite and type(v) is float and type(d_sw) is float and type(a_req) is float
+                and type(ws) is tuple and len(ws) == 4 and type(ws[0]) is float and type(ws[1]) is float
+                and type(ws[2]) is float and type(ws[3]) is float):
+            v = v if _finite(v) else 0.0
+            d_sw = d_sw if _finite(d_sw) else 0.0
+            a_req = a_req if _finite(a_req) else 0.0
+            try:
+                ws = tuple(w if _finite(w) else 0.0 for w in ws)
+                ws = ws if len(ws) == 4 else (0.0, 0.0, 0.0, 0.0)
+            except TypeError:
+                ws = (0.0, 0.0, 0.0, 0.0)
         i_w = self._ratio_law[1].ratio(v)
-        d_sw = i.delta_sw_rad if _finite(i.delta_sw_rad) else 0.0
         lim = p.limits.front_steer_limit_rad
         d_f = min(max(d_sw / i_w, -lim), lim)
-        a_req = i.a_x_req_mps2 if _finite(i.a_x_req_mps2) else 0.0
-        try:
-            ws = tuple(w if _finite(w) else 0.0 for w in i.wheel_speed_radps)
-            ws = ws if len(ws) == 4 else (0.0, 0.0, 0.0, 0.0)
-        except TypeError:
-            ws = (0.0, 0.0, 0.0, 0.0)
         torque = equal_split_torques(p.vehicle, p.motor, p.limits.torque_limit_nm, a_req, ws)  # type: ignore[arg-type]
         return i_w, (d_f, d_f, 0.0, 0.0), torque
 
@@ -206,22 +227,24 @@ class Controller:
     def _sanitise(self, steer: Quad, torque: Quad, safe_steer: Quad, safe_torque: Quad
                   ) -> tuple[Quad, Quad, bool, bool]:
         lim = self.params.limits
-        steer_lims = (lim.front_steer_limit_rad, lim.front_steer_limit_rad,
-                      lim.rear_steer_limit_rad, lim.rear_steer_limit_rad)
+        front, rear, t_lim = lim.front_steer_limit_rad, lim.rear_steer_limit_rad, lim.torque_limit_nm
+        steer_lims = (front, front, rear, rear)
+        t_neg = -t_lim
         replaced = clipped = False
         s_out, t_out = [], []
         for k in range(4):
             s = steer[k]
             if not _finite(s):
                 s, replaced = safe_steer[k], True
-            c = min(max(s, -steer_lims[k]), steer_lims[k])
+            s_lim = steer_lims[k]
+            c = min(max(s, -s_lim), s_lim)
             if abs(c - s) > 1e-9:
                 clipped = True
             s_out.append(float(c))
             t = torque[k]
             if not _finite(t):
                 t, replaced = safe_torque[k], True
-            c = min(max(t, -lim.torque_limit_nm), lim.torque_limit_nm)
+            c = min(max(t, t_neg), t_lim)
             if abs(c - t) > 1e-9:
                 clipped = True
             t_out.append(float(c))

@@ -22,7 +22,7 @@ import math
 from typing import NamedTuple
 
 from controller_svc.core.config import TyreModelParams, VehicleParams
-from controller_svc.core.tyre_zones import TyreZones, lateral_force_from, peak_load_n, slip_angle_terms
+from controller_svc.core.tyre_zones import TyreZones, lateral_force_from, peak_load_n
 
 
 class Weights(NamedTuple):
@@ -57,14 +57,13 @@ def coordination_weights(
 ) -> Weights:
     """Eqs. (49)-(53)."""
     # The zone boundaries are the same slip angles at every wheel; only the slip and the load differ.
-    t1, shape1 = slip_angle_terms(tp, zones.alpha1(mu), mu)
-    t2, shape2 = slip_angle_terms(tp, zones.alpha2(mu), mu)
+    t1, shape1, t2, shape2 = zones.boundary_terms(tp, mu)
     eta1 = 1.0
-    for i in range(4):
-        peak = peak_load_n(tp, f_z[i])
-        f1 = abs(lateral_force_from(t1, shape1, slip[i], peak, mu))
-        f2 = abs(lateral_force_from(t2, shape2, slip[i], peak, mu))
-        eta1 = min(eta1, wheel_weight(f_y[i], f1, f2))
+    for fy_i, fz_i, s_i in zip(f_y, f_z, slip, strict=True):
+        peak = peak_load_n(tp, fz_i)
+        f1 = abs(lateral_force_from(t1, shape1, s_i, peak, mu))
+        f2 = abs(lateral_force_from(t2, shape2, s_i, peak, mu))
+        eta1 = min(eta1, wheel_weight(fy_i, f1, f2))
     eta_4wd = min(max(min(eta1, mu), 0.0), 1.0)
     eta_fws = (1.0 - eta_4wd) * 0.5 * (math.tanh(omega_re * delta_sw / 2.0) + 1.0)
     eta_rws = max(1.0 - eta_4wd - eta_fws, 0.0)

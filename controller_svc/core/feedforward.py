@@ -38,7 +38,13 @@ from typing import NamedTuple
 
 from controller_svc.core.config import FeedforwardParams, VehicleParams
 from controller_svc.core.tyre_forces import GRAVITY_MPS2
-from controller_svc.core.vehicle_model import kinematic_yaw_rate, rear_steady_state_ratio, steady_state_gains
+from controller_svc.core.vehicle_model import (
+    Mat2,
+    ModelTerms,
+    kinematic_yaw_rate,
+    model_terms,
+    steady_state_gains,
+)
 
 MAX_FRONT_ANGLE_RAD = math.radians(30.0)
 
@@ -81,9 +87,12 @@ def yaw_rate_limit(fp: FeedforwardParams, mu: float, v_x: float, delta_f: float)
     return -mag if delta_f < 0.0 else mag
 
 
-def front_angle_limit(vp: VehicleParams, v_x: float, omega_r_max: float, rear_ratio: float) -> float:
-    """delta_f,max: the front angle whose steady-state yaw rate (rear law (13)) is |omega_r,max| (rad)."""
-    _, gain = steady_state_gains(vp, v_x, rear_ratio)
+def front_angle_limit(vp: VehicleParams, v_x: float, omega_r_max: float, rear_ratio: float,
+                      am: Mat2 | None = None, bm: Mat2 | None = None) -> float:
+    """delta_f,max: the front angle whose steady-state yaw rate (rear law (13)) is |omega_r,max| (rad).
+
+    ``am``/``bm``: A0 and B0 at v_x if the caller already has them."""
+    _, gain = steady_state_gains(vp, v_x, rear_ratio, am, bm)
     if abs(gain) < 1e-9:
         return MAX_FRONT_ANGLE_RAD
     return min(abs(omega_r_max) / abs(gain), MAX_FRONT_ANGLE_RAD)
@@ -145,7 +154,9 @@ class HybridFeedforward:
     def step(
         self, fp: FeedforwardParams, vp: VehicleParams, v_x: float, delta_f: float, delta_f_rate: float,
         yaw_rate: float, beta: float, mu: float, policy: ObliquePolicy, dt_s: float,
+        terms: ModelTerms | None = None, am: Mat2 | None = None, bm: Mat2 | None = None,
     ) -> FeedforwardOutput:
+        """``terms`` (``model_terms(vp)``), ``am``/``bm`` (A0, B0 at v_x): what the caller already holds."""
         self._t_s += dt_s
         if not self._primed:
             self._yaw_filt = yaw_rate
@@ -154,18 +165,20 @@ class HybridFeedforward:
             k = dt_s / (fp.exit_yaw_rate_filter_time_s + dt_s)
             self._yaw_filt += k * (yaw_rate - self._yaw_filt)
 
-        k_r = rear_steady_state_ratio(vp, v_x)
+        if terms is None:
+            terms = model_terms(vp)
+        k_r = terms.rear_steady_state_ratio(v_x)
         delta_r_s = k_r * delta_f
         omega_rd = kinematic_yaw_rate(vp, v_x, delta_f, delta_r_s, beta)
         delta_r_rate = k_r * delta_f_rate
         cf, cr = math.cos(delta_f), math.cos(delta_r_s)
-        omega_rd_dot = v_x * (delta_f_rate / (cf * cf) - delta_r_rate / (cr * cr)) / vp.wheelbase_m
-        big_l, iz = vp.wheelbase_m, vp.yaw_inertia_kgm2
+        big_l, iz = terms.wheelbase_m, terms.yaw_inertia_kgm2
+        omega_rd_dot = v_x * (delta_f_rate / (cf * cf) - delta_r_rate / (cr * cr)) / big_l
         delta_f_dc = -iz * omega_rd_dot / (big_l * vp.cornering_stiffness_front_npr)
         delta_r_dc = iz * omega_rd_dot / (big_l * vp.cornering_stiffness_rear_npr)
 
         omega_max = yaw_rate_limit(fp, mu, v_x, delta_f)
-        delta_f_max = front_angle_limit(vp, v_x, omega_max, k_r)
+        delta_f_max = front_angle_limit(vp, v_x, omega_max, k_r, am, bm)
         excess = max(abs(delta_f) - delta_f_max, 0.0)
         delta_oc = -excess if delta_f < 0.0 else excess
 

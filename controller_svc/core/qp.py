@@ -39,6 +39,17 @@ class FastOsqp:
         if Px is not None or Ax is not None:
             ext.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
 
+    def update_finite_bounds(self, *, q: np.ndarray, l: np.ndarray, u: np.ndarray,  # noqa: E741
+                             Px: np.ndarray) -> None:
+        """``update`` for bounds the caller guarantees finite and within ±OSQP_INFTY (the allocation's boxes):
+        the clamp is then the identity and is skipped (two ufunc calls a cycle)."""
+        ext = self._ext
+        if ext is None:
+            self._solver.update(q=q, l=l, u=u, Px=Px)
+            return
+        ext.update_data_vec(q=q, l=l, u=u)
+        ext.update_data_mat(P_x=Px, P_i=None, A_x=None, A_i=None)
+
     def solve(self) -> QpResult:
         ext = self._ext
         if ext is None:

@@ -49,7 +49,7 @@ import math
 from typing import NamedTuple
 
 from controller_svc.core.config import SmcParams, VehicleParams
-from controller_svc.core.vehicle_model import input_matrix, system_matrix
+from controller_svc.core.vehicle_model import Mat2, input_matrix, system_matrix
 
 RAD_TO_DEG = 180.0 / math.pi
 OPPOSE_FADE_PHI = 10.0  # beyond |s| = 10 Phi the moment never has the sign of s
@@ -76,10 +76,12 @@ def sliding_variable(sp: SmcParams, beta_e: float, omega_re: float) -> float:
 
 
 def reference_drift(vp: VehicleParams, v_x: float, beta_ref: float, omega_ref: float, delta_f: float,
-                    delta_r: float) -> tuple[float, float]:
-    """A0 x_ref + B0 delta_ff (rad/s, rad/s^2): how the model moves away from the reference per second."""
-    am = system_matrix(vp, v_x)
-    bm = input_matrix(vp, v_x)
+                    delta_r: float, am: Mat2 | None = None, bm: Mat2 | None = None) -> tuple[float, float]:
+    """A0 x_ref + B0 delta_ff (rad/s, rad/s^2): how the model moves away from the reference per second.
+
+    ``am``/``bm``: A0 and B0 at v_x if the caller already has them (the strategies share one pair per cycle)."""
+    if am is None or bm is None:
+        am, bm = system_matrix(vp, v_x), input_matrix(vp, v_x)
     return (
         am.m11 * beta_ref + am.m12 * omega_ref + bm.m11 * delta_f + bm.m12 * delta_r,
         am.m21 * beta_ref + am.m22 * omega_ref + bm.m21 * delta_f + bm.m22 * delta_r,
@@ -88,17 +90,18 @@ def reference_drift(vp: VehicleParams, v_x: float, beta_ref: float, omega_ref: f
 
 def smc_yaw_moment(
     sp: SmcParams, vp: VehicleParams, v_x: float, beta_e: float, omega_re: float,
-    drift: tuple[float, float] = (0.0, 0.0),
+    drift: tuple[float, float] = (0.0, 0.0), a0: Mat2 | None = None,
 ) -> SmcOutput:
     """The derived law; the result is saturated at ``max_yaw_moment_nm``.
 
     ``drift`` = A0 x_ref + B0 delta_ff (see ``reference_drift``); it is scaled by
-    ``drift_compensation`` (0 gives ERRATA's law exactly).
+    ``drift_compensation`` (0 gives ERRATA's law exactly). ``a0``: A0 at v_x if the caller already has it.
     """
     ts = sp.sample_time_s
     c = sp.c_yaw_rate_weight_s_per_deg * RAD_TO_DEG
     d = sp.d_sideslip_weight_per_rad
-    a0 = system_matrix(vp, v_x)
+    if a0 is None:
+        a0 = system_matrix(vp, v_x)
     a11, a12 = 1.0 + a0.m11 * ts, a0.m12 * ts
     a21, a22 = a0.m21 * ts, 1.0 + a0.m22 * ts
     s = c * omega_re + d * beta_e

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from controller_svc.core.allocation import TorqueAllocator, equal_split_torques
-from controller_svc.core.config import ControllerParams
+from controller_svc.core.config import ControllerParams, VehicleParams
 from controller_svc.core.coordination import coordination_weights, split_yaw_moment
 from controller_svc.core.feedforward import HybridFeedforward, ObliquePolicy
 from controller_svc.core.intention import kinematic_reference, steady_state_reference
@@ -25,6 +25,7 @@ from controller_svc.core.smc import reference_drift, smc_yaw_moment
 from controller_svc.core.types import ControllerInputs, Quad
 from controller_svc.core.tyre_forces import FilteredDifference, lateral_forces, slip_ratios, vertical_loads
 from controller_svc.core.tyre_zones import TyreZones
+from controller_svc.core.vehicle_model import ModelTerms, model_terms
 from hil.core.types import SteerModeRequest, Strategy
 
 
@@ -145,6 +146,8 @@ class CoordinatedStrategy(ControlStrategy):
         self.zones = TyreZones(params.tyre)
         self.allocator = TorqueAllocator(params.allocation)
         self._prev_ref: tuple[float, float] | None = None
+        self._terms_of: VehicleParams | None = None  # the VehicleParams that _terms was derived from
+        self._terms: ModelTerms | None = None
 
     def reset(self) -> None:
         self.ff.reset()
@@ -155,10 +158,20 @@ class CoordinatedStrategy(ControlStrategy):
         p, i = ctx.params, ctx.inputs
         vp = p.vehicle
         v = ctx.v_eff_mps
-        policy = _POLICY[SteerModeRequest(i.steer_mode_req)] if self.kinematic_intention else ObliquePolicy.NEVER
+        if vp is not self._terms_of:
+            self._terms, self._terms_of = model_terms(vp), vp
+        terms = self._terms
+        # A0 and B0 at this cycle's speed, shared by the feedforward's delta_f,max, the drift and the SMC.
+        am, bm = terms.system_matrix(v), terms.input_matrix(v)
+        if self.kinematic_intention:
+            policy = _POLICY.get(i.steer_mode_req)  # an IntEnum key: a plain int finds it too
+            if policy is None:
+                policy = _POLICY[SteerModeRequest(i.steer_mode_req)]  # raises for an unknown request, as before
+        else:
+            policy = ObliquePolicy.NEVER
         ff = self.ff.step(
             p.feedforward, vp, v, ctx.delta_f_rad, ctx.delta_f_rate_radps, i.yaw_rate_radps, i.beta_rad,
-            ctx.mu, policy, ctx.dt_s,
+            ctx.mu, policy, ctx.dt_s, terms, am, bm,
         )
         if self.kinematic_intention:
             ref = kinematic_reference(p.feedforward, ff, ctx.mu)
@@ -175,9 +188,9 @@ class CoordinatedStrategy(ControlStrategy):
             ref_rate = (0.0, 0.0)
         else:
             ref_rate = ((ref.beta_ref - prev[0]) / ctx.dt_s, (ref.omega_r_ref - prev[1]) / ctx.dt_s)
-        model = reference_drift(vp, v, ref.beta_ref, ref.omega_r_ref, ff.delta_f1, ff.delta_r1)
+        model = reference_drift(vp, v, ref.beta_ref, ref.omega_r_ref, ff.delta_f1, ff.delta_r1, am, bm)
         drift = (model[0] - ref_rate[0], model[1] - ref_rate[1])
-        smc = smc_yaw_moment(p.smc, vp, v, beta_e, omega_re, drift)
+        smc = smc_yaw_moment(p.smc, vp, v, beta_e, omega_re, drift, am)
         mz = smc.delta_mz_nm * ctx.yaw_control_gain
 
         yaw_acc, fz, fy, slip = self.tyres.estimate(ctx)

@@ -111,3 +111,21 @@ class ControllerTelemetry:
     output_replaced: bool
     # supervision: cycles in a row on held inputs (0: the inputs of this cycle are valid)
     input_age_cycles: int
+
+
+TELEMETRY_FIELDS: tuple[str, ...] = tuple(ControllerTelemetry.__slots__)  # declaration order (dataclass fields)
+# The slots' own setters. The dataclass's frozen __init__ goes through object.__setattr__ and a keyword
+# argument per field (46 of them, ~10 us a cycle); setting the same slots directly gives an equal, equally
+# frozen record in half the time. Only ``telemetry_from_values`` uses them.
+_TELEMETRY_SETTERS = tuple(ControllerTelemetry.__dict__[name].__set__ for name in TELEMETRY_FIELDS)
+
+
+def telemetry_from_values(values: list | tuple) -> ControllerTelemetry:
+    """A ``ControllerTelemetry`` from every field's value in ``TELEMETRY_FIELDS`` order (the controller's hot
+    path; everyone else uses the keyword constructor). Equal to ``ControllerTelemetry(**dict(zip(...)))``."""
+    if len(values) != len(_TELEMETRY_SETTERS):
+        raise ValueError(f"telemetry_from_values: {len(values)} values for {len(_TELEMETRY_SETTERS)} fields")
+    record = object.__new__(ControllerTelemetry)
+    for setter, value in zip(_TELEMETRY_SETTERS, values, strict=True):
+        setter(record, value)
+    return record

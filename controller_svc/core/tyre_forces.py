@@ -70,10 +70,11 @@ def slip_ratios(
     wheel_speed_radps: tuple[float, float, float, float], v_x: float, radius_m: float, v_min: float
 ) -> tuple[float, float, float, float]:
     """Longitudinal slip ratio per wheel, guarded at low speed and clipped to [-1, 1]."""
+    av = abs(v_x)
     out = []
     for w in wheel_speed_radps:
         vw = w * radius_m
-        den = max(abs(vw), abs(v_x), v_min)
+        den = max(abs(vw), av, v_min)
         s = (vw - v_x) / den
         out.append(min(max(s, -1.0), 1.0))
     return (out[0], out[1], out[2], out[3])

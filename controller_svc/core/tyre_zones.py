@@ -72,7 +72,7 @@ def lateral_force_from(t: float, shape: float, slip: float, peak_n: float, mu: f
 class TyreZones:
     """Slip-zone boundaries alpha_1, alpha_2 of Table 1, computed once per parameter set."""
 
-    __slots__ = ("alpha1_unit_rad", "alpha2_unit_rad", "params")
+    __slots__ = ("_terms", "_terms_key", "alpha1_unit_rad", "alpha2_unit_rad", "params")
 
     def __init__(self, tp: TyreModelParams) -> None:
         self.params = tp
@@ -83,9 +83,24 @@ class TyreZones:
         self.alpha1_unit_rad = _bisect(
             lambda a: _slope(tp, a) / slope0 - tp.linear_zone_threshold, 1e-6, peak
         )
+        self._terms_key: tuple[TyreModelParams, float] | None = None
+        self._terms: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
     def alpha1(self, mu: float) -> float:
         return mu * self.alpha1_unit_rad
 
     def alpha2(self, mu: float) -> float:
         return mu * self.alpha2_unit_rad
+
+    def boundary_terms(self, tp: TyreModelParams, mu: float) -> tuple[float, float, float, float]:
+        """``slip_angle_terms`` at alpha_1(mu) and alpha_2(mu): (t1, shape1, t2, shape2).
+
+        Remembered for the last (tp, mu): mu is the clamped estimate, constant over long stretches, and these
+        are four transcendental calls each. A zero mu is never remembered (0.0 == -0.0, but the sign matters)."""
+        key = self._terms_key
+        if key is not None and key[0] is tp and key[1] == mu and mu != 0.0:
+            return self._terms
+        t1, shape1 = slip_angle_terms(tp, self.alpha1(mu), mu)
+        t2, shape2 = slip_angle_terms(tp, self.alpha2(mu), mu)
+        self._terms_key, self._terms = (tp, mu), (t1, shape1, t2, shape2)
+        return self._terms
