@@ -71,7 +71,7 @@ def test_encode_fills_counter_and_crc():
         _, data = codec.encode("VEH_MOTION_1", values)
         assert data[0] == e2e_crc(codec.spec("VEH_MOTION_1").data_id, data[1:])
         counters.append(data[1] & 0x0F)
-    assert counters == [i % 16 for i in range(20)]
+    assert counters == [i % 15 for i in range(20)]  # Profile 1: 0..14
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, 30.5, -31.0])

@@ -21,7 +21,7 @@ from enum import Enum
 
 from cantools.database.can import Database, Message
 
-from .e2e import COUNTER_MODULO, counter_delta, e2e_crc, e2e_crc_from, e2e_crc_seed
+from .e2e import COUNTER_INVALID, COUNTER_MODULO, counter_delta, e2e_crc, e2e_crc_from, e2e_crc_seed
 
 MAX_CONSECUTIVE_BAD = 5
 TIMEOUT_PERIODS = 10
@@ -360,6 +360,8 @@ class RxMonitor:
             counter = (word >> start) & mask
             if signed and counter >> (length - 1):
                 counter -= 1 << length
+            if counter >= COUNTER_INVALID:  # Profile 1 never sends 15
+                return RxStatus.COUNTER_JUMP, None
             previous = state.last_counter
             if previous is not None and not state.timed_out:  # _check_counter, inlined
                 delta = (counter - previous) % COUNTER_MODULO
@@ -389,6 +391,8 @@ class RxMonitor:
 
     @staticmethod
     def _check_counter(state: MessageState, counter: int) -> RxStatus:
+        if counter >= COUNTER_INVALID:
+            return RxStatus.COUNTER_JUMP
         previous = state.last_counter
         if previous is not None and not state.timed_out:
             delta = counter_delta(previous, counter)
