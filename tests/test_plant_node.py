@@ -176,3 +176,21 @@ def test_leaving_the_course_without_a_cone_strike_is_a_failure():
     status = node.plant.course_status()
     assert status.off_course and not status.passed and status.cone_strikes == 0
     assert PlantFlags(int(plant_status(node.sensor_frames())["PlantFlags"])) & PlantFlags.OFF_COURSE
+
+
+def test_every_scenario_is_told_apart_on_the_bus():
+    """PLANT_STATUS.Manoeuvre names the scenario, decoded through the DBC's value table: hdlc and ldlc share the
+    ISO 3888-1 course but are different runs, and a bus log must say which one it holds."""
+    from plant_svc.core.manoeuvres import SCENARIOS
+
+    db = load_codec().db
+    msg = db.get_message_by_name("PLANT_STATUS")
+    names = {}
+    for name in SCENARIOS:
+        node = PlantNode(Plant(scenario=get_scenario(name), seed=1), load_codec())
+        node.start(scenario=get_scenario(name), entry_speed_mps=15.0, noise=False)
+        frame_id, data = node.sensor_frames()[-1]
+        assert frame_id == msg.frame_id
+        names[name] = str(msg.decode(data)["Manoeuvre"])
+    assert len(set(names.values())) == len(names), names
+    assert names["ldlc"] == "ldlc" and names["hdlc"] == "iso3888_1"

@@ -62,6 +62,7 @@ class Manoeuvre(IntEnum):
     SLALOM = 3
     STEP_STEER = 4
     SINE_DWELL = 5
+    LDLC = 6  # the paper's low-mu double lane change, on ISO 3888-1 geometry like ISO3888_1 (hdlc)
 
 
 class PlantFlags(IntFlag):

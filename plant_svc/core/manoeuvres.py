@@ -531,7 +531,7 @@ SCENARIOS: dict[str, Scenario] = {
     # ISO 3888-2 stays available as "iso3888_2".
     "ldlc": Scenario(
         name="ldlc",
-        manoeuvre=Manoeuvre.ISO3888_1,
+        manoeuvre=Manoeuvre.LDLC,  # its own id on the bus: same course as hdlc, another scenario
         course=iso3888_1_course(),
         entry_speed_mps=kmh(50.0),
         mu=0.35,
