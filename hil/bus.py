@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import can
 
-from hil import argtypes, localbus
+from hil import argtypes, localbus, proc
 from hil.hub import DEFAULT_HOST, DEFAULT_PORT, hub_reachable, hub_url, is_loopback
 
 
@@ -73,10 +73,15 @@ def resolve_backend(config: BusConfig) -> str:
 class BrokerProcess:
     """A bus broker (the hub or the local bus) this process started; stopped by its PID on close."""
 
-    def __init__(self, argv: list[str], reachable: Callable[[], bool], where: str, timeout_s: float = 10.0):
-        # A broker that reads its stdin as a lifeline (the local bus) exits when this process dies.
-        self.proc = subprocess.Popen([sys.executable, "-m", *argv], stdin=subprocess.PIPE,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    def __init__(self, argv: list[str], reachable: Callable[[], bool], where: str, timeout_s: float = 10.0, *,
+                 watches_stdin: bool = False):
+        # Either way the broker ends when this process dies: the local bus watches its stdin itself, anything
+        # else runs under hil.proc's lifeline.
+        if watches_stdin:
+            self.proc = subprocess.Popen([sys.executable, "-m", *argv], stdin=subprocess.PIPE,
+                                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        else:
+            self.proc = proc.spawn(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         deadline = time.monotonic() + timeout_s
         while not reachable():
             if self.proc.poll() is not None:
@@ -120,7 +125,7 @@ class LocalBrokerProcess(BrokerProcess):
     def __init__(self, channel: str, timeout_s: float = 10.0):
         super().__init__(["hil.localbus", "--channel", channel, "--stdin-lifeline"],
                          lambda: localbus.broker_reachable(channel),
-                         str(localbus.socket_path(channel)), timeout_s)
+                         str(localbus.socket_path(channel)), timeout_s, watches_stdin=True)
 
 
 def _open_socketcan(config: BusConfig) -> can.BusABC:

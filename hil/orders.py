@@ -10,19 +10,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import threading
 from collections.abc import Callable, Iterable
 from typing import TextIO
-
-
-def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM (call from the main thread)."""
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    return stop
 
 
 class ArgvParser(argparse.ArgumentParser):

@@ -68,7 +68,7 @@ def run(args) -> int:
 
 def _to_bus(args) -> int:
     from hil.bus import BusError, bus_config_from_args, open_bus
-    from hil.orders import stop_on_signals
+    from hil.proc import stop_on_signals
     from hil.recording.reader import RecordingReadError, read
     from hil.recording.replay_bus import replay_to_bus
 
@@ -98,7 +98,7 @@ def _to_bus(args) -> int:
 
 
 def _to_dashboard(args) -> int:
-    from hil.orders import stop_on_signals
+    from hil.proc import stop_on_signals
     from hil.recording.reader import RecordingReadError
     from hil.recording.replay_telemetry import replay_to_dashboard
     from hil.telemetry.session import open_session

@@ -1,3 +1,10 @@
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+
 import can
 import pytest
 
@@ -86,3 +93,32 @@ def test_corruptions_through_the_hub_are_detected(hub_port, corruption):
         assert statuses == [RxStatus.OK, expected]
         assert rx.values("STEER_CMD") == pytest.approx(values)
         assert sum(rx.error_totals().values()) == 1
+
+
+def test_a_hub_started_for_a_process_ends_when_that_process_is_killed():
+    """A service started alone with --bus hub starts the hub for itself; a SIGKILL of the service must not leave
+    the hub holding its port (hil.proc's lifeline)."""
+    port = free_port()
+    starter = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time\n"
+        "from hil.bus import HubProcess\n"
+        f"h = HubProcess('127.0.0.1', {port})\n"
+        "print(h.pid, flush=True)\n"
+        "time.sleep(600)\n")], stdout=subprocess.PIPE, text=True)
+    hub_pid = None
+    try:
+        hub_pid = int(starter.stdout.readline())
+        assert hub_reachable("127.0.0.1", port)
+        starter.send_signal(signal.SIGKILL)
+        starter.wait(10)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and hub_reachable("127.0.0.1", port):
+            time.sleep(0.05)
+        assert not hub_reachable("127.0.0.1", port)
+    finally:
+        if starter.poll() is None:
+            starter.kill()
+            starter.wait()
+        if hub_pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(hub_pid, signal.SIGKILL)  # only if the lifeline failed: the test then fails above
