@@ -9,7 +9,14 @@ Prints:
   ISO 3888-2 run (mu 0.3, proposed, ~8.9 s) recorded in process into a temporary directory first;
 * ratios against fixed reference workloads timed in the same run, so runs on different (or busy) machines
   compare: a bare OSQP solve of the same 4-variable allocation problem, and a 2-DOF bicycle Euler step in
-  the controller's scalar Python style (as bench_plant_physics.py).
+  the controller's scalar Python style (as bench_plant_physics.py);
+* the controller's cycle with XCP active (issue 13): two ``ControllerNode`` (proposed) fed the same recorded
+  plant frames (an in-process ISO 3888-1 run at 60 km/h), one plain, one with the ``XcpEndpoint`` the
+  service runs and a DAQ list of 12 signals (13 DTOs a cycle, as pyxcp 0.29 lays it out) set up with
+  hand-built XCP command bytes through the endpoint's queue; per cycle the node's frames in -> frames out,
+  plus ``after_cycle`` (the DAQ sampling) for the XCP one, alternated cycle by cycle so both see the same
+  machine. p50/p99 of both, their ratio, and the DAQ sampling alone against the plain step. The two nodes'
+  answer frames are checked to be identical (DAQ changes nothing the controller sends).
 
 Targets: proposed p99 <= 300 µs, mpc p99 <= 1500 µs, replay >= 50x real time.
 Run: .venv/bin/python benchmarks/bench_controller_step.py [--cycles N] [--recording FILE.mcap]
@@ -94,6 +101,104 @@ def _replay_speed(path: Path, repeats: int = 3) -> tuple[int, float, float, floa
     return rep.answers_replayed, rep.answers_replayed * CYCLE_S, best_wall, best_cpu, rep.passed
 
 
+# The DAQ list of tests/xcp/test_pyxcp_daq.py: 12 controller signals, one 4-byte signal per ODT plus an empty
+# first ODT for the timestamp, as pyxcp 0.29 configures it.
+DAQ_SIGNALS = ("references.omega_r_ref_radps", "references.beta_ref_rad", "references.omega_rd_radps",
+               "coordination.eta_4wd", "coordination.eta_fws", "coordination.eta_rws", "feedforward.eta1",
+               "feedforward.eta2", "smc.sliding_s", "smc.delta_mz_nm", "status.mode", "status.cycle")
+
+
+def _record_plant_frames(n: int) -> list[list[tuple[int, bytes]]]:
+    """The plant's sensor frames of ``n`` closed-loop cycles (in process, ISO 3888-1 at 60 km/h, then idle)."""
+    from controller_svc.node import ControllerNode
+    from evaluation.runner import RunConfig, make_controller, make_plant, start_plant
+    from hil.contract import load_codec
+    from plant_svc.node import PlantNode
+
+    config = RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="proposed", seed=0)
+    plant = PlantNode(make_plant(config), load_codec())
+    controller, store = make_controller(config)
+    node = ControllerNode(controller, load_codec(), store, perf_ns=lambda: 0)
+    start_plant(plant, config)
+    cycles = []
+    for _ in range(n):
+        frames = plant.sensor_frames()
+        cycles.append(frames)
+        answer = []
+        for frame_id, data in frames:
+            answer = node.on_frame(frame_id, data, 0) or answer
+        for frame_id, data in answer:
+            plant.on_frame(frame_id, data, 0)
+        if plant.finished:
+            plant.idle()
+        else:
+            plant.advance()
+    return cycles
+
+
+def _xcp_daq_setup(endpoint, node) -> None:
+    """CONNECT and a 12-signal DAQ list with timestamps on event 0, started, as XCP command bytes."""
+    from controller_svc.xcp.core.protocol import Cmd
+
+    meas = {e.name: e.address for e in endpoint.memory.meas}
+    odts = len(DAQ_SIGNALS) + 1
+    packets = [bytes([Cmd.CONNECT, 0]), bytes([Cmd.FREE_DAQ]), bytes([Cmd.ALLOC_DAQ, 0, 1, 0]),
+               bytes([Cmd.ALLOC_ODT, 0, 0, 0, odts])]
+    packets += [bytes([Cmd.ALLOC_ODT_ENTRY, 0, 0, 0, k, 1]) for k in range(1, odts)]
+    for k, name in enumerate(DAQ_SIGNALS, 1):
+        packets += [bytes([Cmd.SET_DAQ_PTR, 0, 0, 0, k, 0]),
+                    bytes([Cmd.WRITE_DAQ, 0xFF, 4, 0, *meas[name].to_bytes(4, "little")])]
+    packets += [bytes([Cmd.SET_DAQ_LIST_MODE, 0x10, 0, 0, 0, 0, 1, 0]), bytes([Cmd.START_STOP_DAQ_LIST, 2, 0, 0]),
+                bytes([Cmd.START_STOP_SYNCH, 1])]
+    for packet in packets:
+        endpoint.enqueue(packet)
+        answer = endpoint.answer_next(node)
+        if len(answer) != 1 or answer[0][1][0] != 0xFF:
+            raise RuntimeError(f"XCP refused {packet.hex()}: {answer}")
+    if not endpoint.slave.daq.running:
+        raise RuntimeError("the DAQ list did not start")
+
+
+def _xcp_figure(recorded: list[list[tuple[int, bytes]]]) -> dict[str, np.ndarray]:
+    """Per cycle µs of the plain node and of the node + XCP endpoint with the DAQ running, alternated."""
+    from controller_svc.node import ControllerNode
+    from controller_svc.params.store import ParameterStore
+    from controller_svc.xcp.endpoint import XcpEndpoint
+    from hil.contract import load_codec
+
+    def make():
+        store = ParameterStore()
+        return ControllerNode(Controller(store.snapshot(), "proposed"), load_codec(), store, perf_ns=lambda: 0)
+
+    plain, active = make(), make()
+    endpoint = XcpEndpoint(load_codec())
+    _xcp_daq_setup(endpoint, active)
+    n = len(recorded)
+    t_plain, t_xcp, t_daq = np.empty(n), np.empty(n), np.empty(n)
+    dtos = 0
+    clock = time.perf_counter_ns
+    for k, frames in enumerate(recorded):
+        t0 = clock()
+        for frame_id, data in frames:
+            out_plain = plain.on_frame(frame_id, data, 0) or None
+        t1 = clock()
+        for frame_id, data in frames:
+            if not endpoint.accepts(frame_id):         # the service's check of every received frame
+                out_xcp = active.on_frame(frame_id, data, 0) or None
+        t2 = clock()
+        daq = endpoint.after_cycle(active)
+        t3 = clock()
+        if out_plain != out_xcp:
+            raise RuntimeError(f"cycle {k}: the XCP node answered differently")
+        dtos += len(daq)
+        t_plain[k], t_xcp[k], t_daq[k] = t1 - t0, t3 - t1, t3 - t2
+    if dtos != 13 * n:
+        raise RuntimeError(f"{dtos} DTOs in {n} cycles, not 13 a cycle")
+    drop = n // 10
+    return {"node cycle, plain": t_plain[drop:] * 1e-3, "node cycle + XCP (DAQ 12)": t_xcp[drop:] * 1e-3,
+            "  of it: DAQ sampling": t_daq[drop:] * 1e-3}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=5000, help="controller steps per strategy")
@@ -131,6 +236,26 @@ def main() -> None:
         p50, p99 = np.percentile(t, 50), np.percentile(t, 99)
         print(f"{name:28s} {p50:9.1f} {p99:9.1f} {t.max():9.1f} {p50 / ref_bike:9.1f} {p50 / ref_qp:8.2f}")
     print("targets: proposed p99 <= 300 us, mpc p99 <= 1500 us (VM stalls make max meaningless)")
+
+    recorded = _record_plant_frames(n)
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        xcp = _xcp_figure(recorded)
+    finally:
+        gc.enable()
+        gc.unfreeze()
+    plain50 = float(np.percentile(xcp["node cycle, plain"], 50))
+    step50 = float(np.percentile(results["step: proposed"], 50))
+    print(f"\nXCP active (proposed, {n} cycles of recorded ISO 3888-1 plant frames, alternated cycle by cycle):")
+    print(f"{'case':28s} {'p50 us':>9s} {'p99 us':>9s} {'max us':>9s} {'p50/plain':>10s} {'p50/step':>9s}")
+    for name, t in xcp.items():
+        p50, p99 = np.percentile(t, 50), np.percentile(t, 99)
+        print(f"{name:28s} {p50:9.1f} {p99:9.1f} {t.max():9.1f} {p50 / plain50:10.3f} {p50 / step50:9.3f}")
+    ratio99 = np.percentile(xcp["node cycle + XCP (DAQ 12)"], 99) / np.percentile(xcp["node cycle, plain"], 99)
+    print(f"node cycle with XCP DAQ / without: p50 x{np.percentile(xcp['node cycle + XCP (DAQ 12)'], 50) / plain50:.3f}"
+          f", p99 x{ratio99:.3f}; answers identical, 13 DTOs every cycle")
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(args.recording) if args.recording else _record_default(tmp)

@@ -70,15 +70,40 @@ def _cmd_bus_load(args) -> int:
         except (BusError, ValueError) as exc:
             print(f"hil bus load: {exc}", file=sys.stderr)
             return 2
-        lengths = []
+        from controller_svc.xcp import XCP_CMD_ID, XCP_RES_ID
+
+        # The contract's cyclic frames, XCP's two IDs (responses and DAQ on 0x7E1, commands on 0x7E0) and the
+        # rest, counted apart: each as its share of the bus at worst-case frame length.
+        contract_ids = {r.frame_id for r in rows}
+        classes = {"contract": [], "xcp_res_daq": [], "xcp_cmd": [], "other": []}
         with handle:
             end = time.monotonic() + args.measure
             while (left := end - time.monotonic()) > 0:
                 msg = handle.bus.recv(min(left, 0.1))
-                if msg is not None:
-                    lengths.append(msg.dlc)
-        print(f"Measured over {args.measure:g} s: {len(lengths)} frames, worst-case load "
-              f"{measured_load_pct(lengths, args.measure, args.bitrate):.2f} %")
+                if msg is None:
+                    continue
+                fid = msg.arbitration_id
+                key = ("contract" if fid in contract_ids and not msg.is_extended_id else
+                       "xcp_res_daq" if fid == XCP_RES_ID and not msg.is_extended_id else
+                       "xcp_cmd" if fid == XCP_CMD_ID and not msg.is_extended_id else "other")
+                classes[key].append(msg.dlc)
+        lengths = [n for v in classes.values() for n in v]
+        measured = {"duration_s": args.measure, "frames": len(lengths),
+                    "load_worst_pct": measured_load_pct(lengths, args.measure, args.bitrate),
+                    "contract_computed_pct": total_worst,
+                    **{k: {"frames": len(v), "load_worst_pct": measured_load_pct(v, args.measure, args.bitrate)}
+                       for k, v in classes.items()}}
+        if args.json:
+            print(json.dumps({"measured": measured}))
+        else:
+            print(f"Measured over {args.measure:g} s: {len(lengths)} frames, worst-case load "
+                  f"{measured['load_worst_pct']:.2f} %")
+            for key, label in (("contract", "contract frames"),
+                               ("xcp_res_daq", f"XCP_RES/DAQ 0x{XCP_RES_ID:03X}"),
+                               ("xcp_cmd", f"XCP_CMD 0x{XCP_CMD_ID:03X}"), ("other", "other frames")):
+                extra = f" (contract computed {total_worst:.2f} %)" if key == "contract" else ""
+                print(f"  {label:18s} {measured[key]['frames']:7d} frames {measured[key]['load_worst_pct']:7.2f} %"
+                      f"{extra}")
     return 0 if total_worst <= args.budget else 3
 
 

@@ -1,7 +1,7 @@
 """Test rig for the XCP slave: a local bus, the controller as its own process, the plant stepped by the test.
 
 * ``LocalBroker``: a private local-bus broker (a socket in the test's tmp dir), stopped by its PID.
-* ``ControllerProcess``: ``python -m controller_svc --lockstep`` on that bus; ready when it prints READY
+* ``ControllerProcess``: ``python -m controller_svc --lockstep`` (or real time) on that bus; ready when it prints READY
   (a handshake, no sleeps); stopped with SIGTERM (it then writes its controller_log.npz), killed by PID if
   it does not stop.
 * ``SteppedPlant``: the real plant (``plant_svc.node.PlantNode``) in the test process, the time master of the
@@ -46,12 +46,13 @@ class LocalBroker:
 
 
 class ControllerProcess:
-    def __init__(self, channel: str, out_dir: Path, *extra: str, strategy: str = "proposed", env=None):
+    def __init__(self, channel: str, out_dir: Path, *extra: str, strategy: str = "proposed", env=None,
+                 lockstep: bool = True):
         self.out_dir = out_dir
         self.stderr_path = out_dir.parent / f"{out_dir.name}.stderr"
         self._stderr = self.stderr_path.open("w")
-        argv = [sys.executable, "-m", "controller_svc", "--lockstep", "--strategy", strategy, "--bus", "local",
-                "--channel", channel, "--no-autostart-hub", "--out", str(out_dir), *extra]
+        argv = [sys.executable, "-m", "controller_svc", *(["--lockstep"] if lockstep else []), "--strategy", strategy,
+                "--bus", "local", "--channel", channel, "--no-autostart-hub", "--out", str(out_dir), *extra]
         self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=self._stderr, text=True, env=env)
         line = self.proc.stdout.readline().strip()
         if line != "READY":
@@ -114,7 +115,7 @@ class SteppedPlant:
     """The plant as the lockstep time master, stepped by the test one cycle at a time."""
 
     def __init__(self, channel: str, *, manoeuvre: str = "hdlc", speed_kmh: float = 60.0, timeout_s: float = 10.0,
-                 diagnose=None):
+                 diagnose=None, bus=None):
         from evaluation.runner import RunConfig, make_plant
         from plant_svc.core.manoeuvres import get_scenario
         from plant_svc.node import PlantNode
@@ -124,7 +125,7 @@ class SteppedPlant:
         self.node = PlantNode(make_plant(config), self.codec)
         self.node.start(scenario=get_scenario(manoeuvre), entry_speed_mps=config.entry_speed_mps, mu=None,
                         mu_est_bias=0.0, seed=0, noise=False)
-        self.bus = localbus.LocalBus(channel)
+        self.bus = bus if bus is not None else localbus.LocalBus(channel)   # any python-can bus (socketcan)
         self.timeout_s = timeout_s
         self.status_id = self.codec.spec("CTRL_STATUS").frame_id
         self.ctrl_ids = {s.frame_id: s.name for s in self.codec.sent_by("CONTROLLER")}
@@ -176,13 +177,14 @@ class SteppedPlant:
         self.bus.shutdown()
 
 
-def write_pyxcp_config(path: Path, channel: str, *, timeout_s: float = 2.0) -> Path:
-    """A user's pyxcp_conf.py for this controller (the same text README "Calibrate with an XCP tool" shows)."""
+def write_pyxcp_config(path: Path, channel: str, *, timeout_s: float = 2.0, interface: str = "hil_local") -> Path:
+    """A user's pyxcp_conf.py for this controller (the same text README "Calibrate with an XCP tool" shows);
+    ``interface``: the python-can interface (``socketcan`` on a real vcan0)."""
     path.write_text(textwrap.dedent(f"""\
         c = get_config()  # noqa: F821 (traitlets provides it)
         c.Transport.layer = "CAN"
         c.Transport.timeout = {timeout_s!r}
-        c.Transport.Can.interface = "hil_local"
+        c.Transport.Can.interface = {interface!r}
         c.Transport.Can.channel = {channel!r}
         c.Transport.Can.can_id_master = 0x7E0
         c.Transport.Can.can_id_slave = 0x7E1
@@ -209,3 +211,52 @@ def pyxcp_master(config, policy=None):
 
     app = pyxcp_application(config) if isinstance(config, Path) else config
     return Master(app.transport.layer, config=app, policy=policy)
+
+
+class BusListener:
+    """A node on the bus that keeps every frame in arrival order (its own thread), decoding CTRL_STATUS;
+    ``wait_for`` waits for a state of what was received (the timeout only guards against a hang)."""
+
+    def __init__(self, channel: str):
+        import threading
+
+        self.codec = load_codec()
+        self.status_id = self.codec.spec("CTRL_STATUS").frame_id
+        self.bus = localbus.LocalBus(channel)
+        self.frames: list[tuple[int, bytes]] = []
+        self.statuses: list[tuple[int, dict[str, float]]] = []   # (index in frames, decoded CTRL_STATUS)
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bus-listener", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(0.1)
+            if msg is None:
+                continue
+            data = bytes(msg.data)
+            with self._cond:
+                self.frames.append((msg.arbitration_id, data))
+                if msg.arbitration_id == self.status_id:
+                    values = self.codec.db.decode_message(self.status_id, data, decode_choices=False)
+                    self.statuses.append((len(self.frames) - 1, values))
+                self._cond.notify_all()
+
+    def wait_for(self, predicate, what: str, guard_s: float = 120.0):
+        """Wait until ``predicate(self)`` is true (called with the lock held) and return its value."""
+        with self._cond:
+            value = self._cond.wait_for(lambda: predicate(self), guard_s)
+            if not value:
+                raise TimeoutError(f"the bus never showed {what} ({len(self.frames)} frames, "
+                                   f"{len(self.statuses)} CTRL_STATUS)")
+            return value
+
+    def snapshot(self) -> tuple[list[tuple[int, bytes]], list[tuple[int, dict[str, float]]]]:
+        with self._cond:
+            return list(self.frames), list(self.statuses)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.bus.shutdown()
