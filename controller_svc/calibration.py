@@ -23,6 +23,8 @@ never on a Zenoh thread.
 from __future__ import annotations
 
 import math
+import os
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -247,7 +249,10 @@ class CalibrationServer:
     def _save(self, req: p.CalibFileRequest) -> p.CalibFileReply:
         path = self._path(req.path)
         try:
-            self.store.save_json(path, page=req.page)
+            if _is_dcm(path):
+                _write_dcm(self.store, path, req.page)
+            else:
+                self.store.save_json(path, page=req.page)
         except (OSError, ValueError) as exc:
             raise rpc.RequestRefused(f"save {path}: {exc}") from None
         return p.CalibFileReply(timestamp_ns=self._now(), version=self.store.version, path=str(path),
@@ -256,13 +261,54 @@ class CalibrationServer:
     def _load(self, req: p.CalibFileRequest) -> p.CalibFileReply:
         path = self._path(req.path)
         try:
-            count = self.store.load_json(path, page=req.page, source=req.source or "file")
-        except ValueError as exc:  # ParameterError, or an unknown page
+            if _is_dcm(path):
+                count = _load_dcm(self.store, path, req.page, req.source or "file")
+            else:
+                count = self.store.load_json(path, page=req.page, source=req.source or "file")
+        except ValueError as exc:  # ParameterError, DcmError, or an unknown page
             raise rpc.RequestRefused(str(exc)) from None
         if req.page == "working":
             self._wait_applied(self.store.staged() or None, f"load {path}")
         self._notify_change("load", {"path": str(path), "page": req.page, "version": self.store.version})
         return p.CalibFileReply(timestamp_ns=self._now(), version=self.store.version, path=str(path), count=count)
+
+
+def _is_dcm(path: Path) -> bool:
+    return path.suffix.lower() == ".dcm"
+
+
+def _write_dcm(store: ParameterStore, path: Path, page: str) -> None:
+    """The page as an ASAM DCM 2.0 file (CANape's and INCA's parameter-set exchange), written atomically."""
+    from controller_svc.xcp.core.dcm import DcmValue, dcm_text
+
+    values = store.values(page)
+    text = dcm_text((DcmValue(name=s.name, value=values[s.name], unit=s.unit, description=s.description)
+                     for s in store.specs()), header=f"hil4ws controller parameters, {page} page")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _load_dcm(store: ParameterStore, path: Path, page: str, source: str) -> int:
+    """Every FESTWERT of a DCM file into ``page``, all checked first: one bad entry changes nothing."""
+    from controller_svc.xcp.core.dcm import parse_dcm
+
+    try:
+        values = parse_dcm(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"cannot read parameter file {path}: {exc}") from exc
+    if page == "working":
+        store.stage_many(values, source=source, op="load")
+    elif page == "reference":
+        store.set_reference_values(values)
+    else:
+        store.values(page)  # raises for an unknown page
+    return len(values)
 
 
 def _same(a: float | int, b: float | int) -> bool:

@@ -198,6 +198,29 @@ def test_save_and_load(plane, tmp_path):
     assert store.values() == before and store.staged() == {}
 
 
+def test_save_and_load_a_dcm_parameter_set(plane, tmp_path):
+    """The plane (and so the dashboard's Save/Load set) writes and reads ASAM DCM when the file ends in .dcm,
+    parsed here by the same DCM reader `hil dcm import` uses, with a bad entry changing nothing."""
+    from controller_svc.xcp.core.dcm import parse_dcm
+
+    store, client, _, _ = plane
+    client.set(LAMBDA, 33.0)
+    path = tmp_path / "set.dcm"
+    assert client.save(path).count == len(parameter_specs())
+    text = path.read_text()
+    assert text.count("FESTWERT ") == len(parameter_specs()) and "KONSERVIERUNG_FORMAT" in text
+    assert parse_dcm(text) == store.values()
+    client.set(LAMBDA, 5.0)
+    reply = client.load(path)
+    assert store.get(LAMBDA) == 33.0 and reply.version == store.version
+    bad = tmp_path / "bad.dcm"
+    bad.write_text(text.replace("FESTWERT " + LAMBDA, "FESTWERT no.such.param"))
+    before = store.values()
+    with pytest.raises(CalibrationError, match=r"no\.such\.param"):
+        client.load(bad)
+    assert store.values() == before
+
+
 def test_param_dir_confines_files(zpair, tmp_path):
     a, b = zpair
     from controller_svc.calibration import CommitNotifier
