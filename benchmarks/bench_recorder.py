@@ -1,10 +1,14 @@
 """Recording benchmark: the recorder's CPU at full session rate, replay-to-bus timing, replay/export speed.
 
-1. **Recorder CPU.** The real stack (`hil up --bus local`, with the dashboard, the default HDLC repeating)
-   and `hil record` on the same bus and Zenoh mesh, each its own process. After a warm-up, the recorder's
-   CPU (psutil user+system of its PID) over `--duration` seconds as % of one core, beside the dashboard
-   process's share in the same window (the reference; the plant and the controller are shown too).
-   Target: recorder <= 10 % of one core.
+1. **Recorder CPU.** The real stack (`hil up --bus local`, with the dashboard, the default HDLC repeating:
+   about 1100 frames/s and the telemetry at its rates) and `hil record` on the same bus and Zenoh mesh, each
+   its own process. After a warm-up, the recorder's CPU (user+system of its PID) over `--duration` seconds
+   as % of one core, `--repeat` windows in a row. The machine is shared, so every window also shows the
+   dashboard process's share in the same window (the reference) and the ratio recorder/dashboard; per
+   thread group, CPU and wake-ups per second (voluntary context switches, /proc/<pid>/task/*/status).
+   `--compare-tree DIR` runs a second `hil record` from another checkout of the project (say, the commit
+   before a change) on the same stack in the same windows, and prints the ratio between the two: the
+   cleanest before/after on a shared machine. Target: recorder <= 10 % of one core.
 2. **Replay --to bus timing.** A recording (the in-process closed loop, `--replay-seconds` long) replayed at
    1x onto a local bus; a second process timestamps every arrival. Reported: the inter-frame interval error
    against the recording (p50/p99/max of |received interval - recorded interval|), beside the bare local-bus
@@ -18,7 +22,8 @@ Every process started here is stopped by its PID in `finally` blocks (SIGINT to 
 children; SIGTERM, then SIGKILL, to the recorder). Zenoh runs on a free loopback port range
 (HIL_ZENOH_BASE_PORT) and the bus on a channel of its own, so a stack already running is not disturbed.
 
-    .venv/bin/python benchmarks/bench_recorder.py [--duration 20] [--warmup 5] [--replay-seconds 10] [--quick]
+    .venv/bin/python benchmarks/bench_recorder.py [--duration 20] [--warmup 5] [--repeat 1] [--replay-seconds 10]
+        [--quick] [--cpu-only] [--compare-tree DIR]
 """
 
 from __future__ import annotations
@@ -48,6 +53,7 @@ from hil.telemetry.session import free_base_port  # noqa: E402
 
 PING_ID = 0x1FFFFFFF   # extended: never in a recording of the contract
 PINGS = 300
+CPU_TARGET_PCT = 10.0  # the recorder, % of one core
 
 READER = r"""
 import json, struct, sys, time
@@ -94,9 +100,9 @@ def fmt3(p50: float, p99: float, mx: float) -> str:
 class Proc:
     """A child process whose output lines are collected by a thread."""
 
-    def __init__(self, name: str, argv: list[str], env: dict[str, str]):
+    def __init__(self, name: str, argv: list[str], env: dict[str, str], cwd: Path = ROOT):
         self.name = name
-        self.proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+        self.proc = subprocess.Popen(argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True)
         self.lines: list[str] = []
         self._thread = threading.Thread(target=self._pump, daemon=True)
@@ -137,67 +143,122 @@ def cpu_s(proc: psutil.Process) -> float:
     return t.user + t.system
 
 
-def thread_cpu(proc: psutil.Process) -> dict[int, tuple[str, float]]:
-    """CPU seconds per thread: the main thread (the recorder's writer), other Python threads (bus reader, RPC),
-    Zenoh's runtime threads (named by Rust)."""
+def thread_stats(pid: int) -> dict[int, tuple[str, float, int]]:
+    """Per thread of ``pid``: (group, CPU seconds, voluntary context switches = wake-ups after a wait)."""
     out = {}
-    for t in proc.threads():
+    task = Path(f"/proc/{pid}/task")
+    for entry in task.iterdir() if task.exists() else ():
         try:
-            comm = Path(f"/proc/{proc.pid}/task/{t.id}/comm").read_text().strip()
-        except OSError:
-            comm = "?"
-        kind = "writer (main)" if t.id == proc.pid else ("python threads" if comm.startswith("python") else "zenoh")
-        out[t.id] = (kind, t.user_time + t.system_time)
+            tid = int(entry.name)
+            comm = (entry / "comm").read_text().strip()
+            cpu_ns = int((entry / "schedstat").read_text().split()[0])
+            status = (entry / "status").read_text()
+            wakes = int(status.split("voluntary_ctxt_switches:")[1].split()[0])
+        except (OSError, ValueError, IndexError):
+            continue  # the thread ended meanwhile
+        # Python 3.11 does not name its threads for the OS: the main one is the writer, the other "python" ones
+        # are the bus reader, the control RPC worker and zenoh-python's callback threads (the RPC queryable's;
+        # one per subscriber too in a recorder that takes its telemetry through callbacks).
+        group = "writer (main)" if tid == pid else ("other python threads" if comm.startswith("python")
+                                                    else "zenoh runtime")
+        out[tid] = (group, cpu_ns / 1e9, wakes)
     return out
 
 
+def _group_delta(before: dict, after: dict, seconds: float) -> dict[str, tuple[float, float]]:
+    groups: dict[str, list[float]] = {}
+    for tid, (group, cpu, wakes) in after.items():
+        _, cpu0, wakes0 = before.get(tid, (group, 0.0, 0))
+        g = groups.setdefault(group, [0.0, 0.0])
+        g[0] += 100.0 * (cpu - cpu0) / seconds
+        g[1] += (wakes - wakes0) / seconds
+    return {k: (v[0], v[1]) for k, v in groups.items()}
+
+
+def _child(children: dict[str, psutil.Process], module: str) -> psutil.Process:
+    """A service `hil up` started, by its module (run as `-m module` or through a wrapper such as hil.proc)."""
+    for cmd, proc in children.items():
+        if module in cmd.split()[1:5]:
+            return proc
+    raise RuntimeError(f"hil up has no {module} child: {list(children)}")
+
+
+def _compare_config(tmp: Path, base: int) -> Path:
+    """Zenoh config of a second recorder: it connects to every role's port and listens on none (the recorder's
+    own port is taken by the first)."""
+    from hil.telemetry.session import ROLES
+
+    path = tmp / "compare-recorder.json5"
+    path.write_text(json.dumps({"mode": "peer", "listen": {"endpoints": []},
+                                "connect": {"endpoints": [f"tcp/127.0.0.1:{base + i}" for i in range(len(ROLES))]}}))
+    return path
+
+
 # --------------------------------------------------------------------------------------- 1. recorder CPU
-def bench_recorder_cpu(duration_s: float, warmup_s: float, out_dir: Path) -> Path | None:
-    print(f"== 1. recorder CPU at full session rate ({duration_s:g} s window after {warmup_s:g} s warm-up)")
-    env = dict(os.environ, HIL_ZENOH_BASE_PORT=str(free_port_range(4)), PYTHONUNBUFFERED="1")
+def bench_recorder_cpu(duration_s: float, warmup_s: float, out_dir: Path, *, repeat: int = 1,
+                       compare_tree: Path | None = None) -> Path | None:
+    print(f"== 1. recorder CPU at full session rate ({repeat} x {duration_s:g} s window after {warmup_s:g} s warm-up)")
+    base = free_port_range(4)
+    env = dict(os.environ, HIL_ZENOH_BASE_PORT=str(base), PYTHONUNBUFFERED="1")
     env.pop("HIL_UP_VERBOSE", None)
     channel = f"benchrec-{os.getpid()}"
-    up = rec = None
+    up = rec = other = None
     files: list[str] = []
     try:
         up = Proc("hil up", [sys.executable, "-m", "hil_cli", "up", "--bus", "local", "--channel", channel,
                              "--port", str(free_port())], env)
         line = up.wait_for("dashboard http", 120)
         children = {" ".join(c.cmdline()): c for c in psutil.Process(up.proc.pid).children(recursive=True)}
-        dash = next(p for cmd, p in children.items() if "-m dashboard" in cmd)
-        plant = next(p for cmd, p in children.items() if "plant" in cmd and "serve" in cmd)
-        ctrl = next(p for cmd, p in children.items() if "controller_svc" in cmd)
+        dash, plant, ctrl = (_child(children, m) for m in ("dashboard", "plant", "controller_svc"))
         print(f"   stack up: {line.split(': ', 1)[-1]}")
-        rec = Proc("hil record", [sys.executable, "-m", "hil_cli", "record", "--bus", "local", "--channel", channel,
-                                  "--no-autostart-hub", "--out", str(out_dir)], env)
+        record = ["-m", "hil_cli", "record", "--bus", "local", "--channel", channel, "--no-autostart-hub"]
+        rec = Proc("hil record", [sys.executable, *record, "--out", str(out_dir)], env)
         rec.wait_for("READY", 60)
+        if compare_tree is not None:
+            other = Proc(f"hil record ({compare_tree})", [
+                sys.executable, *record, "--out", str(out_dir / "compare"),
+                "--zenoh-config", str(_compare_config(out_dir.parent, base))], env, cwd=compare_tree)
+            other.wait_for("READY", 60)
         recorder = psutil.Process(rec.proc.pid)
-        time.sleep(warmup_s)
         procs = {"recorder": recorder, "dashboard": dash, "plant": plant, "controller": ctrl}
-        c0 = {k: cpu_s(p) for k, p in procs.items()}
-        th0 = thread_cpu(recorder)
-        t0 = time.monotonic()
-        time.sleep(duration_s)
-        c1 = {k: cpu_s(p) for k, p in procs.items()}
-        th1 = thread_cpu(recorder)
-        t1 = time.monotonic()
-        if rec.proc.poll() is not None or up.proc.poll() is not None:
-            raise RuntimeError("a process of the stack exited during the measurement:\n"
-                               + "\n".join(rec.lines[-10:] + up.lines[-10:]))
-        share = {k: 100.0 * (c1[k] - c0[k]) / (t1 - t0) for k in procs}
+        if other is not None:
+            procs["compared"] = psutil.Process(other.proc.pid)
+        time.sleep(warmup_s)
+        rows = []
+        for k in range(repeat):
+            c0 = {name: cpu_s(p) for name, p in procs.items()}
+            th0 = thread_stats(recorder.pid)
+            t0 = time.monotonic()
+            time.sleep(duration_s)
+            c1 = {name: cpu_s(p) for name, p in procs.items()}
+            th1 = thread_stats(recorder.pid)
+            t1 = time.monotonic()
+            if any(p.proc.poll() is not None for p in (rec, up, other) if p is not None):
+                raise RuntimeError("a process of the stack exited during the measurement:\n"
+                                   + "\n".join(rec.lines[-10:] + up.lines[-10:]))
+            share = {name: 100.0 * (c1[name] - c0[name]) / (t1 - t0) for name in procs}
+            rows.append(share)
+            extra = f"   {compare_tree.name or compare_tree}: {share['compared']:5.1f} %" if other is not None else ""
+            print(f"   window {k + 1}: recorder {share['recorder']:5.1f} % of one core   reference: dashboard "
+                  f"{share['dashboard']:5.1f} %, plant {share['plant']:5.1f} %, controller {share['controller']:5.1f} %"
+                  f"{extra}   (load average {os.getloadavg()[0]:.2f} on {psutil.cpu_count()} CPUs)")
+            groups = _group_delta(th0, th1, t1 - t0)
+            print("      recorder by thread: " + "; ".join(
+                f"{g} {c:.1f} % ({w:.0f} wake-ups/s)" for g, (c, w) in sorted(groups.items())))
         rec.stop(signal.SIGTERM, 30)
         summary = next((json.loads(x) for x in reversed(rec.lines) if x.startswith("{")), None)
         if summary:
             files = summary.get("files", [])
-        for k in ("recorder", "dashboard", "plant", "controller"):
-            print(f"   {k:<11} {share[k]:6.1f} % of one core")
-        groups: dict[str, float] = {}
-        for tid, (kind, c) in th1.items():
-            groups[kind] = groups.get(kind, 0.0) + 100.0 * (c - th0.get(tid, (kind, 0.0))[1]) / (t1 - t0)
-        print("   recorder by thread: " + ", ".join(f"{k} {v:.1f} %" for k, v in sorted(groups.items())))
-        verdict = "met" if share["recorder"] <= 10 else "NOT met"
-        print(f"   ratio recorder/dashboard (reference): {share['recorder'] / max(share['dashboard'], 0.1):.2f}   "
-              f"(target recorder <= 10 % of one core: {verdict})")
+        med = {name: float(np.median([r[name] for r in rows])) for name in procs}
+        ratio = med["recorder"] / max(med["dashboard"], 0.1)
+        verdict = "met" if med["recorder"] <= CPU_TARGET_PCT else "NOT met"
+        print(f"   recorder CPU: {med['recorder']:.1f} % of one core (median of {repeat} window(s); "
+              f"target <= {CPU_TARGET_PCT:g} %: {verdict})")
+        print(f"   reference, same windows: dashboard {med['dashboard']:.1f} % of one core; "
+              f"ratio recorder/dashboard {ratio:.2f}")
+        if other is not None:
+            print(f"   compared with the recorder of {compare_tree} in the same windows: {med['compared']:.1f} % "
+                  f"of one core; ratio this/that {med['recorder'] / max(med['compared'], 0.1):.2f}")
         if summary:
             size = sum(Path(f).stat().st_size for f in files if Path(f).exists())
             error = f"; error: {summary['error']}" if summary["error"] else ""
@@ -205,10 +266,10 @@ def bench_recorder_cpu(duration_s: float, warmup_s: float, out_dir: Path) -> Pat
                   f"{size / 1e6:.2f} MB in {len(files)} file(s){error}")
         if files:
             _describe_recording(Path(files[0]))
-        print(f"   machine load average {os.getloadavg()[0]:.2f} on {psutil.cpu_count()} CPUs")
     finally:
-        if rec is not None:
-            rec.stop(signal.SIGTERM, 30)
+        for proc in (rec, other):
+            if proc is not None:
+                proc.stop(signal.SIGTERM, 30)
         if up is not None:
             up.stop(signal.SIGINT, 60)
     return Path(files[0]) if files else None
@@ -489,9 +550,17 @@ def main() -> int:
     ap.add_argument("--warmup", type=float, default=None, help="warm-up before the window, s (default 5; quick 3)")
     ap.add_argument("--replay-seconds", type=float, default=None,
                     help="length of the replayed recording, s (default 10; quick 3; at most 10: HDLC ends)")
+    ap.add_argument("--repeat", type=int, default=1, help="recorder CPU windows in a row (default 1)")
     ap.add_argument("--quick", action="store_true", help="shorter windows (about 40 s in all)")
     ap.add_argument("--skip-stack", action="store_true", help="skip part 1 (no hil up / hil record)")
+    ap.add_argument("--cpu-only", action="store_true", help="part 1 only (the recorder's CPU)")
+    ap.add_argument("--compare-tree", type=Path, metavar="DIR",
+                    help="also run the recorder of another checkout of the project in part 1, same stack and windows")
     args = ap.parse_args()
+    if args.repeat < 1:
+        ap.error("--repeat must be >= 1")
+    if args.compare_tree is not None and not (args.compare_tree / "hil_cli").is_dir():
+        ap.error(f"--compare-tree {args.compare_tree}: not a checkout of this project (no hil_cli/)")
     duration = args.duration if args.duration is not None else (8.0 if args.quick else 20.0)
     warmup = args.warmup if args.warmup is not None else (3.0 if args.quick else 5.0)
     replay_s = args.replay_seconds if args.replay_seconds is not None else (3.0 if args.quick else 10.0)
@@ -499,7 +568,10 @@ def main() -> int:
         tmp = Path(tmp)
         live = None
         if not args.skip_stack:
-            live = bench_recorder_cpu(duration, warmup, tmp / "live")
+            live = bench_recorder_cpu(duration, warmup, tmp / "live", repeat=args.repeat,
+                                      compare_tree=args.compare_tree.resolve() if args.compare_tree else None)
+        if args.cpu_only:
+            return 0
         path = make_recording(tmp / "sim", replay_s)
         bench_replay_timing(path)
         bench_speed(path, tmp, live)

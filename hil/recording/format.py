@@ -109,6 +109,19 @@ def raw_frame_json(*, timestamp_ns: int, frame_id: int, data: bytes, is_extended
                     "sender": sender, "channel": channel})
 
 
+def raw_frame_template(*, frame_id: int, is_extended: bool = False, is_error: bool = False, is_rtr: bool = False,
+                       sender: str = "", channel: str = "") -> bytes:
+    """``raw_frame_json`` of one kind of frame with its three variable fields left open: ``template %
+    (timestamp_ns, dlc, base64.b64encode(data))`` is byte for byte ``raw_frame_json`` of that frame (integer
+    ``timestamp_ns`` and ``dlc``), at half its cost; the recorder writes about 1100 of these a second."""
+    def lit(value) -> bytes:
+        return _encode(value).replace(b"%", b"%%")
+
+    return (b'{"timestamp_ns":%d,"id":' + lit(frame_id) + b',"is_extended":' + lit(is_extended)
+            + b',"is_error":' + lit(is_error) + b',"is_rtr":' + lit(is_rtr) + b',"dlc":%d,"data":"%s","sender":'
+            + lit(sender) + b',"channel":' + lit(channel) + b"}")
+
+
 def raw_frame_data(message: dict) -> bytes:
     return base64.b64decode(message["data"])
 

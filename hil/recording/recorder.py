@@ -1,26 +1,35 @@
 """`hil record`: the session recorder, its own process on the bus and the Zenoh mesh, like CANape's recorder.
 
-Sources are subscribed, never polled: one thread reads the bus (every frame, as any other node sees it), Zenoh
-callbacks copy the telemetry of ``hil.telemetry.topics.RECORDED``; both only append to one bounded queue. The
-writer thread (the caller's, in ``run``) owns the MCAP file: it decodes, encodes JSON, writes, flushes every
-``flush_interval_s`` and publishes ``RecorderStatus`` once a second. The control loop of the services never
-waits for any of it. A full queue drops and counts (``dropped``); a disk error stops the file, is reported
-on stderr, on ``hil/recorder/events`` and in the status, and the recorder stays up for a new Start.
+Sources are subscribed, never polled. One thread reads the bus (every frame, as any other node sees it, each
+burst drained at once) and appends each burst to one bounded list (a deque: no lock, no wake-up of the
+writer). The telemetry of ``hil.telemetry.topics.RECORDED``: ``hil record`` opens its Zenoh session with
+timestamping on (``open_recorder_session``), so Zenoh stamps each sample with its receive time on its own
+receive thread and queues it in a FIFO channel per topic; no Python runs per sample. (With a session of its
+caller's, a callback per sample stamps it and appends it to the list, on a Python thread zenoh-python wakes
+per sample.) The writer thread (the caller's, in ``run``) owns the MCAP file: once every ``batch_interval_s``
+(20 ms) it wakes, takes the list and the channels, merged by receive time, and writes them (decode, JSON,
+MCAP); it flushes every ``flush_interval_s`` and publishes ``RecorderStatus`` once a second. Every message
+keeps the time it was received at, so the batching moves no recorded time. (A queue that woke the writer per
+bus burst and per telemetry sample, 300 wake-ups a second, and a Python thread wake-up per sample cost more
+CPU than the writing; benchmarks/bench_recorder.py.) The control loop of the services never waits for any
+of it. A full list drops and counts (``dropped``, in messages); a disk error stops the file, is reported on
+stderr, on ``hil/recorder/events`` and in the status, and the recorder stays up for a new Start.
 
 Start, stop and markers come over ``hil/recorder/control`` (the dashboard's Record panel) or from the CLI.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import logging
-import queue
 import socket
 import subprocess
 import sys
 import threading
 import time
+from base64 import b64encode
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
@@ -40,6 +49,25 @@ from hil.telemetry.topics import CALIB_LIST, CALIB_LOG, EVENTS, RECORDED, RECORD
 log = logging.getLogger(__name__)
 
 _RAW, _TELEMETRY, _CONTROL, _ATTACH = range(4)
+_BATCH_ITEMS = 2000  # items written per writer pass at most, so flush and status keep their cadence under a flood
+# Samples a telemetry channel holds (a stamped session): 200 s of a 100 Hz topic if the writer stalls. A full
+# channel makes the recorder's Zenoh receive thread wait, not drop: a writer stalled that long has failed anyway.
+_TELEMETRY_FIFO = 20_000
+
+
+def open_recorder_session(config_file: str | None = None) -> zenoh.Session:
+    """The recorder's Zenoh session: the project's (hil.telemetry.session.build_config) with timestamping on, so
+    Zenoh stamps every sample with its receive time (HLC, wall clock) on its own receive thread. The recorder
+    then reads its telemetry from FIFO channels once per writer pass, without a Python callback per sample."""
+    from hil.telemetry.session import build_config
+
+    cfg = build_config("recorder", config_file=config_file)
+    cfg.insert_json5("timestamping/enabled", "true")
+    return zenoh.open(cfg)
+
+
+def _receive_time(item) -> int:
+    return item[4]
 
 
 @dataclass
@@ -75,18 +103,26 @@ class FrameChannels:
         self._rx = RxMonitor(codec)
         self._sender = {s.frame_id: s.sender.lower() for s in codec.specs.values()}
         self._channels = {s.frame_id: F.frame_channel(s) for s in codec.specs.values() if s.protected}
+        self._raw_templates: dict[tuple[int, bool, bool, bool], bytes] = {}  # /can/raw JSON per kind of frame
 
     def observe(self, frame_id: int, data: bytes, ts_ns: int, *, is_extended: bool = False) -> None:
         """Keep the E2E state current without writing (between two files)."""
         if not is_extended and frame_id in self._channels:
             self._rx.feed(frame_id, data, ts_ns)
 
+    def _raw_template(self, key: tuple[int, bool, bool, bool]) -> bytes:
+        frame_id, is_extended, is_error, is_rtr = key
+        template = self._raw_templates[key] = F.raw_frame_template(
+            frame_id=frame_id, is_extended=is_extended, is_error=is_error, is_rtr=is_rtr,
+            sender="" if is_extended else self._sender.get(frame_id, ""), channel=self.channel_name)
+        return template
+
     def write(self, writer: SessionWriter, frame_id: int, data: bytes, ts_ns: int, *, is_extended: bool = False,
               is_error: bool = False, is_rtr: bool = False, dlc: int | None = None) -> None:
-        writer.write(F.RAW_CHANNEL, ts_ns, F.raw_frame_json(
-            timestamp_ns=ts_ns, frame_id=frame_id, data=data, is_extended=is_extended, is_error=is_error,
-            is_rtr=is_rtr, dlc=dlc, sender="" if is_extended else self._sender.get(frame_id, ""),
-            channel=self.channel_name))
+        key = (frame_id, is_extended, is_error, is_rtr)
+        template = self._raw_templates.get(key) or self._raw_template(key)
+        # F.raw_frame_json, byte for byte (see F.raw_frame_template)
+        writer.write(F.RAW_CHANNEL, ts_ns, template % (ts_ns, len(data) if dlc is None else dlc, b64encode(data)))
         channel = None if is_extended else self._channels.get(frame_id)
         if channel is None:
             return
@@ -128,7 +164,10 @@ class Recorder:
     def __init__(self, *, bus: can.BusABC | None, session: zenoh.Session | None, options: WriterOptions,
                  codec: Codec | None = None, channel_name: str = "", context: dict[str, str] | None = None,
                  queue_capacity: int = 200_000, clock_ns: Callable[[], int] = time.time_ns,
-                 params_timeout_s: float = 1.0, on_error: Callable[[str], None] | None = None):
+                 params_timeout_s: float = 1.0, on_error: Callable[[str], None] | None = None,
+                 batch_interval_s: float = 0.02, stamped_session: bool = False):
+        """``stamped_session``: ``session`` stamps samples on receipt (``open_recorder_session``); telemetry is
+        then read from FIFO channels by the writer. Otherwise a callback per sample stamps it with ``clock_ns``."""
         self.bus = bus
         self.session = session
         self.codec = codec or load_codec()
@@ -136,7 +175,14 @@ class Recorder:
         self.clock_ns = clock_ns
         self.params_timeout_s = params_timeout_s
         self._on_error = on_error
-        self._queue: queue.Queue = queue.Queue(maxsize=queue_capacity)
+        if not 0.001 <= batch_interval_s <= 0.1:
+            raise ValueError(f"batch interval {batch_interval_s} s not in [0.001, 0.1]")
+        self.batch_interval_s = batch_interval_s
+        # Appended by the sources, popped by the writer: deque operations are atomic, so no lock and no wake-up.
+        self._pending: collections.deque = collections.deque()
+        self._capacity = queue_capacity
+        self.stamped_session = stamped_session
+        self._fifos: list[tuple[Topic, zenoh.Subscriber]] = []  # (topic, subscriber) of a stamped session
         self.dropped = 0
         self.markers = 0
         self.error = ""
@@ -161,34 +207,50 @@ class Recorder:
 
     # ------------------------------------------------------------------------------------ sources
     def _enqueue(self, item) -> None:
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
+        """Any thread. A full list drops the item and counts it."""
+        if len(self._pending) < self._capacity:
+            self._pending.append(item)
+        else:
             self.dropped += 1
 
     def _bus_reader(self) -> None:
-        bus = self.bus
+        bus, pending, clock_ns = self.bus, self._pending, self.clock_ns
         while not self._stop.is_set():
             try:
                 msg = bus.recv(0.1)
+                if msg is None:
+                    continue
+                # Whatever else is already waiting goes over in the same hand-off (one append per burst).
+                batch = [msg]
+                while len(batch) < 256 and (more := bus.recv(0.0)) is not None:
+                    batch.append(more)
             except (can.CanError, OSError, ValueError) as exc:
                 self._report(f"bus receive failed: {exc}")
                 time.sleep(0.5)
                 continue
-            if msg is None:
-                continue
-            # Whatever else is already waiting goes over in the same hand-off (one queue operation per burst).
-            batch = [msg]
-            while len(batch) < 256 and (more := bus.recv(0.0)) is not None:
-                batch.append(more)
-            self._enqueue((_RAW, batch, self.clock_ns()))
+            if len(pending) < self._capacity:
+                pending.append((_RAW, batch, clock_ns()))
+            else:
+                self.dropped += len(batch)
 
     def _subscribe(self) -> None:
+        pending, clock_ns = self._pending, self.clock_ns
         for topic in RECORDED:
             key = topic.key_for("*") if topic.templated else topic.key
+            if self.stamped_session:  # Zenoh stamps and queues; the writer drains each pass (_drain_telemetry)
+                sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(_TELEMETRY_FIFO))
+                self._subs.append(sub)
+                self._fifos.append((topic, sub))
+                continue
 
-            def callback(sample: zenoh.Sample, topic=topic) -> None:  # Zenoh thread: copy and go
-                self._enqueue((_TELEMETRY, topic, str(sample.key_expr), sample.payload.to_bytes(), self.clock_ns()))
+            # zenoh-python runs a Python callback on a thread of its own per subscriber, fed by a channel: a thread
+            # wake-up per sample. (Calling it on Zenoh's receive thread, Callback(indirect=False), was no cheaper.)
+            def callback(sample: zenoh.Sample, topic=topic) -> None:  # copy and go
+                item = (_TELEMETRY, topic, str(sample.key_expr), sample.payload.to_bytes(), clock_ns())
+                if len(pending) < self._capacity:
+                    pending.append(item)
+                else:
+                    self.dropped += 1
 
             self._subs.append(self.session.declare_subscriber(key, callback))
 
@@ -295,14 +357,12 @@ class Recorder:
 
     # -------------------------------------------------------------------------------------- writing
     def _write_raws(self, msgs: list[can.Message], rx_ns: int) -> None:
+        write, writer = self.frames.write, self.writer
         for msg in msgs:
-            self._write_raw(msg, rx_ns)
-
-    def _write_raw(self, msg: can.Message, rx_ns: int) -> None:
-        ts = msg.timestamp
-        ts_ns = int(ts * 1e9) if ts and abs(ts * 1e9 - rx_ns) < 60e9 else rx_ns
-        self.frames.write(self.writer, msg.arbitration_id, bytes(msg.data), ts_ns, is_extended=msg.is_extended_id,
-                          is_error=msg.is_error_frame, is_rtr=msg.is_remote_frame, dlc=msg.dlc)
+            ts = msg.timestamp
+            ts_ns = int(ts * 1e9) if ts and abs(ts * 1e9 - rx_ns) < 60e9 else rx_ns
+            write(writer, msg.arbitration_id, bytes(msg.data), ts_ns, is_extended=msg.is_extended_id,
+                  is_error=msg.is_error_frame, is_rtr=msg.is_remote_frame, dlc=msg.dlc)
 
     def _write_telemetry(self, topic: Topic, key: str, data: bytes, rx_ns: int) -> None:
         try:
@@ -311,6 +371,49 @@ class Recorder:
             self._log(F.LogLevel.WARNING, f"undecodable telemetry on {key}: {exc}", "recorder", rx_ns)
             return
         self.telemetry.write(self.writer, topic, key, payload, rx_ns)
+
+    def _drain_telemetry(self, budget: int) -> list[tuple]:
+        """The samples the telemetry channels hold (a stamped session), as list items, in receive-time order."""
+        out: list[tuple] = []
+        clock_ns = self.clock_ns
+        for topic, sub in self._fifos:
+            try_recv = sub.try_recv
+            while len(out) < budget:
+                try:
+                    sample = try_recv()
+                except Exception:  # zenoh's error type: an undeclared subscriber, a closed session
+                    break
+                if sample is None:
+                    break
+                ts = sample.timestamp  # set by Zenoh on receipt; a sender's own stamp if it sent one
+                out.append((_TELEMETRY, topic, str(sample.key_expr) if topic.templated else topic.key,
+                            sample.payload.to_bytes(), clock_ns() if ts is None else ts.get_time_as_ntp64().as_nanos()))
+        if len(out) > 1:
+            out.sort(key=_receive_time)
+        return out
+
+    def _take(self, budget: int) -> list:
+        """Up to ``budget`` items of the list, the telemetry channels' samples merged in by receive time (a bus
+        batch carries the time it was taken from the bus), so the file keeps the order of arrival."""
+        pending = self._pending
+        items = [pending.popleft() for _ in range(min(len(pending), budget))]
+        samples = self._drain_telemetry(budget) if self._fifos else None
+        if not samples:
+            return items
+        merged, i = [], 0
+        for item in items:
+            if item[0] == _RAW:
+                while i < len(samples) and samples[i][4] <= item[2]:
+                    merged.append(samples[i])
+                    i += 1
+            merged.append(item)
+        merged.extend(samples[i:])
+        return merged
+
+    def _write_pass(self) -> None:
+        """Write what arrived since the last pass."""
+        for item in self._take(_BATCH_ITEMS):
+            self._handle(item)
 
     def _handle(self, item) -> None:
         kind = item[0]
@@ -383,22 +486,18 @@ class Recorder:
             on_ready()
         end = None if duration_s is None else time.monotonic() + duration_s
         next_status = time.monotonic() + 1.0
+        interval = self.batch_interval_s
+        next_pass = time.monotonic()
         try:
             while not stop.is_set() and (end is None or time.monotonic() < end):
-                try:
-                    item = self._queue.get(timeout=0.05)
-                except queue.Empty:
-                    item = None
-                n = 0
-                while item is not None:
-                    self._handle(item)
-                    n += 1
-                    if n >= 2000:  # flush and status keep their cadence under a flood
-                        break
-                    try:
-                        item = self._queue.get_nowait()
-                    except queue.Empty:
-                        item = None
+                # One wake-up per interval (not per burst or sample): what arrived meanwhile is written at once.
+                next_pass += interval
+                delay = next_pass - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                else:  # behind (a flood, a slow disk): no sleep, and no catching up in a burst of passes
+                    next_pass -= delay
+                self._write_pass()
                 if self.writer.is_open:
                     self._guard(self.writer.maybe_flush)
                     self._try_attach_params()
@@ -413,17 +512,16 @@ class Recorder:
         self._stop.set()
         for t in self._threads:
             t.join(timeout=2.0)
+        # What is still queued belongs to the file (the telemetry channels' samples too: taken before they go).
+        rest = self._take(len(self._pending) + _TELEMETRY_FIFO * len(self._fifos))
         for s in self._subs:
             with contextlib.suppress(Exception):
                 s.undeclare()
         if self._server is not None:
             self._server.close()
-        # What is still queued belongs to the file: write it before the footer.
-        while True:
-            try:
-                item = self._queue.get_nowait()
-            except queue.Empty:
-                break
+        rest.extend(self._pending)  # what came in meanwhile (a control request)
+        self._pending.clear()
+        for item in rest:  # written before the footer
             if item[0] == _CONTROL:
                 item[1].reply = p.RecorderReply(timestamp_ns=time.monotonic_ns(), accepted=False,
                                                 reason="the recorder is stopping", status=self.status())
@@ -437,6 +535,7 @@ class Recorder:
 
 # --------------------------------------------------------------------------------------------- command line
 DEFAULT_DIRECTORY = "out/recordings"
+GIL_SWITCH_INTERVAL_S = 0.0002  # Python's default is 5 ms
 
 
 def _positive_float(text: str) -> float:
@@ -496,10 +595,8 @@ def run(args) -> int:
         return 2
     session = None
     if not args.no_telemetry:
-        from hil.telemetry.session import open_session
-
         try:
-            session = open_session("recorder", config_file=args.zenoh_config)
+            session = open_recorder_session(args.zenoh_config)
         except Exception as exc:  # zenoh raises its own error type for a taken port
             handle.close()
             print(f"hil record: cannot open the Zenoh session: {exc}", file=sys.stderr)
@@ -507,7 +604,11 @@ def run(args) -> int:
     context = {"bus_backend": handle.backend, "operator_comment": args.comment,
                "start_time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     context.update({k: getattr(args, k) for k in ("manoeuvre", "strategy", "speed", "mu") if getattr(args, k)})
-    recorder = Recorder(bus=handle.bus, session=session, options=options, channel_name=args.channel, context=context)
+    recorder = Recorder(bus=handle.bus, session=session, options=options, channel_name=args.channel, context=context,
+                        stamped_session=session is not None)
+    # A writer pass holds the GIL for a batch; a bus burst arriving meanwhile is stamped (the local bus stamps in
+    # Python) once the bus thread has the GIL, which a waiting thread takes after at most this interval.
+    sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
 
     def ready() -> None:
         where = recorder.writer.path if recorder.writer.is_open else "paused"

@@ -12,16 +12,27 @@
   it was at the last good flush: recoverable.
 
 Single-threaded: the recorder's writer thread owns it.
+
+**Speed.** ``mcap.writer.Writer.add_message`` builds a ``Message`` record object and writes it through six
+small Python calls per message; at the session rate (about 2400 messages/s) that was most of the recorder's
+own CPU. ``_FastWriter`` packs the same record with one ``struct.pack`` straight into the chunk buffer, and
+writes the chunk's message indexes with one ``pack`` each; the file is byte for byte what ``Writer`` writes
+(tests/recording/test_writer.py compares them). It relies on mcap's private chunk and statistics state, so it
+checks at construction that the state is what it expects and otherwise stays the plain ``Writer``.
 """
 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
+import struct
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from hil.recording.format import MESSAGE_ENCODING, PROFILE, SCHEMA_ENCODING, Channel
@@ -63,6 +74,75 @@ class WriterOptions:
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
+_MESSAGE_FIXED = _MESSAGE_HEAD.size - 9    # the record's own fields before the data
+_INDEX_HEAD = struct.Struct("<BQHI")       # opcode, record length, channel id, byte length of the entries
+_OP_MESSAGE, _OP_MESSAGE_INDEX = int(Opcode.MESSAGE), int(Opcode.MESSAGE_INDEX)
+
+
+class _PackedMessageIndex(MessageIndex):
+    """A chunk's message index for one channel, written with one ``pack`` (same bytes as ``MessageIndex``)."""
+
+    def write(self, stream) -> None:
+        n = len(self.records)
+        stream.write(_INDEX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + 16 * n, self.channel_id, 16 * n))
+        if n:
+            stream.write(struct.pack(f"<{2 * n}Q", *itertools.chain.from_iterable(self.records)))
+
+
+class _FastWriter(Writer):
+    """``mcap.writer.Writer`` with a fast ``add_message`` (see the module doc); same file, byte for byte."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        chunks = getattr(self, "_Writer__chunk_builder", None)
+        stats = getattr(self, "_Writer__statistics", None)
+        buffer = getattr(getattr(chunks, "record_writer", None), "_buffer", None)
+        self._fast = (
+            chunks is not None and stats is not None and buffer is not None
+            and hasattr(self, "_Writer__finalize_chunk") and isinstance(getattr(self, "_Writer__chunk_size", None), int)
+            and all(hasattr(chunks, a) for a in ("message_indices", "message_start_time", "message_end_time",
+                                                 "num_messages"))
+            and all(hasattr(stats, a) for a in ("message_count", "message_start_time", "message_end_time",
+                                                "channel_message_counts")))
+        if self._fast:
+            self._chunks = chunks
+            self._stats = stats
+            self._chunk_size = self._Writer__chunk_size
+            self._finalize_chunk = self._Writer__finalize_chunk
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0):
+        if not self._fast:
+            return super().add_message(channel_id=channel_id, log_time=log_time, data=data,
+                                       publish_time=publish_time, sequence=sequence)
+        # Writer.add_message's statistics, ChunkBuilder.add_message's times and index, Message.write's record.
+        stats = self._stats
+        if stats.message_count == 0 or log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        stats.channel_message_counts[channel_id] += 1
+        stats.message_count += 1
+        chunks = self._chunks
+        if chunks.num_messages == 0 or log_time < chunks.message_start_time:
+            chunks.message_start_time = log_time
+        if log_time > chunks.message_end_time:
+            chunks.message_end_time = log_time
+        buffer = chunks.record_writer._buffer  # a new BytesIO after every chunk
+        index = chunks.message_indices.get(channel_id)
+        if index is None:
+            index = chunks.message_indices[channel_id] = _PackedMessageIndex(channel_id=channel_id, records=[])
+        offset = buffer.tell()
+        index.records.append((log_time, offset))
+        chunks.num_messages += 1
+        buffer.write(_MESSAGE_HEAD.pack(_OP_MESSAGE, _MESSAGE_FIXED + len(data), channel_id, sequence, log_time,
+                                        publish_time))
+        buffer.write(data)
+        if buffer.tell() > self._chunk_size:
+            self._finalize_chunk()
+        return None
+
+
 def file_name(prefix: str, start_ns: int) -> str:
     stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(start_ns // 1_000_000_000))
     return f"{prefix}-{stamp}.{(start_ns // 1_000_000) % 1000:03d}Z.mcap"
@@ -91,6 +171,8 @@ class SessionWriter:
         self._last_log_ns = 0
         self._last_flush_ns = 0
         self._pending_bytes = 0
+        self._splits = options.split_size_bytes is not None or options.split_duration_s is not None
+        self._flush_interval_ns = int(options.flush_interval_s * 1e9)
 
     # ------------------------------------------------------------------------------------------ files
     def open(self) -> Path:
@@ -107,8 +189,8 @@ class SessionWriter:
                 path = directory / file_name(self.options.prefix, self._start_ns).replace(".mcap", f"-{n:03d}.mcap")
             self._file = open(path, "wb")  # noqa: SIM115 (closed in _finish_file)
             self.path = path
-            self._writer = Writer(self._file, chunk_size=self.options.chunk_size_bytes,
-                                  compression=_COMPRESSION[self.options.compression])
+            self._writer = _FastWriter(self._file, chunk_size=self.options.chunk_size_bytes,
+                                       compression=_COMPRESSION[self.options.compression])
             self._writer.start(profile=PROFILE, library=LIBRARY)
             for name, media_type, data in self.attachments:
                 self._writer.add_attachment(create_time=self._start_ns, log_time=self._start_ns, name=name,
@@ -162,23 +244,27 @@ class SessionWriter:
 
     # --------------------------------------------------------------------------------------- messages
     def write(self, channel: Channel, log_time_ns: int, data: bytes, *, publish_time_ns: int | None = None) -> None:
-        if self._writer is None:
+        writer = self._writer
+        if writer is None:
             raise RecordingError("no recording file is open")
-        if self._should_rotate(log_time_ns):
+        if self._splits and self._should_rotate(log_time_ns):
             self.rotate()
+            writer = self._writer
         cid = self._channels.get(channel.topic)
         if cid is None:
             cid = self._register(channel)
-        writer = self._writer
-        self._guard(lambda: writer.add_message(channel_id=cid, log_time=log_time_ns, data=data,
-                                               publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
-                                               sequence=self.messages))
+        try:
+            writer.add_message(cid, log_time_ns, data, log_time_ns if publish_time_ns is None else publish_time_ns,
+                               self.messages)
+        except OSError as exc:
+            self._fail_write(exc)
         self.messages += 1
         self.total_messages += 1
-        self._pending_bytes += len(data) // 4  # compressed size, roughly; exact again at the next flush
+        self._pending_bytes += len(data) >> 2  # compressed size, roughly; exact again at the next flush
         if self._first_log_ns is None:
             self._first_log_ns = log_time_ns
-        self._last_log_ns = max(self._last_log_ns, log_time_ns)
+        if log_time_ns > self._last_log_ns:
+            self._last_log_ns = log_time_ns
 
     def _register(self, channel: Channel) -> int:
         sid = self._schemas.get(channel.schema_name)
@@ -194,7 +280,7 @@ class SessionWriter:
     def maybe_flush(self, now_ns: int | None = None) -> bool:
         """Flush when ``flush_interval_s`` has passed since the last flush; True if it flushed."""
         now_ns = self._clock_ns() if now_ns is None else now_ns
-        if self._writer is None or now_ns - self._last_flush_ns < self.options.flush_interval_s * 1e9:
+        if self._writer is None or now_ns - self._last_flush_ns < self._flush_interval_ns:
             return False
         self.flush()
         self._last_flush_ns = now_ns
@@ -244,8 +330,11 @@ class SessionWriter:
         try:
             return fn()
         except OSError as exc:
-            self._fail(f"{self.path}: {exc.strerror or exc}; recording stopped (the file is recoverable with "
-                       "`hil mcap recover`)")
+            self._fail_write(exc)
+
+    def _fail_write(self, exc: OSError) -> None:
+        self._fail(f"{self.path}: {exc.strerror or exc}; recording stopped (the file is recoverable with "
+                   "`hil mcap recover`)")
 
     def _fail(self, message: str, *, raise_: bool = True) -> None:
         self.failed = message

@@ -3,6 +3,7 @@ comments, status; and the telemetry it records from the mesh, re-encoded as JSON
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 
@@ -112,3 +113,61 @@ def test_start_stop_marker_and_recorded_telemetry(mesh, tmp_path):
     messages = [m["message"] for m in by_topic[F.LOG_TOPIC]]
     assert any("driver lifted off here" in m for m in messages)
     assert all(f["sender"] == "" for f in by_topic[F.RAW_TOPIC])  # 0x7FF is not in the DBC
+
+
+def test_a_stamped_session_records_telemetry_at_its_receive_time_in_arrival_order(monkeypatch, tmp_path):
+    """`hil record`'s session (open_recorder_session): Zenoh stamps every sample on receipt and queues it, the
+    writer drains the queues once per pass and merges them with the bus frames by receive time."""
+    from hil.recording.recorder import open_recorder_session
+    from hil.telemetry.session import open_session
+
+    monkeypatch.setenv("HIL_ZENOH_BASE_PORT", str(free_port_range(4)))
+    rec_session, cli = open_recorder_session(), open_session("cli")
+    bus = can.Bus(interface="virtual", channel="stamped-test", receive_own_messages=False)
+    sender = can.Bus(interface="virtual", channel="stamped-test")
+    recorder = Recorder(bus=bus, session=rec_session, options=WriterOptions(directory=tmp_path),
+                        channel_name="stamped-test", params_timeout_s=0.2, stamped_session=True,
+                        batch_interval_s=0.1)  # long passes: unmerged, samples would trail frames by up to 100 ms
+    stop = threading.Event()
+    ready = threading.Event()
+    thread = threading.Thread(target=recorder.run, args=(stop,), kwargs={"on_ready": ready.set}, daemon=True)
+    thread.start()
+    publisher = TelemetryPublisher(cli, "plant")
+    sent: list[tuple[int, int]] = []  # (wall clock before the publication, cycle)
+    try:
+        assert ready.wait(30)
+        deadline = time.monotonic() + 30
+        cycle = 0
+        while recorder.writer.messages < 60:
+            assert time.monotonic() < deadline, "telemetry not recorded"
+            cycle += 1
+            sent.append((time.time_ns(), cycle))
+            publisher.publish(HEALTH, p.Health(
+                timestamp_ns=cycle, service="plant", window_s=1.0, cycle=cycle, period_mean_us=10_000.0,
+                period_jitter_us=1.0, period_max_us=11_000.0, late_cycles=0, overruns=0, latency_us=1.0,
+                bus_load_pct=29.7, frames_rx_per_s=400.0, frames_tx_per_s=700.0, e2e_errors=0, timeouts=0))
+            assert publisher.flush(5)
+            sender.send(can.Message(arbitration_id=0x7FF, data=bytes([cycle % 256]), is_extended_id=False))
+            time.sleep(0.01)
+    finally:
+        publisher.close()
+        stop.set()
+        thread.join(10)
+        bus.shutdown()
+        sender.shutdown()
+        cli.close()
+        rec_session.close()
+    assert recorder.dropped == 0
+    published = dict((c, t) for t, c in sent)
+    messages = list(read(recorder.writer.finished[0]))
+    health = [(m.log_time_ns, m.json()["cycle"]) for m in messages if m.topic == "/hil/plant/health"]
+    assert len(health) >= 10
+    for log_ns, cycle in health:  # stamped on receipt: after its publication, before the next one's
+        assert published[cycle] <= log_ns, (cycle, log_ns - published[cycle])
+        if cycle + 1 in published:
+            assert log_ns <= published[cycle + 1] + 2_000_000_000
+    assert [c for _, c in health] == sorted(c for _, c in health)
+    # Merged by receive time: the file's order is (nearly) the order of the log times.
+    times = [m.log_time_ns for m in messages if m.topic in ("/hil/plant/health", F.RAW_TOPIC)]
+    late = [a - b for a, b in itertools.pairwise(times) if b < a - 20_000_000]
+    assert not late

@@ -3,14 +3,18 @@ error that stops the file cleanly; the reader on finished and truncated files.""
 
 from __future__ import annotations
 
+import base64
 import errno
+import io
+import random
 
 import pytest
 from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
 
 from hil.recording import format as F
 from hil.recording.reader import RecordingReadError, read, recover, scan
-from hil.recording.writer import RecordingDiskError, SessionWriter, WriterOptions, file_name
+from hil.recording.writer import RecordingDiskError, SessionWriter, WriterOptions, _FastWriter, file_name
 
 T0 = 1_798_761_600_000_000_000
 
@@ -132,3 +136,55 @@ def test_the_reader_refuses_what_is_not_mcap(tmp_path):
         list(read(tmp_path / "none.mcap"))
     with pytest.raises(RecordingReadError, match="other than the source"):
         recover(bad, bad)
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.NONE])
+def test_the_fast_writer_writes_what_the_mcap_writer_writes(compression):
+    """_FastWriter packs messages itself; the file must stay byte for byte mcap's (chunks rolled over by size and
+    by flush, several channels interleaved, log times out of order, attachments and metadata between)."""
+    rng = random.Random(7)
+    ops = [("msg", rng.choice((1, 2, 3)), T0 + rng.randrange(-10_000, 10_000_000), rng.randbytes(rng.randrange(0, 300)),
+            i) for i in range(3000)]
+    ops[700:700] = [("flush",)]
+    ops[1500:1500] = [("attach",), ("meta",), ("flush",), ("flush",)]
+    ops[2200:2200] = [("channel",)]
+
+    def write(cls) -> bytes:
+        out = io.BytesIO()
+        w = cls(out, chunk_size=16 * 1024, compression=compression)
+        w.start(profile="", library="test")
+        sid = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
+        for topic in ("/a", "/b", "/c"):
+            w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        for op in ops:
+            if op[0] == "msg":
+                _, cid, t, data, seq = op
+                w.add_message(channel_id=cid, log_time=t, data=data, publish_time=t + 1, sequence=seq)
+            elif op[0] == "flush":
+                w.flush()
+            elif op[0] == "attach":
+                w.add_attachment(create_time=T0, log_time=T0, name="x.json", media_type="application/json", data=b"{}")
+            elif op[0] == "meta":
+                w.add_metadata("run-1", {"k": "v"})
+            else:
+                w.register_channel(topic="/d", message_encoding="json", schema_id=sid)
+        w.add_message(channel_id=4, log_time=T0, data=b"{}", publish_time=T0, sequence=0)
+        w.finish()
+        return out.getvalue()
+
+    probe = _FastWriter(io.BytesIO())
+    assert probe._fast, "mcap's Writer internals changed: _FastWriter fell back to the slow add_message"
+    assert write(_FastWriter) == write(Writer)
+
+
+@pytest.mark.parametrize(("kw", "data"), [
+    ({"frame_id": 0x100, "sender": "plant", "channel": "vcan0"}, bytes(range(8))),
+    ({"frame_id": 0x7FF}, b""),
+    ({"frame_id": 0x1ABCDEF, "is_extended": True, "channel": 'a "quoted" 100% \\ channel'}, b"\xff" * 3),
+    ({"frame_id": 0x12, "is_error": True, "is_rtr": True, "sender": "ctrl%s%d", "channel": "kanal-\u00e4"}, b"\x00"),
+])
+def test_the_raw_frame_template_is_raw_frame_json(kw, data):
+    template = F.raw_frame_template(**kw)
+    for ts, dlc in ((T0, len(data)), (0, 8), (T0 + 123_456_789, 0)):
+        expected = F.raw_frame_json(timestamp_ns=ts, data=data, dlc=dlc, **kw)
+        assert template % (ts, dlc, base64.b64encode(data)) == expected
