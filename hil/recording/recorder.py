@@ -38,6 +38,7 @@ from pathlib import Path
 import can
 import zenoh
 
+from hil import argtypes
 from hil.contract import VEHICLE_DBC, load_codec
 from hil.core.codec import Codec, RxMonitor, RxStatus
 from hil.recording import format as F
@@ -551,17 +552,19 @@ def _positive_float(text: str) -> float:
 def add_arguments(parser) -> None:
     from hil.bus import add_bus_arguments
 
-    parser.add_argument("--out", default=DEFAULT_DIRECTORY, metavar="DIR",
+    parser.add_argument("--out", default=DEFAULT_DIRECTORY, metavar="DIR", type=argtypes.output_dir,
                         help=f"directory for the MCAP files (default {DEFAULT_DIRECTORY})")
     parser.add_argument("--prefix", default="hil", help="file name prefix (default hil)")
-    parser.add_argument("--split-size", type=float, metavar="MB", help="start a new file after MB megabytes")
-    parser.add_argument("--split-duration", type=float, metavar="S", help="start a new file after S seconds")
-    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    parser.add_argument("--split-size", type=argtypes.number(float, lo=0.01, hi=1e6, unit="MB"), metavar="MB",
+                        help="start a new file after MB megabytes")
+    parser.add_argument("--split-duration", type=argtypes.seconds, metavar="S", help="start a new file after S seconds")
+    parser.add_argument("--duration", type=argtypes.seconds, metavar="S", help="stop after S seconds")
     parser.add_argument("--paused", action="store_true", help="wait for Start (dashboard Record panel) to record")
     parser.add_argument("--comment", default="", help="operator comment, stored in the file's metadata")
     parser.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"],
                         help="chunk compression (default zstd)")
-    parser.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
+    parser.add_argument("--flush-interval", type=argtypes.number(float, lo=0.01, hi=1.0, unit="s"), default=0.5,
+                        metavar="S",
                         help="close the chunk and flush at least this often (default 0.5; at most 1)")
     parser.add_argument("--no-telemetry", action="store_true", help="record the bus only (no Zenoh session)")
     parser.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file (default: loopback port plan)")
