@@ -3,11 +3,22 @@
 * 3D scene: road, the current manoeuvre's cones, lane boundaries and reference line
   (``plant_svc.core.manoeuvres``), the car body with four wheels showing their actual steer angle and
   spin, the trajectory trail and the driver's preview point.
-* Live plots (uPlot), a 10 s rolling window pushed at ~25 Hz and decimated (DESIGN.md §4: the
-  server keeps only the latest update per element per 1/60 s, so 100 Hz pushes would be wasted).
-* Status: loop period and jitter, telemetry lag, bus load, frame rates, E2E errors, timeouts,
-  controller mode, with warnings in colour.
-* Run control over ``hil/plant/run`` and a calibration panel over ``hil/controller/calib/**``.
+* Live plots (uPlot), a 10 s rolling window pushed at up to ``frame_hz`` (25 Hz) and decimated (DESIGN.md §4:
+  the server keeps only the latest update per element per 1/60 s). Units on the axes; the controller's
+  non-NORMAL cycles shaded (its references, 0 then, are not drawn); Pause freezes the plots and a slider scrubs
+  the whole run's history (``DashboardModel.history``); "Whole run" shows all of it.
+* The push rate adapts to the slowest page (``probe_pages``: a localStorage read answered from the page's render
+  loop times how far behind it is; ``dashboard.model.AdaptiveRate``), shown as "page lag" and "push" in the banner.
+* A status banner of fixed height over the tabs (they never move): what is wrong now, where counters count the
+  last 10 s (``dashboard.model.RECENT_S``), so a finding clears when its condition does. The Status tab: per
+  service, every counter over the last 10 s and since start, and the loop's figures.
+* Run control over ``hil/plant/run``: speed and mu checked against the plant's ranges before sending (a refusal
+  says why; nothing is clamped); the reply says the plant's mode after the request; how the last run ended
+  (passed, failed, timed out, stopped) is judged from the plant's own state, beside the plant's run event.
+* Calibration over ``hil/controller/calib/**``: one text input per parameter in display units (degrees for
+  angles, the store stays SI), invalid text and read-only parameters refused with the field restored; a
+  parameter table (symbol, name, unit, working, reference, range, default, changed marker) grouped by block,
+  with search and a diff view.
 * Record panel over ``hil/recorder/control`` and ``hil/recorder/status``: start, stop, marker with a comment,
   and what the recorder writes (file, size, duration, messages, drops, error), or "no recorder".
 * Replay mode: while a ``hil replay --to dashboard`` publishes ``hil/replay/status``, a red "REPLAY — <file>"
@@ -20,6 +31,9 @@ Threads: Zenoh callbacks only queue bytes (``TelemetrySubscriber``); one render 
 and pushes batched updates inside ``server.atomic()``; calibration and run requests run in viser's
 callback threads or a worker, never on the render thread. Recorder and replay requests go to one control
 worker thread (viser's callback returns at once); a drag on the timeline queues only its latest position.
+Run requests go to that worker too (they wait for the plant's mode). The parameter rows and values are shared
+by the calibration thread, refresh workers and viser's callbacks: behind ``_calib_lock``, iterated from copies.
+A page-probe thread times the pages once a second and sets ``push_hz``.
 """
 
 from __future__ import annotations
@@ -40,8 +54,35 @@ import viser.uplot as vu
 import zenoh
 
 from controller_svc.calibration import CalibrationClient, CalibrationError, CalibrationTimeout
-from dashboard.model import PLOTS, TIMING_RECENT_S, DashboardModel, Finding, TimingHistory, assess, fmt_bytes, fmt_clock
-from hil.core.types import Strategy, Wheel
+from dashboard.model import (
+    COUNTERS,
+    MU_MAX,
+    PAGE_PROBE_S,
+    PAGE_PROBE_TIMEOUT_S,
+    PLOTS,
+    READ_ONLY_PARAMS,
+    RECENT_S,
+    SPEED_MAX_KMH,
+    TIMING_RECENT_S,
+    AdaptiveRate,
+    Ch,
+    DashboardModel,
+    Finding,
+    PageLag,
+    ParamTableRow,
+    TimingHistory,
+    assess,
+    display_unit,
+    fmt_bytes,
+    fmt_clock,
+    fmt_param,
+    param_symbol,
+    param_table_rows,
+    parse_param_text,
+    parse_run_inputs,
+    same_value,
+)
+from hil.core.types import PlantMode, Strategy, Wheel
 from hil.telemetry import payloads as p
 from hil.telemetry import rpc
 from hil.telemetry.publisher import TelemetrySubscriber
@@ -63,6 +104,11 @@ from plant_svc.core.params import VehicleParams
 log = logging.getLogger(__name__)
 
 COLOURS = {"ok": "#2b8a3e", "warn": "#e67700", "error": "#c92a2a"}
+DEGRADED_FILL = "rgba(201,42,42,0.18)"
+SLOW_PERIOD_S = 0.2  # status, trail, replay, recorder, timing: at most 5 Hz whatever the push rate
+LINE_EM = 1.4
+BANNER_LINES = 3  # findings the status banner shows; its height is fixed for them
+_ONE_LINE = "white-space:nowrap;overflow:hidden;text-overflow:ellipsis"
 REPLAY_COLOUR = "#c2255c"
 REPLAY_SPEEDS = ("0.25", "0.5", "1", "2", "5", "10")
 SEEK_HOLD_S = 1.5  # after a drag on the timeline (a speed choice), the replay's status leaves it alone this long
@@ -111,10 +157,18 @@ class Dashboard:
         scenario: str = "hdlc",
         calib_timeout_s: float = 3.0,
         control_timeout_s: float = 3.0,
+        run_settle_s: float = 3.0,
+        adaptive_rate: bool = True,
     ) -> None:
         self.server = server
         self.session = session
-        self.frame_hz = frame_hz
+        self.frame_hz = frame_hz  # the highest push rate; push_hz follows the pages (adaptive_rate)
+        self.adaptive_rate = adaptive_rate
+        self.push_hz = frame_hz
+        self.rate = AdaptiveRate(frame_hz)
+        self.page_lag = PageLag()
+        self._probe_thread: threading.Thread | None = None
+        self._last_slow_s = -math.inf
         self.window_s = window_s
         self.plot_stride = max(1, int(window_s * 100 / plot_points))
         self.model = DashboardModel(window_s=window_s)
@@ -130,6 +184,9 @@ class Dashboard:
             "replay": TelemetrySubscriber(session, REPLAY_STATUS, capacity=64),
         }
         self.control_timeout_s = control_timeout_s
+        self.run_settle_s = run_settle_s
+        self.last_run_reply = ""
+        self._run_seq = 0
         self._jobs: queue.Queue[Callable[[], None] | None] = queue.Queue()
         self._control_thread: threading.Thread | None = None
         self._seek_lock = threading.Lock()
@@ -145,7 +202,8 @@ class Dashboard:
         self._working: dict[str, float | int] = {}
         self._reference: dict[str, float | int] = {}
         self._param_version: int | None = None
-        self._calib_lock = threading.Lock()
+        self._calib_lock = threading.RLock()  # self.params, _working, _reference, _infos: calib vs GUI threads
+        self._infos: list[p.ParamInfo] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._calib_thread: threading.Thread | None = None
@@ -163,20 +221,10 @@ class Dashboard:
         gui = self.server.gui
         gui.configure_theme(control_width="large", dark_mode=False, show_logo=False)
         self._build_replay()
-        self.status_html = gui.add_html("<b>waiting for telemetry...</b>")
+        self.status_html = gui.add_html(self._status_banner_html(time.monotonic_ns()))
         tabs = gui.add_tab_group()
         with tabs.add_tab("Plots"):
-            self.plots = {}
-            empty = np.zeros(0)
-            for spec in PLOTS:
-                series = [vu.Series(label="t [s]")] + [
-                    vu.Series(label=f"{label} [{spec.unit}]", stroke=colour, width=1.5)
-                    for _, label, colour in spec.channels
-                ]
-                self.plots[spec.key] = gui.add_uplot(
-                    data=tuple(empty for _ in series), series=tuple(series), title=spec.title,
-                    scales={"x": vu.Scale(time=False, auto=True)}, aspect=2.2,
-                )
+            self._build_plots()
         with tabs.add_tab("Status"):
             self.health_html = gui.add_html("<i>no health yet</i>")
             self.events_html = gui.add_html("")
@@ -190,6 +238,61 @@ class Dashboard:
             self._build_record()
         self.tabs = tabs
         self.follow = gui.add_checkbox("Camera follows the car", True)
+
+    def _build_plots(self) -> None:
+        """Seven live plots with their units on the axes and the controller's non-NORMAL cycles shaded; Pause
+        freezes them and lets the slider scrub the whole run's history (10 s windows), or shows the whole run."""
+        gui = self.server.gui
+        self.plot_pause = gui.add_checkbox("Pause plots", False, hint="freeze the plots; scrub the run below")
+        self.plot_whole = gui.add_checkbox("Whole run", False, hint="the whole run so far instead of the last "
+                                                                     f"{self.window_s:g} s")
+        self.plot_scrub = gui.add_slider("Window end [s]", min=0.0, max=1.0, step=0.1, initial_value=0.0,
+                                         visible=False, hint=f"the {self.window_s:g} s shown end here (plant time)")
+        self.plot_info = gui.add_html(self._plot_info_html("live", None, None, 0))
+        self._plot_dirty = False
+        self._plot_x_range: tuple[float, float] | None = None
+        self.plots = {}
+        empty = np.zeros(0)
+        for spec in PLOTS:
+            series = [vu.Series(label="t [s]")] + [
+                vu.Series(label=f"{label} [{spec.unit}]", stroke=colour, width=1.5)
+                for _, label, colour in spec.channels
+            ] + [vu.Series(label="not NORMAL", scale="mode", stroke="rgba(0,0,0,0)", width=0,
+                           fill=DEGRADED_FILL)]
+            self.plots[spec.key] = gui.add_uplot(
+                data=tuple(empty for _ in series), series=tuple(series), title=spec.title,
+                scales={"x": vu.Scale(time=False, auto=True), "mode": vu.Scale(auto=False, range=(0.0, 1.0))},
+                axes=(vu.Axis(label="plant time t [s]"), vu.Axis(label=f"{spec.key} [{spec.unit}]")),
+                aspect=2.2,
+            )
+
+        @self.plot_pause.on_update
+        def _(_event) -> None:
+            paused = bool(self.plot_pause.value)
+            span = self.model.history_span()
+            if paused and span is not None:
+                self.plot_scrub.min = round(span[0], 1)
+                self.plot_scrub.max = max(round(span[1], 1), round(span[0], 1) + 0.1)
+                self.plot_scrub.value = self.plot_scrub.max
+            self.plot_scrub.visible = paused
+            self._plot_dirty = True
+
+        @self.plot_scrub.on_update
+        def _(_event) -> None:
+            self._plot_dirty = True
+
+        @self.plot_whole.on_update
+        def _(_event) -> None:
+            self._plot_dirty = True
+
+    @staticmethod
+    def _plot_info_html(mode: str, t0: float | None, t1: float | None, points: int) -> str:
+        where = "" if t0 is None else f"{t0:.1f} s … {t1:.1f} s"
+        text = {"live": "live", "paused": "paused", "whole": "whole run"}[mode]
+        attrs = "" if t0 is None else f' data-t0="{t0:.1f}" data-t1="{t1:.1f}"'
+        return (f'<div id="hil-plot-view" data-mode="{mode}" data-points="{points}"{attrs} style="font-size:0.8em;'
+                f'color:#555">{text}{" · " + where if where else ""} · shaded: controller not NORMAL '
+                "(references not drawn)</div>")
 
     def _build_timing(self) -> None:
         gui = self.server.gui
@@ -231,13 +334,16 @@ class Dashboard:
         gui = self.server.gui
         sc = get_scenario(scenario)
         self.run_manoeuvre = gui.add_dropdown("Manoeuvre", tuple(sorted(SCENARIOS)), initial_value=scenario)
-        self.run_speed = gui.add_number("Entry speed [km/h]", round(sc.entry_speed_mps * 3.6, 1), min=1.0,
-                                        max=288.0, step=1.0)
-        self.run_mu = gui.add_slider("Road mu [-]", min=0.1, max=1.2, step=0.05, initial_value=sc.mu)
+        # No min/max on the numbers: the browser would clamp silently. send_run checks the plant's ranges
+        # (hil.telemetry.run.check_run_request) and says what it refused.
+        self.run_speed = gui.add_number("Entry speed [km/h]", round(sc.entry_speed_mps * 3.6, 1), step=1.0,
+                                        hint=f"accepted: (0, {SPEED_MAX_KMH:g}] km/h")
+        self.run_mu = gui.add_number("Road mu [-]", sc.mu, step=0.05, hint=f"accepted: (0, {MU_MAX:g}]")
         self.run_strategy = gui.add_dropdown("Strategy", tuple(s.name for s in Strategy),
                                              initial_value=Strategy.PROPOSED.name)
         buttons = gui.add_button_group("Run", ("Start", "Stop", "Reset"))
         self.run_reply = gui.add_html("")
+        self.run_outcome_html = gui.add_html(self._run_outcome_html())
 
         @self.run_manoeuvre.on_update
         def _(_event) -> None:
@@ -247,7 +353,24 @@ class Dashboard:
 
         @buttons.on_click
         def _(_event) -> None:
-            self.send_run(buttons.value)
+            action = buttons.value
+            self._submit(lambda: self.send_run(action))
+
+    def _run_outcome_html(self) -> str:
+        """How the last run ended, judged from the plant's own state, and the plant's last run event."""
+        out = self.model.run_outcome
+        ev = self.model.run_event
+        if out is None:
+            text, kind, colour = "no run seen yet", "none", "#555"
+        else:
+            kind = out.kind
+            colour = {"finished": COLOURS["ok"], "running": "#333", "stopped": COLOURS["warn"],
+                      "timed_out": COLOURS["error"], "failed": COLOURS["error"]}[kind]
+            text = ("Run " if kind == "running" else "Last run: ") + out.text
+        said = (f'<div data-event="{html.escape(ev.code)}" style="color:#555">plant: '
+                f"{html.escape(ev.message)}</div>") if ev is not None else ""
+        return (f'<div id="hil-run-outcome" data-kind="{kind}" style="font-size:0.85em">'
+                f'<div style="color:{colour};font-weight:bold">{html.escape(text)}</div>{said}</div>')
 
     def _build_replay(self) -> None:
         """The replay marker and timeline, hidden until a replay's status arrives."""
@@ -313,32 +436,58 @@ class Dashboard:
             lambda _e: self._calib_action("copy working to reference", self.calib.copy_working_to_reference))
         self.calib_save.on_click(lambda _e: self._calib_action("save", lambda: self.calib.save(self.calib_path.value)))
         self.calib_load.on_click(lambda _e: self._calib_action("load", lambda: self.calib.load(self.calib_path.value)))
+        with gui.add_folder("Parameter table"):
+            self.calib_search = gui.add_text("Search parameters", "", hint="name, readable name or symbol")
+            self.calib_diff = gui.add_checkbox("Only changed vs reference (diff)", False)
+            self.calib_table = gui.add_html("<i>no parameters yet</i>")
+        self.calib_search.on_update(lambda _e: self._render_param_table())
+        self.calib_diff.on_update(lambda _e: self._render_param_table())
         self._param_container = gui.add_folder("Parameters (working page)")
 
     def _build_param_inputs(self, listing: p.CalibListReply) -> None:
+        """One text input per parameter, by block, in display units (degrees for angles). Text, not a number
+        widget: the browser neither clamps nor swallows what was typed; apply_changes checks it and the
+        controller checks the range, and a refused field is put back to the running value where it is seen."""
         gui = self.server.gui
         folders: dict[str, object] = {}
-        with self.server.atomic(), self._param_container:
+        with self._calib_lock, self.server.atomic(), self._param_container:
+            self._infos = list(listing.params)
             for info in listing.params:
                 if info.name in self.params:
                     continue
                 if info.block not in folders:
                     folders[info.block] = gui.add_folder(info.block, expand_by_default=False)
                 with folders[info.block]:
-                    value = int(info.working) if info.type == "int" else float(info.working)
-                    # No min/max on the widget: an out-of-range entry must reach the controller and be
-                    # refused there with its message, not be clamped silently by the browser.
-                    handle = gui.add_number(
-                        self._label(info, info.working, info.reference), value, step=info.step,
-                        hint=f"{info.name} [{info.unit}], range [{info.min:g}, {info.max:g}], step {info.step:g}, "
-                             f"default {info.default:g}: {info.description}",
-                    )
+                    unit = display_unit(info.unit)[0]
+                    fixed = READ_ONLY_PARAMS.get(info.name, "")
+                    handle = gui.add_text(
+                        self._label(info, info.working, info.reference), fmt_param(info.working, info.unit, info.type),
+                        disabled=bool(fixed),
+                        hint=(f"{info.name} [{unit}], range [{fmt_param(info.min, info.unit, info.type)}, "
+                              f"{fmt_param(info.max, info.unit, info.type)}], step "
+                              f"{fmt_param(info.step, info.unit, info.type)}, default "
+                              f"{fmt_param(info.default, info.unit, info.type)}: {info.description}"
+                              + (f" (read-only: {fixed})" if fixed else "")))
                 self.params[info.name] = ParamRow(info=info, handle=handle)
 
     @staticmethod
     def _label(info: p.ParamInfo, working: float | int, reference: float | int) -> str:
-        marker = "● " if working != reference else ""
-        return f"{marker}{info.name.split('.', 1)[1]} [{info.unit}]"
+        marker = "● " if not same_value(working, reference) else ""
+        sym, readable = param_symbol(info.name)
+        lock = " 🔒" if info.name in READ_ONLY_PARAMS else ""
+        return f"{marker}{sym} {readable} [{display_unit(info.unit)[0]}]{lock}"
+
+    def _render_param_table(self) -> None:
+        with self._calib_lock:
+            if not self._infos:
+                return
+            rows = param_table_rows(self._infos, self._working, self._reference,
+                                    search=str(self.calib_search.value), only_changed=bool(self.calib_diff.value))
+            total, changed = len(self._infos), sum(1 for i in self._infos if not same_value(
+                self._working.get(i.name, i.working), self._reference.get(i.name, i.reference)))
+            # Under the lock: two threads rendering must not push an older table after a newer one.
+            self.calib_table.content = _param_table_html(rows, total=total, changed=changed,
+                                                         diff=bool(self.calib_diff.value))
 
     # === scene =======================================================================================
     def _build_scene(self) -> None:
@@ -449,23 +598,75 @@ class Dashboard:
 
     # === plots and status ============================================================================
     def _update_plots(self) -> None:
-        t, data = self.model.window(self.plot_stride)
+        """Live: the rolling window, every frame. Paused: nothing new, except when the slider or the view
+        changed (then the history's window at the slider). Whole run: the history, decimated."""
+        paused, whole = bool(self.plot_pause.value), bool(self.plot_whole.value)
+        points = self.window_s * 100 / self.plot_stride
+        if paused or whole:
+            if paused and not self._plot_dirty:
+                return
+            self._plot_dirty = False
+            span = self.model.history_span()
+            if span is None:
+                return
+            if whole:
+                end = float(self.plot_scrub.value) if paused else span[1]
+                t, data = self.model.window_at(end, end - span[0], int(points * 4))
+            else:
+                t, data = self.model.window_at(float(self.plot_scrub.value), self.window_s, int(points))
+            mode = "paused" if paused else "whole"
+        else:
+            t, data = self.model.window(self.plot_stride)
+            mode = "live"
         if len(t) < 2:
             return
+        if mode != "live" or self.frames % 10 == 0:
+            info = self._plot_info_html(mode, float(t[0]), float(t[-1]), len(t))
+            if info != self.plot_info.content:
+                self.plot_info.content = info
+        # viser's uPlot keeps the x bounds relative to the data across updates, which loses a jump back in time
+        # (a scrub): a paused view pins its x range (a chart rebuild per scrub), a running one follows the data.
+        x_range = (float(t[0]), float(t[-1])) if paused else None
+        if x_range != self._plot_x_range:
+            self._plot_x_range = x_range
+            x_scale = (vu.Scale(time=False, auto=True) if x_range is None
+                       else vu.Scale(time=False, auto=False, range=x_range))
+            for h in self.plots.values():
+                h.scales = {"x": x_scale, "mode": vu.Scale(auto=False, range=(0.0, 1.0))}
         for spec in PLOTS:
             cols = tuple(data[ch].astype(np.float64) for ch, _, _ in spec.channels)
-            self.plots[spec.key].data = (t.astype(np.float64), *cols)
+            self.plots[spec.key].data = (t.astype(np.float64), *cols, data[Ch.DEGRADED].astype(np.float64))
         self.plot_updates += 1
 
     def _update_status(self) -> None:
         now = time.monotonic_ns()
+        self.status_html.content = self._status_banner_html(now)
+        if self.model.health:
+            self.health_html.content = self._health_html(now)
+        if self.model.events:
+            ev = list(self.model.events)[-8:][::-1]
+            self.events_html.content = "<div style='font-size:0.75em'>" + "".join(
+                f"<div style='color:{_sev_colour(e.severity)}'>[{e.service}] {e.severity.name}: "
+                f"{html.escape(e.message)}</div>" for e in ev) + "</div>"
+
+    def _status_banner_html(self, now: int) -> str:
+        """The banner over the tabs: a fixed height whatever it says (the tabs never move when warnings come
+        and go); the worst BANNER_LINES findings, then where the run is."""
         findings = assess(self.model, now)
         st, ctrl = self.model.plant, self.model.ctrl
-        if findings:
+        if not findings and st is None and not self.model.health:
+            worst, head = "waiting", f'<div style="color:#555;{_ONE_LINE}">waiting for telemetry...</div>'
+        elif findings:
             worst = findings[0].level
-            head = "".join(f'<div style="color:{COLOURS[f.level]}">⚠ {html.escape(f.what)}</div>' for f in findings[:4])
+            # BANNER_LINES lines in all: when more are wrong, the last line says how many more.
+            shown = findings if len(findings) <= BANNER_LINES else findings[:BANNER_LINES - 1]
+            more = len(findings) - len(shown)
+            head = "".join(f'<div class="hil-finding" data-level="{f.level}" style="color:{COLOURS[f.level]};'
+                           f'{_ONE_LINE}">⚠ {html.escape(f.what)}</div>' for f in shown)
+            if more:
+                head += f'<div style="color:#555;{_ONE_LINE}">… and {more} more on the Status tab</div>'
         else:
-            worst, head = "ok", f'<div style="color:{COLOURS["ok"]}">● all nominal</div>'
+            worst, head = "ok", f'<div style="color:{COLOURS["ok"]};{_ONE_LINE}">● all nominal</div>'
         parts = []
         rp = self.model.replay(now)
         if rp is not None:
@@ -478,28 +679,57 @@ class Dashboard:
         if ctrl is not None:
             parts.append(f"controller {ctrl.mode.name} · {ctrl.strategy.name} · params v{ctrl.param_version}")
         lag50, lag95 = self.model.lag.percentile_ms(50), self.model.lag.percentile_ms(95)
-        parts.append(f"telemetry lag p50 {lag50:.1f} ms, p95 {lag95:.1f} ms")
-        self.status_html.content = (
-            f'<div id="hil-status" data-level="{worst}" style="border-left:6px solid {COLOURS[worst]};'
-            f'padding-left:6px;font-size:0.85em">{head}<div>{"<br>".join(parts)}</div></div>')
-        rows = []
+        page = self.page_lag.slowest_s(now)
+        page_text = "–" if page is None else f"{page * 1000:.0f} ms"
+        parts.append(f"telemetry lag p50 {lag50:.1f} ms, p95 {lag95:.1f} ms · page lag {page_text} · "
+                     f"push {self.push_hz:.1f} Hz")
+        if len(parts) > 3:  # three lines: the replay note stays first, the last two share a line
+            parts = [*parts[:2], " · ".join(parts[2:])]
+        info = "".join(f'<div style="{_ONE_LINE}">{x}</div>' for x in parts)
+        # For a test's (or a curious user's) look from the page: when this was pushed and when the newest plant
+        # state in it was published, both in wall-clock ms (the page's Date.now()).
+        wall_off_ns = time.time_ns() - now
+        pub_ms = "" if st is None else f"{(st.timestamp_ns + wall_off_ns) / 1e6:.1f}"
+        return (f'<div id="hil-status" data-level="{worst}" data-findings="{len(findings)}" '
+                f'data-push-ms="{(now + wall_off_ns) / 1e6:.1f}" data-pub-ms="{pub_ms}" '
+                f'data-page-lag-ms="{"" if page is None else f"{page * 1000:.0f}"}" '
+                f'data-push-hz="{self.push_hz:.2f}" '
+                f'style="border-left:6px solid {COLOURS.get(worst, "#adb5bd")};padding-left:6px;font-size:0.85em;'
+                f'line-height:{LINE_EM}em;height:{(BANNER_LINES + 3) * LINE_EM:.2f}em;overflow:hidden;'
+                f'box-sizing:content-box">'
+                f'<div style="height:{BANNER_LINES * LINE_EM:.2f}em;overflow:hidden">{head}</div>'
+                f'<div style="height:{3 * LINE_EM:.2f}em;overflow:hidden">{info}</div></div>')
+
+    def _health_html(self, now: int) -> str:
+        """Per service: the loop's figures of the last 1 s window, then every counter over the last 10 s and
+        since start (health counts are cumulative since the service started; the 10 s deltas come from the
+        model). Three narrow columns: the table fits the panel."""
+        blocks = []
         for service, (h, rx) in sorted(self.model.health.items()):
             age = (now - rx) / 1e9
-            rows.append(
-                f"<tr><td><b>{html.escape(service)}</b></td><td>{h.period_mean_us / 1000:.2f}</td>"
-                f"<td>{h.period_jitter_us / 1000:.2f}</td><td>{h.late_cycles}</td><td>{_fmt(h.latency_us / 1000)}</td>"
-                f"<td>{_fmt(h.bus_load_pct)}</td><td>{_fmt(h.frames_rx_per_s, 0)}/{_fmt(h.frames_tx_per_s, 0)}</td>"
-                f"<td>{h.e2e_errors}</td><td>{h.timeouts}</td><td>{h.telemetry_dropped}</td><td>{age:.1f}</td></tr>")
-        if rows:
-            self.health_html.content = (
-                '<table style="font-size:0.75em;width:100%"><tr><th></th><th>period ms</th><th>jitter ms</th>'
-                "<th>late</th><th>latency ms</th><th>bus %</th><th>rx/tx fps</th><th>E2E</th><th>timeouts</th>"
-                "<th>drops</th><th>age s</th></tr>" + "".join(rows) + "</table>")
-        if self.model.events:
-            ev = list(self.model.events)[-8:][::-1]
-            self.events_html.content = "<div style='font-size:0.75em'>" + "".join(
-                f"<div style='color:{_sev_colour(e.severity)}'>[{e.service}] {e.severity.name}: "
-                f"{html.escape(e.message)}</div>" for e in ev) + "</div>"
+            counters = self.model.counters.get(service)
+            rows = []
+            for c in COUNTERS:
+                recent = counters.recent(c.field, now) if counters else 0
+                total = counters.total(c.field) if counters else 0
+                colour = COLOURS[c.level] if (c.level and recent) else "inherit"
+                rows.append(f'<tr data-counter="{c.field}" style="color:{colour}"><td>{html.escape(c.label)}</td>'
+                            f'<td data-recent="{recent}" style="text-align:right">{recent}</td>'
+                            f'<td data-total="{total}" style="text-align:right">{total}</td></tr>')
+            loop = (f"period {h.period_mean_us / 1000:.2f} ms · jitter {h.period_jitter_us / 1000:.2f} ms · "
+                    f"latency {_fmt(h.latency_us / 1000)} ms · bus {_fmt(h.bus_load_pct)} % · "
+                    f"rx/tx {_fmt(h.frames_rx_per_s, 0)}/{_fmt(h.frames_tx_per_s, 0)} fps · "
+                    f"health {age:.1f} s ago")
+            blocks.append(
+                f'<div class="hil-health" data-service="{html.escape(service)}" style="margin-bottom:0.5em">'
+                f'<b>{html.escape(service)}</b> <span style="color:#555">(last {h.window_s:.0f} s window: '
+                f'{loop})</span>'
+                '<table style="width:100%;table-layout:fixed;border-collapse:collapse">'
+                '<colgroup><col style="width:56%"><col style="width:22%"><col style="width:22%"></colgroup>'
+                f'<tr><th style="text-align:left">counter</th><th style="text-align:right">last {RECENT_S:.0f} s</th>'
+                '<th style="text-align:right">since start</th></tr>' + "".join(rows) + "</table></div>")
+        return ('<div id="hil-health" style="font-size:0.75em;max-width:100%;overflow-wrap:anywhere">'
+                + "".join(blocks) + "</div>")
 
     # === render loop =================================================================================
     def tick(self) -> None:
@@ -512,7 +742,7 @@ class Dashboard:
         for r in self.subs["health"].drain():
             m.ingest_health(r.payload, r.receive_ns)
         for r in self.subs["events"].drain():
-            m.events.append(r.payload)
+            m.ingest_event(r.payload)
         for r in self.subs["recorder"].drain():
             m.ingest_recorder(r.payload, r.receive_ns)
         for r in self.subs["replay"].drain():
@@ -525,7 +755,12 @@ class Dashboard:
                 self._update_scene(st)
                 self._follow_camera(st)
             self._update_plots()
-            if self.frames % 5 == 0:
+            now_s = time.monotonic()
+            if now_s - self._last_slow_s >= SLOW_PERIOD_S:
+                self._last_slow_s = now_s
+                outcome = self._run_outcome_html()
+                if outcome != self.run_outcome_html.content:
+                    self.run_outcome_html.content = outcome
                 self._update_trail()
                 self._update_status()
                 self._update_replay()
@@ -537,14 +772,13 @@ class Dashboard:
         self.frames += 1
 
     def _render_loop(self) -> None:
-        period = 1.0 / self.frame_hz
         next_t = time.monotonic()
         while not self._stop.is_set():
             try:
                 self.tick()
             except Exception:
                 log.exception("dashboard frame failed")
-            next_t += period
+            next_t += 1.0 / self.push_hz  # adaptive: follows the slowest rendering page (probe_pages)
             delay = next_t - time.monotonic()
             if delay < 0:
                 next_t = time.monotonic()
@@ -562,8 +796,36 @@ class Dashboard:
                 continue
             self._build_param_inputs(listing)
             self._apply_listing(listing)
+            self._param_version = listing.version
             self.calib_status.content = f"<span style='color:{COLOURS['ok']}'>{len(listing.params)} parameters, " \
                                         f"version {listing.version}</span>"
+
+    # === page-side lag (issue 12, point 6) ==========================================================
+    def probe_pages(self, clients=None) -> None:
+        """Ask every page for a localStorage key and time the answer: the page answers from its render loop,
+        so the round trip is how far behind the page applies what is pushed. Then set the push rate."""
+        clients = list(self.server.get_clients().values()) if clients is None else clients
+        for client in clients:
+            t0 = time.monotonic_ns()
+            try:
+                client.local_storage.get_item("hil-page-probe", timeout=PAGE_PROBE_TIMEOUT_S)
+            except TimeoutError:
+                self.page_lag.stalled(client.client_id, time.monotonic_ns())
+                continue
+            except Exception:  # the page went away meanwhile
+                continue
+            now = time.monotonic_ns()
+            self.page_lag.add(client.client_id, (now - t0) / 1e9, now)
+        if self.adaptive_rate:
+            self.push_hz = self.rate.update(self.page_lag.slowest_s(time.monotonic_ns()))
+
+    def _probe_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.probe_pages()
+            except Exception:
+                log.exception("page probe failed")
+            self._stop.wait(PAGE_PROBE_S)
 
     def _spawn(self, fn) -> None:
         threading.Thread(target=fn, daemon=True).start()
@@ -575,12 +837,14 @@ class Dashboard:
         self._calib_thread.start()
         self._control_thread = threading.Thread(target=self._control_loop, name="dashboard-control", daemon=True)
         self._control_thread.start()
+        self._probe_thread = threading.Thread(target=self._probe_loop, name="dashboard-page-probe", daemon=True)
+        self._probe_thread.start()
         return self
 
     def close(self) -> None:
         self._stop.set()
         self._jobs.put(None)
-        for t in (self._thread, self._calib_thread, self._control_thread):
+        for t in (self._thread, self._calib_thread, self._control_thread, self._probe_thread):
             if t is not None:
                 t.join(3.0)
         for s in self.subs.values():
@@ -594,14 +858,23 @@ class Dashboard:
             self._sync_inputs(new_w, new_r)
 
     def _sync_inputs(self, new_w: dict, new_r: dict) -> None:
-        """Show new running values; keep values the user is editing (they differ from the old running value)."""
-        with self.server.atomic():
-            for name, row in self.params.items():
+        """Show new running values; keep values the user is editing (they differ from the old running value).
+        Runs on the calibration thread and on refresh threads: the caller holds ``_calib_lock``, and the rows
+        are iterated from a copy (a parameter list arriving meanwhile must not break the loop)."""
+        with self._calib_lock, self.server.atomic():
+            for name, row in list(self.params.items()):
+                if name not in new_w:
+                    continue
+                info = row.info
+                shown = fmt_param(new_w[name], info.unit, info.type)
                 old = self._working.get(name)
-                if old is None or row.handle.value == old or new_w[name] == row.handle.value:
-                    row.handle.value = new_w[name]
-                row.handle.label = self._label(row.info, new_w[name], new_r[name])
-        self._working, self._reference = new_w, new_r
+                text = str(row.handle.value)
+                editing = old is not None and text != fmt_param(old, info.unit, info.type)
+                if not editing or text == shown:
+                    row.handle.value = shown
+                row.handle.label = self._label(info, new_w[name], new_r.get(name, new_w[name]))
+            self._working, self._reference = dict(new_w), dict(new_r)
+        self._render_param_table()
 
     def refresh_params(self) -> None:
         try:
@@ -613,13 +886,47 @@ class Dashboard:
         with self._calib_lock:
             self._sync_inputs(dict(w.values), dict(r.values))
 
+    def _edits(self) -> tuple[dict[str, float | int], dict[str, str]]:
+        """(changes in SI, refusals by name) from what the inputs show against the running values."""
+        changes: dict[str, float | int] = {}
+        refused: dict[str, str] = {}
+        with self._calib_lock:
+            for name, row in list(self.params.items()):
+                info, text = row.info, str(row.handle.value)
+                working = self._working.get(name)
+                if working is None or text == fmt_param(working, info.unit, info.type):
+                    continue
+                value = parse_param_text(text, info)
+                if isinstance(value, str):
+                    refused[name] = value
+                elif same_value(value, working):
+                    continue
+                elif name in READ_ONLY_PARAMS:
+                    refused[name] = f"{name} is read-only: {READ_ONLY_PARAMS[name]}"
+                else:
+                    changes[name] = value
+        return changes, refused
+
     def pending_changes(self) -> dict[str, float | int]:
-        return {n: row.handle.value for n, row in self.params.items() if row.handle.value != self._working.get(n)}
+        """The edited parameters that parse, in SI units (what Apply would send)."""
+        return self._edits()[0]
+
+    def _restore(self, names) -> None:
+        with self._calib_lock, self.server.atomic():
+            for n in names:
+                row = self.params[n]
+                if n in self._working:
+                    row.handle.value = fmt_param(self._working[n], row.info.unit, row.info.type)
 
     def apply_changes(self) -> p.CalibSetReply | None:
-        """Send every edited parameter in one all-or-nothing ``set``; on refusal show the error and put
-        the inputs back to the running values."""
-        changes = self.pending_changes()
+        """Send every edited parameter in one all-or-nothing ``set``; on refusal (text that is no number, a
+        read-only parameter, the controller's range check) show the error and put the refused inputs back to
+        the running values."""
+        changes, refused = self._edits()
+        if refused:
+            self._restore(refused)
+            self._calib_error("; ".join(refused.values()) + " (field restored to the running value; nothing sent)")
+            return None
         if not changes:
             self._calib_ok("nothing to apply")
             return None
@@ -628,13 +935,14 @@ class Dashboard:
         except (CalibrationError, CalibrationTimeout) as exc:
             self._calib_error(str(exc))
             self.refresh_params()
-            with self._calib_lock, self.server.atomic():
-                for n in changes:
-                    self.params[n].handle.value = self._working[n]
+            self._restore(changes)
             return None
         self.refresh_params()
-        self._calib_ok(f"applied {', '.join(f'{k} = {v:g}' for k, v in reply.applied.items())} (version "
-                       f"{reply.version})")
+        shown = []
+        for k, v in reply.applied.items():
+            info = self.params[k].info
+            shown.append(f"{k} = {fmt_param(v, info.unit, info.type)} {display_unit(info.unit)[0]}")
+        self._calib_ok(f"applied {', '.join(shown)} (version {reply.version})")
         return reply
 
     def _calib_action(self, what: str, fn) -> None:
@@ -803,19 +1111,56 @@ class Dashboard:
 
     # === run control =================================================================================
     def send_run(self, action_name: str) -> p.RunReply | None:
+        """One run request. The fields are checked against the plant's ranges first (a refusal names the
+        field and the range, nothing is clamped); an accepted request waits (up to ``run_settle_s``) for the
+        plant to report the mode it asked for, and the reply says the mode after the request."""
         action = {"Start": p.RunAction.START, "Stop": p.RunAction.STOP, "Reset": p.RunAction.RESET}[action_name]
+        parsed = parse_run_inputs(self.run_speed.value, self.run_mu.value)
+        if isinstance(parsed, str):
+            self._run_reply(action_name, False, f"{action_name} not sent: {parsed}")
+            return None
+        speed_mps, mu = parsed
+        sent_ns = time.monotonic_ns()
         try:
             reply = self.run_client.request(
-                action, manoeuvre=self.run_manoeuvre.value, speed_mps=float(self.run_speed.value) / 3.6,
-                mu=float(self.run_mu.value), strategy=Strategy[self.run_strategy.value])
+                action, manoeuvre=self.run_manoeuvre.value, speed_mps=speed_mps, mu=mu,
+                strategy=Strategy[self.run_strategy.value])
         except (rpc.RemoteError, rpc.RequestTimeout) as exc:
-            self.run_reply.content = f"<span style='color:{COLOURS['error']}'>{html.escape(str(exc))}</span>"
+            self._run_reply(action_name, False, f"{action_name} failed: {exc}")
             return None
-        colour = COLOURS["ok"] if reply.accepted else COLOURS["error"]
-        text = "accepted" if reply.accepted else f"refused: {reply.reason}"
-        self.run_reply.content = (f"<span style='color:{colour}'>{action_name} {html.escape(text)} "
-                                  f"(plant {reply.plant_mode.name}, run {reply.run_id})</span>")
+        if not reply.accepted:
+            self._run_reply(action_name, False, f"{action_name} refused: {reply.reason} (plant "
+                                                 f"{reply.plant_mode.name}, run {reply.run_id})")
+            return reply
+        want = PlantMode.RUNNING if action is p.RunAction.START else PlantMode.IDLE
+        deadline = time.monotonic() + self.run_settle_s
+        mode = None
+        while True:
+            st = self.model.plant
+            if st is not None and self.model.plant_rx_ns > sent_ns:
+                mode = st.plant_mode
+                if mode is want:
+                    break
+            if time.monotonic() > deadline or self._stop.is_set():
+                break
+            time.sleep(0.02)
+        if mode is want:
+            self._run_reply(action_name, True, f"{action_name} accepted: plant now {mode.name} (run "
+                                               f"{reply.run_id})", mode=mode)
+        else:
+            now = "no plant state since" if mode is None else f"plant still {mode.name}"
+            self._run_reply(action_name, False, f"{action_name} accepted, but {now} after "
+                                                f"{self.run_settle_s:g} s (expected {want.name})", mode=mode)
         return reply
+
+    def _run_reply(self, action: str, ok: bool, text: str, mode: PlantMode | None = None) -> None:
+        colour = COLOURS["ok"] if ok else COLOURS["error"]
+        self.last_run_reply = text
+        self._run_seq += 1
+        self.run_reply.content = (f"<div id='hil-run-reply' data-seq='{self._run_seq}' data-action='{action}' "
+                                  f"data-ok='{str(ok).lower()}' "
+                                  f"data-mode='{mode.name if mode is not None else ''}' "
+                                  f"style='color:{colour}'>{html.escape(text)}</div>")
 
 
 def _us(x: float) -> str:
@@ -845,6 +1190,48 @@ def _hist_html(kind: str, title: str, history: TimingHistory, p50_us: float, p99
             f"since start: p99 ≤ {_us(history.bound_us(total, 0.99))}"
             '<table style="width:100%;border-collapse:collapse"><tr><th>bin</th><th></th>'
             f'<th>last {TIMING_RECENT_S:.0f} s</th><th>since start</th></tr>' + "".join(rows) + "</table></div>")
+
+
+def _param_table_html(rows: list[ParamTableRow], *, total: int, changed: int, diff: bool) -> str:
+    """The parameter table, grouped by block: symbol, name, unit, working, reference, min, max, default, and
+    a ● where working differs from reference; 🔒 marks what the loop cannot honour."""
+    cells = (("", 3, ""), ("symbol", 10, ""), ("parameter", 29, ""), ("unit", 9, ""), ("working", 12, "right"),
+             ("ref.", 11, "right"), ("min … max", 16, "right"), ("default", 10, "right"))
+    head = "".join(f'<col style="width:{w}%">' for _, w, _ in cells)
+    titles = "".join(f'<th style="text-align:{a or "left"};overflow:hidden;text-overflow:ellipsis">{c}</th>'
+                     for c, _, a in cells)
+    out = [f'<div id="hil-param-table" data-rows="{len(rows)}" data-total="{total}" data-changed="{changed}" '
+           f'data-diff="{str(diff).lower()}" style="font-size:0.7em;max-height:60vh;overflow:auto">',
+           f'<div style="color:#555">{len(rows)} of {total} parameters shown · {changed} changed vs reference (●)'
+           + (" · diff view: changed only" if diff else "") + " · 🔒 read-only</div>",
+           f'<table style="width:100%;table-layout:fixed;border-collapse:collapse"><colgroup>{head}</colgroup>'
+           f"<tr>{titles}</tr>"]
+    block = None
+    num = "text-align:right;white-space:nowrap;overflow:hidden;text-overflow:ellipsis"
+    for r in rows:
+        if r.block != block:
+            block = r.block
+            n = sum(1 for x in rows if x.block == block)
+            out.append(f'<tr class="hil-block" data-block="{html.escape(block)}"><th colspan="{len(cells)}" '
+                       f'style="text-align:left;background:#eef;padding-top:2px">block {html.escape(block)} '
+                       f"({n} shown)</th></tr>")
+        mark = "●" if r.changed else ""
+        lock = f' <span title="{html.escape(r.read_only)}">🔒</span>' if r.read_only else ""
+        bg = "background:#fff4e6;" if r.changed else ""
+        out.append(
+            f'<tr class="hil-param" data-name="{html.escape(r.name)}" data-changed="{str(r.changed).lower()}" '
+            f'data-readonly="{str(bool(r.read_only)).lower()}" data-working="{r.working}" '
+            f'data-reference="{r.reference}" data-unit="{html.escape(r.unit)}" '
+            f'style="{bg}border-top:1px solid #eee;vertical-align:top">'
+            f'<td style="color:{COLOURS["warn"]}">{mark}</td><td style="overflow-wrap:anywhere">{html.escape(r.symbol)}'
+            f'</td><td style="overflow-wrap:anywhere">{html.escape(r.readable)}{lock}<br>'
+            f'<span style="color:#777">{html.escape(r.name)}</span></td>'
+            f'<td style="overflow-wrap:anywhere">{html.escape(r.unit)}</td>'
+            f'<td style="{num}"><b>{r.working}</b></td><td style="{num}">{r.reference}</td>'
+            f'<td style="text-align:right;overflow-wrap:anywhere">{r.min} … {r.max}</td>'
+            f'<td style="{num}">{r.default}</td></tr>')
+    out.append("</table></div>")
+    return "".join(out)
 
 
 def _fmt(x: float, digits: int = 1) -> str:

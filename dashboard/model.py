@@ -19,11 +19,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hil.core.types import CtrlMode
+from hil.core.types import CtrlMode, PlantMode
 from hil.telemetry import payloads as p
 from hil.timing import HIST_EDGES_US, hist_quantile_bound_us
 
 DEG = 180.0 / math.pi
+HISTORY_S = 600.0     # the whole-run history the plots can scrub through (100 Hz rows)
 REPLAY_FRESH_S = 1.5    # ReplayStatus comes at 5 Hz: older than this, the replay has stopped
 RECORDER_FRESH_S = 3.0  # RecorderStatus comes at 1 Hz: older than this, no recorder is up
 
@@ -35,7 +36,8 @@ class Ch:
     FRONT_CMD, FRONT_ACT, REAR_CMD, REAR_ACT = 5, 6, 7, 8
     T_FL, T_FR, T_RL, T_RR = 9, 10, 11, 12
     ETA_4WD, ETA_FWS, ETA_RWS = 13, 14, 15
-    COUNT = 16
+    DEGRADED = 16  # 1 while the controller is not NORMAL (its references are then not shown: NaN)
+    COUNT = 17
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -166,8 +168,10 @@ class TimingHistory:
 
 
 class DashboardModel:
-    def __init__(self, *, window_s: float = 10.0, rate_hz: float = 100.0) -> None:
+    def __init__(self, *, window_s: float = 10.0, rate_hz: float = 100.0, history_s: float = HISTORY_S) -> None:
         self.buffer = RollingBuffer(int(window_s * rate_hz), Ch.COUNT)
+        self.history = RollingBuffer(int(history_s * rate_hz), Ch.COUNT)  # the whole run (a new run clears it)
+        self.window_s = window_s
         self.plant: p.PlantState | None = None
         self.ctrl: p.ControllerState | None = None
         self.health: dict[str, tuple[p.Health, int]] = {}  # service -> (payload, receive_ns)
@@ -181,6 +185,10 @@ class DashboardModel:
         self._status_lock = threading.Lock()
         self._replay: tuple[p.ReplayStatus, int] | None = None      # (status, receive_ns)
         self._recorder: tuple[p.RecorderStatus, int] | None = None
+        self.counters: dict[str, CounterHistory] = {}
+        self.plant_rx_ns = 0                       # receive time of the newest plant state
+        self.run_outcome: RunOutcome | None = None  # how the last run ended (or that one runs)
+        self.run_event: p.Event | None = None       # the plant's last run_start / run_stop / run_end event
 
     # --- recorder and replay status (any thread) ----------------------------------------------------------
     def ingest_replay(self, msg: p.ReplayStatus, receive_ns: int) -> None:
@@ -212,17 +220,36 @@ class DashboardModel:
         self.ctrl_count += 1
         self.lag.add(receive_ns - msg.timestamp_ns)
         row = self._row
-        row[Ch.YAW_RATE_REF] = msg.omega_r_ref_radps * DEG
-        row[Ch.BETA_REF] = msg.beta_ref_rad * DEG
+        # A controller that is not NORMAL publishes references of 0 that it does not track: shade the cycles
+        # (Ch.DEGRADED) and leave the references out (NaN) rather than draw a drop to 0.
+        degraded = msg.mode is not CtrlMode.NORMAL
+        row[Ch.DEGRADED] = 1.0 if degraded else 0.0
+        row[Ch.YAW_RATE_REF] = math.nan if degraded else msg.omega_r_ref_radps * DEG
+        row[Ch.BETA_REF] = math.nan if degraded else msg.beta_ref_rad * DEG
         row[Ch.FRONT_CMD] = 0.5 * (msg.steer_cmd_rad[0] + msg.steer_cmd_rad[1]) * DEG
         row[Ch.REAR_CMD] = 0.5 * (msg.steer_cmd_rad[2] + msg.steer_cmd_rad[3]) * DEG
         row[Ch.ETA_4WD] = msg.eta_4wd
         row[Ch.ETA_FWS] = msg.eta_fws
         row[Ch.ETA_RWS] = msg.eta_rws
 
+    def ingest_event(self, msg: p.Event) -> None:
+        self.events.append(msg)
+        if msg.code in ("run_start", "run_stop", "run_end"):
+            self.run_event = msg
+
     def ingest_plant(self, msg: p.PlantState, receive_ns: int) -> None:
         prev = self.plant
         self.plant = msg
+        self.plant_rx_ns = receive_ns
+        if (prev is not None and prev.plant_mode in (PlantMode.RUNNING, PlantMode.SAFE)
+                and msg.plant_mode in (PlantMode.FINISHED, PlantMode.IDLE)):
+            # The state of the run's last cycle: a stop parks the plant where it was, a finish on its last t.
+            last = msg if msg.plant_mode is PlantMode.FINISHED else prev
+            kind, text = run_outcome_of(last, stopped=msg.plant_mode is PlantMode.IDLE)
+            self.run_outcome = RunOutcome(kind, text, receive_ns)
+        if msg.plant_mode is PlantMode.RUNNING and (prev is None or prev.plant_mode is not PlantMode.RUNNING
+                                                    or msg.t_ns < prev.t_ns):
+            self.run_outcome = RunOutcome("running", f"running {msg.scenario or msg.manoeuvre.name}", receive_ns)
         self.plant_count += 1
         self.lag.add(receive_ns - msg.timestamp_ns)
         row = self._row
@@ -234,6 +261,7 @@ class DashboardModel:
         row[Ch.T_FL:Ch.T_RR + 1] = msg.torque_actual_nm
         if prev is None or msg.t_ns != prev.t_ns:  # a stopped or finished plant repeats its last t_ns
             self.buffer.append(msg.t_ns / 1e9, row)
+            self.history.append(msg.t_ns / 1e9, row)
         if prev is None or msg.t_ns < prev.t_ns or msg.scenario != prev.scenario:
             self.trail.clear()
         if not self.trail or math.hypot(msg.x_m - self.trail[-1][0], msg.y_m - self.trail[-1][1]) > 0.5:
@@ -242,9 +270,30 @@ class DashboardModel:
     def ingest_health(self, msg: p.Health, receive_ns: int) -> None:
         self.health[msg.service] = (msg, receive_ns)
         self.timing.setdefault(msg.service, TimingHistory()).add(msg, receive_ns)
+        self.counters.setdefault(msg.service, CounterHistory()).add(msg, receive_ns)
 
     def window(self, stride: int) -> tuple[np.ndarray, np.ndarray]:
         return self.buffer.ordered(stride)
+
+    def history_span(self) -> tuple[float, float] | None:
+        """(first, last) plant time [s] of the run's history, None before any row."""
+        h = self.history
+        if h.n == 0:
+            return None
+        first = h.t[0] if h.n < h.capacity else h.t[h._i]
+        return float(first), float(h.t[(h._i - 1) % h.capacity])
+
+    def window_at(self, end_s: float, span_s: float, max_points: int) -> tuple[np.ndarray, np.ndarray]:
+        """The history's rows in [end_s - span_s, end_s], at most ``max_points`` (every k-th, ending at the
+        last row of the span): a paused plot scrubbed to ``end_s``, or the whole run. Copies only those rows."""
+        h = self.history
+        idx = np.arange(h.n) if h.n < h.capacity else (np.arange(h.capacity) + h._i) % h.capacity
+        t = h.t[idx]
+        lo, hi = np.searchsorted(t, end_s - span_s, "left"), np.searchsorted(t, end_s, "right")
+        sel = idx[lo:hi]
+        if len(sel) > max_points:
+            sel = sel[::-1][::math.ceil(len(sel) / max_points)][::-1]
+        return h.t[sel], h.data[:, sel]
 
 
 @dataclass(frozen=True)
@@ -255,7 +304,9 @@ class Finding:
 
 def assess(model: DashboardModel, now_ns: int, *, nominal_period_us: float = 10_000.0) -> list[Finding]:
     """What is wrong right now, worst first (openpilot's timing acceptance: mean period within 3 %,
-    std/period <= 0.35; DESIGN.md §8). Empty when all is well."""
+    std/period <= 0.35; DESIGN.md §8). Empty when all is well. Counters (E2E errors, timeouts, overruns,
+    drops, degraded cycles) are flagged while they rose in the last ``RECENT_S``: a finding clears when its
+    condition does, though the counts since start stay on the Status tab."""
     out: list[Finding] = []
     replaying = model.replay(now_ns) is not None
     for service, (h, rx_ns) in sorted(model.health.items()):
@@ -270,16 +321,14 @@ def assess(model: DashboardModel, now_ns: int, *, nominal_period_us: float = 10_
                                        f"{nominal_period_us / 1000:.0f} ms)"))
         if math.isfinite(h.period_jitter_us) and h.period_jitter_us > 0.35 * nominal_period_us:
             out.append(Finding("warn", f"{service}: period jitter {h.period_jitter_us / 1000:.2f} ms"))
-        if h.e2e_errors:
-            out.append(Finding("error", f"{service}: {h.e2e_errors} E2E errors"))
-        if h.timeouts:
-            out.append(Finding("error", f"{service}: {h.timeouts} timeouts"))
-        if h.overruns:
-            out.append(Finding("warn", f"{service}: {h.overruns} overruns"))
+        counters = model.counters.get(service)
+        if counters is not None:
+            for c in COUNTERS:
+                n = counters.recent(c.field, now_ns)
+                if c.level is not None and n > 0:
+                    out.append(Finding(c.level, f"{service}: {n} {c.label} in the last {RECENT_S:.0f} s"))
         if math.isfinite(h.bus_load_pct) and h.bus_load_pct > 70.0:
             out.append(Finding("warn", f"{service}: bus load {h.bus_load_pct:.0f} %"))
-        if h.telemetry_dropped:
-            out.append(Finding("warn", f"{service}: {h.telemetry_dropped} telemetry samples dropped"))
     if model.ctrl is not None:
         if model.ctrl.mode is not CtrlMode.NORMAL:
             level = "error" if model.ctrl.mode is CtrlMode.FAULT else "warn"
@@ -310,3 +359,373 @@ def fmt_clock(seconds: float) -> str:
         return f"{h}:{rest // 60:02d}:{rest % 60:02d}"
     m, sec = divmod(seconds, 60.0)
     return f"{int(m)}:{sec:04.1f}"
+
+
+# === health counters: the last 10 s and since start (issue 12, point 4) ====================================
+RECENT_S = 10.0  # the Status tab's "last 10 s" window; assess() warns on what happened in it
+
+
+@dataclass(frozen=True)
+class CounterSpec:
+    field: str          # the Health field
+    label: str
+    cumulative: bool    # True: the service counts since it started; False: the count of each 1 s window
+    level: str | None   # assess()'s level when it rose in the last RECENT_S (None: shown, not flagged)
+
+
+COUNTERS: tuple[CounterSpec, ...] = (
+    CounterSpec("e2e_errors", "E2E errors", True, "error"),
+    CounterSpec("timeouts", "timeouts", True, "error"),
+    CounterSpec("overruns", "overruns", True, "warn"),
+    CounterSpec("late_cycles", "late cycles (> 15 ms)", False, None),
+    CounterSpec("telemetry_dropped", "telemetry drops", True, "warn"),
+    CounterSpec("deadline_cycles", "deadline cycles", True, None),
+    CounterSpec("held_cycles", "held-input cycles", True, None),
+    CounterSpec("degraded_cycles", "degraded cycles", True, "warn"),
+)
+
+
+class CounterHistory:
+    """One service's counters from its 1 Hz health, as running totals the dashboard can difference.
+
+    Cumulative counters may go down (the plant's E2E counters restart with each run, a service restarts):
+    a drop is taken as a restart of that counter, so the total keeps what was counted before. Window counters
+    (``late_cycles``) are summed. ``recent`` is what was added in the last ``RECENT_S`` (counts a service had
+    before the dashboard first heard it are in ``total`` only); ``total`` is since start."""
+
+    def __init__(self) -> None:
+        self._raw: dict[str, int] = {}
+        self._offset: dict[str, int] = {c.field: 0 for c in COUNTERS}
+        self._norm: dict[str, int] = {}
+        self._base: dict[str, int] = {}  # before the first sample: counts whose time is unknown are not "recent"
+        self.samples: deque[tuple[int, dict[str, int]]] = deque()
+
+    def add(self, h: p.Health, receive_ns: int) -> None:
+        norm: dict[str, int] = {}
+        for c in COUNTERS:
+            v = int(getattr(h, c.field))
+            if c.cumulative:
+                last = self._raw.get(c.field)
+                if last is not None and v < last:
+                    self._offset[c.field] += last
+                self._raw[c.field] = v
+                norm[c.field] = self._offset[c.field] + v
+            else:
+                norm[c.field] = self._norm.get(c.field, 0) + v
+        if not self.samples:
+            self._base = {c.field: (norm[c.field] if c.cumulative else 0) for c in COUNTERS}
+        self._norm = norm
+        self.samples.append((receive_ns, norm))
+        # Keep one sample older than the window: the baseline of the deltas.
+        while len(self.samples) > 2 and receive_ns - self.samples[1][0] >= RECENT_S * 1e9:
+            self.samples.popleft()
+
+    def total(self, name: str) -> int:
+        return self._norm.get(name, 0)
+
+    def recent(self, name: str, now_ns: int) -> int:
+        if not self.samples:
+            return 0
+        cut = now_ns - RECENT_S * 1e9
+        base = self._base[name]
+        for t, norm in self.samples:
+            if t <= cut:
+                base = norm[name]
+            else:
+                break
+        return self.total(name) - base
+
+
+# === run outcome: what the last run did, from the plant's own state (issue 12, point 5) =====================
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    kind: str       # "finished" (passed), "failed", "timed_out", "stopped", "running"
+    text: str
+    receive_ns: int
+
+
+def run_outcome_of(st: p.PlantState, *, stopped: bool) -> tuple[str, str]:
+    """The verdict of a run that just ended with state ``st``: stopped by request (IDLE), or finished. A
+    finished run short of the course end ran out of its time budget: that is a timeout, whatever else."""
+    from hil.core.types import PlantFlags
+
+    where = f"at {st.progress * 100:.0f} % of the course after {st.t_ns / 1e9:.1f} s"
+    if stopped:
+        return "stopped", f"stopped by request {where}"
+    faults = []
+    if st.cone_strikes:
+        faults.append(f"{st.cone_strikes} cone strike{'s' if st.cone_strikes != 1 else ''}")
+    if st.flags & PlantFlags.SPIN:
+        faults.append("spun")
+    if st.flags & PlantFlags.OFF_COURSE:
+        faults.append("off course")
+    if st.progress < 0.999:
+        return "timed_out", (f"timed out {where} (time budget spent before the course end)"
+                             + (f"; {', '.join(faults)}" if faults else ""))
+    if faults:
+        return "failed", f"completed in {st.t_ns / 1e9:.1f} s, failed: {', '.join(faults)}"
+    return "finished", f"completed in {st.t_ns / 1e9:.1f} s, passed"
+
+
+# === run request validation (issue 12, point 5): the plant's accepted ranges, in the user's units ==========
+# hil.telemetry.run.check_run_request: entry speed in (0, 80] m/s, mu in (0, 1.2].
+SPEED_MAX_KMH = 80.0 * 3.6
+MU_MAX = 1.2
+
+
+def parse_run_inputs(speed_text: str, mu_text: str) -> tuple[float, float] | str:
+    """(speed_mps, mu) from the Run panel's fields, or the reason they are refused (nothing is clamped)."""
+    try:
+        kmh = float(str(speed_text).strip())
+    except ValueError:
+        return f"entry speed {speed_text!r} is not a number (km/h)"
+    if not (math.isfinite(kmh) and 0.0 < kmh <= SPEED_MAX_KMH):
+        return f"entry speed {kmh:g} km/h out of range (0, {SPEED_MAX_KMH:g}] km/h"
+    try:
+        mu = float(str(mu_text).strip())
+    except ValueError:
+        return f"road mu {mu_text!r} is not a number"
+    if not (math.isfinite(mu) and 0.0 < mu <= MU_MAX):
+        return f"road mu {mu:g} out of range (0, {MU_MAX:g}]"
+    return min(kmh / 3.6, 80.0), mu
+
+
+# === parameter table (issue 12, point 2) ===================================================================
+# The paper's symbols and readable names of the controller's parameters (controller_svc/core/config.py: the
+# names and descriptions). One place: the table, the inputs' labels and the tests read it.
+PARAM_SYMBOLS: dict[str, tuple[str, str]] = {
+    "vehicle.mass_kg": ("m", "vehicle mass"),
+    "vehicle.cog_to_front_axle_m": ("a", "CoG to front axle"),
+    "vehicle.cog_to_rear_axle_m": ("b", "CoG to rear axle"),
+    "vehicle.yaw_inertia_kgm2": ("I_z", "yaw inertia"),
+    "vehicle.cornering_stiffness_front_npr": ("k_f", "front cornering stiffness"),
+    "vehicle.cornering_stiffness_rear_npr": ("k_r", "rear cornering stiffness"),
+    "vehicle.track_width_m": ("l_w", "track width"),
+    "vehicle.cog_height_m": ("h_g", "CoG height"),
+    "vehicle.tyre_radius_m": ("R_tire", "tyre rolling radius"),
+    "steering_ratio.ratio_low_speed_min": ("i_low", "lowest steering ratio"),
+    "steering_ratio.ratio_transition_min": ("i_min", "transition ratio min"),
+    "steering_ratio.ratio_transition_max": ("i_max", "transition ratio max"),
+    "steering_ratio.ratio_fixed": ("i_fixed", "fixed ratio above v₂"),
+    "steering_ratio.yaw_gain_target_1ps": ("G_ωr", "target yaw-rate gain"),
+    "steering_ratio.transition_start_speed_mps": ("v₁", "transition start speed"),
+    "steering_ratio.transition_end_speed_mps": ("v₂", "transition end speed"),
+    "steering_ratio.transition_width_mps": ("w", "transition logistic width"),
+    "feedforward.yaw_rate_transition_radps": ("ω_r,tran", "yaw-rate switching boundary"),
+    "feedforward.rho1": ("ρ₁", "entry blend width"),
+    "feedforward.rho2_exit_blend_time_s": ("ρ₂", "exit blend time"),
+    "feedforward.oblique_exit_fraction": ("κ_exit", "oblique exit fraction"),
+    "feedforward.exit_yaw_rate_filter_time_s": ("τ_exit", "exit yaw-rate filter"),
+    "feedforward.yaw_limit_factor": ("k_ω", "yaw-rate limit factor"),
+    "feedforward.sideslip_limit_factor_s2pm": ("k_β", "sideslip limit factor"),
+    "feedforward.min_speed_mps": ("v_min", "model speed floor"),
+    "feedforward.dyn_yaw_limit_factor": ("k_dyn", "'dyn' yaw limit factor"),
+    "smc.c_yaw_rate_weight_s_per_deg": ("c", "yaw-rate error weight"),
+    "smc.d_sideslip_weight_per_rad": ("d", "sideslip error weight"),
+    "smc.reaching_gain_lambda_1ps": ("λ", "reaching gain"),
+    "smc.switching_gain_epsilon_1ps": ("ε", "switching gain"),
+    "smc.boundary_layer_phi": ("Φ", "boundary layer"),
+    "smc.sample_time_s": ("T_s", "sample time"),
+    "smc.max_yaw_moment_nm": ("ΔM_z,max", "yaw-moment saturation"),
+    "smc.drift_compensation": ("k_drift", "drift compensation gain"),
+    "smc.never_oppose_convergence": ("–", "never oppose convergence"),
+    "tyre.mf_b": ("B_y", "Magic Formula B"),
+    "tyre.mf_c": ("C_y", "Magic Formula C"),
+    "tyre.mf_e": ("E_y", "Magic Formula E"),
+    "tyre.mf_a0_n_per_kn2": ("a₀", "Magic Formula a0"),
+    "tyre.mf_a1_n_per_kn": ("a₁", "Magic Formula a1"),
+    "tyre.linear_zone_threshold": ("α₁ ratio", "linear-zone threshold"),
+    "coordination.yaw_accel_filter_time_s": ("τ_r", "yaw-rate difference filter"),
+    "coordination.slip_min_speed_mps": ("v_s,min", "slip-ratio speed floor"),
+    "coordination.mu_min": ("μ_min", "adhesion estimate floor"),
+    "coordination.mu_max": ("μ_max", "adhesion estimate ceiling"),
+    "allocation.w1_force_per_kn2": ("W₁,F", "W1 on F_x error"),
+    "allocation.w1_moment_per_knm2": ("W₁,M", "W1 on M_z error"),
+    "allocation.ws_low_slope": ("W_s,low k", "W_s low slope"),
+    "allocation.ws_low_offset": ("W_s,low 0", "W_s low offset"),
+    "allocation.ws_mid_slope": ("W_s,mid k", "W_s mid slope"),
+    "allocation.ws_mid_offset": ("W_s,mid 0", "W_s mid offset"),
+    "allocation.ws_high_slope": ("W_s,high k", "W_s high slope"),
+    "allocation.ws_high_offset": ("W_s,high 0", "W_s high offset"),
+    "allocation.ws_break_low": ("s₁", "W_s first break"),
+    "allocation.ws_break_high": ("s₂", "W_s second break"),
+    "allocation.ws_blend_width": ("w_s", "W_s blend width"),
+    "allocation.ws_min": ("W_s,min", "W_s floor"),
+    "allocation.osqp_max_iter": ("–", "OSQP iteration limit"),
+    "allocation.osqp_eps": ("–", "OSQP tolerance"),
+    "motor.peak_torque_nm": ("T_max", "motor peak torque"),
+    "motor.peak_power_w": ("P_max", "motor peak power"),
+    "limits.front_steer_limit_rad": ("δ_f,max", "front steer limit"),
+    "limits.rear_steer_limit_rad": ("δ_r,max", "rear steer limit"),
+    "limits.torque_limit_nm": ("T_cmd,max", "torque command limit"),
+    "mpc.q_sideslip": ("Q_β", "sideslip error weight"),
+    "mpc.q_yaw_rate": ("Q_ω", "yaw-rate error weight"),
+    "mpc.r_yaw_moment_per_knm2": ("R", "yaw-moment weight"),
+    "mpc.prediction_horizon": ("N_p", "prediction horizon"),
+    "mpc.control_horizon": ("N_c", "control horizon"),
+    "mpc.max_yaw_moment_nm": ("ΔM_z,max", "yaw-moment bound"),
+    "mpc.slack_weight": ("ρ_s", "slack weight"),
+    "mpc.osqp_max_iter": ("–", "OSQP iteration limit"),
+    "supervisor.recovery_cycles": ("n_rec", "recovery cycles"),
+    "supervisor.hold_cycles": ("n_hold", "hold cycles"),
+}
+# What the loop cannot honour: the controller runs on the plant's fixed 10 ms cycle whatever T_s says.
+READ_ONLY_PARAMS: dict[str, str] = {"smc.sample_time_s": "fixed by the 10 ms CAN cycle"}
+# Angles are shown and typed in degrees; the store stays SI.
+_DISPLAY_UNITS = {"rad": ("deg", DEG), "rad/s": ("deg/s", DEG)}
+
+
+def param_symbol(name: str) -> tuple[str, str]:
+    """(paper symbol, readable name); a parameter missing from PARAM_SYMBOLS gets its field name."""
+    if name in PARAM_SYMBOLS:
+        return PARAM_SYMBOLS[name]
+    return "–", name.split(".", 1)[-1].replace("_", " ")
+
+
+def display_unit(unit: str) -> tuple[str, float]:
+    """(unit shown, factor SI -> shown)."""
+    return _DISPLAY_UNITS.get(unit, (unit, 1.0))
+
+
+def to_display(value: float | int, unit: str) -> float | int:
+    factor = display_unit(unit)[1]
+    return value if factor == 1.0 else value * factor
+
+
+def fmt_param(value: float | int, unit: str, kind: str = "float") -> str:
+    v = to_display(value, unit)
+    if kind == "int":
+        return str(int(v))
+    return f"{v:.6g}"
+
+
+def parse_param_text(text: str, info: p.ParamInfo) -> float | int | str:
+    """The SI value typed (in display units) for ``info``, or why the text is refused. Ranges are the
+    controller's to check (its refusal names parameter, value, range and unit)."""
+    s = str(text).strip()
+    try:
+        v = float(s)
+    except ValueError:
+        return f"{info.name}: {text!r} is not a number"
+    if not math.isfinite(v):
+        return f"{info.name}: {text!r} is not a finite number"
+    if info.type == "int":
+        if v != int(v):
+            return f"{info.name}: {text!r} is not a whole number"
+        return int(v)
+    factor = display_unit(info.unit)[1]
+    return v / factor if factor != 1.0 else v
+
+
+def same_value(a: float | int, b: float | int) -> bool:
+    return a == b or (isinstance(a, float) and isinstance(b, float) and math.isclose(a, b, rel_tol=1e-12,
+                                                                                      abs_tol=1e-15))
+
+
+@dataclass(frozen=True)
+class ParamTableRow:
+    name: str
+    block: str
+    symbol: str
+    readable: str
+    unit: str           # shown (degrees for angles)
+    working: str
+    reference: str
+    min: str
+    max: str
+    default: str
+    changed: bool       # working differs from reference
+    read_only: str      # why, or ""
+
+
+def param_table_rows(infos: list[p.ParamInfo], working: dict, reference: dict, *, search: str = "",
+                     only_changed: bool = False) -> list[ParamTableRow]:
+    """The Calibration tab's table: one row per parameter in block order, filtered by a case-insensitive
+    search over name, readable name and symbol, and by changed-vs-reference for the diff view."""
+    needle = search.strip().lower()
+    rows = []
+    for info in infos:
+        w = working.get(info.name, info.working)
+        r = reference.get(info.name, info.reference)
+        sym, readable = param_symbol(info.name)
+        changed = not same_value(w, r)
+        if only_changed and not changed:
+            continue
+        if needle and needle not in f"{info.name} {readable} {sym}".lower():
+            continue
+        unit = display_unit(info.unit)[0]
+        rows.append(ParamTableRow(
+            name=info.name, block=info.block, symbol=sym, readable=readable, unit=unit,
+            working=fmt_param(w, info.unit, info.type), reference=fmt_param(r, info.unit, info.type),
+            min=fmt_param(info.min, info.unit, info.type), max=fmt_param(info.max, info.unit, info.type),
+            default=fmt_param(info.default, info.unit, info.type), changed=changed,
+            read_only=READ_ONLY_PARAMS.get(info.name, "")))
+    return rows
+
+
+# === page-side lag and the adaptive push rate (issue 12, point 6) ==========================================
+# viser has no hook for the page's own JavaScript, but the page answers a localStorage read from its message
+# loop, which runs in its render loop (viser's client drains its message queue once per frame): the round trip
+# server -> page -> server of such a read is how far behind the page is in applying what was pushed.
+PAGE_PROBE_S = 1.0          # one probe per page per second
+PAGE_PROBE_TIMEOUT_S = 3.0  # no answer by then: the page is not rendering (a hidden tab): left out of the rate
+PAGE_FRESH_S = 10.0         # a page's probes count this long (a closed page drops out)
+
+
+class PageLag:
+    """Per page (viser client id), the probe round trips of the last PAGE_FRESH_S."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._rtt: dict[int, deque[tuple[int, float]]] = {}
+        self._stalled: dict[int, int] = {}  # client -> receive_ns of the last probe that timed out
+
+    def add(self, client_id: int, rtt_s: float, now_ns: int) -> None:
+        with self._lock:
+            self._rtt.setdefault(client_id, deque(maxlen=30)).append((now_ns, rtt_s))
+            self._stalled.pop(client_id, None)
+
+    def stalled(self, client_id: int, now_ns: int) -> None:
+        with self._lock:
+            self._stalled[client_id] = now_ns
+
+    def pages(self, now_ns: int) -> dict[int, float]:
+        """client -> p50 round trip [s] of the pages that answered in the last PAGE_FRESH_S."""
+        out = {}
+        with self._lock:
+            for cid, d in self._rtt.items():
+                fresh = [r for t, r in d if now_ns - t <= PAGE_FRESH_S * 1e9]
+                if fresh and cid not in self._stalled:
+                    out[cid] = float(np.median(fresh))
+        return out
+
+    def stalled_pages(self, now_ns: int) -> int:
+        with self._lock:
+            return sum(1 for t in self._stalled.values() if now_ns - t <= PAGE_FRESH_S * 1e9)
+
+    def slowest_s(self, now_ns: int) -> float | None:
+        pages = self.pages(now_ns)
+        return max(pages.values()) if pages else None
+
+
+class AdaptiveRate:
+    """The GUI push rate: about ``per_frame`` updates per frame of the slowest rendering page, within
+    [min_hz, max_hz]; the full rate while no page answers. Pushing faster than a page renders only makes
+    it apply updates nobody sees (viser's client applies every queued message each frame)."""
+
+    def __init__(self, max_hz: float, min_hz: float = 2.0, per_frame: float = 1.5, gain: float = 0.5) -> None:
+        self.max_hz = max_hz
+        self.min_hz = min(min_hz, max_hz)
+        self.per_frame = per_frame
+        self.gain = gain
+        self.hz = max_hz
+
+    def update(self, page_lag_s: float | None) -> float:
+        if page_lag_s is None or not math.isfinite(page_lag_s) or page_lag_s <= 0:
+            target = self.max_hz
+        else:
+            target = min(self.max_hz, max(self.min_hz, self.per_frame / page_lag_s))
+        self.hz = min(self.max_hz, max(self.min_hz, self.hz + self.gain * (target - self.hz)))
+        return self.hz

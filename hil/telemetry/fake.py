@@ -45,9 +45,14 @@ class FakeStack:
         autostart: bool = True,
         serve_calibration: bool = True,
         loop_runs: bool = True,
+        time_budget_s: float | None = None,
     ) -> None:
-        """``loop_runs``: restart a finished run after 2 s (for demos), as if Start were pressed."""
+        """``loop_runs``: restart a finished run after 2 s (for demos), as if Start were pressed.
+        ``time_budget_s``: end every run after this long (the plant's time budget; default: the scenario's
+        ``duration_at``), so a test can have a run time out short of the course end."""
         self.session = session
+        self.time_budget_s = time_budget_s
+        self._counts = {"plant": {}, "controller": {}}  # add_counts(): cumulative health counters
         self.loop_runs = loop_runs
         self._finished_cycles = 0
         self.store = store if store is not None else ParameterStore()
@@ -59,6 +64,7 @@ class FakeStack:
         self.speed_mps = self.scenario.entry_speed_mps
         self.mu = self.scenario.mu
         self.strategy = Strategy.PROPOSED
+        self.ctrl_mode = CtrlMode.NORMAL  # tests set DEGRADED: the controller then publishes references of 0
         self.mode = PlantMode.RUNNING if autostart else PlantMode.IDLE
         self.run_id = 1 if autostart else 0
         self.cycle = 0
@@ -104,12 +110,29 @@ class FakeStack:
                 self._reset_state()
                 self.mode = PlantMode.RUNNING
                 self.run_id += 1
+                self._event_run_start()
             elif req.action is p.RunAction.STOP:
+                if self.mode is PlantMode.RUNNING:
+                    self.plant_pub.event(p.Severity.INFO, "run_stop", f"run {self.run_id} stopped")
                 self.mode = PlantMode.IDLE
             else:
                 self._reset_state()
                 self.mode = PlantMode.IDLE
             return p.RunReply(timestamp_ns=now, accepted=True, reason="", plant_mode=self.mode, run_id=self.run_id)
+
+    def _event_run_start(self) -> None:
+        self.plant_pub.event(p.Severity.INFO, "run_start", f"run {self.run_id}: {self.scenario.name} at "
+                             f"{3.6 * self.speed_mps:.0f} km/h, mu {self.mu}")
+
+    def add_counts(self, service: str, **counts: int) -> None:
+        """Fault injection for tests: raise cumulative Health counters (e2e_errors, timeouts, overruns, ...)
+        of ``service`` ("plant" or "controller") from the next health on."""
+        with self._lock:
+            for k, n in counts.items():
+                self._counts[service][k] = self._counts[service].get(k, 0) + n
+
+    def _budget_s(self) -> float:
+        return self.time_budget_s if self.time_budget_s is not None else self.scenario.duration_at(self.speed_mps)
 
     # --- one cycle ---------------------------------------------------------------------------------
     def step(self) -> None:
@@ -132,6 +155,7 @@ class FakeStack:
                 self._reset_state()
                 self.mode = PlantMode.RUNNING
                 self.run_id += 1
+                self._event_run_start()
         if self.mode is not PlantMode.RUNNING:
             self.yaw_rate = 0.0
             return
@@ -148,8 +172,14 @@ class FakeStack:
         self.t_s += dt
         for i in range(4):
             self.spin_rad[i] = (self.spin_rad[i] + v / WHEEL_RADIUS_M * dt) % (2 * math.pi)
-        if self.x_m > sc.course.end_x_m or (sc.duration_s is not None and self.t_s > sc.duration_s):
+        completed = self.x_m > sc.course.end_x_m or (sc.duration_s is not None and self.t_s > sc.duration_s)
+        if completed or self.t_s >= self._budget_s():
             self.mode = PlantMode.FINISHED
+            # What the plant should say (plant_svc/telemetry.py says "0 cone strikes" for a timeout).
+            verdict = "passed" if completed else (f"timed out at {self._progress() * 100:.0f} % of the course "
+                                                  f"(time budget {self._budget_s():.1f} s spent)")
+            self.plant_pub.event(p.Severity.INFO if completed else p.Severity.WARNING, "run_end",
+                                 f"run {self.run_id} finished: {verdict}")
 
     def _payloads(self, params) -> tuple[p.PlantState, p.ControllerState]:
         now = time.monotonic_ns()
@@ -162,9 +192,7 @@ class FakeStack:
         a_y = v * r
         t_ns = round(self.t_s * 1e9)
         px, py = getattr(self, "preview", (self.x_m, 0.0))
-        progress = min(max((self.x_m + self.scenario.course.approach_m)
-                           / max(self.scenario.course.end_x_m + self.scenario.course.approach_m, 1.0)
-                           if math.isfinite(self.scenario.course.end_x_m) else 0.0, 0.0), 1.0)
+        progress = self._progress()
         torque = 80.0 + 15.0 * a_y
         torques = (torque - 40 * r, torque + 40 * r, torque - 60 * r, torque + 60 * r)
         w = v / WHEEL_RADIUS_M
@@ -176,11 +204,11 @@ class FakeStack:
             preview_x_m=px, preview_y_m=py, cone_strikes=self.strikes, progress=progress,
             manoeuvre=self.scenario.manoeuvre, plant_mode=self.mode, flags=0, mu=self.mu, scenario=self.scenario.name,
         )
-        ref = v * df / (WHEELBASE_M * (1.0 + 0.0015 * v * v))
+        ref = v * df / (WHEELBASE_M * (1.0 + 0.0015 * v * v)) if self.ctrl_mode is CtrlMode.NORMAL else 0.0
         s = r - ref
         eta_4wd = max(0.0, min(1.0, abs(s) * lam))
         ctrl = p.ControllerState(
-            timestamp_ns=now, cycle=self.cycle, t_ns=t_ns, strategy=self.strategy, mode=CtrlMode.NORMAL,
+            timestamp_ns=now, cycle=self.cycle, t_ns=t_ns, strategy=self.strategy, mode=self.ctrl_mode,
             fault_flags=0, param_version=self.store.version, compute_time_us=180.0,
             steer_cmd_rad=(df, df, dr, dr), torque_cmd_nm=torques, steering_ratio=16.0, delta_f_driver_rad=df,
             beta_ref_rad=0.0, omega_r_ref_radps=ref, sliding_s=s, delta_mz_nm=-lam * 200.0 * s,
@@ -188,6 +216,13 @@ class FakeStack:
             omega_r_max_radps=0.85 * self.mu * 9.81 / max(v, 1.0), delta_f_max_rad=math.radians(30.0),
         )
         return plant, ctrl
+
+    def _progress(self) -> float:
+        course = self.scenario.course
+        if math.isfinite(course.end_x_m):
+            span = max(course.end_x_m + course.approach_m, 1.0)
+            return min(max((self.x_m + course.approach_m) / span, 0.0), 1.0)
+        return min(max(self.t_s / self._budget_s(), 0.0), 1.0)
 
     def publish_health(self) -> None:
         now = time.monotonic_ns()
@@ -201,13 +236,19 @@ class FakeStack:
             timing = dict(lateness_p50_us=late[len(late) // 2] / 1000,
                           lateness_p99_us=late[min(len(late) - 1, int(0.99 * len(late)))] / 1000,
                           lateness_hist=histogram_us(late))
+        with self._lock:
+            counts = {k: dict(v) for k, v in self._counts.items()}
         for pub in (self.plant_pub, self.ctrl_pub):
+            extra = counts[pub.service]
             pub.publish(HEALTH, p.Health(
                 timestamp_ns=now, service=pub.service, window_s=1.0, cycle=self.cycle, period_mean_us=mean * 1e6,
                 period_jitter_us=std * 1e6, period_max_us=max(periods) * 1e6,
-                late_cycles=sum(1 for x in periods if x > 1.5 * self.dt_s), overruns=0, latency_us=float("nan"),
-                bus_load_pct=31.0, frames_rx_per_s=800.0, frames_tx_per_s=800.0, e2e_errors=0, timeouts=0,
-                telemetry_dropped=pub.stats.dropped, **(timing if pub is self.plant_pub else {})))
+                late_cycles=sum(1 for x in periods if x > 1.5 * self.dt_s), overruns=extra.get("overruns", 0),
+                latency_us=float("nan"), bus_load_pct=31.0, frames_rx_per_s=800.0, frames_tx_per_s=800.0,
+                e2e_errors=extra.get("e2e_errors", 0), timeouts=extra.get("timeouts", 0),
+                telemetry_dropped=pub.stats.dropped + extra.get("telemetry_dropped", 0),
+                **{k: v for k, v in extra.items() if k in ("deadline_cycles", "held_cycles", "degraded_cycles")},
+                **(timing if pub is self.plant_pub else {})))
 
     # --- loop --------------------------------------------------------------------------------------
     def _run(self) -> None:

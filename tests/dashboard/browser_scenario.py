@@ -61,7 +61,6 @@ def main() -> int:
         while len(dash.params) < len(stack.store.specs()) and time.monotonic() < deadline:
             time.sleep(0.05)
         out["gui_params"] = len(dash.params)
-        lam_uuid = dash.params[LAMBDA].handle._impl.uuid
         before = stack.store.get(LAMBDA)
         out["lambda_before"] = before
         new_value = round(before + 2.5, 1)
@@ -86,7 +85,8 @@ def main() -> int:
             out["screenshot"] = args.screenshot
             page.get_by_role("tab", name="Calibration").click()
             page.get_by_text("smc", exact=True).click()
-            field = page.locator(f"[id='{lam_uuid}']")
+            # A text input (viser 1.1's carries no id): the input after its label.
+            field = page.locator("label", has_text="λ reaching gain").locator("xpath=following::input[1]")
             field.wait_for(state="visible", timeout=10_000)
             field.fill(str(new_value))
             field.press("Enter")

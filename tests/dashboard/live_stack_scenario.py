@@ -139,7 +139,8 @@ def main() -> int:
             page.screenshot(path=args.screenshot)
             click(page.get_by_role("tab", name="Calibration"))
             click(page.get_by_text("smc", exact=True))
-            field = page.get_by_label("reaching_gain_lambda_1ps", exact=False).first
+            # A text input (viser 1.1's carries no id): the input after its label.
+            field = page.locator("label", has_text="λ reaching gain").locator("xpath=following::input[1]")
             field.wait_for(state="visible", timeout=10_000)
             field.fill(str(new_value))
             field.press("Enter")

@@ -61,8 +61,8 @@ def test_every_parameter_has_an_input_with_its_metadata(stack):
     fake, dash, _ = stack
     assert set(dash.params) == {s.name for s in fake.store.specs()}
     row = dash.params[LAMBDA]
-    assert row.handle.value == 10.0 and row.handle.step == 0.1
-    assert "1/s" in row.handle.label and "[0, 99]" in row.handle.hint
+    assert row.handle.value == "10" and "step 0.1" in row.handle.hint  # text in display units
+    assert row.handle.label == "λ reaching gain [1/s]" and "[0, 99]" in row.handle.hint
 
 
 def test_plots_receive_data(stack):
@@ -77,16 +77,16 @@ def test_plots_receive_data(stack):
 
 def test_apply_changes_the_store_and_refusal_leaves_it(stack):
     fake, dash, _ = stack
-    dash.params[LAMBDA].handle.value = 17.5
+    dash.params[LAMBDA].handle.value = "17.5"
     reply = dash.apply_changes()
     assert reply is not None and reply.applied == {LAMBDA: 17.5}
     assert fake.store.get(LAMBDA) == 17.5
     wait_for(lambda: dash.params[LAMBDA].handle.label.startswith("● "), what="changed-vs-reference marker")
-    dash.params[LAMBDA].handle.value = 150.0
+    dash.params[LAMBDA].handle.value = "150"
     assert dash.apply_changes() is None
     assert "out of range" in dash.last_calib_error and "hil-calib-error" in dash.calib_status.content
     assert fake.store.get(LAMBDA) == 17.5
-    assert dash.params[LAMBDA].handle.value == 17.5  # the input shows the running value again
+    assert dash.params[LAMBDA].handle.value == "17.5"  # the input shows the running value again
     dash._calib_action("revert", lambda: dash.calib.revert())
     assert fake.store.get(LAMBDA) == 10.0
     wait_for(lambda: not dash.params[LAMBDA].handle.label.startswith("● "), what="marker cleared")

@@ -1,0 +1,281 @@
+"""Browser scenario for test_status_run_calibration.py::test_browser_status_run_and_parameter_table (run it inside
+``unshare -n``).
+
+One process: a FakeStack (idle, no looping runs), a Zenoh calibration plane over its ParameterStore and the
+dashboard on loopback; headless Debian Chromium through Playwright.
+
+* Status (issue 12 point 4): injected E2E errors raise the banner's warning, which clears once the last 10 s are
+  quiet; the tab bar's bounding box is the same before, during and after; the Status tab shows the E2E count over
+  the last 10 s and since start; the health tables fit the panel.
+* Run (point 5): an out-of-range speed is refused with the range (nothing sent); a run with a short time budget
+  ends "timed out"; Start and Stop replies say the plant's mode after the request.
+* Calibration (point 2): the parameter table (every parameter, symbols, degrees), search, invalid text refused
+  with the field restored, an applied change marked and alone in the diff view, the read-only sample time.
+
+Every wait is for a state on the page or in the stack, never a fixed time. Prints one JSON line; ``errors``
+lists what went wrong.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+LAMBDA = "smc.reaching_gain_lambda_1ps"
+FRONT = "limits.front_steer_limit_rad"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def click(locator, attempts: int = 3) -> None:
+    """Click without waiting for navigations afterwards (none comes: a button or a checkbox), retrying only
+    what failed before the click (a software-rendered page under load re-lays out while it streams)."""
+    for i in range(attempts):
+        try:
+            locator.click(timeout=60_000, no_wait_after=True)
+            return
+        except Exception:
+            if i == attempts - 1:
+                raise
+            time.sleep(0.5)
+
+
+def box(locator) -> dict:
+    b = locator.bounding_box()
+    return {k: round(v) for k, v in b.items()} if b else {}
+
+
+HEALTH_OVERFLOW_JS = """() => {
+  const root = document.querySelector('#hil-health');
+  if (!root) return ['no #hil-health'];
+  const out = [];
+  const panel = root.closest('[role=tabpanel]') || root.parentElement;
+  const pr = panel.getBoundingClientRect();
+  if (root.scrollWidth > root.clientWidth + 1) out.push(`scrollWidth ${root.scrollWidth} > ${root.clientWidth}`);
+  for (const t of root.querySelectorAll('table')) {
+    const r = t.getBoundingClientRect();
+    if (r.width === 0) out.push('a table is not laid out');
+    if (r.right > pr.right + 1) out.push(`table right ${r.right} > panel right ${pr.right}`);
+    if (r.right > window.innerWidth) out.push(`table right ${r.right} > window ${window.innerWidth}`);
+    if (t.scrollWidth > t.clientWidth + 1) out.push(`table scrollWidth ${t.scrollWidth} > ${t.clientWidth}`);
+  }
+  return out;
+}"""
+
+
+def scenario(out_dir: Path, chromium: str) -> dict:
+    import viser
+    from playwright.sync_api import sync_playwright
+
+    from dashboard.app import Dashboard
+    from hil.core.types import PlantMode
+    from hil.telemetry.fake import FakeStack
+    from hil.telemetry.session import open_session
+    from tests.dashboard.browser_scenario import CHROMIUM_FLAGS
+
+    out: dict = {"errors": []}
+
+    def check(what: str, ok: bool) -> bool:
+        if not ok:
+            out["errors"].append(what)
+        return ok
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    stack_session = open_session("plant", listen=[ep], connect=[])
+    dash_session = open_session("dashboard", listen=[], connect=[ep])
+    stack = FakeStack(stack_session, scenario="hdlc", autostart=False, loop_runs=False).start()
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    # 10 Hz pushes: software WebGL on 2 shared cores falls behind at 25 Hz.
+    dash = Dashboard(server, dash_session, scenario="hdlc", frame_hz=10.0).start()
+    try:
+        if not wait_until(lambda: len(dash.params) == len(stack.store.specs()), 30):
+            raise RuntimeError("the parameter inputs were not built")
+        with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+            browser = pw.chromium.launch_persistent_context(profile, executable_path=chromium, headless=True,
+                                                            args=CHROMIUM_FLAGS,
+                                                            viewport={"width": 1500, "height": 950})
+            page = browser.new_page()
+            page.goto(f"http://127.0.0.1:{server.get_port()}/", wait_until="domcontentloaded")
+            page.wait_for_selector("canvas", timeout=60_000)
+
+            # --- A: status banner and health -----------------------------------------------------------
+            status = page.locator("#hil-status")
+            page.wait_for_function("() => { const e = document.querySelector('#hil-status');"
+                                   " return e && ['ok', 'warn'].includes(e.dataset.level); }", timeout=60_000)
+            # Counts in the first health the dashboard hears are "since start" only: inject after it.
+            if not wait_until(lambda: {"plant", "controller"} <= set(dash.model.counters), 30):
+                raise RuntimeError("no health reached the dashboard")
+            tabs = page.get_by_role("tablist").first
+            out["tabs_box_before"] = box(tabs)
+            stack.add_counts("plant", e2e_errors=5)
+            # The finding shows; the tab bar's box is read at once, while it does.
+            finding = page.locator("#hil-status .hil-finding", has_text="E2E").first
+            finding.wait_for(state="visible", timeout=60_000)
+            warned = page.evaluate(
+                "() => { const f = [...document.querySelectorAll('#hil-status .hil-finding')]"
+                ".find(e => e.textContent.includes('E2E'));"
+                " const t = document.querySelector('[role=tablist]').getBoundingClientRect();"
+                " return {text: f ? f.textContent.trim() : null, level: f ? f.dataset.level : null,"
+                " box: {x: Math.round(t.x), y: Math.round(t.y), width: Math.round(t.width),"
+                " height: Math.round(t.height)}}; }")
+            out["banner_warned"] = warned["text"]
+            out["banner_warned_level"] = warned["level"]
+            out["tabs_box_warned"] = warned["box"]
+            page.wait_for_function("() => !document.querySelector('#hil-status').textContent.includes('E2E')",
+                                   timeout=60_000)
+            out["tabs_box_cleared"] = box(tabs)
+            out["banner_cleared_level"] = status.get_attribute("data-level")
+            out["banner_cleared_text"] = status.inner_text()
+            click(page.get_by_role("tab", name="Status"))
+            e2e = page.locator("#hil-health [data-service='plant'] tr[data-counter='e2e_errors']")
+            e2e.wait_for(state="visible", timeout=30_000)
+            page.wait_for_function(
+                "() => { const r = document.querySelector(\"#hil-health [data-service='plant'] "
+                "tr[data-counter='e2e_errors'] td[data-total]\"); return r && r.dataset.total === '5'; }",
+                timeout=30_000)
+            out["health_e2e"] = {"recent": e2e.locator("td[data-recent]").get_attribute("data-recent"),
+                                 "total": e2e.locator("td[data-total]").get_attribute("data-total")}
+            page.wait_for_function("() => document.querySelectorAll('#hil-health table').length >= 2",
+                                   timeout=30_000)
+            out["health_overflow"] = page.evaluate(HEALTH_OVERFLOW_JS)
+
+            # --- B: run control --------------------------------------------------------------------------
+            click(page.get_by_role("tab", name="Run"))
+            speed = page.locator(f"[id='{dash.run_speed._impl.uuid}']")
+            speed.wait_for(state="visible", timeout=20_000)
+            speed.fill("300")
+            check("speed 300 reached the server", wait_until(lambda: dash.run_speed.value == 300, 20))
+            out["mode_before"] = stack.mode.name
+            click(page.get_by_role("button", name="Start", exact=True))
+            refused = page.locator("#hil-run-reply[data-ok='false'][data-action='Start']")
+            refused.wait_for(state="visible", timeout=30_000)
+            out["speed_refused"] = refused.inner_text().strip()
+            out["mode_after_refusal"] = stack.mode.name
+            speed.fill("90")
+            check("speed 90 reached the server", wait_until(lambda: dash.run_speed.value == 90, 20))
+            stack.time_budget_s = 2.0
+            click(page.get_by_role("button", name="Start", exact=True))
+            started = page.locator("#hil-run-reply[data-ok='true'][data-action='Start']")
+            started.wait_for(state="visible", timeout=30_000)
+            out["start_reply"] = started.inner_text().strip()
+            outcome = page.locator("#hil-run-outcome[data-kind='timed_out']")
+            outcome.wait_for(state="visible", timeout=60_000)
+            out["timed_out"] = outcome.locator("div").first.inner_text().strip()
+            page.locator("#hil-run-outcome [data-event='run_end']").wait_for(state="visible", timeout=30_000)
+            out["timed_out_event"] = page.locator("#hil-run-outcome [data-event]").inner_text().strip()
+            stack.time_budget_s = None
+            # Slow (about 90 s), so that the run is still going when Stop comes (a loaded page is slow to click).
+            speed.fill("5")
+            check("speed 5 reached the server", wait_until(lambda: dash.run_speed.value == 5, 20))
+            seq = int(started.get_attribute("data-seq"))
+            click(page.get_by_role("button", name="Start", exact=True))
+            page.locator(f"#hil-run-reply[data-seq='{seq + 1}'][data-ok='true']").wait_for(state="visible",
+                                                                                         timeout=30_000)
+            check("running", wait_until(lambda: stack.mode is PlantMode.RUNNING, 10))
+            click(page.get_by_role("button", name="Stop", exact=True))
+            stopped = page.locator("#hil-run-reply[data-action='Stop']")
+            stopped.wait_for(state="visible", timeout=30_000)
+            out["stop_reply"] = stopped.inner_text().strip()
+            outcome = page.locator("#hil-run-outcome[data-kind='stopped']")
+            outcome.wait_for(state="visible", timeout=30_000)
+            out["stopped"] = outcome.locator("div").first.inner_text().strip()
+
+            # --- C: the parameter table ------------------------------------------------------------------
+            click(page.get_by_role("tab", name="Calibration"))
+            table = page.locator("#hil-param-table")
+            table.wait_for(state="visible", timeout=30_000)
+            out["table_total"] = int(table.get_attribute("data-total"))
+            out["param_table_overflow"] = page.evaluate(
+                "() => { const e = document.querySelector('#hil-param-table'); const t = e.querySelector('table');"
+                " return [e.scrollWidth - e.clientWidth, t.getBoundingClientRect().right - "
+                "e.getBoundingClientRect().right]; }")
+            lam_row = page.locator(f"#hil-param-table tr[data-name='{LAMBDA}']")
+            out["lambda_row"] = {"symbol": lam_row.locator("td").nth(1).inner_text().strip(),
+                                 "unit": lam_row.get_attribute("data-unit")}
+            front = page.locator(f"#hil-param-table tr[data-name='{FRONT}']")
+            out["front_limit_row"] = {"unit": front.get_attribute("data-unit"),
+                                      "working": front.get_attribute("data-working")}
+            search = page.locator("label", has_text="Search parameters").locator("xpath=following::input[1]")
+            search.fill("lambda")
+            page.locator("#hil-param-table[data-rows='1']").wait_for(state="visible", timeout=30_000)
+            out["search_rows"] = page.locator("#hil-param-table tr.hil-param").count()
+            search.fill("")
+            page.locator(f"#hil-param-table[data-rows='{out['table_total']}']").wait_for(state="visible",
+                                                                                       timeout=30_000)
+            click(page.get_by_text("smc", exact=True))
+            ts = page.locator("label", has_text="T_s sample time").locator("xpath=following::input[1]")
+            ts.wait_for(state="visible", timeout=20_000)
+            out["sample_time_disabled"] = ts.is_disabled()
+            field = page.locator("label", has_text="λ reaching gain").locator("xpath=following::input[1]")
+            field.fill("abc")
+            check("'abc' reached the server", wait_until(lambda: dash.params[LAMBDA].handle.value == "abc", 20))
+            click(page.get_by_role("button", name="Apply changes"))
+            err = page.locator("#hil-calib-error")
+            err.wait_for(state="visible", timeout=30_000)
+            out["bad_text_error"] = err.inner_text().strip()
+            check("field restored", wait_until(lambda: field.input_value() == "10", 30))
+            out["field_after_bad_text"] = field.input_value()
+            out["store_after_bad_text"] = stack.store.get(LAMBDA)
+            field.fill("12.5")
+            check("12.5 reached the server", wait_until(lambda: dash.params[LAMBDA].handle.value == "12.5", 20))
+            click(page.get_by_role("button", name="Apply changes"))
+            page.locator("#hil-calib-ok").wait_for(state="visible", timeout=30_000)
+            out["store_after_apply"] = stack.store.get(LAMBDA)
+            changed = page.locator(f"#hil-param-table tr[data-name='{LAMBDA}'][data-changed='true']")
+            changed.wait_for(state="visible", timeout=30_000)
+            out["lambda_changed"] = changed.get_attribute("data-changed")
+            click(page.locator(f"[id='{dash.calib_diff._impl.uuid}']"))
+            page.locator("#hil-param-table[data-diff='true']").wait_for(state="visible", timeout=30_000)
+            out["diff_rows"] = int(table.get_attribute("data-rows"))
+            out["diff_names"] = [r.get_attribute("data-name") for r in
+                                 page.locator("#hil-param-table tr.hil-param").all()]
+            shot = str(out_dir / "status-run-calibration.png")
+            page.screenshot(path=shot)
+            out["screenshot"] = shot
+            browser.close()
+    except Exception as exc:
+        out["errors"].append(f"{type(exc).__name__}: {exc}")
+        out["server_side"] = {"run_outcome": repr(dash.model.run_outcome), "run_reply": dash.last_run_reply,
+                              "calib_status": dash.calib_status.content, "plant_mode": stack.mode.name,
+                              "frames": dash.frames}
+    finally:
+        dash.close()
+        server.stop()
+        stack.close()
+        dash_session.close()
+        stack_session.close()
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--chromium", default="/usr/bin/chromium")
+    args = ap.parse_args()
+    print(json.dumps(scenario(Path(args.out), args.chromium)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

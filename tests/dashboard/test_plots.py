@@ -1,0 +1,172 @@
+"""Issue 12, point 3: plots with units on their axes, pause and resume, the whole run's history to scrub through,
+and the controller's non-NORMAL cycles shaded (its references of 0 then are not drawn).
+
+Model level: the history buffer and its windows; the shading channel. Dashboard level (FakeStack, no browser):
+the same through the plot handles. The browser scenario (``tests/dashboard/plots_browser.py``, in ``unshare -n``)
+pauses, scrubs and resumes in Chromium.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from dashboard.model import PLOTS, Ch, DashboardModel
+from hil.core.types import CtrlMode
+from hil.telemetry import payloads as p
+from tests.telemetry.test_payloads_topics import _plant
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _ctrl(mode=CtrlMode.NORMAL, ref=0.2):
+    return p.ControllerState(timestamp_ns=0, cycle=0, t_ns=0, strategy=p.Strategy.PROPOSED, mode=mode,
+                             fault_flags=0, param_version=0, compute_time_us=0.0, steer_cmd_rad=p.ZERO4,
+                             torque_cmd_nm=p.ZERO4, omega_r_ref_radps=ref, beta_ref_rad=0.01)
+
+
+def test_history_keeps_the_whole_run_and_windows_it():
+    m = DashboardModel(window_s=1.0, history_s=30.0)
+    for k in range(2000):  # 20 s at 100 Hz: the live window holds 1 s, the history all of it
+        m.ingest_plant(_plant(t_ns=k * 10_000_000, yaw_rate_radps=k * 1e-3), 0)
+    assert m.buffer.n == 100 and m.history.n == 2000
+    assert m.history_span() == pytest.approx((0.0, 19.99))
+    t, d = m.window_at(5.0, 1.0, 1000)
+    assert t[0] == pytest.approx(4.0) and t[-1] == pytest.approx(5.0) and len(t) == 101
+    assert d[Ch.YAW_RATE][-1] == pytest.approx(math.degrees(0.5))
+    t, _ = m.window_at(19.99, 19.99, 250)  # the whole run, decimated, ending at the newest row
+    assert len(t) <= 250 and t[-1] == pytest.approx(19.99) and t[0] < 0.1
+    for k in range(3500):  # a ring: beyond history_s the oldest rows go
+        m.ingest_plant(_plant(t_ns=(2000 + k) * 10_000_000), 0)
+    first, last = m.history_span()
+    assert last == pytest.approx(54.99) and first == pytest.approx(25.0)
+    assert np.all(np.diff(m.window_at(last, 30.0, 10_000)[0]) > 0)
+    m.ingest_plant(_plant(t_ns=0), 0)  # a new run starts its own history
+    assert m.history.n == 1
+
+
+def test_not_normal_cycles_are_shaded_and_their_references_left_out():
+    m = DashboardModel()
+    m.ingest_controller(_ctrl(), 0)
+    m.ingest_plant(_plant(t_ns=0), 0)
+    m.ingest_controller(_ctrl(CtrlMode.DEGRADED, ref=0.0), 0)
+    m.ingest_plant(_plant(t_ns=10_000_000), 0)
+    m.ingest_controller(_ctrl(), 0)
+    m.ingest_plant(_plant(t_ns=20_000_000), 0)
+    _, d = m.window(1)
+    assert list(d[Ch.DEGRADED]) == [0.0, 1.0, 0.0]
+    assert d[Ch.YAW_RATE_REF][0] == pytest.approx(math.degrees(0.2)) and math.isnan(d[Ch.YAW_RATE_REF][1])
+    assert math.isnan(d[Ch.BETA_REF][1]) and d[Ch.YAW_RATE_REF][2] == pytest.approx(math.degrees(0.2))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond, timeout_s=20.0, what="condition"):
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = cond()
+        if value:
+            return value
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def stack():
+    import viser
+
+    from dashboard.app import Dashboard
+    from hil.telemetry.fake import FakeStack
+    from hil.telemetry.session import open_session
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    a = open_session("plant", listen=[ep], connect=[])
+    b = open_session("dashboard", listen=[], connect=[ep])
+    fake = FakeStack(a, scenario="hdlc", loop_runs=False).start()
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    dash = Dashboard(server, b, scenario="hdlc").start()
+    try:
+        yield fake, dash
+    finally:
+        dash.close()
+        server.stop()
+        fake.close()
+        b.close()
+        a.close()
+
+
+def test_plots_have_units_on_their_axes_and_a_shading_series(stack):
+    _, dash = stack
+    for spec in PLOTS:
+        h = dash.plots[spec.key]
+        assert [a.get("label") for a in h.axes] == ["plant time t [s]", f"{spec.key} [{spec.unit}]"]
+        assert h.series[-1]["label"] == "not NORMAL" and h.series[-1]["scale"] == "mode"
+        assert h.scales["mode"]["range"] == (0.0, 1.0)
+    wait_for(lambda: len(dash.plots["yaw"].data[0]) > 50, what="plot data")
+    assert len(dash.plots["yaw"].data) == 1 + 2 + 1
+
+
+def test_degraded_cycles_reach_the_plots_shaded(stack):
+    fake, dash = stack
+    fake.ctrl_mode = CtrlMode.DEGRADED
+    try:
+        wait_for(lambda: dash.plots["yaw"].data[-1][-1] == 1.0, what="a shaded cycle")
+        r_ref = dash.plots["yaw"].data[2]
+        assert math.isnan(r_ref[-1])  # not the 0 the controller publishes
+    finally:
+        fake.ctrl_mode = CtrlMode.NORMAL
+    wait_for(lambda: dash.plots["yaw"].data[-1][-1] == 0.0, what="NORMAL again")
+
+
+def test_pause_scrub_whole_run_and_resume(stack):
+    _, dash = stack
+    wait_for(lambda: (dash.model.history_span() or (0, 0))[1] > 3.0, what="3 s of history")
+    dash.plot_pause.value = True
+    wait_for(lambda: 'data-mode="paused"' in dash.plot_info.content, what="paused")
+    frozen = dash.plots["yaw"].data[0].copy()
+    time.sleep(0.5)  # live data keeps coming meanwhile; a paused plot must not move
+    assert np.array_equal(dash.plots["yaw"].data[0], frozen)
+    assert dash.plot_scrub.visible and dash.plot_scrub.max >= 3.0
+    dash.plot_scrub.value = 2.0
+    wait_for(lambda: 'data-t1="2.0"' in dash.plot_info.content, what="scrubbed to 2 s")
+    assert dash.plots["yaw"].data[0][-1] == pytest.approx(2.0, abs=0.011)
+    dash.plot_whole.value = True
+    first = dash.model.history_span()[0]
+    wait_for(lambda: f'data-t0="{first:.1f}" data-t1="2.0"' in dash.plot_info.content,
+             what="the whole run up to the slider")
+    dash.plot_whole.value = False
+    dash.plot_pause.value = False
+    wait_for(lambda: 'data-mode="live"' in dash.plot_info.content, what="live again")
+    assert not dash.plot_scrub.visible
+    wait_for(lambda: dash.plots["yaw"].data[0][-1] > frozen[-1], what="moving again")
+
+
+@pytest.mark.slow
+def test_browser_pause_scrub_resume(tmp_path):
+    from tests.dashboard.browser_env import require_browser
+
+    require_browser()
+    cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/plots_browser.py --out {tmp_path}"
+    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True, timeout=420)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["errors"] == [], res
+    assert res["legend_has_shading"] and res["legend_units"]
+    assert res["paused_mode"] == "paused" and res["frozen"]
+    # Scrubbed back (a click 40 % along the track) and the plots end where the slider says.
+    assert res["scrub_min"] < res["scrub_target"] < res["scrub_max"] - 1.0
+    assert res["scrubbed_t1"] == pytest.approx(res["scrub_target"], abs=0.15)
+    assert res["live_mode"] == "live" and res["moving_again"]
+    assert os.path.getsize(res["screenshot"]) > 20_000
