@@ -56,6 +56,21 @@ def plant_state(node: PlantNode, timestamp_ns: int) -> p.PlantState:
         mu=plant.mu, scenario=sc.name)
 
 
+def run_verdict(status, time_budget_s: float) -> str:
+    """How a finished run went, in words: passed, failed (what struck), or timed out short of the course end."""
+    faults = [f"{status.cone_strikes} cone strike{'s' if status.cone_strikes != 1 else ''}"] if status.cone_strikes \
+        else []
+    faults += ["spun"] if status.spun else []
+    faults += ["off course"] if status.off_course else []
+    if status.passed:
+        return "passed"
+    if not status.completed:
+        why = f"; {', '.join(faults)}" if faults else ""
+        return (f"timed out at {status.progress * 100:.0f} % of the course (time budget {time_budget_s:.1f} s "
+                f"spent){why}")
+    return "failed: " + ", ".join(faults)
+
+
 class PlantTelemetry:
     def __init__(self, session: zenoh.Session, node: PlantNode, settings: RunSettings, *,
                  relay_strategy: bool = True):
@@ -126,8 +141,10 @@ class PlantTelemetry:
             if req.action is p.RunAction.START:
                 self.start_run()
             elif req.action is p.RunAction.STOP:
+                was_running = self.node.mode in (PlantMode.RUNNING, PlantMode.SAFE)
                 self.node.stop()
-                self.publisher.event(p.Severity.INFO, "run_stop", f"run {self.run_id} stopped")
+                if was_running:  # a Stop on a finished or idle plant stops no run
+                    self.publisher.event(p.Severity.INFO, "run_stop", f"run {self.run_id} stopped")
             else:
                 self.node.start(scenario=get_scenario(s.manoeuvre), entry_speed_mps=s.speed_mps, mu=s.mu,
                                 seed=s.seed, noise=s.noise)
@@ -135,8 +152,7 @@ class PlantTelemetry:
         if self.node.mode is PlantMode.FINISHED:
             if self._finished_cycles == 0:
                 status = self.node.plant.course_status()
-                verdict = "passed" if status.passed else (
-                    "spun" if status.spun else f"{status.cone_strikes} cone strikes")
+                verdict = run_verdict(status, self.node.plant.duration_s)
                 self.publisher.event(p.Severity.INFO if status.passed else p.Severity.WARNING, "run_end",
                                      f"run {self.run_id} finished: {verdict}")
             self._finished_cycles += 1

@@ -194,3 +194,20 @@ def test_every_scenario_is_told_apart_on_the_bus():
         names[name] = str(msg.decode(data)["Manoeuvre"])
     assert len(set(names.values())) == len(names), names
     assert names["ldlc"] == "ldlc" and names["hdlc"] == "iso3888_1"
+
+
+@pytest.mark.parametrize("kw, expected", [
+    (dict(cone_strikes=0, spun=False, completed=True, progress=1.0), "passed"),
+    (dict(cone_strikes=2, spun=False, completed=True, progress=1.0), "failed: 2 cone strikes"),
+    (dict(cone_strikes=1, spun=True, completed=True, progress=1.0), "failed: 1 cone strike, spun"),
+    (dict(cone_strikes=0, spun=False, completed=False, progress=0.42),
+     "timed out at 42 % of the course (time budget 12.5 s spent)"),
+    (dict(cone_strikes=0, spun=False, completed=True, progress=1.0, off_course=True), "failed: off course"),
+])
+def test_the_run_end_event_says_how_the_run_went(kw, expected):
+    """A run that ran out of time short of the course end used to read "finished: 0 cone strikes"."""
+    from plant_svc.core.plant import CourseStatus
+    from plant_svc.telemetry import run_verdict
+
+    status = CourseStatus(struck_cones=(), max_abs_beta_rad=0.0, t_s=12.5, **kw)
+    assert run_verdict(status, 12.5) == expected
