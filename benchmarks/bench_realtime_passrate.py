@@ -81,7 +81,8 @@ def main() -> int:
     session = None
     try:
         stack = procs.spawn("stack", [sys.executable, "-m", "hil_cli", "up", "--bus", args.bus, "--port",
-                                      str(dash_port)], env=dict(os.environ, HIL_UP_VERBOSE="1"))
+                                      str(dash_port), "--channel", f"passrate-{os.getpid()}"],
+                            env=dict(os.environ, HIL_UP_VERBOSE="1"))
         if not stack.wait_line("Ctrl-C stops", 120):
             print("the stack did not come up:\n" + stack.tail(), file=sys.stderr)
             return 3

@@ -91,7 +91,8 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="soak-"))
     session = None
     try:
-        stack = procs.spawn("stack", [sys.executable, "-m", "hil_cli", "up", "--no-dashboard", "--bus", args.bus],
+        stack = procs.spawn("stack", [sys.executable, "-m", "hil_cli", "up", "--no-dashboard", "--bus", args.bus,
+                                      "--channel", f"soak-{os.getpid()}"],
                             env=dict(os.environ, HIL_UP_VERBOSE="1"))
         if not stack.wait_line("Ctrl-C stops", 120):
             print("the stack did not come up:\n" + stack.tail(), file=sys.stderr)
@@ -167,4 +168,8 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:
+        print("\nbench_soak: interrupted; every process it started is stopped", file=sys.stderr)
+        sys.exit(130)

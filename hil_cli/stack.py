@@ -97,6 +97,22 @@ def _stop(children: list[Child]) -> None:
             child.proc.stdin.close()
 
 
+def _contract_traffic(bus, listen_s: float = 0.3) -> str | None:
+    """What contract traffic the bus already carries (PLANT_STATUS or CTRL_STATUS within ``listen_s``), or None.
+    Every plant sends PLANT_STATUS each 10 ms, idle or not, so 0.3 s is 30 chances to see one."""
+    from hil.contract import load_codec
+
+    codec = load_codec()
+    ids = {codec.spec("PLANT_STATUS").frame_id: "a plant's PLANT_STATUS",
+           codec.spec("CTRL_STATUS").frame_id: "a controller's CTRL_STATUS"}
+    deadline = time.monotonic() + listen_s
+    while (left := deadline - time.monotonic()) > 0:
+        msg = bus.recv(left)
+        if msg is not None and msg.arbitration_id in ids:
+            return ids[msg.arbitration_id]
+    return None
+
+
 def run(args) -> int:
     console = proc.Console()
     config = bus_config_from_args(args)
@@ -145,6 +161,11 @@ def run(args) -> int:
                                        + "\n".join(started.lines[-10:]))
                     time.sleep(0.02)
             handle = open_bus(config)
+            busy = _contract_traffic(handle.bus)
+            if busy:
+                raise BusError(f"the bus already carries {busy} (another hil up, or a plant or controller of its "
+                               "own): two stacks on one bus would answer each other's frames. Stop it, or give "
+                               "this one its own bus (--channel NAME on the local bus, --hub-port on the hub)")
         except (BusError, ValueError) as exc:
             console.err(f"hil up: {exc}")
             code = 2

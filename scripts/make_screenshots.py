@@ -46,7 +46,8 @@ def main() -> int:
     port = free_port()
     procs = Processes()
     try:
-        stack = procs.spawn("stack", [sys.executable, "-m", "hil_cli", "up", "--port", str(port)])
+        stack = procs.spawn("stack", [sys.executable, "-m", "hil_cli", "up", "--port", str(port), "--channel",
+                                      f"shots-{os.getpid()}"])  # its own bus: never a running stack's
         if not stack.wait_line("Ctrl-C stops", 120):
             print("hil up did not come up:\n" + stack.tail(), file=sys.stderr)
             return 3

@@ -303,3 +303,18 @@ def test_console_on_a_closed_stdout_goes_on_quietly():
     assert out.returncode == 0, out.stderr
     assert out.stderr.strip() == "still here, stdout closed: True"
 
+
+
+@pytest.mark.slow
+def test_a_second_hil_up_on_the_same_bus_is_refused(tracked, tmp_path):
+    """Two stacks on one local bus (the default channel of both) answered each other's frames: the car of one ran
+    backwards at 78 km/h while the other's controller timed out. The second must refuse, the first go on."""
+    t, _lines, _ports, channel = _up(tracked, tmp_path, "--no-dashboard")
+    env = dict(os.environ, HIL_ZENOH_BASE_PORT=str(free_base_port()))
+    second = subprocess.run([sys.executable, "-m", "hil_cli", "up", "--no-rt", "--no-dashboard", "--channel", channel,
+                             "--duration", "30"], cwd=ROOT, env=env, stdin=subprocess.DEVNULL, capture_output=True,
+                            text=True, timeout=120)
+    assert second.returncode == 2, second.stdout + second.stderr
+    assert "already carries a plant's PLANT_STATUS" in second.stderr and "Traceback" not in second.stderr
+    assert t.proc.poll() is None, "the first stack must keep running"
+    assert sum("plant serve" in c for c in t.alive().values()) == 1
