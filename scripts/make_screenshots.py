@@ -3,7 +3,8 @@ docs/dashboard_timing.png (the Timing tab). Headless Debian Chromium; everything
 namespace (it re-executes itself under `unshare -n`).
 
 It waits for state, not time: the page must show live telemetry, the status must read "all nominal" and the run
-must be past the lane change (progress >= 55 %) before the first picture; the Timing tab must show histograms
+must be past the lane change (progress >= 55 %) and the page must have drawn 15 frames before the first
+picture; the Timing tab must show histograms
 with counts before the second. If the loop is not healthy within `--timeout`, it writes nothing and says why.
 
     .venv/bin/python scripts/make_screenshots.py [--out docs] [--timeout 120]
@@ -58,13 +59,17 @@ def main() -> int:
             page = ctx.new_page()
             page.goto(f"http://127.0.0.1:{port}/", wait_until="domcontentloaded")
             page.wait_for_selector("#hil-status", timeout=90_000)
+            # Frames the page has drawn: the scene fades in over its first frames, and software WebGL draws few.
+            page.evaluate("window.__hilFrames = 0; "
+                          "(function f() { window.__hilFrames++; requestAnimationFrame(f); })()")
             deadline = time.monotonic() + args.timeout
             seen = ""
             while time.monotonic() < deadline:
                 status = page.locator("#hil-status")
                 seen = status.inner_text()
                 m = PROGRESS.search(seen)
-                if status.get_attribute("data-level") == "ok" and "RUNNING" in seen and m and int(m.group(1)) >= 55:
+                if (status.get_attribute("data-level") == "ok" and "RUNNING" in seen and m and int(m.group(1)) >= 55
+                        and page.evaluate("window.__hilFrames") >= 15):
                     break
                 page.wait_for_timeout(100)
             else:
@@ -75,7 +80,7 @@ def main() -> int:
             page.wait_for_function("document.querySelectorAll('#hil-timing td[data-total]').length > 0 && "
                                    "[...document.querySelectorAll('#hil-timing td[data-total]')]"
                                    ".some(td => Number(td.dataset.total) > 0)", timeout=60_000)
-            page.wait_for_selector(".uplot canvas", timeout=30_000)
+            page.locator(".uplot canvas >> visible=true").first.wait_for(timeout=60_000)
             page.screenshot(path=str(out / "dashboard_timing.png"))
             ctx.close()
         print(f"wrote {out / 'dashboard.png'} and {out / 'dashboard_timing.png'}; status at the first: "
