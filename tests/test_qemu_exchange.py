@@ -4,7 +4,8 @@ The kernel here has no CAN, so the exchange runs inside a QEMU guest booted on D
 machine's root shared read-only (hil.qemu_vcan). Under TCG the guest is about ten times slower, so the
 10 ms pace is not held there, and a paced plant overruns the controller's socket buffer whenever the host
 stalls the guest (CI saw 28 of 1000 cycles dropped that way). What this checks is function, so the plant runs
-in lockstep: every frame arrives, decodes, passes E2E, in order, over the kernel's own CAN stack. Skipped without QEMU unless HIL_REQUIRE_QEMU=1 (CI).
+in lockstep: every frame arrives, decodes, passes E2E, in order, over the kernel's own CAN stack. Skipped
+without QEMU unless HIL_REQUIRE_QEMU=1 (CI).
 """
 
 import json

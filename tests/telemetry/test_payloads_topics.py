@@ -118,7 +118,8 @@ u64 = st.integers(min_value=0, max_value=2**63 - 1)
 
 
 def _strategy_for(struct):
-    overrides = {float: finite, int: i64, p.Quad: quad, p.Hist: st.lists(u64, max_size=12).map(tuple), str: st.text(max_size=20), bool: st.booleans()}
+    overrides = {float: finite, int: i64, p.Quad: quad, p.Hist: st.lists(u64, max_size=12).map(tuple),
+                 str: st.text(max_size=20), bool: st.booleans()}
     return st.builds(struct, **{
         f.name: (st.sampled_from(list(f.type)) if isinstance(f.type, type) and issubclass(f.type, int)
                  and f.type not in (int, bool) else overrides.get(f.type, st.from_type(f.type)))
