@@ -26,9 +26,11 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                  "--enable-unsafe-swiftshader"]
+sys.path.insert(0, str(ROOT))
+
+from hil_cli import bench  # noqa: E402
+
+CHROMIUM_FLAGS = list(bench.CHROMIUM_FLAGS)  # one set of flags, hil bench's
 
 
 def cpu_percent(proc, seconds: float) -> float:

@@ -21,10 +21,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from hil_cli import bench  # noqa: E402
+
 LAMBDA = "smc.reaching_gain_lambda_1ps"
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                  "--enable-unsafe-swiftshader"]
+CHROMIUM_FLAGS = list(bench.CHROMIUM_FLAGS)  # one set of flags, hil bench's
 
 
 def free_port() -> int:

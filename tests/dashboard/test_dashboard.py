@@ -4,57 +4,28 @@ apply/refuse through the calibration plane, run control, health warnings."""
 import math
 import os
 import re
-import socket
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
-import viser
 
-from dashboard.app import Dashboard
 from dashboard.model import Ch, DashboardModel, RollingBuffer, assess
 from hil.core.types import CtrlMode
 from hil.telemetry import payloads as p
-from hil.telemetry.fake import FakeStack
-from hil.telemetry.session import open_session
 from hil.timing import HIST_EDGES_US, histogram_us
 from tests.dashboard.browser_env import require_browser
+from tests.dashboard.dashlib import fake_dashboard, wait_for
 from tests.netcheck import listening_addresses, non_loopback
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 LAMBDA = "smc.reaching_gain_lambda_1ps"
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout_s=15.0, what="condition"):
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.05)
-
-
 @pytest.fixture(scope="module")
 def stack():
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    a = open_session("plant", listen=[ep], connect=[])
-    b = open_session("dashboard", listen=[], connect=[ep])
-    fake = FakeStack(a, scenario="hdlc").start()
-    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
-    dash = Dashboard(server, b, scenario="hdlc").start()
-    wait_for(lambda: len(dash.params) == len(fake.store.specs()), what="parameter inputs")
-    yield fake, dash, server
-    dash.close()
-    server.stop()
-    fake.close()
-    b.close()
-    a.close()
+    with fake_dashboard() as parts:
+        yield parts
 
 
 def test_every_parameter_has_an_input_with_its_metadata(stack):

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -22,6 +21,7 @@ import pytest
 from dashboard.model import PLOTS, Ch, DashboardModel
 from hil.core.types import CtrlMode
 from hil.telemetry import payloads as p
+from tests.dashboard.dashlib import fake_dashboard, wait_for
 from tests.telemetry.test_payloads_topics import _plant
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -67,44 +67,10 @@ def test_not_normal_cycles_are_shaded_and_their_references_left_out():
     assert math.isnan(d[Ch.BETA_REF][1]) and d[Ch.YAW_RATE_REF][2] == pytest.approx(math.degrees(0.2))
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout_s=20.0, what="condition"):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = cond()
-        if value:
-            return value
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.05)
-
-
 @pytest.fixture(scope="module")
 def stack():
-    import viser
-
-    from dashboard.app import Dashboard
-    from hil.telemetry.fake import FakeStack
-    from hil.telemetry.session import open_session
-
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    a = open_session("plant", listen=[ep], connect=[])
-    b = open_session("dashboard", listen=[], connect=[ep])
-    fake = FakeStack(a, scenario="hdlc", loop_runs=False).start()
-    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
-    dash = Dashboard(server, b, scenario="hdlc").start()
-    try:
+    with fake_dashboard(loop_runs=False) as (fake, dash, _server):
         yield fake, dash
-    finally:
-        dash.close()
-        server.stop()
-        fake.close()
-        b.close()
-        a.close()
 
 
 def test_plots_have_units_on_their_axes_and_a_shading_series(stack):

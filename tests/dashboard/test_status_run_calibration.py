@@ -12,10 +12,8 @@ from __future__ import annotations
 import json
 import math
 import os
-import socket
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -36,6 +34,7 @@ from dashboard.model import (
 )
 from hil.core.types import PlantFlags, PlantMode
 from hil.telemetry import payloads as p
+from tests.dashboard.dashlib import fake_dashboard, wait_for
 from tests.telemetry.test_payloads_topics import _plant
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -212,45 +211,10 @@ def test_param_text_parsing_in_display_units():
 # --- the dashboard over a fake stack (no browser) ------------------------------------------------------------
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout_s=20.0, what="condition"):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = cond()
-        if value:
-            return value
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.05)
-
-
 @pytest.fixture(scope="module")
 def stack():
-    import viser
-
-    from dashboard.app import Dashboard
-    from hil.telemetry.fake import FakeStack
-    from hil.telemetry.session import open_session
-
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    a = open_session("plant", listen=[ep], connect=[])
-    b = open_session("dashboard", listen=[], connect=[ep])
-    fake = FakeStack(a, scenario="hdlc", loop_runs=False).start()
-    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
-    dash = Dashboard(server, b, scenario="hdlc").start()
-    try:
-        wait_for(lambda: len(dash.params) == len(fake.store.specs()), what="parameter inputs")
+    with fake_dashboard(loop_runs=False) as (fake, dash, _server):
         yield fake, dash
-    finally:
-        dash.close()
-        server.stop()
-        fake.close()
-        b.close()
-        a.close()
 
 
 def test_sync_inputs_survives_a_parameter_list_arriving_meanwhile(stack):

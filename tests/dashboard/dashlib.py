@@ -1,0 +1,55 @@
+"""What the dashboard tests share: waiting for state, a dashboard over a fake stack, and headless Chromium."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+
+from hil_cli.bench import CHROMIUM, CHROMIUM_FLAGS
+from tests.conftest import free_port
+
+VIEWPORT = {"width": 1500, "height": 950}
+
+
+def wait_for(cond, timeout_s: float = 20.0, what: str = "condition", poll_s: float = 0.05):
+    """Poll ``cond`` until it returns something true (returned), failing after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = cond()
+        if value:
+            return value
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(poll_s)
+
+
+@contextlib.contextmanager
+def fake_dashboard(*, loop_runs: bool = True, scenario: str = "hdlc"):
+    """A Dashboard on a loopback viser server fed by a FakeStack over a private Zenoh pair: (fake, dash, server),
+    once every parameter input is built; everything is closed on exit."""
+    import viser
+
+    from dashboard.app import Dashboard
+    from hil.telemetry.fake import FakeStack
+    from hil.telemetry.session import open_session
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    a = open_session("plant", listen=[ep], connect=[])
+    b = open_session("dashboard", listen=[], connect=[ep])
+    fake = FakeStack(a, scenario=scenario, loop_runs=loop_runs).start()
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    dash = Dashboard(server, b, scenario=scenario).start()
+    try:
+        wait_for(lambda: len(dash.params) == len(fake.store.specs()), what="parameter inputs")
+        yield fake, dash, server
+    finally:
+        dash.close()
+        server.stop()
+        fake.close()
+        b.close()
+        a.close()
+
+
+def launch_chromium(pw, profile: str, *, executable: str = CHROMIUM, viewport: dict | None = None):
+    """Debian's Chromium, headless, with hil bench's flags (run it inside `unshare -n`)."""
+    return pw.chromium.launch_persistent_context(profile, executable_path=executable, headless=True,
+                                                 args=list(CHROMIUM_FLAGS), viewport=viewport or VIEWPORT)
