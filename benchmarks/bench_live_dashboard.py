@@ -2,6 +2,8 @@
 
 Runs `hil up` and headless Debian Chromium inside a fresh network namespace (`unshare -n`, loopback only),
 starts the default run, and measures over `--seconds`:
+- the page-side lag, publish -> the page's DOM (a MutationObserver in the page compares each status update's time
+  with the publish time of the plant state it shows), beside the server-side lag of the same run;
 - the dashboard process's CPU as % of one core (psutil), first for 5 s with no browser connected
   (the reference, same run), then with the browser attached and the car driving;
 - the telemetry lag (publish timestamp to dashboard receive, p50/p95) the dashboard itself computes and
@@ -67,13 +69,27 @@ def inside(seconds: float) -> dict:
             page.get_by_role("button", name="Start").click(timeout=30_000)
             page.get_by_role("tab", name="Plots").click(timeout=30_000)
             time.sleep(2.0)
+            # Page-side lag: each time the page's status changes, its time (Date.now()) minus the publish time of
+            # the newest plant state it shows (data-pub-ms, wall clock): publish -> in the page's DOM.
+            page.evaluate("""() => { window.__lags = []; let last = '';
+                new MutationObserver(() => { const el = document.querySelector('#hil-status');
+                    const pub = el && el.dataset.pubMs; if (pub && pub !== last) { last = pub;
+                    window.__lags.push(Date.now() - Number(pub)); } })
+                .observe(document.body, {subtree: true, childList: true, attributes: true, characterData: true}); }""")
             streaming = cpu_percent(dash, seconds)
             text = page.inner_text("body")
+            page_lags = sorted(page.evaluate("window.__lags"))
             browser.close()
         match = re.search(r"telemetry lag p50 ([\d.]+) ms, p95 ([\d.]+) ms", text)
+        push = re.search(r"push ([\d.]+) Hz", text)
+
+        def pct(q):
+            return round(page_lags[min(len(page_lags) - 1, int(q * len(page_lags)))], 1) if page_lags else None
         return {"dashboard_cpu_idle_pct": round(idle, 1), "dashboard_cpu_streaming_pct": round(streaming, 1),
                 "lag_p50_ms": float(match.group(1)) if match else None,
-                "lag_p95_ms": float(match.group(2)) if match else None}
+                "lag_p95_ms": float(match.group(2)) if match else None,
+                "page_lag_p50_ms": pct(0.5), "page_lag_p95_ms": pct(0.95), "page_samples": len(page_lags),
+                "push_hz": float(push.group(1)) if push else None}
     finally:
         up.send_signal(signal.SIGINT)
         try:
@@ -99,8 +115,12 @@ def main() -> int:
     print(f"dashboard CPU, no browser (reference): {res['dashboard_cpu_idle_pct']:5.1f} % of one core")
     print(f"dashboard CPU, browser attached:       {res['dashboard_cpu_streaming_pct']:5.1f} % of one core "
           f"(target < 30 %); ratio {res['dashboard_cpu_streaming_pct'] / max(res['dashboard_cpu_idle_pct'], 0.1):.1f}")
-    print(f"telemetry lag shown by the dashboard:  p50 {res['lag_p50_ms']} ms, p95 {res['lag_p95_ms']} ms "
+    print(f"server-side lag (publish -> dashboard process): p50 {res['lag_p50_ms']} ms, p95 {res['lag_p95_ms']} ms "
           "(target p95 < 50 ms)")
+    p95 = res["page_lag_p95_ms"]
+    verdict = "" if p95 is None else ("met" if p95 <= 100 else "NOT met")
+    print(f"page-side lag (publish -> the page's DOM):      p50 {res['page_lag_p50_ms']} ms, p95 {p95} ms over "
+          f"{res['page_samples']} updates (target p95 <= 100 ms: {verdict}); push rate {res['push_hz']} Hz")
     return 0
 
 
