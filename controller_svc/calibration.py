@@ -23,8 +23,6 @@ never on a Zenoh thread.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -33,7 +31,7 @@ from pathlib import Path
 import zenoh
 
 from controller_svc.core.config import ParameterError, check_value
-from controller_svc.params.store import CommitResult, ParameterStore
+from controller_svc.params.store import CommitResult, ParameterStore, write_text_atomic
 from hil.telemetry import payloads as p
 from hil.telemetry import rpc
 from hil.telemetry.topics import CALIB_OPS
@@ -284,14 +282,7 @@ def _write_dcm(store: ParameterStore, path: Path, page: str) -> None:
     values = store.values(page)
     text = dcm_text((DcmValue(name=s.name, value=values[s.name], unit=s.unit, description=s.description)
                      for s in store.specs()), header=f"hil4ws controller parameters, {page} page")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, text)
 
 
 def _load_dcm(store: ParameterStore, path: Path, page: str, source: str) -> int:

@@ -38,6 +38,20 @@ FILE_FORMAT_VERSION = 1
 PAGES = ("working", "reference")
 
 
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same directory: a reader sees the old file or
+    the new one, never half of it."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 @dataclass(frozen=True, kw_only=True, slots=True)
 class ParameterSpec:
     index: int
@@ -298,16 +312,7 @@ class ParameterStore:
             "format": FILE_FORMAT, "format_version": FILE_FORMAT_VERSION, "page": page,
             "param_version": version, "parameters": {s.name: values[s.name] for s in _SPECS},
         }
-        path = Path(path)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                json.dump(doc, fh, indent=2)
-                fh.write("\n")
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_text_atomic(path, json.dumps(doc, indent=2) + "\n")
 
     def load_json(self, path: str | Path, page: str = "working", *, source: str = "file") -> int:
         """Load a file into a page after validating all of it; working-page values are staged.

@@ -12,12 +12,10 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 from pathlib import Path
 
-from controller_svc.params.store import PAGES, ParameterStore
+from controller_svc.params.store import PAGES, ParameterStore, write_text_atomic
 from controller_svc.xcp.core.dcm import DcmError, DcmValue, dcm_text, parse_dcm
 from hil import argtypes
 
@@ -30,15 +28,7 @@ def _write_text(path: str | None, text: str) -> None:
     if path in (None, "-"):
         sys.stdout.write(text)
         return
-    target = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, text)
 
 
 # --- hil a2l -------------------------------------------------------------------------------------------------
