@@ -9,7 +9,6 @@ the dashboard's probe measures the same page. Prints one JSON line; ``errors`` l
 from __future__ import annotations
 
 import json
-import socket
 import statistics
 import sys
 import tempfile
@@ -18,6 +17,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+
+from tests.conftest import free_port  # noqa: E402
 
 OBSERVE_JS = """() => {
   window.__hilObs = [];
@@ -33,12 +34,6 @@ OBSERVE_JS = """() => {
                                                      characterData: true});
   grab();
 }"""
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_until(predicate, timeout_s: float) -> bool:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ import time
 import pytest
 
 from dashboard.model import PAGE_FRESH_S, AdaptiveRate, PageLag
+from tests.conftest import free_port
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 S = 1_000_000_000
@@ -50,12 +50,6 @@ def test_adaptive_rate_follows_the_page():
     for _ in range(20):
         rate.update(None)  # nobody watching: the full rate
     assert rate.hz == pytest.approx(25.0, abs=0.05)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class SlowPage:
