@@ -137,6 +137,7 @@ def _cmd_bus_dump(args) -> int:
     finally:
         stop.restore()
     out.flush()
+    print(f"hil bus dump: {count} frames", file=sys.stderr)  # what was written: a log's reader can check it
     return 0
 
 

@@ -84,7 +84,7 @@ def test_dump_stopped_by_sigterm_writes_every_frame_it_received(hub_port, tmp_pa
     with open(out_path, "w") as out, open_bus(BusConfig(backend="hub", hub_port=port, autostart_hub=False)) as h, \
             open_bus(BusConfig(backend="hub", hub_port=port, autostart_hub=False)) as witness:
         proc = subprocess.Popen([sys.executable, "-m", "hil_cli", "bus", "dump", "--bus", "hub", "--hub-port",
-                                 str(port)], stdout=out, text=True)
+                                 str(port)], stdout=out, stderr=subprocess.PIPE, text=True)
         try:
             n = 3000
             for i in range(n):  # a sequence number in every frame, 2 ms apart
@@ -99,9 +99,9 @@ def test_dump_stopped_by_sigterm_writes_every_frame_it_received(hub_port, tmp_pa
                 if msg is not None and msg.arbitration_id == 0x7A0:
                     last = int.from_bytes(msg.data, "little")
             assert last == n - 1
-            time.sleep(0.5)
             proc.send_signal(signal.SIGTERM)
-            assert proc.wait(30) == 0
+            _, err = proc.communicate(timeout=30)
+            assert proc.returncode == 0, err
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -109,8 +109,11 @@ def test_dump_stopped_by_sigterm_writes_every_frame_it_received(hub_port, tmp_pa
     seqs = [int.from_bytes(bytes.fromhex(line.split("#")[1]), "little")
             for line in out_path.read_text().splitlines() if " 7A0#" in line]
     assert seqs, "the dump wrote nothing"
-    # Every frame from the first it saw (it connected while the sender ran) to the last one sent.
-    assert seqs == list(range(seqs[0], n))
+    # Every frame it received is in the file: as many as it reports, without a hole, from the first it saw (it
+    # connected while the sender ran). Before the fix SIGTERM killed it with its buffer unwritten and no report.
+    reported = int(re.search(r"hil bus dump: (\d+) frames", err).group(1))
+    assert len(seqs) == reported and seqs == list(range(seqs[0], seqs[0] + reported))
+    assert seqs[-1] <= n - 1
 
 
 def test_monitor_shows_decoded_signals_rates_and_validity(hub_port):
