@@ -18,8 +18,13 @@ Prints:
   machine. p50/p99 of both, their ratio, and the DAQ sampling alone against the plain step. The two nodes'
   answer frames are checked to be identical (DAQ changes nothing the controller sends).
 
+* issue 15: the allocation on DAQP (the controller's) against the previous OSQP allocation, kept here as the
+  reference ``OsqpTorqueAllocator`` (public osqp API: ``update`` + ``solve``, fixed pattern, warm start, the
+  store's ``allocation.osqp_*`` settings): the bare allocation and the whole 'proposed' / 'dyn' step with each,
+  interleaved cycle by cycle in the same run so both see the same (busy) machine.
+
 Targets: proposed p99 <= 300 µs, mpc p99 <= 1500 µs, replay >= 50x real time.
-Run: .venv/bin/python benchmarks/bench_controller_step.py [--cycles N] [--recording FILE.mcap]
+Run: .venv/bin/python benchmarks/bench_controller_step.py [--cycles N] [--recording FILE.mcap] [--steps-only]
 """
 
 from __future__ import annotations
@@ -29,14 +34,39 @@ import gc
 import math
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
+import osqp
+import scipy.sparse as sp
 
 from controller_svc.core import Controller, ControllerInputs
 from controller_svc.core.allocation import TorqueAllocator
 from controller_svc.core.config import AllocationParams, MotorParams, VehicleParams
 from hil.core.types import SteerModeRequest
+
+_TRIU = np.triu_indices(4)
+_CSC = np.lexsort((_TRIU[0], _TRIU[1]))  # upper triangle in CSC order: by column, then row
+_P_ROWS, _P_COLS = _TRIU[0][_CSC], _TRIU[1][_CSC]
+
+
+class OsqpTorqueAllocator(TorqueAllocator):
+    """The allocation as it was before issue 15, on OSQP (public API only): the reference for the benchmark."""
+
+    def __init__(self, ap: AllocationParams) -> None:
+        super().__init__(ap)
+        self._osqp = osqp.OSQP()
+        p_pat = sp.csc_matrix((np.ones(10), _P_ROWS.copy(), np.array([0, 1, 3, 6, 10])), shape=(4, 4))
+        self._osqp.setup(p_pat, np.zeros(4), sp.identity(4, format="csc"), -np.ones(4), np.ones(4), verbose=False,
+                         polishing=False, warm_starting=True, eps_abs=ap.osqp_eps, eps_rel=ap.osqp_eps,
+                         max_iter=ap.osqp_max_iter)
+
+    def _solve_qp(self, h, g, lo, hi):
+        self._osqp.update(q=-g, l=lo, u=hi, Px=h[_P_ROWS, _P_COLS])
+        res = self._osqp.solve(raise_error=False)
+        return int(res.info.status_val), int(res.info.iter), res.x
+
 
 REPLAY_TARGET_X = 50.0
 CYCLE_S = 0.01
@@ -199,19 +229,39 @@ def _xcp_figure(recorded: list[list[tuple[int, bytes]]]) -> dict[str, np.ndarray
             "  of it: DAQ sampling": t_daq[drop:] * 1e-3}
 
 
+def _interleaved(fns: dict, n: int) -> dict[str, np.ndarray]:
+    """Per-call µs of each function, called in turn within every cycle (warm-up dropped)."""
+    out = {name: np.empty(n) for name in fns}
+    clock = time.perf_counter_ns
+    for k in range(n):
+        for name, fn in fns.items():
+            t0 = clock()
+            fn(k)
+            out[name][k] = clock() - t0
+    return {name: t[n // 10 :] * 1e-3 for name, t in out.items()}
+
+
+def _with_osqp_allocation(c: Controller) -> Controller:
+    c._strategy.allocator = OsqpTorqueAllocator(c.params.allocation)
+    return c
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=5000, help="controller steps per strategy")
     ap.add_argument("--recording", help="recording to replay (default: record one in process first)")
+    ap.add_argument("--steps-only", action="store_true",
+                    help="only the step timings and the DAQP/OSQP comparison (no XCP figure, no replay)")
     args = ap.parse_args()
     n = args.cycles
     rng = np.random.default_rng(0)
     inputs = [_inputs(k, rng) for k in range(n)]
     vp, mp = VehicleParams(), MotorParams()
     alloc = TorqueAllocator(AllocationParams())
+    alloc_osqp = OsqpTorqueAllocator(AllocationParams())
     fz = (4500.0, 4500.0, 4300.0, 4300.0)
 
-    def bare_qp(k: int) -> None:
+    def bare_qp(k: int, alloc=alloc) -> None:
         alloc.solve(vp, mp, 1000.0, 550.0, 300.0 * math.sin(k * 0.03), (0.03, 0.03, 0.0, 0.0), fz,
                     (0.01, 0.01, 0.01, 0.01), (75.7,) * 4, 0.85)
 
@@ -226,6 +276,12 @@ def main() -> None:
         for name in ("passive", "proposed", "dyn", "mpc"):
             c = Controller(strategy=name)
             results[f"step: {name}"] = _measure(lambda k, c=c: c.step(inputs[k], k * 10_000_000), n)
+        pairs = {"alloc DAQP (controller)": bare_qp, "alloc OSQP (old, public API)": partial(bare_qp, alloc=alloc_osqp)}
+        for name in ("proposed", "dyn"):
+            new, old = Controller(strategy=name), _with_osqp_allocation(Controller(strategy=name))
+            pairs[f"step {name}, DAQP"] = lambda k, c=new: c.step(inputs[k], k * 10_000_000)
+            pairs[f"step {name}, OSQP alloc"] = lambda k, c=old: c.step(inputs[k], k * 10_000_000)
+        versus = _interleaved(pairs, n)
     finally:
         gc.enable()
         gc.unfreeze()
@@ -236,6 +292,19 @@ def main() -> None:
         p50, p99 = np.percentile(t, 50), np.percentile(t, 99)
         print(f"{name:28s} {p50:9.1f} {p99:9.1f} {t.max():9.1f} {p50 / ref_bike:9.1f} {p50 / ref_qp:8.2f}")
     print("targets: proposed p99 <= 300 us, mpc p99 <= 1500 us (VM stalls make max meaningless)")
+    print("\nissue 15, allocation solver: DAQP (controller) vs the old OSQP allocation, interleaved in one run:")
+    print(f"{'case':32s} {'p50 us':>9s} {'p99 us':>9s} {'max us':>9s}")
+    for name, t in versus.items():
+        print(f"{name:32s} {np.percentile(t, 50):9.1f} {np.percentile(t, 99):9.1f} {t.max():9.1f}")
+    for a, b in (("alloc DAQP (controller)", "alloc OSQP (old, public API)"),
+                 ("step proposed, DAQP", "step proposed, OSQP alloc"), ("step dyn, DAQP", "step dyn, OSQP alloc")):
+        r50 = np.percentile(versus[a], 50) / np.percentile(versus[b], 50)
+        r99 = np.percentile(versus[a], 99) / np.percentile(versus[b], 99)
+        print(f"  {a} / {b}: p50 x{r50:.3f}, p99 x{r99:.3f}")
+    print(f"  proposed step p99 with DAQP: {np.percentile(versus['step proposed, DAQP'], 99):.1f} us "
+          f"(target <= 300 us on an idle machine)")
+    if args.steps_only:
+        return
 
     recorded = _record_plant_frames(n)
     gc.collect()

@@ -311,7 +311,7 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
             if name in known:
                 store.stage(name, value, source="replay", op="startup")
     if params_file:
-        store.load_json(params_file)
+        store.load_json(params_file, discard_pending=True)  # the file replaces the recorded start set
     for name, value in (overrides or {}).items():
         store.stage(name, value, source="replay", op="startup")
     result = store.commit()

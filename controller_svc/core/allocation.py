@@ -18,10 +18,17 @@ would leave a ~17 % F_x tracking bias with squared norms, so W_1 defaults to 1 (
 bias < 0.1 %); W_s keeps the paper's numbers.
 
 T_max(omega) is the motor envelope: peak torque up to the base speed P/T_peak, then P/|omega|.
-OSQP: fixed sparsity (P upper triangle 4x4 stored explicitly, A = I), ``update(q, l, u, Px)`` values only,
-warm start, polishing off, ``solve(raise_error=False)`` and ``info.status_val`` checked every cycle.
-Fallback when the status is not solved or the result is not finite: the closed-form unconstrained
-minimiser (B^T W_1 B + W_s)^-1 B^T W_1 v, clipped to the boxes. Torques T = F_x R (59).
+
+Solver: DAQP (dual active-set, as the paper's active-set method), the stateless ``daqp.solve`` on
+H = B^T W_1 B + W_s, f = -B^T W_1 v (the cost halved: same minimiser) and the box as simple bounds. An active-set
+method is exact on this 4-variable box QP (the optimum up to rounding, measured within 1e-12 relative cost of a
+BVLS reference on 3000 random cases, test_ctrl_fidelity.py), and a call is ~6 us against OSQP's ~27 us
+(update + solve) with OSQP's answer only eps-accurate and SOLVED_INACCURATE or MAX_ITER on hard cases.
+Being stateless, nothing a bad cycle feeds it can survive into the next one. The data are checked before the
+call: non-finite H, f or boxes never reach the solver (status ``STATUS_NONFINITE``).
+Fallback, only when the data are non-finite or DAQP does not report an optimum (exitflag != 1) or returns a
+non-finite x: the closed-form unconstrained minimiser (B^T W_1 B + W_s)^-1 B^T W_1 v (zeros if that is not
+finite either), clipped to the boxes. Torques T = F_x R (59).
 """
 
 from __future__ import annotations
@@ -29,21 +36,16 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import daqp
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
 from controller_svc.core.config import AllocationParams, MotorParams, VehicleParams
-from controller_svc.core.qp import FastOsqp
 
 Quad = tuple[float, float, float, float]
 
-_ROWS, _COLS = np.triu_indices(4)
-_ORDER = np.lexsort((_ROWS, _COLS))  # CSC order: by column, then row
-_P_ROWS = _ROWS[_ORDER]
-_P_COLS = _COLS[_ORDER]
-_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
-_P_PAIRS = tuple(zip(_P_ROWS.tolist(), _P_COLS.tolist(), strict=True))
+STATUS_OPTIMAL = 1  # DAQP's exitflag for an optimal solution
+STATUS_NONFINITE = -99  # not solved: the QP data were not finite (never passed to the solver)
+_NO_ROWS = np.zeros((0, 4))  # box constraints only: DAQP takes them as simple bounds
 
 
 class AllocationResult(NamedTuple):
@@ -124,21 +126,10 @@ def _all_finite(values: list[float]) -> bool:
 
 
 class TorqueAllocator:
-    """The QP of eqs. (55)-(59), set up once with a fixed sparsity pattern."""
+    """The QP of eqs. (55)-(59) on DAQP (``_solve_qp``: the one place a solver is called)."""
 
     def __init__(self, ap: AllocationParams) -> None:
         self.params = ap
-        self._solver = osqp.OSQP()
-        indptr = np.array([0, 1, 3, 6, 10])
-        # Every upper-triangle entry is stored explicitly, so later Px updates never change the pattern.
-        self._p_pattern = sp.csc_matrix((np.ones(10), _P_ROWS.copy(), indptr), shape=(4, 4))
-        a_mat = sp.csc_matrix((np.ones(4), np.arange(4), np.arange(5)), shape=(4, 4))
-        self._solver.setup(
-            self._p_pattern, np.zeros(4), a_mat, -np.ones(4), np.ones(4),
-            verbose=False, polishing=False, warm_starting=True,
-            eps_abs=ap.osqp_eps, eps_rel=ap.osqp_eps, max_iter=ap.osqp_max_iter,
-        )
-        self._qp = FastOsqp(self._solver)
         # B_d (row 0 ones, row 1 the lever arms) and B_d^T W_1, kept across cycles: only the lever arms change.
         # _bw has the memory layout of ``B_d.T * W_1`` (Fortran order) so the products below call BLAS exactly
         # as that expression's result would; its first column is 1 * W_1[0] for good.
@@ -150,6 +141,16 @@ class TorqueAllocator:
         self._bw[:, 0] = 1.0 * ap.w1_force_per_kn2
         self._bw_moment = self._bw[:, 1]
 
+    def reset(self) -> None:
+        """Nothing to reset: the solver call is stateless (kept for the strategies' reset)."""
+
+    def _solve_qp(self, h: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray
+                  ) -> tuple[int, int, np.ndarray | None]:
+        """min 1/2 x^T h x - g^T x on lo <= x <= hi (finite data, h positive definite): (status, iterations, x);
+        status ``STATUS_OPTIMAL`` when x is the optimum."""
+        x, _, exitflag, info = daqp.solve(h, -g, _NO_ROWS, hi, lo)
+        return int(exitflag), int(info["iterations"]), x
+
     def solve(
         self, vp: VehicleParams, mp: MotorParams, torque_limit_nm: float, fx_req_n: float, mz_req_nm: float,
         steer_rad: Quad, fz: Quad, slip: Quad, wheel_speed: Quad, mu: float,
@@ -158,7 +159,7 @@ class TorqueAllocator:
         # The matrix products stay numpy's: BLAS rounds differently from Python arithmetic (fused
         # multiply-adds), and the runs are reproducible bit for bit. Elementwise steps on floats round
         # exactly as numpy's do, and are cheaper on four values. ``a.dot(b)`` reaches the same BLAS routine
-        # as ``a @ b`` (gemm, gemv, dot) without the matmul ufunc's overhead (a third of the cost here).
+        # as ``a @ b`` (gemm, gemv, dot) without the matmul ufunc's overhead.
         levers = yaw_lever_arms(vp, steer_rad)
         self._levers[:] = levers
         w1m = self._w1_moment
@@ -166,20 +167,21 @@ class TorqueAllocator:
         bw = self._bw
         h = bw.dot(self._b)
         g = bw.dot(np.array((fx_req_n * 1e-3, mz_req_nm * 1e-3)))
-        hl = h.tolist()
         for k, s in enumerate(slip):
-            hl[k][k] += slip_weight(ap, s)
+            h[k, k] += slip_weight(ap, s)
         hi_n = force_bound(vp, mp, torque_limit_nm, wheel_speed, fz, mu)
         lo_n = [-u for u in hi_n]
         boxes = np.array([v * 1e-3 for v in lo_n] + [v * 1e-3 for v in hi_n])  # one array, two views (kN)
         lo, hi = boxes[:4], boxes[4:]
-        qp = self._qp
-        # The boxes are finite by construction (the motor box is), so they go to OSQP as they are.
-        qp.update_finite_bounds(q=-2.0 * g, l=lo, u=hi, Px=np.array([2.0 * hl[i][j] for i, j in _P_PAIRS]))
-        status, iters, x = qp.solve()
-        fallback = status != _SOLVED or x is None or not _all_finite(x.tolist())
+        # One sum is non-finite iff some entry is (or the sum overflows, which is as well refused: no real
+        # allocation has kN values near 1e300). Nothing non-finite reaches the solver.
+        if math.isfinite(float(h.sum()) + float(g.sum()) + float(boxes.sum())):
+            status, iters, x = self._solve_qp(h, g, lo, hi)
+            fallback = status != STATUS_OPTIMAL or x is None or not math.isfinite(float(x.sum()))
+        else:
+            status, iters, x, fallback = STATUS_NONFINITE, 0, None, True
         if fallback:
-            x = self.closed_form(np.array(hl), g)
+            x = self.closed_form(h, g)
         f = np.minimum(np.maximum(x, lo), hi) * 1e3
         mz = float(self._levers.dot(f))
         fl = f.tolist()
@@ -192,7 +194,9 @@ class TorqueAllocator:
 
     @staticmethod
     def closed_form(h: np.ndarray, g: np.ndarray) -> np.ndarray:
-        """Unconstrained minimiser of the QP objective (H positive definite)."""
+        """Unconstrained minimiser of the QP objective (H positive definite); zeros if it is not finite."""
+        if not (np.all(np.isfinite(h)) and np.all(np.isfinite(g))):
+            return np.zeros(4)
         try:
             x = np.linalg.solve(h, g)
         except np.linalg.LinAlgError:

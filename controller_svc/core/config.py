@@ -12,8 +12,11 @@ Construction validates type and range of every field and the cross-field rules, 
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
+
+import numpy as np
 
 
 class ParameterError(ValueError):
@@ -52,12 +55,19 @@ def check_value(block: str, name: str, ftype: Any, meta: Any, value: Any) -> Non
     unit = meta.get("unit", "")
     lo, hi = meta.get("min"), meta.get("max")
     want_int = ftype in (int, "int")
-    if isinstance(value, bool) or not isinstance(value, int | float):
+    # numbers.Real takes numpy's integer and floating scalars too (numpy registers them); bools (Python's and
+    # numpy's) are refused, and so is anything that is not a real number.
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
         raise ParameterError(f"{full}: {value!r} is not a number (expected {'int' if want_int else 'float'})")
-    if want_int and not isinstance(value, int) and not float(value).is_integer():
-        raise ParameterError(f"{full}: {value!r} is not an integer")
-    if not math.isfinite(float(value)):
+    try:
+        as_float = float(value)
+    except OverflowError:  # an int too large for a float (e.g. 400 digits): certainly out of any range
+        raise ParameterError(f"{full}: {str(value)[:20]}... ({len(str(value))} digits) is out of range "
+                             f"[{lo}, {hi}] {unit}") from None
+    if not math.isfinite(as_float):
         raise ParameterError(f"{full}: {value!r} is not finite (range [{lo}, {hi}] {unit})")
+    if want_int and not isinstance(value, numbers.Integral) and not as_float.is_integer():
+        raise ParameterError(f"{full}: {value!r} is not an integer")
     if lo is not None and hi is not None and not (lo <= value <= hi):
         raise ParameterError(f"{full}: {value!r} is out of range [{lo}, {hi}] {unit}")
 
@@ -242,8 +252,13 @@ class AllocationParams(ParamBlock):
         0.01, unit="-", lo=1e-4, hi=0.1, step=1e-3, desc="tanh width smoothing the step of eq. (58) at the first break"
     )
     ws_min: float = _p(1e-4, unit="1/kN^2", lo=1e-7, hi=0.1, step=1e-5, desc="floor keeping W_s positive")
-    osqp_max_iter: int = _p(200, unit="-", lo=10, hi=10000, step=10, desc="OSQP iteration limit per cycle")
-    osqp_eps: float = _p(1e-5, unit="-", lo=1e-9, hi=1e-2, step=1e-6, desc="OSQP eps_abs = eps_rel")
+    # Kept for the stable parameter indices (XCP addresses); the controller's allocation runs on DAQP since issue 15.
+    osqp_max_iter: int = _p(
+        200, unit="-", lo=10, hi=10000, step=10, desc="OSQP iteration limit (benchmark's OSQP reference allocator only)"
+    )
+    osqp_eps: float = _p(
+        1e-5, unit="-", lo=1e-9, hi=1e-2, step=1e-6, desc="OSQP eps_abs = eps_rel (benchmark's OSQP reference only)"
+    )
 
     def _check_consistency(self) -> None:
         if self.ws_break_low >= self.ws_break_high:

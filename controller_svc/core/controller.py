@@ -13,7 +13,9 @@
 3. The selected strategy (``core.strategies`` registry) computes wheel angles and torques.
 4. Final sanitiser: non-finite values are replaced with the safe pass-through value (flag bit 3), then
    everything is clipped to the actuator limits (+-30 deg front, +-6 deg rear, +-1000 N*m; flag bit 4).
-Fault bits set here: ALLOCATION_FALLBACK, NONFINITE_OUTPUT_REPLACED, OUTPUT_CLIPPED; the service ORs in
+Fault bits set here: ALLOCATION_FALLBACK (= SOLVER_FALLBACK: the allocation's or the MPC's solver failed and its
+fallback ran; telemetry ``allocation_fallback``/``mpc_fallback`` and their cumulative counts say which),
+NONFINITE_OUTPUT_REPLACED, OUTPUT_CLIPPED; the service ORs in
 input E2E/timeout, deadline overrun and parameter-commit bits.
 Parameters: a ``ControllerParams`` snapshot, swapped only between cycles with ``set_params``.
 """
@@ -89,6 +91,8 @@ class Controller:
         self._valid_run = 0
         self._invalid_run = 0
         self._last_t_ns: int | None = None
+        self._allocation_fallbacks = 0  # cumulative solver-fallback cycles (telemetry counters)
+        self._mpc_fallbacks = 0
         self._ratio_law = (self.params, ratio_law(self.params.vehicle, self.params.steering_ratio))
 
     @property
@@ -165,8 +169,13 @@ class Controller:
                     if k in _TEL_FIELDS:
                         tel[k] = v
             if res.allocation_fallback:
-                flags |= FaultFlags.ALLOCATION_FALLBACK
+                flags |= FaultFlags.SOLVER_FALLBACK
                 tel["allocation_fallback"] = True
+                self._allocation_fallbacks += 1
+            if res.mpc_fallback:
+                flags |= FaultFlags.SOLVER_FALLBACK
+                tel["mpc_fallback"] = True
+                self._mpc_fallbacks += 1
         else:
             steer, torque = safe_steer, safe_torque
         steer, torque, replaced, clipped = self._sanitise(steer, torque, safe_steer, safe_torque)
@@ -184,6 +193,8 @@ class Controller:
         tel["output_clipped"] = clipped
         tel["steering_ratio"] = i_w
         tel["delta_f_driver_rad"] = safe_steer[0]
+        tel["allocation_fallback_count"] = self._allocation_fallbacks
+        tel["mpc_fallback_count"] = self._mpc_fallbacks
         telemetry = telemetry_from_values(tuple(tel.values()))
         return ControllerCommands(steer_rad=steer, torque_nm=torque), telemetry
 

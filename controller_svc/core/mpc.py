@@ -11,7 +11,14 @@ Constraints: |M_j| <= 5600 N*m (hard); |beta_k| <= atan(0.02 mu g) + sigma_beta 
 Condensed (decision variables M_0..M_{Nc-1}, sigma_beta, sigma_omega); P and A are built once with a
 fixed pattern (every entry that can be non-zero stored explicitly) and updated with Px, Ax, q, l, u;
 warm start on, polishing off, adaptive_rho_interval = 25 (the automatic interval caused periodic
-millisecond refactorisations: p99 4.6 ms -> 0.5 ms), status checked every cycle (failure -> Delta M_z = 0, flagged).
+millisecond refactorisations: p99 4.6 ms -> 0.5 ms), status checked every cycle. OSQP through its public API
+only (``core.qp.PublicOsqp``).
+Failure (issue 15): the QP data are checked first and non-finite data never reach OSQP; a status other than
+SOLVED (MAX_ITER, SOLVED_INACCURATE, ...) or a non-finite x counts as a failure. Then the output is the standard
+MPC fallback, the previous plan shifted by one step (M_1 of the last plan, then M_2, ..., holding M_{Nc-1}, which
+the model already assumes beyond Nc); with no plan yet (after a reset) it is 0. The solver is rebuilt after any
+failure (nothing of a failed solve's state survives) and warm-started from the shifted plan. ``MpcOutput.failed``
+marks such a cycle; the controller flags it (SOLVER_FALLBACK) and counts it in telemetry.
 Q and R are the Table 4 values, taken as published: the PSO tuning of ref. [38] is not reproduced.
 Per cycle the powers A_d^t b and the free response run as scalar recurrences (numpy's per-step 2x2 products
 were ~70 us of Python) and Gamma, P, A are gathered from them by index arrays fixed at construction; what
@@ -24,23 +31,22 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-import osqp
 import scipy.sparse as sp
 
 from controller_svc.core.config import FeedforwardParams, MpcParams, VehicleParams
-from controller_svc.core.qp import FastOsqp
+from controller_svc.core.qp import SOLVED, PublicOsqp
 from controller_svc.core.tyre_forces import GRAVITY_MPS2
 from controller_svc.core.vehicle_model import input_matrix, system_matrix
 
-_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 _INF = np.inf
+STATUS_NONFINITE = -99  # not solved: the QP data were not finite (never passed to OSQP)
 
 
 class MpcOutput(NamedTuple):
     delta_mz_nm: float
     status: int
     iterations: int
-    failed: bool
+    failed: bool  # the solve failed: delta_mz_nm is the previous plan shifted (0 without a plan)
 
 
 def _csc_with_order(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> tuple[sp.csc_matrix, np.ndarray]:
@@ -118,15 +124,14 @@ class DycMpc:
         self._p_h_idx = (pu_r * (nc + 1) + pu_c)[h_order]
         self._p_r = np.where(pu_r == pu_c, 2.0 * mp.r_yaw_moment_per_knm2, 0.0)[h_order]
         self._px = np.full(n_h + 2, 2.0 * mp.slack_weight)
-        self._solver = osqp.OSQP()
         l0 = np.full(self._m, -1.0)
         u0 = np.full(self._m, 1.0)
-        self._solver.setup(
+        self._qp = PublicOsqp(
             _pattern_like(p_rows, p_cols, (nz, nz)), np.zeros(nz), a_mat, l0, u0,
             verbose=False, polishing=False, warm_starting=True, max_iter=mp.osqp_max_iter,
             eps_abs=1e-4, eps_rel=1e-4, adaptive_rho_interval=25,
         )
-        self._qp = FastOsqp(self._solver)
+        self._plan: list[float] | None = None  # the last plan M_0..M_{Nc-1} (kN*m), shifted on each failure
         self._qw2 = np.tile(np.array([2.0 * mp.q_sideslip, 2.0 * mp.q_yaw_rate]), np_)
         self._q = np.zeros(nz)
         self._mmax = mp.max_yaw_moment_nm * 1e-3
@@ -138,7 +143,21 @@ class DycMpc:
         self._lims = np.empty(2 * np_)
 
     def reset(self) -> None:
-        self._solver.warm_start(x=np.zeros(self._nc + 2))
+        """Forget the plan and start from a fresh solver (as after a failure)."""
+        self._plan = None
+        self._qp.rebuild()
+
+    def _fallback(self, status: int, iters: int) -> MpcOutput:
+        """The previous plan shifted by one step; a fresh solver, warm-started there."""
+        plan = self._plan
+        self._qp.rebuild()
+        if plan is None:
+            return MpcOutput(0.0, status, iters, True)
+        plan = plan[1:] + plan[-1:]
+        self._plan = plan
+        self._qp.warm_start(np.array([*plan, 0.0, 0.0]))
+        mmax = self._mmax
+        return MpcOutput(min(max(plan[0], -mmax), mmax) * 1e3, status, iters, True)
 
     def solve(
         self, vp: VehicleParams, fp: FeedforwardParams, v_x: float, beta: float, omega: float,
@@ -181,12 +200,19 @@ class DycMpc:
         lims[1::2] = fp.yaw_limit_factor * mu * GRAVITY_MPS2 / v_x
         np.subtract(-lims, fr, out=self._lo_x)
         np.subtract(lims, fr, out=self._up_x)
-        self._qp.update(q=q, l=self._lo, u=self._up, Px=px, Ax=sv.take(self._a_idx))
+        ax = sv.take(self._a_idx)
+        # One sum is non-finite iff an entry is (or it overflows: refused as well); the bounds' infinities are
+        # by design, so their finite parts (lims, free response) are checked instead.
+        if not math.isfinite(float(px.sum()) + float(q.sum()) + float(ax.sum()) + float(lims.sum())
+                             + float(fr.sum())):
+            return self._fallback(STATUS_NONFINITE, 0)
+        self._qp.update(q=q, l=self._lo, u=self._up, Px=px, Ax=ax)
         status, iters, x = self._qp.solve()
-        if status == _SOLVED and x is not None and np.isfinite(x).all():
-            mmax = self._mmax
-            return MpcOutput(min(max(float(x[0]), -mmax), mmax) * 1e3, status, iters, False)
-        return MpcOutput(0.0, status, iters, True)
+        if status != SOLVED or x is None or not math.isfinite(float(x.sum())):
+            return self._fallback(status, iters)
+        self._plan = x[:nc].tolist()
+        mmax = self._mmax
+        return MpcOutput(min(max(float(x[0]), -mmax), mmax) * 1e3, status, iters, False)
 
 
 def _pattern_like(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> sp.csc_matrix:

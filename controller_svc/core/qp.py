@@ -1,18 +1,22 @@
-"""OSQP's `update` and `solve` for the per-cycle QPs, without the Python wrapper's bookkeeping.
+"""OSQP behind its public API only (``setup``, ``update``, ``warm_start``, ``solve``), rebuildable after a failure.
 
-`osqp.OSQP.update` caches every vector for its derivative support and `solve` copies the whole info struct
-into a namespace each call; at 100 Hz with a 4-variable QP that was about a quarter of the allocation's cost. This
-calls the extension object the wrapper holds with the same arguments (bounds clamped to ±OSQP_INFTY as
-the wrapper does), so the solver sees identical data and returns identical results. If a future osqp
-release drops that object, the public API is used.
+Issue 15: the earlier fast path drove the wrapper's private extension object; that is gone. The MPC uses this
+class (the allocation runs on DAQP, see ``allocation.py``). OSQP keeps state between solves (the iterate, rho,
+the factorisation), and one solve on bad data used to leave it unable to converge for good, so a caller
+``rebuild()``s after any failed solve: a fresh solver set up with the construction-time problem, whose values
+the next ``update`` overwrites (the patterns are fixed). Bounds are passed as they are: the public ``update``
+clamps them to ±OSQP_INFTY itself.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import osqp
+import scipy.sparse as sp
+
+SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 
 
 class QpResult(NamedTuple):
@@ -21,40 +25,36 @@ class QpResult(NamedTuple):
     x: np.ndarray | None
 
 
-class FastOsqp:
-    def __init__(self, solver: osqp.OSQP) -> None:
-        self._solver = solver
-        ext = getattr(solver, "_solver", None)
-        self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "update_data_mat", "solve")) else None
-        self._inf = solver.constant("OSQP_INFTY")
+class PublicOsqp:
+    """One OSQP problem with a fixed sparsity pattern; ``rebuild`` replaces the solver with a fresh one."""
+
+    def __init__(self, p: sp.csc_matrix, q: np.ndarray, a: sp.csc_matrix, lo: np.ndarray, up: np.ndarray,
+                 **settings: Any) -> None:
+        self._setup_args = (p.copy(), np.array(q, float), a.copy(), np.array(lo, float), np.array(up, float))
+        self._settings = dict(settings)
+        self.rebuilds = 0
+        self._solver = self._new_solver()
+
+    def _new_solver(self) -> osqp.OSQP:
+        solver = osqp.OSQP()
+        p, q, a, lo, up = self._setup_args
+        solver.setup(p, q, a, lo, up, **self._settings)
+        return solver
+
+    def rebuild(self) -> None:
+        """A fresh solver: nothing of the failed solve's state (iterate, rho, factorisation) survives."""
+        self._solver = self._new_solver()
+        self.rebuilds += 1
 
     def update(self, *, q: np.ndarray, l: np.ndarray, u: np.ndarray,  # noqa: E741 (OSQP's names)
                Px: np.ndarray | None = None, Ax: np.ndarray | None = None) -> None:
-        ext = self._ext
-        if ext is None:
-            kw = {k: v for k, v in (("Px", Px), ("Ax", Ax)) if v is not None}
-            self._solver.update(q=q, l=l, u=u, **kw)
-            return
-        ext.update_data_vec(q=q, l=np.maximum(l, -self._inf), u=np.minimum(u, self._inf))
-        if Px is not None or Ax is not None:
-            ext.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+        kw = {k: v for k, v in (("Px", Px), ("Ax", Ax)) if v is not None}
+        self._solver.update(q=q, l=l, u=u, **kw)
 
-    def update_finite_bounds(self, *, q: np.ndarray, l: np.ndarray, u: np.ndarray,  # noqa: E741
-                             Px: np.ndarray) -> None:
-        """``update`` for bounds the caller guarantees finite and within ±OSQP_INFTY (the allocation's boxes):
-        the clamp is then the identity and is skipped (two ufunc calls a cycle)."""
-        ext = self._ext
-        if ext is None:
-            self._solver.update(q=q, l=l, u=u, Px=Px)
-            return
-        ext.update_data_vec(q=q, l=l, u=u)
-        ext.update_data_mat(P_x=Px, P_i=None, A_x=None, A_i=None)
+    def warm_start(self, x: np.ndarray) -> None:
+        self._solver.warm_start(x=x)
 
     def solve(self) -> QpResult:
-        ext = self._ext
-        if ext is None:
-            res = self._solver.solve(raise_error=False)
-            return QpResult(int(res.info.status_val), int(res.info.iter), res.x)
-        ext.solve()
-        info = ext.info
-        return QpResult(int(info.status_val), int(info.iter), ext.solution.x)
+        res = self._solver.solve(raise_error=False)
+        x = None if res.x is None else np.array(res.x, dtype=float)
+        return QpResult(int(res.info.status_val), int(res.info.iter), x)

@@ -27,6 +27,11 @@ there and the braking moment turns into positive feedback (measured: 'proposed' 
 mu 0.35, held -6.6 kN*m against a +23 deg/s yaw-rate error until it left the course). With the flag the
 feedback part is set to 0 whenever it would push s away from zero: s then converges at least as fast as
 the reaching law asks (|s(k+1)| <= |(1 - lambda T_s) s - epsilon T_s sat(s)| on the model), never slower.
+Issue 15: zeroing alone let |s| grow when the model's own decay overshoots s past zero (a yaw-rate error cancelled
+by a sideslip error in s; 1207 of 18536 unsaturated cases at the store's 20 kN*m limit, none at 8 kN*m only
+because they needed > 8 kN*m): the guard then keeps the smallest same-sign push that stops the overshoot at
+-sgn(s)|target|, so |s(k+1)| <= |target| <= |s| on the drift-free model for every limit in the store's range
+whenever the moment is not clipped (seeded property test, test_ctrl_fidelity.py).
 The same rule covers the drift term: the total moment never has the sign of s (measured: in oblique mode
 on mu 0.35 the linear model's drift, built on the driver's unsaturated steady state, asked for -8 kN*m
 while the yaw rate was below its reference, and the car spun).
@@ -109,8 +114,9 @@ def smc_yaw_moment(
         s, sp.boundary_layer_phi
     )
     k = sp.drift_compensation
-    feedback = target - c * (a21 * beta_e + a22 * omega_re) - d * (a11 * beta_e + a12 * omega_re)
-    mz = vp.yaw_inertia_kgm2 / (c * ts) * (feedback - k * ts * (c * drift[1] + d * drift[0]))
+    s_free = c * (a21 * beta_e + a22 * omega_re) + d * (a11 * beta_e + a12 * omega_re)  # s(k+1) at M = 0
+    gain = vp.yaw_inertia_kgm2 / (c * ts)  # N*m per unit of s(k+1)
+    mz = gain * (target - s_free - k * ts * (c * drift[1] + d * drift[0]))
     if sp.never_oppose_convergence and mz * s > 0.0:
         # The linear model says s would otherwise shrink faster than the reaching law asks (natural decay,
         # or a reference drift it expects to overshoot), so the exact law pushes s away from zero. Off the
@@ -118,6 +124,15 @@ def smc_yaw_moment(
         # positive feedback. Near the surface the model holds and the push is the equivalent control that
         # keeps s there, so it fades out between Phi and OPPOSE_FADE_PHI * Phi instead of switching.
         phi = sp.boundary_layer_phi
-        mz *= min(max((OPPOSE_FADE_PHI * phi - abs(s)) / ((OPPOSE_FADE_PHI - 1.0) * phi), 0.0), 1.0)
+        faded = mz * min(max((OPPOSE_FADE_PHI * phi - abs(s)) / ((OPPOSE_FADE_PHI - 1.0) * phi), 0.0), 1.0)
+        # Issue 15: but when the model's own decay would carry s past zero to beyond the reaching law's |target|
+        # (a yaw-rate error cancelled in s by a sideslip error: omega_re decays, beta_e hardly), no moment
+        # lets |s| grow. Keep the smallest push with the sign of s that stops that overshoot at -sgn(s)|target|
+        # (never more than the exact law's): |s(k+1)| <= |target| <= |s| for any moment limit that does not
+        # clip it. It uses the drift-free model only: the drift's push stays suppressed (the measured spin).
+        stop = gain * (-math.copysign(abs(target), s) - s_free)
+        if stop * s > 0.0 and abs(stop) > abs(faded):
+            faded = math.copysign(min(abs(stop), abs(mz)), s)
+        mz = faded
     lim = sp.max_yaw_moment_nm
     return SmcOutput(min(max(mz, -lim), lim), s, target)

@@ -2,7 +2,8 @@
 
 * ``proposed``: the paper's global coordinated controller: hybrid feedforward (12)-(23), kinematic
   multi-mode intention (24)-(27), SMC (28)-(33), tyre-slip coordination (41)-(53), QP allocation (54)-(59).
-* ``dyn``: the same pipeline with the steady-state-dynamics intention of ref. [9] (no oblique mode).
+* ``dyn``: the same pipeline with the steady-state-dynamics intention of ref. [9] (no oblique mode): the 4WS
+  bicycle model's steady state under the shared zero-sideslip rear feedforward (``intention``, issue 15).
 * ``mpc``: DYC MPC (``core.mpc``); its Delta M_z goes to torque vectoring only, steering follows the driver.
 * ``passive``: no control: front = delta_sw / i_w, rear 0, equal torques from a_x,req.
 
@@ -12,6 +13,7 @@ a ``StrategyResult``: per-wheel steer and torque before the final clip, plus tel
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -19,7 +21,7 @@ from controller_svc.core.allocation import TorqueAllocator, equal_split_torques
 from controller_svc.core.config import ControllerParams, VehicleParams
 from controller_svc.core.coordination import coordination_weights, split_yaw_moment
 from controller_svc.core.feedforward import HybridFeedforward, ObliquePolicy
-from controller_svc.core.intention import kinematic_reference, steady_state_reference
+from controller_svc.core.intention import kinematic_reference, steady_state_reference, steady_state_reference_4ws
 from controller_svc.core.mpc import DycMpc
 from controller_svc.core.smc import reference_drift, smc_yaw_moment
 from controller_svc.core.types import ControllerInputs, Quad
@@ -48,6 +50,7 @@ class StrategyResult:
     torque_nm: Quad
     telemetry: dict[str, Any]
     allocation_fallback: bool
+    mpc_fallback: bool = False  # the MPC's solve failed and its shifted previous plan was used
 
 
 class ControlStrategy:
@@ -152,6 +155,7 @@ class CoordinatedStrategy(ControlStrategy):
     def reset(self) -> None:
         self.ff.reset()
         self.tyres.yaw_diff.reset()
+        self.allocator.reset()
         self._prev_ref = None
 
     def compute(self, ctx: CycleContext) -> StrategyResult:
@@ -176,14 +180,18 @@ class CoordinatedStrategy(ControlStrategy):
         if self.kinematic_intention:
             ref = kinematic_reference(p.feedforward, ff, ctx.mu)
         else:
-            ref = steady_state_reference(p.feedforward, vp, v, ctx.delta_f_rad, ctx.mu)
+            ref = steady_state_reference_4ws(p.feedforward, vp, v, ctx.delta_f_rad, terms.rear_steady_state_ratio(v),
+                                             ctx.mu, am, bm)
         beta_e = i.beta_rad - ref.beta_ref
         omega_re = i.yaw_rate_radps - ref.omega_r_ref
         # The error dynamics are de/dt = A0 e + (A0 x_ref + B0 delta_ff - dx_ref/dt) + B u: without the
         # reference's own motion, the feedforward's dynamic compensation (built to produce dx_ref/dt) would
         # look like a disturbance and the SMC would fight it.
         prev = self._prev_ref
-        self._prev_ref = (ref.beta_ref, ref.omega_r_ref)
+        # A non-finite reference (an absurd but finite input such as v_x = 1e200 overflows the model terms) spoils
+        # this cycle only: it is not kept for the next cycle's reference rate (issue 15).
+        self._prev_ref = ((ref.beta_ref, ref.omega_r_ref)
+                          if math.isfinite(ref.beta_ref) and math.isfinite(ref.omega_r_ref) else None)
         if prev is None or ctx.dt_s <= 0.0:
             ref_rate = (0.0, 0.0)
         else:
@@ -245,6 +253,7 @@ class MpcStrategy(ControlStrategy):
     def reset(self) -> None:
         self.mpc.reset()
         self.tyres.yaw_diff.reset()
+        self.allocator.reset()
 
     def compute(self, ctx: CycleContext) -> StrategyResult:
         p, i = ctx.params, ctx.inputs
@@ -270,4 +279,4 @@ class MpcStrategy(ControlStrategy):
             "yaw_moment_allocated_nm": alloc.mz_achieved_nm, "mpc_status": out.status,
             "mpc_iterations": out.iterations,
         }
-        return StrategyResult(_pass_through(ctx), alloc.torque_nm, tel, alloc.fallback or out.failed)
+        return StrategyResult(_pass_through(ctx), alloc.torque_nm, tel, alloc.fallback, out.failed)

@@ -21,12 +21,13 @@ class FaultFlags(IntFlag):
     NONE = 0
     INPUT_E2E_INVALID = 1 << 0
     INPUT_TIMEOUT = 1 << 1
-    ALLOCATION_FALLBACK = 1 << 2
+    ALLOCATION_FALLBACK = 1 << 2  # a solver fallback: the allocation's or the MPC's (telemetry tells which)
     NONFINITE_OUTPUT_REPLACED = 1 << 3
     OUTPUT_CLIPPED = 1 << 4
     DEADLINE_OVERRUN = 1 << 5
     PARAM_COMMIT_REFUSED = 1 << 6
     INPUTS_HELD = 1 << 7
+    SOLVER_FALLBACK = 1 << 2  # alias of bit 2 (the DBC's name stays "allocation fallback")
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -111,6 +112,11 @@ class ControllerTelemetry:
     output_replaced: bool
     # supervision: cycles in a row on held inputs (0: the inputs of this cycle are valid)
     input_age_cycles: int
+    # solver fallbacks (issue 15; FaultFlags bit 2 is set by either): the MPC ran on its shifted previous plan
+    # this cycle, and the cumulative counts of allocation and MPC fallback cycles since the controller started
+    mpc_fallback: bool
+    allocation_fallback_count: int
+    mpc_fallback_count: int
 
 
 TELEMETRY_FIELDS: tuple[str, ...] = tuple(ControllerTelemetry.__slots__)  # declaration order (dataclass fields)

@@ -6,12 +6,18 @@
 * Writes are staged (``stage``) from any thread and validated at once (unknown name, wrong type, out of
   range -> ``ParameterError`` naming parameter, value, range and unit). The controller calls ``commit()`` at
   the start of a cycle: all staged values are applied together or, if any block then fails its
-  cross-field checks, none is (the staged set is discarded and the result says why). Each applied commit
-  bumps ``version`` (16 bits, wraps 65535 -> 0), which CTRL_STATUS.ParamVersion reports.
+  cross-field checks, none is (the staged set is discarded and the result says why). Each commit that changes a
+  value bumps ``version`` (16 bits, wraps 65535 -> 0), which CTRL_STATUS.ParamVersion reports; a commit whose
+  staged values all equal the working ones changes nothing and keeps the version (``applied`` False, no error).
+* Values: Python or numpy real numbers (numpy integer and floating scalars are taken and stored as Python
+  int/float); bools, non-numbers, non-finite values and ints too large for a float raise ``ParameterError``.
 * ``snapshot()`` returns the immutable ``ControllerParams`` of the current version: one consistent set per cycle.
 * Working page (what the controller uses) and reference page: ``copy_working_to_reference``,
   ``copy_reference_to_working`` and ``revert`` (staged, applied by the next commit), ``diff``.
 * ``save_json`` / ``load_json``: load validates the whole file first; a bad file changes nothing.
+* Pending staged writes are never dropped silently: ``copy_reference_to_working`` and a working-page
+  ``load_json`` replace the whole staged set, so with writes pending they raise ``ParameterError`` naming them
+  (as CANape warns before a page copy over unsaved changes) unless ``discard_pending=True`` says to drop them.
 All public methods take the store's lock.
 """
 
@@ -257,11 +263,13 @@ class ParameterStore:
             sources, self._sources = self._sources, {}
             candidate = dict(self._working)
             candidate.update(staged)
+            changed = tuple(n for n in staged if self._working[n] != candidate[n])
+            if not changed:  # every staged value is the working one: nothing to apply, the version stays
+                return CommitResult(applied=False, version=self._version, changed=())
             try:
                 params = _params_from_values(candidate)
             except ParameterError as exc:
                 return CommitResult(applied=False, version=self._version, changed=(), error=str(exc))
-            changed = tuple(n for n in staged if self._working[n] != candidate[n])
             changes = tuple(ParamChange(name=n, old=self._working[n], new=candidate[n],
                                         source=sources.get(n, ("", "set"))[0], op=sources.get(n, ("", "set"))[1])
                             for n in changed)
@@ -285,9 +293,20 @@ class ParameterStore:
             self._reference = dict(self._working)
             return changed
 
-    def copy_reference_to_working(self, *, source: str = "") -> None:
-        """Stage the whole reference page onto the working page (applied by the next commit)."""
+    def _refuse_pending(self, what: str, discard_pending: bool) -> None:
+        """Raise unless nothing is staged or the caller said to discard it (the lock is held)."""
+        if self._staged and not discard_pending:
+            names = sorted(self._staged)
+            shown = ", ".join(names[:5]) + (f", ... ({len(names)} in all)" if len(names) > 5 else "")
+            raise ParameterError(f"{what} would discard {len(names)} pending staged write(s) ({shown}); commit "
+                                 "or discard them first, or pass discard_pending=True")
+
+    def copy_reference_to_working(self, *, source: str = "", discard_pending: bool = False) -> None:
+        """Stage the whole reference page onto the working page (applied by the next commit).
+
+        Refused (``ParameterError``) while other writes are pending, unless ``discard_pending``."""
         with self._lock:
+            self._refuse_pending("copy_reference_to_working", discard_pending)
             self._staged = dict(self._reference)
             self._sources = dict.fromkeys(self._staged, (source, "copy_reference_to_working"))
 
@@ -314,8 +333,10 @@ class ParameterStore:
         }
         write_text_atomic(path, json.dumps(doc, indent=2) + "\n")
 
-    def load_json(self, path: str | Path, page: str = "working", *, source: str = "file") -> int:
-        """Load a file into a page after validating all of it; working-page values are staged.
+    def load_json(self, path: str | Path, page: str = "working", *, source: str = "file",
+                  discard_pending: bool = False) -> int:
+        """Load a file into a page after validating all of it; working-page values are staged (replacing the
+        staged set: refused with ``ParameterError`` while writes are pending, unless ``discard_pending``).
 
         Returns the number of parameters in the file. Raises ParameterError (nothing changed) on any
         problem: unreadable JSON, wrong format, unknown names, bad types or ranges, inconsistent blocks.
@@ -332,6 +353,8 @@ class ParameterStore:
             raise ParameterError(f"{path}: 'parameters' must be an object")
         values = {name: _validate(name, value) for name, value in params.items()}
         with self._lock:
+            if page == "working":
+                self._refuse_pending(f"loading {path} into the working page", discard_pending)
             base = dict(self._page(page))
             base.update(values)
             _params_from_values(base)

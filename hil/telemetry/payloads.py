@@ -122,6 +122,9 @@ class ControllerState(_Payload):
     output_clipped: bool = False
     output_replaced: bool = False
     input_age_cycles: int = 0
+    mpc_fallback: bool = False
+    allocation_fallback_count: int = 0
+    mpc_fallback_count: int = 0
 
 
 # Fields of ControllerState that ControllerTelemetry does not carry (the service edge fills them).

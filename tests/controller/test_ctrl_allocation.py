@@ -10,7 +10,6 @@ from hypothesis import strategies as st
 
 from controller_svc.core.allocation import TorqueAllocator, motor_torque_limit, slip_weight
 from controller_svc.core.config import AllocationParams, MotorParams, VehicleParams
-from controller_svc.core.qp import QpResult
 
 VP, MP, AP = VehicleParams(), MotorParams(), AllocationParams()
 R = VP.tyre_radius_m
@@ -97,8 +96,8 @@ def test_feasible_requests_are_matched_within_1_percent(frac, fz, mu, slip, df, 
 
 def test_fallback_engages_when_solver_fails(monkeypatch):
     alloc = TorqueAllocator(AP)
-    # status 7: OSQP_MAX_ITER_REACHED
-    monkeypatch.setattr(alloc._qp, "solve", lambda: QpResult(7, 1, np.array([np.nan] * 4)))
+    # status 7: not DAQP's optimal exitflag (1)
+    monkeypatch.setattr(alloc, "_solve_qp", lambda h, g, lo, hi: (7, 1, np.array([np.nan] * 4)))
     fz = (4000.0, 4000.0, 4000.0, 4000.0)
     ws = (70.0,) * 4
     res = alloc.solve(VP, MP, 1000.0, 3000.0, 1500.0, (0.0,) * 4, fz, (0.0,) * 4, ws, 0.9)
@@ -110,12 +109,12 @@ def test_fallback_engages_when_solver_fails(monkeypatch):
     assert res.mz_achieved_nm == pytest.approx(1500.0, rel=0.02)
 
 
-def test_fallback_engages_with_tiny_iteration_limit():
-    ap = AllocationParams(osqp_max_iter=10, osqp_eps=1e-9)
-    alloc = TorqueAllocator(ap)
+def test_hard_case_is_solved_exactly_without_fallback():
+    """The case that exhausted a 10-iteration OSQP: the active-set solver needs no iteration limit tuning."""
+    alloc = TorqueAllocator(AllocationParams(osqp_max_iter=10, osqp_eps=1e-9))
     res = alloc.solve(VP, MP, 1000.0, 9000.0, 4000.0, (0.2, 0.2, -0.05, -0.05), (3000.0, 6000.0, 2500.0, 5500.0),
                       (0.1, -0.05, 0.2, 0.0), (70.0,) * 4, 0.8)
-    assert res.status != 1 and res.fallback
+    assert res.status == 1 and not res.fallback
     lo, hi = _boxes((70.0,) * 4, (3000.0, 6000.0, 2500.0, 5500.0), 0.8)
     assert np.all(np.array(res.force_n) >= lo - 1e-9) and np.all(np.array(res.force_n) <= hi + 1e-9)
 

@@ -12,7 +12,6 @@ from hypothesis import strategies as st
 
 from controller_svc.core import STRATEGIES, Controller, ControllerInputs, FaultFlags
 from controller_svc.core.config import ControllerParams
-from controller_svc.core.qp import QpResult
 from hil.core.types import CtrlMode, SteerModeRequest, Strategy
 
 DEG = math.pi / 180
@@ -204,7 +203,7 @@ def test_passive_applies_no_yaw_moment():
 
 def test_allocation_fallback_sets_fault_bit(monkeypatch):
     c = Controller(strategy="proposed")
-    monkeypatch.setattr(c._strategy.allocator._qp, "solve", lambda: QpResult(7, 1, None))
+    monkeypatch.setattr(c._strategy.allocator, "_solve_qp", lambda h, g, lo, hi: (7, 1, None))
     cmd, tel = c.step(_inputs(), 0)
     assert tel.allocation_fallback and FaultFlags.ALLOCATION_FALLBACK in tel.fault_flags
     assert _in_limits(cmd)

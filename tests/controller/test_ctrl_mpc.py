@@ -114,7 +114,15 @@ def test_the_qp_sent_to_osqp_is_the_condensed_mpc(horizons, v, beta, omega, delt
 def test_the_moment_is_the_first_input_of_the_solution_clipped(v, omega):
     mp = MpcParams()
     mpc = DycMpc(mp)
+    got = {}
+    solve = mpc._qp.solve
+
+    def spy():
+        got["res"] = solve()
+        return got["res"]
+
+    mpc._qp.solve = spy
     out = mpc.solve(VehicleParams(), FeedforwardParams(), v, 0.02, omega, 0.03, 0.1, 0.8, 0.01)
     assert out.status == int(osqp.SolverStatus.OSQP_SOLVED) and not out.failed
     mmax = mp.max_yaw_moment_nm * 1e-3  # the QP works in kN*m
-    assert out.delta_mz_nm == min(max(float(mpc._solver._solver.solution.x[0]), -mmax), mmax) * 1e3
+    assert out.delta_mz_nm == min(max(float(got["res"].x[0]), -mmax), mmax) * 1e3
