@@ -17,6 +17,7 @@ slash is the socket path itself. Clients are python-can buses, also as `can.Bus(
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import logging
 import os
@@ -47,6 +48,8 @@ DEFAULT_MAX_BACKLOG_FRAMES = 65536
 # frame sent after a bus constructor returns reaches it (no window between connect and accept).
 HELLO = b"hil-localbus/1\0\0"
 _READ_SIZE = 64 * FRAME_SIZE
+DEFAULT_RECONNECT_S = 10.0   # how long a client waits for a restarted broker before a receive raises
+RECONNECT_POLL_S = 0.005
 
 
 def socket_dir() -> Path:
@@ -108,40 +111,56 @@ def broker_reachable(channel: str) -> bool:
 class LocalBus(can.BusABC):
     """A python-can bus on the local broker's socket."""
 
-    def __init__(self, channel: str = "vcan0", receive_spin_s: float = 0.0, **kwargs):
+    def __init__(self, channel: str = "vcan0", receive_spin_s: float = 0.0, *,
+                 reconnect_s: float = DEFAULT_RECONNECT_S, **kwargs):
         """`receive_spin_s`: poll this long before blocking in a receive. In lockstep the peers answer within a
         fraction of a millisecond, and on a VM a process that blocks lets its virtual CPU halt, which costs
-        more per wake-up than the answer takes; polling keeps it awake. Costs a core while it waits."""
+        more per wake-up than the answer takes; polling keeps it awake. Costs a core while it waits.
+
+        `reconnect_s`: when the broker goes away (restarted, killed), keep trying to reconnect every
+        `RECONNECT_POLL_S` for this long before a receive raises. Meanwhile receives return nothing and sends are
+        dropped, counted in `frames_dropped_offline`, as a CAN controller off the bus loses them. 0 raises at
+        once. The first connection must succeed here, at once."""
         if not 0.0 <= receive_spin_s <= 0.1:
             raise ValueError(f"receive_spin_s {receive_spin_s} not in [0, 0.1] s")
+        if not 0.0 <= reconnect_s <= 86_400:
+            raise ValueError(f"reconnect_s {reconnect_s} not in [0, 86400] s")
         self.channel = channel
         self._spin_s = float(receive_spin_s)
         self._path = socket_path(channel)
-        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self._reconnect_s = float(reconnect_s)
+        self._down_since: float | None = None
+        self._next_try = 0.0
+        self.reconnects = 0
+        self.frames_dropped_offline = 0
         try:
-            self._sock.connect(str(self._path))
+            self._sock = self._connect()
         except OSError as exc:
-            self._sock.close()
             raise can.CanInitializationError(
                 f"no local bus broker at {self._path} ({exc.strerror}); start one with "
                 f"`hil bus up --bus local --channel {channel}`") from exc
-        try:
-            self._expect_hello()
-        except BaseException:
-            self._sock.close()
-            raise
-        self._sock.setblocking(False)
         self._buf = bytearray()
         self.invalid_records = 0
         self.channel_info = f"hil local bus {self._path}"
         super().__init__(channel, **kwargs)
 
-    def _expect_hello(self, timeout_s: float = 5.0) -> None:
-        self._sock.settimeout(timeout_s)
+    def _connect(self, hello_timeout_s: float = 5.0) -> socket.socket:
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            sock.connect(str(self._path))
+            self._expect_hello(sock, hello_timeout_s)
+        except BaseException:
+            sock.close()
+            raise
+        sock.setblocking(False)
+        return sock
+
+    def _expect_hello(self, sock: socket.socket, timeout_s: float = 5.0) -> None:
+        sock.settimeout(timeout_s)
         hello = b""
         try:
             while len(hello) < len(HELLO):
-                chunk = self._sock.recv(len(HELLO) - len(hello))
+                chunk = sock.recv(len(HELLO) - len(hello))
                 if not chunk:
                     break
                 hello += chunk
@@ -150,22 +169,69 @@ class LocalBus(can.BusABC):
         if hello != HELLO:
             raise can.CanInitializationError(f"{self._path} is not a local bus broker (greeting {hello!r})")
 
+    @property
+    def connected(self) -> bool:
+        return self._sock is not None
+
+    def _lost(self, why: str) -> None:
+        """The broker went away: raise at once (reconnect_s 0), or close and reconnect later."""
+        if self._reconnect_s <= 0:
+            raise can.CanOperationError(why)
+        with contextlib.suppress(OSError):
+            self._sock.close()
+        self._sock = None
+        self._buf.clear()
+        self._down_since = time.monotonic()
+        self._next_try = 0.0
+        log.warning("%s; reconnecting for up to %g s", why, self._reconnect_s)
+
+    def _ensure(self) -> bool:
+        """Connected, or reconnected now (tried at most every RECONNECT_POLL_S); raises once the broker has been
+        gone for longer than reconnect_s."""
+        if self._sock is not None:
+            return True
+        now = time.monotonic()
+        if now - self._down_since > self._reconnect_s:
+            raise can.CanOperationError(f"the local bus broker at {self._path} has been gone for "
+                                        f"{now - self._down_since:.0f} s")
+        if now < self._next_try:
+            return False
+        self._next_try = now + RECONNECT_POLL_S
+        try:
+            sock = self._connect(hello_timeout_s=0.5)
+        except (OSError, can.CanInitializationError):
+            return False
+        self._sock = sock
+        self.reconnects += 1
+        log.warning("reconnected to the local bus broker at %s after %.3f s", self._path, now - self._down_since)
+        self._down_since = None
+        return True
+
+    def _wait_reconnect(self, timeout: float | None) -> bool:
+        end = None if timeout is None else time.monotonic() + timeout
+        while not self._ensure():
+            left = None if end is None else end - time.monotonic()
+            if left is not None and left <= 0:
+                return False
+            time.sleep(RECONNECT_POLL_S if left is None else min(RECONNECT_POLL_S, left))
+        return True
+
     def fileno(self) -> int:
-        return self._sock.fileno()
+        return self._sock.fileno() if self._sock is not None else -1
 
     def _fill(self, timeout: float | None) -> None:
         if self._spin_s and (timeout is None or timeout > 0):
             window = self._spin_s if timeout is None else min(self._spin_s, timeout)
             end = time.perf_counter() + window
             while True:
-                if self._read_some():
+                if self._read_some() or self._sock is None:
                     return
                 if time.perf_counter() >= end:
                     break
                 os.sched_yield()  # lets the broker run on this core when it is the one to wake
             if timeout is not None:
                 timeout = max(timeout - window, 0.0)
-        if self._wait(select.POLLIN, timeout):
+        if self._sock is not None and self._wait(select.POLLIN, timeout):
             self._read_some()
 
     def _read_some(self) -> bool:
@@ -175,9 +241,11 @@ class LocalBus(can.BusABC):
         except BlockingIOError:
             return False
         except OSError as exc:
-            raise can.CanOperationError(f"local bus {self._path}: {exc.strerror}") from exc
+            self._lost(f"local bus {self._path}: {exc.strerror}")
+            return False
         if not chunk:
-            raise can.CanOperationError(f"the local bus broker at {self._path} closed the connection")
+            self._lost(f"the local bus broker at {self._path} closed the connection")
+            return False
         self._buf += chunk
         return True
 
@@ -194,10 +262,13 @@ class LocalBus(can.BusABC):
             return bool(poller.poll(None if timeout is None else max(timeout, 0.0) * 1e3))
 
     def _recv_internal(self, timeout: float | None):
+        if self._sock is None:
+            self._wait_reconnect(timeout)
+            return None, False   # python-can's recv() calls again for what is left of its timeout
         if len(self._buf) < FRAME_SIZE:
             self._fill(timeout)
             # The first select may return a partial record; wait a little for the rest.
-            while 0 < len(self._buf) < FRAME_SIZE:
+            while 0 < len(self._buf) < FRAME_SIZE and self._sock is not None:
                 self._fill(0.01)
             if len(self._buf) < FRAME_SIZE:
                 return None, False
@@ -218,6 +289,9 @@ class LocalBus(can.BusABC):
         self._write(b"".join(pack(m) for m in msgs), timeout)
 
     def _write(self, record: bytes, timeout: float | None) -> None:
+        if not self._ensure():
+            self.frames_dropped_offline += len(record) // FRAME_SIZE
+            return
         deadline = None if timeout is None else time.monotonic() + timeout
         view = memoryview(record)
         while view:
@@ -230,14 +304,17 @@ class LocalBus(can.BusABC):
                 self._wait(select.POLLOUT, left)
                 continue
             except OSError as exc:
-                raise can.CanOperationError(f"local bus {self._path}: {exc.strerror}") from exc
+                self._lost(f"local bus {self._path}: {exc.strerror}")
+                self.frames_dropped_offline += (len(view) + FRAME_SIZE - 1) // FRAME_SIZE
+                return
             view = view[sent:]
 
     def shutdown(self) -> None:
         if self._is_shutdown:
             return
         super().shutdown()
-        self._sock.close()
+        if self._sock is not None:
+            self._sock.close()
 
 
 class _Client:

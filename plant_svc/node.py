@@ -8,7 +8,8 @@ Each 10 ms cycle k:
    (the controller's last frame) closes it, so commands apply "at the next physics step after receipt";
 3. `advance()` runs the interval's ten 1 ms physics steps.
 
-Commands are held for at most `command_timeout_cycles` cycles without a fresh, E2E-valid set; then the
+Commands are held for at most `command_timeout_cycles` (2) cycles without a fresh, E2E-valid set, each such
+interval flagged COMMAND_HELD in the next PLANT_STATUS; on the next one the
 plant goes safe (zero torque, rear steer 0, front steer straight from the driver through the driver's own
 steering ratio) and flags it in PLANT_STATUS until commands return.
 
@@ -35,7 +36,7 @@ _DEG = 180.0 / math.pi
 
 @dataclass(frozen=True, kw_only=True)
 class PlantNodeConfig:
-    command_timeout_cycles: int = 3
+    command_timeout_cycles: int = 2   # hold 2, safe on the 3rd, as the controller degrades (issue 14)
 
     def __post_init__(self):
         if self.command_timeout_cycles < 0:
@@ -85,6 +86,7 @@ class PlantNode:
         self._answered = False
         self.missed_cycles = 0
         self.safe = False
+        self.command_held = False
         self._e2e_bad = False
 
     # ------------------------------------------------------------------------------------------ control
@@ -106,6 +108,8 @@ class PlantNode:
         flags = PlantFlags.NONE
         if self.safe:
             flags |= PlantFlags.COMMAND_TIMEOUT
+        if self.command_held:
+            flags |= PlantFlags.COMMAND_HELD
         if self._e2e_bad:
             flags |= PlantFlags.COMMAND_E2E_INVALID
         if self.last_sample is not None and self.last_sample.saturated:
@@ -190,6 +194,7 @@ class PlantNode:
             self.missed_cycles += 1
             if self.missed_cycles > self.config.command_timeout_cycles:
                 self.safe = True
+        self.command_held = not self._answered and not self.safe
         pending = sorted(self._pending, key=lambda p: p[0])
         self._pending, self._carry = self._carry, []
         self._answered = bool(self._pending)

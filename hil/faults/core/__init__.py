@@ -1,0 +1,27 @@
+"""Pure fault transforms (no bus, clock or I/O): see `injector`."""
+
+from hil.faults.core.injector import (  # noqa: F401
+    BABBLE_ID,
+    KINDS,
+    SPEC_HELP,
+    Action,
+    Babble,
+    BadValue,
+    CorruptCrc,
+    Delay,
+    Drop,
+    Fault,
+    FaultInjector,
+    FaultSpecError,
+    Frame,
+    FreezeCounter,
+    Silence,
+    SkipCounter,
+    UnknownIds,
+    Window,
+    WrongDlc,
+    parse_fault,
+    parse_time_ns,
+    parse_window,
+    sender_of,
+)

@@ -1,0 +1,254 @@
+"""`hil inject`: a fault-injecting proxy in front of one service.
+
+The service runs on a private local bus (`--service-channel`); the proxy joins that bus and the main one and relays
+every frame between them through the pure `FaultInjector` (hil.faults.core), so a dropped or silenced frame is
+really gone for the service behind the proxy, a delayed one really comes late, and the rest of the bus sees the
+service's own frames unchanged unless a fault targets them. Frames a fault generates (babble, unknown IDs) go to the
+service (`--inject-to service`, default) or onto the main bus.
+
+Time: in real time a fault window counts from the first frame the proxy relays; with `--lockstep` it counts in the
+plant's cycles (cycle x 10 ms, read from PLANT_STATUS on the way through), so a lockstep fault run is deterministic.
+Each frame is attributed to a plant cycle: the plant's frames to the cycle their PLANT_STATUS closes, the
+controller's to the cycle they answer. `--log FILE` writes one JSON line per altered frame (cycle, ID, kind) when
+the proxy stops, and the proxy prints READY once both buses are open and a JSON summary at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import itertools
+import json
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import can
+
+from hil import argtypes
+from hil.bus import BusConfig, BusError, add_bus_arguments, bus_config_from_args, ensure_broker, open_bus
+from hil.core.codec import Codec
+from hil.faults.core import KINDS, SPEC_HELP, FaultInjector, FaultSpecError, Frame, parse_fault
+from hil.faults.core.injector import CYCLE_NS
+
+
+class CycleClock:
+    """Plant-cycle attribution of frames and the injector's time (see module doc)."""
+
+    def __init__(self, codec: Codec, *, lockstep: bool, now_ns=time.monotonic_ns):
+        spec = codec.spec("PLANT_STATUS")
+        self.status_id = spec.frame_id
+        self.plant_ids = {s.frame_id for s in codec.sent_by("PLANT")}
+        _, self._start, self._length, self._mask, _ = next(
+            f for f in codec.layouts["PLANT_STATUS"].fields if f[0] == "CycleCounter")
+        self.lockstep = lockstep
+        self.now_ns = now_ns
+        self.cycle = -1          # the last PLANT_STATUS's cycle, unwrapped
+        self.t0_ns: int | None = None
+
+    def observe(self, can_id: int, data: bytes) -> int:
+        """The plant cycle `can_id`'s frame belongs to (updating on PLANT_STATUS)."""
+        if self.t0_ns is None:
+            self.t0_ns = self.now_ns()
+        if can_id == self.status_id and len(data) == 8:
+            counter = (int.from_bytes(data, "little") >> self._start) & self._mask
+            if self.cycle < 0:
+                self.cycle = counter
+            else:
+                delta = (counter - self.cycle) % 65536
+                self.cycle = self.cycle + delta if delta < 32768 else counter  # a restarted plant counts anew
+            return self.cycle
+        return self.cycle + 1 if can_id in self.plant_ids else max(self.cycle, 0)
+
+    def t_ns(self, cycle: int | None = None) -> int:
+        if self.lockstep:
+            return max(self.cycle + 1 if cycle is None else cycle, 0) * CYCLE_NS
+        return 0 if self.t0_ns is None else self.now_ns() - self.t0_ns
+
+
+@dataclass
+class DirectionStats:
+    frames_in: int = 0
+    frames_out: int = 0
+
+
+@dataclass
+class Proxy:
+    """Relays frames between `service` (the private bus) and `main`, through `injector`."""
+
+    service: can.BusABC
+    main: can.BusABC
+    injector: FaultInjector
+    clock: CycleClock
+    inject_to_service: bool = True
+    log: list[dict] = field(default_factory=list)
+    stats: dict = field(default_factory=lambda: {"to_service": DirectionStats(), "to_bus": DirectionStats()})
+
+    def __post_init__(self):
+        self._lock = threading.Lock()
+        self._held = {"to_service": [], "to_bus": []}   # heaps of (release_ns, seq, Frame)
+        self._seq = itertools.count()
+
+    def _record(self, first: int, cycle: int) -> None:
+        for action in self.injector.log[first:]:
+            self.log.append({"cycle": cycle, "t_ns": action.t_ns, "id": action.can_id, "kind": action.kind})
+
+    def _send(self, bus: can.BusABC, frames: list[Frame], direction: str) -> None:
+        if not frames:
+            return
+        msgs = [can.Message(arbitration_id=f.can_id, data=f.data, is_extended_id=f.is_extended) for f in frames]
+        burst = getattr(bus, "send_burst", None)
+        try:
+            if burst is not None:
+                burst(msgs)
+            else:
+                for m in msgs:
+                    bus.send(m)
+        except can.CanError:
+            return   # the other side is gone for good: nothing to relay to
+        self.stats[direction].frames_out += len(msgs)
+
+    def _due(self, direction: str, t_ns: int) -> list[Frame]:
+        heap, out = self._held[direction], []
+        while heap and heap[0][0] <= t_ns:
+            out.append(heapq.heappop(heap)[2])
+        return out
+
+    def _next_release_s(self, direction: str) -> float | None:
+        heap = self._held[direction]
+        if not heap or self.clock.lockstep:
+            return None
+        return max((heap[0][0] - self.clock.t_ns()) / 1e9, 0.0)
+
+    def pump(self, src: can.BusABC, dst: can.BusABC, direction: str, stop: threading.Event) -> None:
+        generates = self.injector.generates and (direction == "to_service") == self.inject_to_service
+        while not stop.is_set():
+            wait = 0.05
+            release = self._next_release_s(direction)
+            if release is not None:
+                wait = min(wait, release)
+            if generates and not self.clock.lockstep:
+                wait = min(wait, 0.001)
+            try:
+                msg = src.recv(wait)
+            except can.CanError as exc:
+                print(f"hil inject: {exc}", file=sys.stderr)
+                stop.set()
+                return
+            out: list[Frame] = []
+            with self._lock:
+                if msg is not None:
+                    self.stats[direction].frames_in += 1
+                    data = bytes(msg.data)
+                    cycle = self.clock.observe(msg.arbitration_id, data)
+                    t = self.clock.t_ns(cycle)
+                    out += self._due(direction, t)
+                    first = len(self.injector.log)
+                    frames = self.injector.process(Frame(msg.arbitration_id, data, 0, msg.is_extended_id), t)
+                    self._record(first, cycle)
+                    for f in frames:
+                        if f.release_ns > t:
+                            heapq.heappush(self._held[direction], (f.release_ns, next(self._seq), f))
+                        else:
+                            out.append(f)
+                else:
+                    t = self.clock.t_ns()
+                    out += self._due(direction, t)
+                if generates and self.clock.t0_ns is not None:
+                    first = len(self.injector.log)
+                    out += self.injector.tick(t)
+                    self._record(first, max(self.clock.cycle, 0))
+            self._send(dst, out, direction)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                        help="a fault to inject (repeatable), e.g. drop:0x120:50%%@2s-4s; see below")
+    parser.add_argument("--service-channel", type=argtypes.channel_name, metavar="NAME",
+                        help="the private local bus of the service behind the proxy (its broker is started here "
+                             "when none answers); the main bus is --bus/--channel")
+    parser.add_argument("--inject-to", default="service", choices=["service", "bus"],
+                        help="where generated frames (babble, unknown IDs) go (default service)")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="count fault windows in plant cycles (x 10 ms) instead of wall time")
+    parser.add_argument("--seed", type=argtypes.number(int, lo=0, hi=2**32 - 1), default=0, metavar="N",
+                        help="seed of the random faults (default 0)")
+    parser.add_argument("--duration", type=argtypes.seconds, metavar="S", help="stop after S seconds")
+    parser.add_argument("--log", type=argtypes.output_path, metavar="FILE",
+                        help="write one JSON line per altered frame here when stopping")
+    add_bus_arguments(parser)
+
+
+def epilog() -> str:
+    return "faults:\n" + "\n".join(f"  {text}" for text in KINDS.values()) + "\n\n" + SPEC_HELP + (
+        "\nTARGET and ID are a CAN ID (0x120) or a message name (VEH_MOTION_1).\n"
+        "Process faults (kill and restart a service or the broker), bad files and calibration requests are "
+        "the campaign's (hil campaign).")
+
+
+def run(args) -> int:
+    from hil.contract import load_codec
+    from hil.proc import stop_on_signals
+
+    if not args.fault:
+        print("hil inject: give at least one --fault SPEC (see hil inject --help)", file=sys.stderr)
+        return 2
+    if not args.service_channel:
+        print("hil inject: --service-channel NAME is required (the private bus of the service behind the proxy)",
+              file=sys.stderr)
+        return 2
+    if args.service_channel == args.channel:
+        print("hil inject: --service-channel must differ from the main bus --channel", file=sys.stderr)
+        return 2
+    codec = load_codec()
+    try:
+        faults = [parse_fault(spec, codec) for spec in args.fault]
+    except FaultSpecError as exc:
+        print(f"hil inject: {exc}", file=sys.stderr)
+        return 2
+    service_config = BusConfig(backend="local", channel=args.service_channel)
+    broker = None
+    try:
+        broker = ensure_broker(service_config)
+        service = open_bus(BusConfig(backend="local", channel=args.service_channel, autostart_hub=False))
+        try:
+            main = open_bus(bus_config_from_args(args))
+        except BaseException:
+            service.close()
+            raise
+    except (BusError, ValueError) as exc:
+        if broker is not None:
+            broker.close()
+        print(f"hil inject: {exc}", file=sys.stderr)
+        return 2
+    stop = stop_on_signals()
+    proxy = Proxy(service.bus, main.bus, FaultInjector(faults, seed=args.seed), CycleClock(codec,
+                  lockstep=args.lockstep), inject_to_service=args.inject_to == "service")
+    threads = [threading.Thread(target=proxy.pump, args=(main.bus, service.bus, "to_service", stop), daemon=True,
+                                name="to-service"),
+               threading.Thread(target=proxy.pump, args=(service.bus, main.bus, "to_bus", stop), daemon=True,
+                                name="to-bus")]
+    for t in threads:
+        t.start()
+    print("READY", flush=True)
+    try:
+        stop.wait(args.duration)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5)
+        main.close()
+        service.close()
+        if broker is not None:
+            broker.close()
+    if args.log:
+        with open(args.log, "w") as f:
+            for entry in proxy.log:
+                f.write(json.dumps(entry) + "\n")
+    kinds: dict[str, int] = {}
+    for entry in proxy.log:
+        kinds[entry["kind"]] = kinds.get(entry["kind"], 0) + 1
+    print(json.dumps({"faults": args.fault, "altered": kinds,
+                      **{k: v.__dict__ for k, v in proxy.stats.items()}}), flush=True)
+    return 0

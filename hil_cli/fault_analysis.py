@@ -1,0 +1,215 @@
+"""What the bus says about a fault run: per-cycle service states, and the fault's detection, safe-state and recovery
+latencies and the frames lost outside its window. Pure: frames and cycles in, numbers out.
+
+Cycle conventions (all counts in the plant's 10 ms cycles):
+- the controller's CTRL_STATUS answering plant cycle c states its mode and flags *in* cycle c;
+- the plant's PLANT_STATUS of cycle s is sent before cycle s's answer, so its mode and flags say what the plant did
+  in the interval of cycle s - 1: the plant's state in cycle c is read from PLANT_STATUS c + 1;
+- detection and safe-state latencies count the onset cycle as cycle 1 ("within 2" = in the onset cycle or the next);
+- recovery counts the cycles after the fault cleared until the service is back to normal for good (0 = at once).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field
+
+from controller_svc.core.types import FaultFlags
+from hil.core.codec import Codec
+from hil.core.types import CtrlMode, PlantFlags, PlantMode
+from hil.faults.core.injector import CYCLE_NS
+
+CTRL_DETECT = FaultFlags.INPUT_E2E_INVALID | FaultFlags.INPUT_TIMEOUT | FaultFlags.INPUTS_HELD
+PLANT_DETECT = PlantFlags.COMMAND_TIMEOUT | PlantFlags.COMMAND_E2E_INVALID | PlantFlags.COMMAND_HELD
+STABLE_CYCLES = 20   # "back to normal for good": this many observed cycles in a row (or to the end of the run)
+
+
+@dataclass
+class Timeline:
+    """Per plant cycle (unwrapped across plant restarts): what the bus carried."""
+
+    plant: dict[int, tuple[int, int]] = field(default_factory=dict)   # cycle -> (PlantMode, PlantFlags) of interval
+    ctrl: dict[int, tuple[int, int]] = field(default_factory=dict)    # cycle -> (CtrlMode, FaultFlags)
+    status_t_ns: dict[int, int] = field(default_factory=dict)         # cycle -> receipt of its PLANT_STATUS
+    plant_frames: dict[int, set[int]] = field(default_factory=dict)   # cycle -> plant IDs received for it
+    ctrl_frames: dict[int, set[int]] = field(default_factory=dict)    # cycle -> controller IDs answering it
+
+    def cycle_at(self, t_ns: int) -> int | None:
+        """The plant cycle running at `t_ns` (from the PLANT_STATUS receipts around it)."""
+        best = None
+        for c, t in self.status_t_ns.items():
+            if t <= t_ns and (best is None or t > self.status_t_ns[best]):
+                best = c
+        if best is None:
+            return min(self.status_t_ns) if self.status_t_ns else None
+        return best + int((t_ns - self.status_t_ns[best]) // CYCLE_NS)
+
+
+def _field(codec: Codec, message: str, signal: str) -> tuple[int, int]:
+    _, start, _length, mask, _ = next(f for f in codec.layouts[message].fields if f[0] == signal)
+    return start, mask
+
+
+def build_timeline(frames: Iterable[tuple[int, int, bytes]], codec: Codec, *, lockstep: bool = False) -> Timeline:
+    """`frames`: (receipt t_ns, CAN ID, data) in bus order. A restarted plant (its counter goes back) continues the
+    count where it is in time (real time) or right after the last cycle (lockstep: virtual time stopped)."""
+    tl = Timeline()
+    ps_id, cs_id = codec.spec("PLANT_STATUS").frame_id, codec.spec("CTRL_STATUS").frame_id
+    plant_ids = {s.frame_id for s in codec.sent_by("PLANT")}
+    ctrl_ids = {s.frame_id for s in codec.sent_by("CONTROLLER")}
+    f_counter, f_pmode, f_pflags = (_field(codec, "PLANT_STATUS", s) for s in ("CycleCounter", "PlantMode",
+                                                                              "PlantFlags"))
+    f_echo, f_cmode, f_cflags = (_field(codec, "CTRL_STATUS", s) for s in ("CycleEcho", "CtrlMode", "FaultFlags"))
+    last_counter = last_global = last_t = None
+    pending_plant: set[int] = set()
+    pending_ctrl: set[int] = set()
+
+    def get(word, f):
+        return (word >> f[0]) & f[1]
+
+    for t, fid, data in frames:
+        if fid == ps_id and len(data) == 8:
+            w = int.from_bytes(data, "little")
+            counter = get(w, f_counter)
+            if last_counter is None:
+                g = counter
+            else:
+                d = (counter - last_counter) % 65536
+                if 0 < d < 32768:
+                    g = last_global + d
+                else:   # the counter went back: a restarted plant; place it by time
+                    g = last_global + (1 if lockstep else max(1, round((t - last_t) / CYCLE_NS)))
+            last_counter, last_global, last_t = counter, g, t
+            tl.status_t_ns[g] = t
+            tl.plant[g - 1] = (get(w, f_pmode), get(w, f_pflags))   # it describes interval g - 1
+            tl.plant_frames[g] = pending_plant | {fid}
+            pending_plant = set()
+        elif fid in plant_ids:
+            pending_plant.add(fid)
+        elif fid == cs_id and len(data) == 8:
+            w = int.from_bytes(data, "little")
+            if last_counter is None:
+                continue
+            d = (get(w, f_echo) - last_counter) % 65536
+            g = last_global + (d if d < 32768 else d - 65536)
+            tl.ctrl[g] = (get(w, f_cmode), get(w, f_cflags))
+            tl.ctrl_frames[g] = pending_ctrl | {fid}
+            pending_ctrl = set()
+        elif fid in ctrl_ids:
+            pending_ctrl.add(fid)
+    return tl
+
+
+def ctrl_reacting(state: tuple[int, int]) -> bool:
+    mode, flags = state
+    return mode == CtrlMode.DEGRADED or bool(flags & CTRL_DETECT)
+
+
+def ctrl_safe(state: tuple[int, int]) -> bool:
+    return state[0] == CtrlMode.DEGRADED
+
+
+def ctrl_normal(state: tuple[int, int]) -> bool:
+    """Back in normal running: NORMAL (a held cycle within the hold is normal running's own tolerance)."""
+    return state[0] == CtrlMode.NORMAL
+
+
+def plant_reacting(state: tuple[int, int]) -> bool:
+    mode, flags = state
+    return mode == PlantMode.SAFE or bool(flags & PLANT_DETECT)
+
+
+def plant_safe(state: tuple[int, int]) -> bool:
+    return state[0] == PlantMode.SAFE or bool(state[1] & PlantFlags.COMMAND_TIMEOUT)
+
+
+def plant_normal(state: tuple[int, int]) -> bool:
+    return state[0] in (PlantMode.RUNNING, PlantMode.FINISHED) and not state[1] & PlantFlags.COMMAND_TIMEOUT
+
+
+SIDES = {"controller": ("ctrl", ctrl_reacting, ctrl_safe, ctrl_normal),
+         "plant": ("plant", plant_reacting, plant_safe, plant_normal)}
+
+
+@dataclass
+class SideResult:
+    side: str
+    detect: int | None = None         # cycles, the onset cycle counting as 1
+    safe: int | None = None           # cycles from the start of the first sustained (>= 3 cycle) run of the fault
+    recover: int | None = None        # cycles after the fault cleared until normal for good
+    false_alarms: int = 0             # cycles outside the fault (and its recovery) where the side reacted
+
+
+def _first(states: dict, start: int, stop: int | None, pred) -> int | None:
+    for c in sorted(states):
+        if c >= start and (stop is None or c < stop) and pred(states[c]):
+            return c
+    return None
+
+
+def _recovered_at(states: dict, start: int, normal, stable: int = STABLE_CYCLES) -> int | None:
+    cycles = [c for c in sorted(states) if c >= start]
+    for i, c in enumerate(cycles):
+        window = cycles[i:i + stable]
+        if all(normal(states[k]) for k in window):
+            return c
+    return None
+
+
+def sustained_start(affected: Iterable[int], run: int = 3) -> int | None:
+    """The first cycle of the first run of `run` consecutive affected cycles (the fault outlasts the hold)."""
+    cs = sorted(set(affected))
+    for i in range(len(cs) - run + 1):
+        if cs[i + run - 1] - cs[i] == run - 1:
+            return cs[i]
+    return None
+
+
+def measure_side(tl: Timeline, side: str, onset: int, clear: int, affected: Iterable[int], *,
+                 stable: int = STABLE_CYCLES) -> SideResult:
+    """`stable`: observed cycles in a row that count as back to normal for good."""
+    attr, reacting, safe, normal = SIDES[side]
+    states = getattr(tl, attr)
+    if tl.status_t_ns:   # after the plant's last cycle the controller's deadline timer runs on: not the run
+        last = max(tl.status_t_ns) - 1
+        states = {c: v for c, v in states.items() if c <= last}
+    res = SideResult(side)
+    det = _first(states, onset, None, reacting)
+    res.detect = None if det is None else det - onset + 1
+    s0 = sustained_start(affected)
+    if s0 is not None:
+        c = _first(states, s0, None, safe)
+        res.safe = None if c is None else c - s0 + 1
+    r = _recovered_at(states, clear, normal, stable)
+    res.recover = None if r is None else r - clear
+    end_of_reaction = clear + (res.recover if res.recover is not None else 0)
+    first_seen = _first(states, -10**9, None, normal)   # the service's start-up (INIT, first answers) is no alarm
+    res.false_alarms = sum(1 for c, st in states.items()
+                           if (first_seen is not None and c >= first_seen) and not onset <= c <= end_of_reaction
+                           and reacting(st))
+    return res
+
+
+def lost_frames(tl: Timeline, codec: Codec, *, exclude: tuple[int, int], plant: bool = True, ctrl: bool = True,
+                first: int | None = None, last: int | None = None) -> int:
+    """Contract frames missing per cycle outside `exclude` (inclusive), between the first and last cycle both
+    services were seen answering."""
+    plant_ids = {s.frame_id for s in codec.sent_by("PLANT")}
+    ctrl_ids = {s.frame_id for s in codec.sent_by("CONTROLLER")}
+    if not tl.ctrl or not tl.plant_frames:
+        return 0
+    lo = max(min(tl.ctrl), min(tl.plant_frames)) + 1 if first is None else first
+    hi = min(max(tl.ctrl), max(tl.plant_frames)) - 1 if last is None else last
+    lost = 0
+    for c in range(lo, hi + 1):
+        if exclude[0] <= c <= exclude[1]:
+            continue
+        if plant:
+            lost += len(plant_ids - tl.plant_frames.get(c, set()))
+        if ctrl:
+            lost += len(ctrl_ids - tl.ctrl_frames.get(c, set()))
+    return lost
+
+
+def as_dict(obj) -> dict:
+    return asdict(obj)
