@@ -33,6 +33,7 @@ from hil.contract import load_codec
 from hil.orders import ArgvParser, argv_of, serve_orders
 from hil.proc import stop_on_signals
 from hil.run_files import write_run_files
+from hil.security import SecurityError, add_exposure_arguments, resolve_token, warn_exposed
 from hil.timing import add_realtime_arguments, apply_realtime_arguments
 
 STRATEGIES = ("proposed", "dyn", "mpc", "passive")
@@ -64,6 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file (default: loopback port plan)")
     parser.add_argument("--param-dir", metavar="DIR", type=argtypes.output_dir,
                         help="where calibration save/load may read and write")
+    add_exposure_arguments(parser, what="the Zenoh listen port, with --telemetry")
     add_realtime_arguments(parser)
     add_bus_arguments(parser)
     add_xcp_arguments(parser)  # XCP on CAN (issue 13): on by default, --no-xcp turns it off
@@ -93,6 +95,11 @@ def build_node(args, codec) -> ControllerNode:
 
 
 def run(args) -> int:
+    try:
+        resolve_token(args)  # before anything starts: --expose without a token is refused
+    except SecurityError as exc:
+        print(f"hil controller run: {exc}", file=sys.stderr)
+        return 2
     if args.batch:
         return run_batch(args)
     try:
@@ -107,14 +114,18 @@ def run(args) -> int:
     telemetry = session = None
     if args.telemetry:
         from controller_svc.telemetry import ControllerTelemetry
-        from hil.telemetry.session import open_session
+        from hil.telemetry.session import beyond_loopback, build_config, open_config
 
         try:
-            session = open_session("controller", config_file=args.zenoh_config)
+            cfg = build_config("controller", config_file=args.zenoh_config, expose=args.expose,
+                               extra_connect=args.zenoh_connect)
+            session = open_config(cfg)
         except Exception as exc:  # zenoh raises its own error type for a taken port
             handle.close()
             print(f"hil controller run: cannot open the Zenoh session: {exc}", file=sys.stderr)
             return 2
+        warn_exposed("hil controller run", [f"Zenoh {ep} (user/password authentication with the token)"
+                                            for ep in beyond_loopback(cfg)])
         telemetry = ControllerTelemetry(session, node, param_dir=args.param_dir)
 
     def on_cycle(n):

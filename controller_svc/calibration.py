@@ -117,6 +117,11 @@ class CalibrationServer:
         for s in self._servers:
             s.close()
 
+    @property
+    def unauthorised(self) -> int:
+        """Requests refused for a missing or wrong token (hil.telemetry.rpc), over every op."""
+        return sum(s.unauthorised for s in self._servers)
+
     # --- helpers -----------------------------------------------------------------------------------
     @staticmethod
     def _now() -> int:

@@ -1,10 +1,21 @@
-"""``python -m dashboard``: the HIL web dashboard (viser), bound to 127.0.0.1 by default."""
+"""``python -m dashboard``: the HIL web dashboard (viser), bound to 127.0.0.1 by default.
+
+``--expose ADDR`` (or ``--host ADDR --allow-remote``) binds the web server on ADDR and adds ADDR to the Zenoh
+listen endpoints; either needs the shared token (``HIL_TOKEN`` or ``--token-file``). With a token, a browser sees
+everything but changes nothing (calibration, parameter files, run, recorder and replay control) until it has
+entered the token (dashboard.auth)."""
 
 from __future__ import annotations
 
 import argparse
 import logging
 import sys
+
+
+def _port(text: str) -> int:
+    from hil.argtypes import port
+
+    return port(text)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -16,8 +27,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--host", default="127.0.0.1", help="HTTP bind address (default 127.0.0.1; anything else "
                     "needs --allow-remote)")
-    ap.add_argument("--port", type=int, default=8080, help="HTTP port (default 8080)")
-    ap.add_argument("--allow-remote", action="store_true", help="allow a non-loopback --host or Zenoh endpoint")
+    ap.add_argument("--port", type=_port, default=8080, help="HTTP port (default 8080)")
+    ap.add_argument("--allow-remote", action="store_true", help="allow a non-loopback --host or Zenoh endpoint "
+                    "(needs the token, as --expose does)")
+    from hil.security import add_exposure_arguments
+
+    add_exposure_arguments(ap, what="the web server and the Zenoh listen port")
     ap.add_argument("--zenoh-config", default=None, help="JSON5 Zenoh config file replacing the port plan")
     ap.add_argument("--listen", action="append", default=None, help="Zenoh listen endpoint (repeatable)")
     ap.add_argument("--connect", action="append", default=None, help="Zenoh connect endpoint (repeatable)")
@@ -42,6 +57,20 @@ def main(argv: list[str] | None = None) -> int:
     if not loopback and not args.allow_remote:
         print(f"refusing to bind {args.host}: the dashboard is loopback-only unless --allow-remote", file=sys.stderr)
         return 2
+    from hil.security import SecurityError, resolve_token, warn_exposed
+
+    try:
+        token = resolve_token(args)
+        if args.expose is not None:
+            if not loopback:
+                raise SecurityError(f"--expose {args.expose} and --host {args.host}: give one of them")
+            args.host = args.expose
+        elif not loopback and token is None:
+            raise SecurityError(f"--host {args.host}: binding beyond loopback needs a shared token; set HIL_TOKEN "
+                                "or pass --token-file FILE (nothing was started)")
+    except SecurityError as exc:
+        print(f"dashboard: {exc}", file=sys.stderr)
+        return 2
     from hil.proc import stop_on_signals
 
     stop = stop_on_signals()  # before logging, whose handler keeps the stream it finds
@@ -50,22 +79,31 @@ def main(argv: list[str] | None = None) -> int:
     import viser
 
     from dashboard.app import Dashboard
-    from hil.telemetry.session import SessionConfigError, open_session
+    from hil.telemetry.session import SessionConfigError, beyond_loopback, build_config, open_config
 
     try:
-        session = open_session("dashboard", listen=args.listen, connect=args.connect, config_file=args.zenoh_config,
-                               allow_non_loopback=args.allow_remote)
+        cfg = build_config("dashboard", listen=args.listen, connect=args.connect, config_file=args.zenoh_config,
+                           allow_non_loopback=args.allow_remote, expose=args.expose, extra_connect=args.zenoh_connect)
+        session = open_config(cfg)
     except SessionConfigError as exc:
         print(f"zenoh: {exc}", file=sys.stderr)
         return 2
+    exposed = [f"Zenoh {ep} (user/password authentication with the token)" for ep in beyond_loopback(cfg)]
     fake = None
     if args.fake_stack:
         from hil.telemetry.fake import FakeStack
 
         fake = FakeStack(session, scenario=args.scenario).start()
     server = viser.ViserServer(host=args.host, port=args.port, label="HIL 4WS-4WD", verbose=False)
-    dash = Dashboard(server, session, frame_hz=args.frame_hz, window_s=args.window_s, scenario=args.scenario).start()
-    print(f"dashboard on http://{args.host}:{server.get_port()}/", flush=True)
+    dash = Dashboard(server, session, frame_hz=args.frame_hz, window_s=args.window_s, scenario=args.scenario,
+                     token=token).start()
+    host = f"[{args.host}]" if ":" in args.host else args.host
+    if not loopback or args.expose is not None:
+        exposed.insert(0, f"dashboard http://{host}:{server.get_port()}/ (viewing open to all; changes need the "
+                          "token)")
+    warn_exposed("dashboard", exposed)
+    print(f"dashboard on http://{host}:{server.get_port()}/" + (" (token required for changes)" if token else ""),
+          flush=True)
     try:
         stop.wait(args.duration_s)
     finally:

@@ -54,6 +54,7 @@ import viser.uplot as vu
 import zenoh
 
 from controller_svc.calibration import CalibrationClient, CalibrationError, CalibrationTimeout
+from dashboard.auth import DashboardAuth
 from dashboard.model import (
     COUNTERS,
     MU_MAX,
@@ -105,6 +106,7 @@ log = logging.getLogger(__name__)
 
 COLOURS = {"ok": "#2b8a3e", "warn": "#e67700", "error": "#c92a2a"}
 DEGRADED_FILL = "rgba(201,42,42,0.18)"
+PLOT_HZ = 10.0  # live plot pushes per second at most (a person reads a chart at far less)
 SLOW_PERIOD_S = 0.2  # status, trail, replay, recorder, timing: at most 5 Hz whatever the push rate
 LINE_EM = 1.4
 BANNER_LINES = 3  # findings the status banner shows; its height is fixed for them
@@ -159,8 +161,13 @@ class Dashboard:
         control_timeout_s: float = 3.0,
         run_settle_s: float = 3.0,
         adaptive_rate: bool = True,
+        plot_hz: float = PLOT_HZ,
+        shadows: bool = False,
+        token: str | None = None,
     ) -> None:
+        """``token``: the shared token; with one, only pages that entered it may change anything (dashboard.auth)."""
         self.server = server
+        self.auth = DashboardAuth(server, token)
         self.session = session
         self.frame_hz = frame_hz  # the highest push rate; push_hz follows the pages (adaptive_rate)
         self.adaptive_rate = adaptive_rate
@@ -171,6 +178,10 @@ class Dashboard:
         self._last_slow_s = -math.inf
         self.window_s = window_s
         self.plot_stride = max(1, int(window_s * 100 / plot_points))
+        self.plot_hz = plot_hz  # live plots: at most this often, and only when a new sample came
+        self._plot_next_s = -math.inf
+        self._plot_last_t: float | None = None
+        self.shadows = shadows
         self.model = DashboardModel(window_s=window_s)
         self.vehicle = VehicleParams()
         self.calib = CalibrationClient(session, timeout_s=calib_timeout_s, source="dashboard")
@@ -212,6 +223,9 @@ class Dashboard:
         self.last_calib_error: str | None = None
 
         server.scene.set_up_direction("+z")
+        # Shadow maps render the scene again per light each frame: on software WebGL that alone made the page
+        # fall behind the plant (benchmarks/bench_live_dashboard.py); the car reads as well without them.
+        server.scene.configure_default_lights(enabled=True, cast_shadow=shadows)
         self._build_gui(scenario)
         self._build_scene()
         self._draw_course(get_scenario(scenario).course, scenario)
@@ -347,14 +361,20 @@ class Dashboard:
 
         @self.run_manoeuvre.on_update
         def _(_event) -> None:
+            if _event.client is not None and not self.auth.is_authorised(_event.client.client_id):
+                return  # the guard below puts the manoeuvre back
             s = get_scenario(self.run_manoeuvre.value)
             self.run_speed.value = round(s.entry_speed_mps * 3.6, 1)
             self.run_mu.value = s.mu
 
         @buttons.on_click
         def _(_event) -> None:
+            if not self.auth.allowed(_event, f"run {buttons.value}"):
+                return
             action = buttons.value
             self._submit(lambda: self.send_run(action))
+
+        self.auth.guard(self.run_manoeuvre, self.run_speed, self.run_mu, self.run_strategy)
 
     def _run_outcome_html(self) -> str:
         """How the last run ended, judged from the plant's own state, and the plant's last run event."""
@@ -388,16 +408,20 @@ class Dashboard:
         def _(event) -> None:
             if event.client is None:  # the dashboard itself moved it to the replay's position
                 return
+            if not self.auth.allowed(event, "replay seek"):
+                return
             self.seek_replay(float(self.replay_timeline.value))
 
         @self.replay_buttons.on_click
         def _(_event) -> None:
+            if not self.auth.allowed(_event, f"replay {self.replay_buttons.value}"):
+                return
             action = p.ReplayAction.RESUME if self.replay_buttons.value == "Play" else p.ReplayAction.PAUSE
             self._submit(lambda: self.replay_control(action))
 
         @self.replay_speed.on_update
         def _(event) -> None:
-            if event.client is None:
+            if event.client is None or not self.auth.allowed(event, "replay speed"):
                 return
             speed = float(self.replay_speed.value)
             with self._seek_lock:
@@ -412,11 +436,16 @@ class Dashboard:
         self.rec_comment = gui.add_text("Marker comment", "")
         self.rec_marker = gui.add_button("Marker")
         self.rec_reply = gui.add_html("")
-        self.rec_start.on_click(lambda _e: self._submit(lambda: self.recorder_control(p.RecorderAction.START)))
-        self.rec_stop.on_click(lambda _e: self._submit(lambda: self.recorder_control(p.RecorderAction.STOP)))
+        self.rec_start.on_click(lambda e: self.auth.allowed(e, "Start recording")
+                                and self._submit(lambda: self.recorder_control(p.RecorderAction.START)))
+        self.rec_stop.on_click(lambda e: self.auth.allowed(e, "Stop recording")
+                               and self._submit(lambda: self.recorder_control(p.RecorderAction.STOP)))
+        self.auth.guard(self.rec_comment)
 
         @self.rec_marker.on_click
         def _(_event) -> None:
+            if not self.auth.allowed(_event, "Marker"):
+                return
             comment = str(self.rec_comment.value)
             self._submit(lambda: self.recorder_control(p.RecorderAction.MARKER, comment))
 
@@ -430,12 +459,17 @@ class Dashboard:
             self.calib_path = gui.add_text("Parameter file", "hil-params.json")
             self.calib_save = gui.add_button("Save set")
             self.calib_load = gui.add_button("Load set")
-        self.calib_apply.on_click(lambda _e: self.apply_changes())
-        self.calib_revert.on_click(lambda _e: self._calib_action("revert", lambda: self.calib.revert()))
-        self.calib_to_ref.on_click(
-            lambda _e: self._calib_action("copy working to reference", self.calib.copy_working_to_reference))
-        self.calib_save.on_click(lambda _e: self._calib_action("save", lambda: self.calib.save(self.calib_path.value)))
-        self.calib_load.on_click(lambda _e: self._calib_action("load", lambda: self.calib.load(self.calib_path.value)))
+        ok = self.auth.allowed
+        self.calib_apply.on_click(lambda e: ok(e, "Apply changes") and self.apply_changes())
+        self.calib_revert.on_click(lambda e: ok(e, "Revert all") and self._calib_action("revert",
+                                                                                       lambda: self.calib.revert()))
+        self.calib_to_ref.on_click(lambda e: ok(e, "Copy working to reference") and self._calib_action(
+            "copy working to reference", self.calib.copy_working_to_reference))
+        self.calib_save.on_click(lambda e: ok(e, "Save set") and self._calib_action(
+            "save", lambda: self.calib.save(self.calib_path.value)))
+        self.calib_load.on_click(lambda e: ok(e, "Load set") and self._calib_action(
+            "load", lambda: self.calib.load(self.calib_path.value)))
+        self.auth.guard(self.calib_path)
         with gui.add_folder("Parameter table"):
             self.calib_search = gui.add_text("Search parameters", "", hint="name, readable name or symbol")
             self.calib_diff = gui.add_checkbox("Only changed vs reference (diff)", False)
@@ -469,6 +503,7 @@ class Dashboard:
                               f"{fmt_param(info.default, info.unit, info.type)}: {info.description}"
                               + (f" (read-only: {fixed})" if fixed else "")))
                 self.params[info.name] = ParamRow(info=info, handle=handle)
+                self.auth.guard(handle)
 
     @staticmethod
     def _label(info: p.ParamInfo, working: float | int, reference: float | int) -> str:
@@ -616,6 +651,14 @@ class Dashboard:
                 t, data = self.model.window_at(float(self.plot_scrub.value), self.window_s, int(points))
             mode = "paused" if paused else "whole"
         else:
+            # Seven charts of a few hundred points, redrawn on every push, cost a software-rendered page more than
+            # the scene: live plots go at plot_hz, and not at all while no new sample came (a stopped loop).
+            now_s = time.monotonic()
+            newest = self.model.newest_t()
+            if now_s < self._plot_next_s or newest == self._plot_last_t:
+                return
+            self._plot_next_s = now_s + 1.0 / self.plot_hz
+            self._plot_last_t = newest
             t, data = self.model.window(self.plot_stride)
             mode = "live"
         if len(t) < 2:

@@ -275,6 +275,11 @@ class DashboardModel:
     def window(self, stride: int) -> tuple[np.ndarray, np.ndarray]:
         return self.buffer.ordered(stride)
 
+    def newest_t(self) -> tuple[int, float] | None:
+        """(rows held, time of the newest row): changes whenever the rolling window does."""
+        b = self.buffer
+        return None if b.n == 0 else (b.n, float(b.t[(b._i - 1) % b.capacity]))
+
     def history_span(self) -> tuple[float, float] | None:
         """(first, last) plant time [s] of the run's history, None before any row."""
         h = self.history

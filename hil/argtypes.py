@@ -5,7 +5,7 @@ computed.
 `number(...)` makes a type for a bounded int or float (NaN and infinities are never numbers here);
 `port`, `seconds`, `kmh`, `percent` are the common ones; `output_path` and `output_dir` check at parse time that
 the path can be written (by trying, since root passes every permission check), `channel_name` keeps bus channel
-names from walking the file system.
+names from walking the file system; `scheduler_address` checks a Dask scheduler's tcp://HOST:PORT.
 """
 
 from __future__ import annotations
@@ -114,3 +114,42 @@ def input_file(text: str) -> str:
     if not os.access(p, os.R_OK):
         raise argparse.ArgumentTypeError(f"{text}: not readable")
     return text
+
+
+def input_dir(text: str) -> str:
+    """A directory to be read: it exists and is a directory."""
+    p = Path(text).expanduser()
+    if not p.exists():
+        raise argparse.ArgumentTypeError(f"{text}: no such directory")
+    if not p.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: not a directory")
+    return text
+
+
+def scheduler_address(text: str) -> str:
+    """A Dask scheduler: ``tcp://HOST:PORT`` (or ``HOST:PORT``), HOST an IPv4 address, a bracketed IPv6 address
+    or a host name; returns the ``tcp://`` form. Only the address is checked here; reaching it is the command's
+    job, with a time limit."""
+    import ipaddress
+
+    want = "want tcp://HOST:PORT, e.g. tcp://127.0.0.1:8786"
+    scheme, sep, rest = text.strip().rpartition("://")
+    if sep and scheme != "tcp":
+        raise argparse.ArgumentTypeError(f"{text!r}: only tcp:// scheduler addresses are supported ({want})")
+    host, colon, port_text = rest.rpartition(":")
+    if not colon or not host or "/" in rest:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a scheduler address ({want})")
+    if host.startswith("["):
+        if not host.endswith("]"):
+            raise argparse.ArgumentTypeError(f"{text!r}: an IPv6 host is written [ADDR] ({want})")
+        try:
+            ipaddress.IPv6Address(host[1:-1])
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: {host} is not an IPv6 address") from None
+    elif not all(c.isalnum() or c in "-." for c in host) or len(host) > 253 or host.startswith(("-", ".")):
+        raise argparse.ArgumentTypeError(f"{text!r}: {host!r} is not a host name or IP address ({want})")
+    try:
+        p = port(port_text)
+    except argparse.ArgumentTypeError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: port {exc}") from None
+    return f"tcp://{host}:{p}"

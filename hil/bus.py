@@ -36,6 +36,7 @@ class BusConfig:
     hub_host: str = DEFAULT_HOST
     hub_port: int = DEFAULT_PORT
     autostart_hub: bool = True
+    allow_remote_hub: bool = False  # connect to a hub beyond loopback (python-can-remote has no authentication)
     bitrate_bps: int = 500_000
     receive_spin_us: int = 0      # local bus: poll this long before blocking in a receive (lockstep)
 
@@ -137,9 +138,15 @@ def _open_socketcan(config: BusConfig) -> can.BusABC:
     return can.Bus(interface="socketcan", channel=config.channel)
 
 
+def _remote_hub_refused(host: str) -> BusError:
+    return BusError(f"hub host {host!r} is not a loopback address; pass --hub-remote to use a hub on another "
+                    "machine on purpose (python-can-remote has no authentication: whoever reaches its port shares "
+                    "the bus)")
+
+
 def _open_hub(config: BusConfig) -> can.BusABC:
-    if not is_loopback(config.hub_host):
-        raise BusError(f"hub host {config.hub_host!r} is not a loopback address")
+    if not is_loopback(config.hub_host) and not config.allow_remote_hub:
+        raise _remote_hub_refused(config.hub_host)
     try:
         return can.Bus(interface="remote", channel=hub_url(config.hub_host, config.hub_port))
     except (OSError, can.CanError) as exc:
@@ -196,7 +203,10 @@ def ensure_broker(config: BusConfig) -> BrokerProcess | None:
         return None
     if backend == "hub" and not hub_reachable(config.hub_host, config.hub_port):
         if not is_loopback(config.hub_host):
-            raise BusError(f"hub host {config.hub_host!r} is not a loopback address")
+            if not config.allow_remote_hub:
+                raise _remote_hub_refused(config.hub_host)
+            raise BusError(f"no CAN hub answers at {config.hub_host}:{config.hub_port}; a hub beyond loopback is "
+                           "never started here: start it there (`hil bus up --host ADDR --allow-remote`)")
         return HubProcess(config.hub_host, config.hub_port)
     if backend == "local" and not localbus.broker_reachable(config.channel):
         try:
@@ -239,6 +249,9 @@ def add_bus_arguments(parser) -> None:
     parser.add_argument("--hub-host", default=DEFAULT_HOST, help=f"hub address (default {DEFAULT_HOST})")
     parser.add_argument("--hub-port", type=argtypes.port, default=DEFAULT_PORT,
                         help=f"hub port (default {DEFAULT_PORT})")
+    parser.add_argument("--hub-remote", action="store_true",
+                        help="allow a --hub-host beyond loopback (a hub on another machine; python-can-remote has "
+                             "no authentication)")
     parser.add_argument("--no-autostart-hub", action="store_true",
                         help="fail instead of starting a hub or local broker when none answers")
     parser.add_argument("--receive-spin-us", type=argtypes.number(int, lo=0, hi=10_000, unit="us"), default=0,
@@ -251,9 +264,11 @@ def bus_argv(config: BusConfig, backend: str) -> list[str]:
     """The bus options that make a child service join `config`'s bus (resolved to `backend`) without starting
     a broker of its own: the inverse of `bus_config_from_args`."""
     return ["--bus", backend, "--channel", config.channel, "--hub-host", config.hub_host,
-            "--hub-port", str(config.hub_port), "--no-autostart-hub", "--receive-spin-us", str(config.receive_spin_us)]
+            "--hub-port", str(config.hub_port), "--no-autostart-hub", "--receive-spin-us", str(config.receive_spin_us),
+            *(["--hub-remote"] if config.allow_remote_hub else [])]
 
 
 def bus_config_from_args(args) -> BusConfig:
     return BusConfig(backend=args.bus, channel=args.channel, hub_host=args.hub_host, hub_port=args.hub_port,
-                     autostart_hub=not args.no_autostart_hub, receive_spin_us=args.receive_spin_us)
+                     autostart_hub=not args.no_autostart_hub, receive_spin_us=args.receive_spin_us,
+                     allow_remote_hub=getattr(args, "hub_remote", False))

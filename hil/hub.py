@@ -102,6 +102,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"hil bus up: a hub already answers on {hub_url(args.host, args.port)}", file=sys.stderr)
         return 1
     _realtime()
+    if not is_loopback(args.host) and args.allow_remote:
+        from hil.security import warn_exposed
+
+        warn_exposed("hil bus up", [f"CAN hub {hub_url(args.host, args.port)} (python-can-remote: NO "
+                                    "authentication, whoever reaches this port shares the bus)"])
     try:
         serve(args.host, args.port, allow_remote=args.allow_remote)
     except ValueError as exc:

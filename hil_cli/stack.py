@@ -6,6 +6,12 @@ otherwise), the dashboard. The URL is printed once everything is up. Ctrl-C, SIG
 terminal) stops the processes this command started, by PID, newest first, and waits for each. Should this
 command itself die (SIGKILL), every process it started follows within seconds: each holds a lifeline pipe
 to it (hil.proc). A closed stdout loses the output, nothing else.
+
+Everything listens on loopback only, unless ``--expose ADDR``: the dashboard then binds ADDR and every service's
+Zenoh port listens on ADDR as well; it needs the shared token (``HIL_TOKEN`` or ``--token-file``, checked before
+anything starts, exit 2 without), which the children inherit through the environment, and each exposed socket is
+named in a warning line. The CAN hub has no authentication, so ``--expose`` leaves it on loopback unless
+``--expose-hub`` says otherwise (hil.security).
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from hil import argtypes as at
 from hil import proc
 from hil.bus import BusError, add_bus_arguments, bus_argv, bus_config_from_args, open_bus, resolve_backend
 from hil.hub import hub_reachable, is_loopback
+from hil.security import SecurityError, add_exposure_arguments, is_wildcard, resolve_token
 
 
 @dataclass
@@ -44,7 +51,8 @@ def add_arguments(parser) -> None:
                         help="control strategy (default proposed)")
     parser.add_argument("--no-autostart", action="store_true", help="wait for Start on the dashboard")
     parser.add_argument("--once", action="store_true", help="do not repeat the run when it finishes")
-    parser.add_argument("--port", type=at.port, default=8080, help="dashboard HTTP port on 127.0.0.1 (default 8080)")
+    parser.add_argument("--port", type=at.port, default=8080, help="dashboard HTTP port on 127.0.0.1, or on ADDR "
+                        "with --expose (default 8080)")
     parser.add_argument("--no-dashboard", action="store_true", help="run without the web dashboard")
     parser.add_argument("--dashboard-hz", type=at.number(float, lo=1, hi=60, unit="Hz"), default=25.0, metavar="HZ",
                         help="dashboard GUI push rate, 1..60 (default 25)")
@@ -56,7 +64,19 @@ def add_arguments(parser) -> None:
                              "reads them)")
     parser.add_argument("--no-rt", action="store_true", help="run the services without SCHED_FIFO, mlockall and the "
                         "gc freeze")
+    add_exposure_arguments(parser, what="the dashboard and every Zenoh port; the CAN hub only with --expose-hub")
+    parser.add_argument("--expose-hub", action="store_true",
+                        help="with --expose and --bus hub: the CAN hub listens on ADDR too (python-can-remote has NO "
+                             "authentication: whoever reaches its port shares the bus)")
     add_bus_arguments(parser)
+
+
+def _exposure_argv(args) -> list[str]:
+    """The options that make a child listen where this command was told to, and connect where it was told."""
+    out = ["--expose", args.expose] if args.expose else []
+    for ep in args.zenoh_connect:
+        out += ["--zenoh-connect", ep]
+    return out
 
 
 def _pump(child: Child, echo) -> None:
@@ -115,7 +135,25 @@ def _contract_traffic(bus, listen_s: float = 0.3) -> str | None:
 
 def run(args) -> int:
     console = proc.Console()
-    config = bus_config_from_args(args)
+    try:  # before anything starts: --expose without a token, or --expose-hub without a hub, is refused
+        resolve_token(args)
+        if args.expose_hub and not args.expose:
+            raise SecurityError("--expose-hub needs --expose ADDR")
+        config = bus_config_from_args(args)
+        if args.expose_hub and resolve_backend(config) != "hub":
+            raise SecurityError(f"--expose-hub: the bus is {resolve_backend(config)}, not the hub (the local bus is "
+                                "a Unix socket and listens on no network); add --bus hub")
+    except (SecurityError, ValueError) as exc:
+        console.err(f"hil up: {exc}")
+        return 2
+    hub_listen = config.hub_host
+    if args.expose_hub:
+        # The hub listens on ADDR; this command and its children reach it there (on loopback for a wildcard).
+        import dataclasses
+
+        hub_listen = args.expose
+        config = dataclasses.replace(config, hub_host="127.0.0.1" if is_wildcard(args.expose) else args.expose,
+                                     allow_remote_hub=True)
     if args.record:
         try:  # before anything starts: a directory we cannot write is the user's to fix first
             os.makedirs(args.record, exist_ok=True)
@@ -131,7 +169,7 @@ def run(args) -> int:
 
     def echo(child: Child, line: str) -> None:
         if verbose or "Traceback" in line or "Error" in line or line.startswith("dashboard on") \
-                or line.startswith("hil record:"):
+                or line.startswith("hil record:") or "listening beyond loopback" in line:
             console.say(f"[{child.name}] {line}")
 
     def spawn(name: str, argv: list[str], into: list[Child] = children) -> Child:
@@ -150,10 +188,11 @@ def run(args) -> int:
             if (resolve_backend(config) == "hub" and config.autostart_hub
                     and not hub_reachable(config.hub_host, config.hub_port)):
                 # Started here rather than by open_bus, so that it holds a lifeline to this process as well.
-                if not is_loopback(config.hub_host):
-                    raise BusError(f"hub host {config.hub_host!r} is not a loopback address")
-                started = spawn("hub", ["hil.hub", "--host", config.hub_host, "--port", str(config.hub_port)],
-                                into=hub)
+                if not is_loopback(hub_listen) and not args.expose_hub:
+                    raise BusError(f"hub host {config.hub_host!r} is not a loopback address (to expose the hub: "
+                                   "--expose ADDR --expose-hub)")
+                started = spawn("hub", ["hil.hub", "--host", hub_listen, "--port", str(config.hub_port),
+                                        *(["--allow-remote"] if args.expose_hub else [])], into=hub)
                 deadline = time.monotonic() + 10
                 while not hub_reachable(config.hub_host, config.hub_port):
                     if started.proc.poll() is not None or time.monotonic() > deadline:
@@ -171,6 +210,7 @@ def run(args) -> int:
             code = 2
             return code
         bus_args = bus_argv(config, handle.backend)
+        expose_args = _exposure_argv(args)
         rt_args = (["--timing-out", args.timing_out] if args.timing_out else []) + (["--no-rt"] if args.no_rt
                                                                                      else [])
         where = (f"hub ws://{config.hub_host}:{config.hub_port}/" if handle.backend == "hub"
@@ -181,17 +221,17 @@ def run(args) -> int:
             # First, so the recording holds the controller's start (replay --to controller is then exact).
             recorder = spawn("recorder", ["hil_cli", "record", "--out", args.record, "--manoeuvre",
                                           args.manoeuvre, "--strategy", args.strategy, "--speed", str(args.speed),
-                                          "--mu", str(args.mu), *bus_args])
+                                          "--mu", str(args.mu), *expose_args, *bus_args])
             if not _wait_for(recorder, "READY", 30, stop):
                 raise RuntimeError("the recorder did not start:\n" + "\n".join(recorder.lines[-20:]))
             ready = next(line for line in recorder.lines if line.startswith("READY"))
             console.say(f"hil up: recording to {ready.removeprefix('READY').strip()}")
         ctrl = spawn("controller", ["controller_svc", "--strategy", args.strategy, "--telemetry",
-                                    *rt_args, *bus_args])
+                                    *rt_args, *expose_args, *bus_args])
         if not _wait_for(ctrl, "READY", 30, stop):
             raise RuntimeError("the controller did not start:\n" + "\n".join(ctrl.lines[-20:]))
         plant_argv = ["hil_cli", "plant", "serve", "--manoeuvre", args.manoeuvre, "--speed", str(args.speed),
-                      "--mu", str(args.mu), *rt_args, *bus_args]
+                      "--mu", str(args.mu), *rt_args, *expose_args, *bus_args]
         if not args.no_autostart:
             plant_argv.append("--autostart")
         if args.once:
@@ -202,10 +242,11 @@ def run(args) -> int:
         url = None
         if not args.no_dashboard:
             dash = spawn("dashboard", ["dashboard", "--port", str(args.port), "--scenario", args.manoeuvre,
-                                       "--frame-hz", str(args.dashboard_hz)])
+                                       "--frame-hz", str(args.dashboard_hz), *expose_args])
             if not _wait_for(dash, "dashboard on", 60, stop):
                 raise RuntimeError("the dashboard did not start:\n" + "\n".join(dash.lines[-20:]))
-            url = f"http://127.0.0.1:{args.port}/"
+            host = args.expose or "127.0.0.1"
+            url = f"http://{f'[{host}]' if ':' in host else host}:{args.port}/"
         console.say(f"hil up: controller pid {ctrl.proc.pid}, plant pid {plant.proc.pid}"
                     + (f", dashboard {url}" if url else ""))
         console.say(f"hil up: {args.manoeuvre} at {args.speed:g} km/h, mu {args.mu:g}, {args.strategy}"

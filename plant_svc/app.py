@@ -54,8 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --lockstep: stay up and run the manoeuvres ordered as JSON lines on stdin "
                              "(see module doc)")
     parser.add_argument("--cycles", type=argtypes.count, metavar="N", help="stop after this many cycles")
-    parser.add_argument("--command-timeout", type=argtypes.number(int, lo=1, hi=1000), default=3, metavar="CYCLES",
-                        help="hold the last command this many cycles, then go safe (default 3)")
+    parser.add_argument("--command-timeout", type=argtypes.number(int, lo=1, hi=1000), default=2, metavar="CYCLES",
+                        help="hold the last command this many cycles, then go safe (default 2)")
     parser.add_argument("--mute", metavar="START:COUNT",
                         help="send no sensor frames for COUNT cycles from cycle START (fault injection)")
     parser.add_argument("--out", metavar="DIR", type=argtypes.output_dir,
@@ -127,7 +127,7 @@ def run_batch(args) -> int:
     order_parser = ArgvParser("run")
     add_run_arguments(order_parser)
     order_parser.add_argument("--out")
-    order_parser.add_argument("--command-timeout", type=int, default=3)
+    order_parser.add_argument("--command-timeout", type=int, default=2)
     try:
         handle = open_bus(bus_config_from_args(args))
     except (BusError, ValueError) as exc:
@@ -168,14 +168,24 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--autostart", action="store_true", help="start the first run at once")
     parser.add_argument("--no-loop", action="store_true", help="do not restart a finished run after 2 s")
     parser.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file (default: loopback port plan)")
+    from hil.security import add_exposure_arguments
+
+    add_exposure_arguments(parser, what="the Zenoh listen port")
     add_realtime_arguments(parser)
     add_bus_arguments(parser)
 
 
 def serve(args) -> int:
     """Real time until stopped, with telemetry and run control over Zenoh."""
-    from hil.telemetry.session import SessionConfigError, open_session
+    from hil.security import SecurityError, resolve_token, warn_exposed
+    from hil.telemetry.session import SessionConfigError, beyond_loopback, build_config, open_config
     from plant_svc.telemetry import PlantTelemetry, RunSettings
+
+    try:
+        resolve_token(args)  # before anything starts: --expose without a token is refused
+    except SecurityError as exc:
+        print(f"hil plant serve: {exc}", file=sys.stderr)
+        return 2
 
     settings = RunSettings(manoeuvre=args.manoeuvre, speed_mps=args.speed / 3.6, mu=args.mu, seed=args.seed,
                            noise=not args.no_noise, loop=not args.no_loop)
@@ -190,11 +200,15 @@ def serve(args) -> int:
         print(f"hil plant serve: {exc}", file=sys.stderr)
         return 2
     try:
-        session = open_session("plant", config_file=args.zenoh_config)
+        cfg = build_config("plant", config_file=args.zenoh_config, expose=args.expose,
+                           extra_connect=args.zenoh_connect)
+        session = open_config(cfg)
     except (SessionConfigError, Exception) as exc:  # zenoh raises its own error type for a taken port
         handle.close()
         print(f"hil plant serve: cannot open the Zenoh session: {exc}", file=sys.stderr)
         return 2
+    warn_exposed("hil plant serve", [f"Zenoh {ep} (user/password authentication with the token)"
+                                     for ep in beyond_loopback(cfg)])
     stop = stop_on_signals()
     telemetry = PlantTelemetry(session, node, settings)
     try:

@@ -107,6 +107,19 @@ def test_every_output_option_refuses_an_unwritable_path(path, parser, capsys):
     (["run", "--mu-bias", "5"], "5 is not in [-1.2, 1.2]"),
     (["bus", "dump", "--channel", "../../x/y"], "must be absolute and without '..'"),
     (["bus", "dump", "--channel", "a b"], "a channel is a name"),
+    # Issue 14, item 5: the exposure flags.
+    (["up", "--expose", "nonsense"], "'nonsense' is not an IP address"),
+    (["up", "--expose", "10.0.0.300"], "is not an IP address"),
+    (["up", "--zenoh-connect", "10.0.0.5:7447"], "expected '<proto>/<host>:<port>'"),
+    (["up", "--token-file", "/proc/hil-no-such-token"], "no such file"),
+    (["controller", "run", "--expose", "host.example"], "is not an IP address"),
+    (["plant", "serve", "--zenoh-connect", "tcp/:7447"], "expected '<proto>/<host>:<port>'"),
+    (["record", "--expose", "::1::"], "is not an IP address"),
+    # Issue 16: tuning and the tuned report.
+    (["tune", "mpc", "--param", "nosuch.param"], "unknown parameter 'nosuch.param'"),
+    (["tune", "mpc", "--method", "annealing"], "invalid choice: 'annealing'"),
+    (["report", "paper", "--tuned", "/proc/hil-no-such-dir"], "no such directory"),
+    (["report", "paper", "--seeds", "0"], "0 is not in [1, 100]"),
 ])
 def test_the_reported_refusals(argv, message, capsys):
     assert message in _parse_fails(argv, capsys)

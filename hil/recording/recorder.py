@@ -56,15 +56,20 @@ _BATCH_ITEMS = 2000  # items written per writer pass at most, so flush and statu
 _TELEMETRY_FIFO = 20_000
 
 
-def open_recorder_session(config_file: str | None = None) -> zenoh.Session:
+def open_recorder_session(config_file: str | None = None, *, expose: str | None = None,
+                          extra_connect=()) -> zenoh.Session:
     """The recorder's Zenoh session: the project's (hil.telemetry.session.build_config) with timestamping on, so
     Zenoh stamps every sample with its receive time (HLC, wall clock) on its own receive thread. The recorder
     then reads its telemetry from FIFO channels once per writer pass, without a Python callback per sample."""
-    from hil.telemetry.session import build_config
+    from hil.security import warn_exposed
+    from hil.telemetry.session import beyond_loopback, build_config, open_config
 
-    cfg = build_config("recorder", config_file=config_file)
+    cfg = build_config("recorder", config_file=config_file, expose=expose, extra_connect=extra_connect)
     cfg.insert_json5("timestamping/enabled", "true")
-    return zenoh.open(cfg)
+    session = open_config(cfg)
+    warn_exposed("hil record", [f"Zenoh {ep} (user/password authentication with the token)"
+                                for ep in beyond_loopback(cfg)])
+    return session
 
 
 def _receive_time(item) -> int:
@@ -568,6 +573,9 @@ def add_arguments(parser) -> None:
                         help="close the chunk and flush at least this often (default 0.5; at most 1)")
     parser.add_argument("--no-telemetry", action="store_true", help="record the bus only (no Zenoh session)")
     parser.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file (default: loopback port plan)")
+    from hil.security import add_exposure_arguments
+
+    add_exposure_arguments(parser, what="the Zenoh listen port")
     for name, help_ in (("manoeuvre", "manoeuvre"), ("strategy", "strategy"), ("speed", "speed in km/h"),
                         ("mu", "road adhesion")):
         parser.add_argument(f"--{name}", default="", help=f"session context for the metadata: {help_}")
@@ -578,7 +586,13 @@ def run(args) -> int:
     """`hil record`: prints ``READY <file>`` (or ``READY paused``) once it records, a summary line at the end."""
     from hil.bus import BusError, bus_config_from_args, open_bus
     from hil.proc import stop_on_signals  # SIGHUP too, and a closed stdout is no error
+    from hil.security import SecurityError, resolve_token
 
+    try:
+        resolve_token(args)  # before anything starts: --expose without a token is refused
+    except SecurityError as exc:
+        print(f"hil record: {exc}", file=sys.stderr)
+        return 2
     try:
         options = WriterOptions(
             directory=Path(args.out), prefix=args.prefix, compression=args.compression,
@@ -599,7 +613,8 @@ def run(args) -> int:
     session = None
     if not args.no_telemetry:
         try:
-            session = open_recorder_session(args.zenoh_config)
+            session = open_recorder_session(args.zenoh_config, expose=args.expose,
+                                            extra_connect=args.zenoh_connect)
         except Exception as exc:  # zenoh raises its own error type for a taken port
             handle.close()
             print(f"hil record: cannot open the Zenoh session: {exc}", file=sys.stderr)

@@ -9,6 +9,12 @@ malformed request is answered with an error too, never silently ignored.
 ``call(session, topic, request, timeout_s)`` sends one query with ``CongestionControl.BLOCK`` and
 returns the decoded reply, or raises ``RemoteError`` (the server refused: its message) or
 ``RequestTimeout`` (no server answered).
+
+The token (hil.security): a server given one (by default ``HIL_TOKEN``, read when it is created) refuses every
+request whose attachment does not carry it, answering "unauthorised" and counting it in ``unauthorised``; a
+caller with a token (by default ``HIL_TOKEN``) sends it as the query's attachment. Zenoh's own user/password
+authentication (hil.telemetry.session) already keeps peers without the token off the links; this check keeps a
+request that reached the session some other way (a tool given the wrong token, a bridge) from acting.
 """
 
 from __future__ import annotations
@@ -23,10 +29,25 @@ from collections.abc import Callable
 import msgspec
 import zenoh
 
+from hil import security
 from hil.telemetry import payloads as p
 from hil.telemetry.topics import Kind, Topic
 
 log = logging.getLogger(__name__)
+
+
+class _FromEnv:
+    def __repr__(self) -> str:
+        return f"${security.TOKEN_ENV}"
+
+
+FROM_ENV = _FromEnv()
+
+
+def _token(token: object) -> str | None:
+    if token is FROM_ENV:
+        return security.env_token()
+    return security.check_token(str(token), "token") if token else None
 
 
 class RequestRefused(Exception):
@@ -52,15 +73,18 @@ class Server:
         *,
         key: str | None = None,
         capacity: int = 256,
+        token: object = FROM_ENV,
     ) -> None:
         if topic.kind is not Kind.QUERY:
             raise ValueError(f"{topic.name} is not a query topic")
         self.topic = topic
         self.key = key or topic.key
         self._handler = handler
+        self._token = _token(token)
         self._queue: queue.Queue = queue.Queue(maxsize=capacity)
         self.handled = 0
         self.refused = 0
+        self.unauthorised = 0  # requests refused for a missing or wrong token (also counted in ``refused``)
         self._thread = threading.Thread(target=self._run, name=f"rpc-{topic.name}", daemon=True)
         self._thread.start()
         self._qbl = session.declare_queryable(self.key, self._on_query)
@@ -86,6 +110,17 @@ class Server:
 
     def _serve(self, query: zenoh.Query) -> None:
         op = self.topic.name
+        if self._token is not None:
+            att = query.attachment
+            if not security.tokens_equal(att.to_bytes() if att is not None else None, self._token):
+                self.refused += 1
+                self.unauthorised += 1
+                log.warning("rpc %s: request without the right token refused (%d so far)", op, self.unauthorised)
+                query.reply_err(p.encode(p.CalibError(
+                    timestamp_ns=time.monotonic_ns(), op=op,
+                    error=f"unauthorised: {self.key} needs the shared token (set {security.TOKEN_ENV} or pass "
+                          "--token-file FILE)")))
+                return
         try:
             raw = query.payload.to_bytes() if query.payload is not None else b""
             if not raw:
@@ -115,17 +150,20 @@ class Server:
 
 
 def call(
-    session: zenoh.Session, topic: Topic, request: msgspec.Struct, *, timeout_s: float = 2.0, key: str | None = None
+    session: zenoh.Session, topic: Topic, request: msgspec.Struct, *, timeout_s: float = 2.0, key: str | None = None,
+    token: object = FROM_ENV,
 ) -> msgspec.Struct:
-    """One request, one reply (the first if several servers answer)."""
+    """One request, one reply (the first if several servers answer). ``token`` goes along as the attachment."""
     if topic.kind is not Kind.QUERY:
         raise ValueError(f"{topic.name} is not a query topic")
     if not isinstance(request, topic.payload):
         raise TypeError(f"{topic.name} takes {topic.payload.__name__}, got {type(request).__name__}")
     key = key or topic.key
+    secret = _token(token)
+    extra = {"attachment": secret.encode()} if secret is not None else {}
     replies = session.get(key, payload=p.encode(request), timeout=timeout_s,
                           congestion_control=zenoh.CongestionControl.BLOCK, priority=topic.priority,
-                          target=zenoh.QueryTarget.ALL)
+                          target=zenoh.QueryTarget.ALL, **extra)
     for reply in replies:
         if reply.ok is not None:
             return p.decode(reply.ok.payload.to_bytes(), topic.reply, topic=key)

@@ -53,8 +53,12 @@ def test_non_loopback_endpoints_are_refused(ep):
         S.build_config("plant", listen=[ep], connect=[])
     with pytest.raises(S.SessionConfigError, match="not loopback"):
         S.build_config("plant", listen=[], connect=[ep])
-    cfg = S.build_config("plant", listen=[ep], connect=[], allow_non_loopback=True)
+    # Beyond loopback on purpose still needs the shared token to listen there (issue 14, item 5).
+    with pytest.raises(S.SessionConfigError, match="needs a shared token"):
+        S.build_config("plant", listen=[ep], connect=[], allow_non_loopback=True, token=None)
+    cfg = S.build_config("plant", listen=[ep], connect=[], allow_non_loopback=True, token="0123456789abcdef")
     assert S.config_value(cfg, "listen/endpoints") == [ep]
+    assert S.config_value(cfg, "transport/auth/usrpwd/user") == "hil"
 
 
 @pytest.mark.parametrize("ep", ["tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:7447", "tcp/127.0.0.2:1"])
