@@ -16,6 +16,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import sys
 import tempfile
 import time
@@ -91,7 +92,10 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="soak-"))
     session = None
     try:
-        stack = procs.spawn("stack", [sys.executable, "-m", "hil_cli", "up", "--no-dashboard", "--bus", args.bus,
+        with socket.socket() as probe:  # the dashboard soaks too, on a free loopback port
+            probe.bind(("127.0.0.1", 0))
+            port = probe.getsockname()[1]
+        stack = procs.spawn("stack", [sys.executable, "-m", "hil_cli", "up", "--port", str(port), "--bus", args.bus,
                                       "--channel", f"soak-{os.getpid()}"],
                             env=dict(os.environ, HIL_UP_VERBOSE="1"))
         if not stack.wait_line("Ctrl-C stops", 120):

@@ -1,11 +1,12 @@
-"""The README's screenshots from a live `hil up` on its defaults: docs/dashboard.png (the Plots tab during a run) and
-docs/dashboard_timing.png (the Timing tab). Headless Debian Chromium; everything runs in a private network
-namespace (it re-executes itself under `unshare -n`).
+"""The README's screenshots from a live `hil up` on its defaults: docs/dashboard.png (the Plots tab during a run),
+docs/dashboard_calibration.png (the Calibration tab's parameter table after λ was changed from the panel, the loop
+still healthy) and docs/dashboard_timing.png (the Timing tab). Headless Debian Chromium; everything runs in a private
+network namespace (it re-executes itself under `unshare -n`).
 
 It waits for state, not time: the page must show live telemetry, the status must read "all nominal" and the run
-must be past the lane change (progress >= 55 %) and the page must have drawn 15 frames before the first
-picture; the Timing tab must show histograms
-with counts before the second. If the loop is not healthy within `--timeout`, it writes nothing and says why.
+must be past the lane change (progress >= 55 %) and the page must have drawn 15 frames before the first picture; the
+calibration picture waits for the changed row's marker and a healthy status; the Timing tab must show histograms
+with counts before the third. If the loop is not healthy within `--timeout`, it writes nothing and says why.
 
     .venv/bin/python scripts/make_screenshots.py [--out docs] [--timeout 120]
 """
@@ -27,6 +28,7 @@ sys.path.insert(0, str(ROOT))
 from hil_cli.bench import CHROMIUM, CHROMIUM_FLAGS, NETNS_ENV, Processes, browser_missing, free_port  # noqa: E402
 
 PROGRESS = re.compile(r"progress (\d+) %")
+LAMBDA = "smc.reaching_gain_lambda_1ps"  # the parameter the calibration picture changes (10 -> 12.5 1/s)
 
 
 def main() -> int:
@@ -76,6 +78,17 @@ def main() -> int:
                 print(f"no healthy running loop within {args.timeout:g} s; the status said:\n{seen}", file=sys.stderr)
                 return 1
             page.screenshot(path=str(out / "dashboard.png"))
+            page.get_by_role("tab", name="Calibration").click()
+            page.locator("#hil-param-table").wait_for(state="visible", timeout=60_000)
+            page.get_by_text("smc", exact=True).click()
+            field = page.locator("label", has_text="λ reaching gain").locator("xpath=following::input[1]")
+            field.fill("12.5")
+            field.press("Enter")
+            page.get_by_role("button", name="Apply changes").click()
+            page.locator(f"#hil-param-table tr[data-name='{LAMBDA}'][data-changed='true']").wait_for(
+                state="visible", timeout=60_000)
+            page.wait_for_function("document.querySelector('#hil-status').dataset.level === 'ok'", timeout=60_000)
+            page.screenshot(path=str(out / "dashboard_calibration.png"))
             page.get_by_role("tab", name="Timing").click()
             page.wait_for_function("document.querySelectorAll('#hil-timing td[data-total]').length > 0 && "
                                    "[...document.querySelectorAll('#hil-timing td[data-total]')]"
@@ -83,7 +96,8 @@ def main() -> int:
             page.locator(".uplot canvas >> visible=true").first.wait_for(timeout=60_000)
             page.screenshot(path=str(out / "dashboard_timing.png"))
             ctx.close()
-        print(f"wrote {out / 'dashboard.png'} and {out / 'dashboard_timing.png'}; status at the first: "
+        print(f"wrote {out / 'dashboard.png'}, {out / 'dashboard_calibration.png'} and {out / 'dashboard_timing.png'}; "
+              "status at the first: "
               f"{' · '.join(seen.splitlines())}")
         return 0
     finally:
