@@ -13,7 +13,14 @@ Targets: in-process ≥ 20× real time, service pair (persistent, local bus) ≥
 ratio to the reference. With --profile, one persistent-pair run is repeated with both processes under cProfile
 and the top functions by own time are printed.
 
+Executors (issue 16), also in the same run: runs per second of a batch of --batch-runs distinct in-process runs
+(the same manoeuvre, seeds 0..N-1, no cache) on the local spawn pool and on an embedded Dask LocalCluster
+(`--dask local`), both with --workers processes, warmed up first (one run per worker, not counted), alternated
+for --rounds rounds, best round of each; and the ratio (target: Dask overhead ≤ 10 %). Start-up (pool or
+cluster start plus the warm-up) is printed apart. --executors-only skips the single-run table.
+
 Run: .venv/bin/python benchmarks/bench_evaluation.py [--manoeuvre hdlc] [--speed 60] [--repeat 3] [--profile]
+     .venv/bin/python benchmarks/bench_evaluation.py --executors-only [--batch-runs 16] [--workers 2] [--rounds 2]
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import socket
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -102,6 +110,46 @@ def profile_pair(config: RunConfig, top: int) -> None:
             pstats.Stats(str(path)).sort_stats("tottime").print_stats(top)
 
 
+def executor_round(make, configs, workers: int) -> tuple[float, float]:
+    """(start-up s incl. warm-up, batch wall s) for one executor: started, warmed up, then the batch timed."""
+    from evaluation.batch import Batch
+
+    t0 = time.perf_counter()
+    with make() as ex:
+        ex.start()
+        warm = [replace(configs[0], seed=10_000 + i) for i in range(workers)]
+        with Batch(workers=workers, cache_dir=None, progress=False, executor=ex) as b:
+            b.run(warm)  # imports the code in every worker
+            startup = time.perf_counter() - t0
+            t1 = time.perf_counter()
+            b.run(configs)
+            return startup, time.perf_counter() - t1
+
+
+def bench_executors(config: RunConfig, n_runs: int, workers: int, rounds: int) -> None:
+    from evaluation.executors import DaskExecutor, LocalPool
+
+    configs = [replace(config, seed=i) for i in range(n_runs)]
+    makers = {"local spawn pool": lambda: LocalPool(workers), "dask local (LocalCluster)": lambda: DaskExecutor(
+        None, workers=workers)}
+    results: dict[str, list[tuple[float, float]]] = {k: [] for k in makers}
+    for _ in range(rounds):
+        for name, make in makers.items():
+            results[name].append(executor_round(make, configs, workers))
+    print(f"\nexecutors: {n_runs} runs of {config.manoeuvre} {config.speed_kmh:g} km/h {config.strategy} "
+          f"(in-process, no cache), {workers} worker processes, best of {rounds} round(s), alternated")
+    print(f"{'executor':28s} {'start-up s':>10s} {'batch s':>8s} {'runs/s':>8s}   all rounds (runs/s)")
+    rps = {}
+    for name, rs in results.items():
+        startup, wall = min(rs, key=lambda r: r[1])
+        rps[name] = n_runs / wall
+        print(f"{name:28s} {startup:10.2f} {wall:8.2f} {rps[name]:8.2f}   "
+              + ", ".join(f"{n_runs / w:.2f}" for _, w in rs))
+    ratio = rps["dask local (LocalCluster)"] / rps["local spawn pool"]
+    print(f"dask / pool: {ratio:.3f} (overhead {100 * (1 - ratio):+.1f} %; target ≤ 10 %: "
+          f"{'met' if ratio >= 0.9 else 'NOT met'})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--manoeuvre", default="hdlc")
@@ -110,8 +158,15 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="best of N (default 3)")
     ap.add_argument("--profile", action="store_true", help="also profile one persistent-pair run")
     ap.add_argument("--top", type=int, default=18)
+    ap.add_argument("--batch-runs", type=int, default=16, help="runs per executor batch (default 16)")
+    ap.add_argument("--workers", type=int, default=2, help="worker processes per executor (default 2)")
+    ap.add_argument("--rounds", type=int, default=2, help="executor rounds, alternated, best of (default 2)")
+    ap.add_argument("--executors-only", action="store_true", help="only the executor comparison")
     a = ap.parse_args()
     config = RunConfig(manoeuvre=a.manoeuvre, speed_kmh=a.speed, strategy=a.strategy, seed=0)
+    if a.executors_only:
+        bench_executors(config, a.batch_runs, a.workers, a.rounds)
+        return
     in_process(config)  # warm imports and caches
     ref_sim, ref_wall = best(plant_alone, a.repeat, config)
     rows = [("reference: plant node alone", ref_sim, ref_wall, None),
@@ -137,6 +192,7 @@ def main() -> None:
         rt = sim / wall
         verdict = "" if target is None else (f">= {target:g}x: " + ("met" if rt >= target else "NOT met"))
         print(f"{name:38s} {sim:7.2f} {wall:7.2f} {rt:12.1f} {rt / ref:12.3f}  {verdict}")
+    bench_executors(config, a.batch_runs, a.workers, a.rounds)
 
 
 if __name__ == "__main__":

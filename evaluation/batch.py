@@ -10,6 +10,11 @@ metric (plant_svc, controller_svc, hil/core, the DBC, evaluation/runner.py, eval
 any of those starts a fresh cache directory, so a stale result is never reused. The default directory is
 `.cache/hil-runs/` at the repository root; it carries its own `.gitignore`.
 
+Executors (`evaluation.executors`): by default a `LocalPool` of `workers` spawn processes, owned and closed by
+the `Batch`; or pass `executor=` (e.g. `DaskExecutor()` for an embedded Dask LocalCluster, or
+`DaskExecutor("tcp://HOST:PORT")` for a running cluster), which the caller owns and may share between batches.
+The executor only decides where `execute` runs: configs, cache keys and results are the same.
+
 Backends: "in-process" (`run_in_process`, parallel over `workers` spawn processes) or "service-pair"
 (lockstep on a `ServicePair` kept up across runs by each process that executes runs). Pairs on their own
 private local bus (the default, `bus=None`) run in parallel, one per worker; pairs on a given bus (vcan0, the
@@ -27,12 +32,12 @@ import os
 import tempfile
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from evaluation.executors import Executor, LocalPool
 from evaluation.metrics import RunMetrics, metrics_from_result
 from evaluation.runner import RunConfig, run_in_process
 
@@ -171,7 +176,7 @@ class RunCache:
                 with np.load(npz) as f:
                     data = {k: f[k] for k in f.files}
             return RunSummary(config=config, metrics=RunMetrics.from_dict(d["metrics"]), series=data,
-                              wall_s=d["wall_s"], sim_s=d["sim_s"], cached=True)
+                              wall_s=d["wall_s"], sim_s=d["sim_s"], cached=True, salt=self.dir.name)
         except (OSError, ValueError, KeyError) as exc:  # a torn or foreign file: run again
             print(f"hil cache: ignoring unreadable {meta.name}: {exc}")
             return None
@@ -194,10 +199,11 @@ class RunCache:
 
 
 class Batch:
-    """Runs configs in parallel (spawn pool kept open across calls), with cache and a progress bar."""
+    """Runs configs in parallel (on an executor kept open across calls), with cache and a progress bar."""
 
     def __init__(self, *, workers: int = 2, backend: str = "in-process",
-                 cache_dir: str | Path | None = DEFAULT_CACHE_DIR, progress: bool = True, bus=None):
+                 cache_dir: str | Path | None = DEFAULT_CACHE_DIR, progress: bool = True, bus=None,
+                 executor: Executor | None = None):
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
         if workers < 1:
@@ -207,7 +213,8 @@ class Batch:
         self.bus = bus  # hil.bus.BusConfig for the service pair (None: a private local bus per pair)
         self.cache = RunCache(cache_dir)
         self.progress = progress
-        self._pool: ProcessPoolExecutor | None = None
+        self._own_executor = executor is None
+        self.executor: Executor = LocalPool(self.workers) if executor is None else executor
         self.runs_executed = 0
         self.runs_cached = 0
         self.sim_s_executed = 0.0
@@ -220,16 +227,18 @@ class Batch:
         self.close()
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+        if self._own_executor:
+            self.executor.close()
         close_service_pairs()
 
-    def _get_pool(self) -> ProcessPoolExecutor:
-        if self._pool is None:
-            self._pool = ProcessPoolExecutor(max_workers=self.workers,
-                                             mp_context=multiprocessing.get_context("spawn"))
-        return self._pool
+    def describe_executor(self) -> str:
+        """Where the runs execute, for reports: "2 spawn worker process(es)", "Dask scheduler tcp://…, 4 worker(s)"."""
+        return "1 process (a shared bus)" if self._shared_bus else self.executor.describe()
+
+    @property
+    def _shared_bus(self) -> bool:
+        # Pairs on one given bus (vcan0, the hub) would share it: they run one at a time, in this process.
+        return self.backend == "service-pair" and self.bus is not None
 
     def run(self, configs: Sequence[RunConfig], *, series: bool = False, stop_on_failure: bool = False,
             label: str = "runs") -> list[RunSummary]:
@@ -259,26 +268,33 @@ class Batch:
                     self.cache.store(key, summary)
                 elif not self.mixed_versions:
                     self.mixed_versions = True
-                    print("hil batch: warning: the sources changed while this batch ran (a worker saw another "
-                          "code version); those runs are not cached and results may mix versions. Re-run.")
+                    print("hil batch: warning: a worker ran another code version (the sources changed while this "
+                          "batch ran, or a Dask worker has another install); those runs are not cached and results "
+                          "may mix versions. Re-run.")
                 self.runs_executed += 1
                 self.sim_s_executed += summary.sim_s
                 for i in todo[key]:
                     out[i] = RunSummary(config=configs[i], metrics=summary.metrics, series=summary.series,
-                                        wall_s=summary.wall_s, sim_s=summary.sim_s)
+                                        wall_s=summary.wall_s, sim_s=summary.sim_s, salt=summary.salt)
                 bar.advance(task)
 
-            if self.workers == 1 or len(todo) == 1:
+            if self._shared_bus or self.executor.inline(len(todo)):
                 for key, idx in todo.items():
                     done(key, execute(configs[idx[0]], self.backend, stop_on_failure, series, self.bus))
                 return
-            pool = self._get_pool()
-            futures = {pool.submit(execute, configs[idx[0]], self.backend, stop_on_failure, series, self.bus): key
-                       for key, idx in todo.items()}
-            for fut in as_completed(futures):
-                key = futures[fut]
-                try:
-                    summary = fut.result()
-                except Exception as exc:
-                    raise RuntimeError(f"run failed for {configs[todo[key][0]]}: {exc}") from exc
-                done(key, summary)
+            ex = self.executor
+            futures = {ex.submit(execute, configs[idx[0]], self.backend, stop_on_failure, series, self.bus,
+                                 name=f"run-{key}"): key for key, idx in todo.items()}
+            pending = set(futures)
+            try:
+                for fut in ex.as_completed(futures):
+                    pending.discard(fut)
+                    key = futures[fut]
+                    try:
+                        summary = fut.result()
+                    except Exception as exc:
+                        raise RuntimeError(f"run failed for {configs[todo[key][0]]}: {exc}") from exc
+                    done(key, summary)
+            finally:
+                if pending:  # a failed run or Ctrl-C: the rest is not wanted any more
+                    ex.cancel(pending)

@@ -57,6 +57,32 @@ percent = number(float, lo=0, hi=100, lo_open=True, unit="%", what="a percentage
 count = number(int, lo=1, hi=10**9, what="a whole number")
 
 
+def _expanded(text: str) -> Path:
+    """``text`` as a path with ``~`` and ``~user`` expanded; a ``~user`` that names nobody is refused."""
+    try:
+        return Path(text).expanduser()
+    except RuntimeError:  # pathlib: "Could not determine home directory."
+        raise argparse.ArgumentTypeError(f"{text[:80]}: cannot expand {text.split('/')[0][:40]!r} "
+                                         "(no such user or no home directory)") from None
+
+
+def _os_errors_refused(check: ArgType) -> ArgType:
+    """A path type whose look at the file system raises OSError (a name too long for it, ENAMETOOLONG; a loop of
+    symbolic links) refuses the value, as any other bad value, instead of escaping argparse as a traceback."""
+
+    def parse(text: str):
+        try:
+            return check(text)
+        except OSError as exc:
+            raise argparse.ArgumentTypeError(f"{text[:80]}{'...' if len(text) > 80 else ''}: "
+                                             f"{exc.strerror or exc}") from None
+
+    parse.__name__ = check.__name__
+    parse.__doc__ = check.__doc__
+    return parse
+
+
+@_os_errors_refused
 def channel_name(text: str) -> str:
     """A bus channel: an interface or broker name (letters, digits, '-', '_', '.'), or an absolute socket path in
     an existing directory; never a relative path or one with '..'."""
@@ -88,25 +114,28 @@ def _writable_below(directory: Path, text: str) -> str:
     return text
 
 
+@_os_errors_refused
 def output_path(text: str) -> str:
     """A file to be written: its directory exists and is writable, or can be created (checked by trying)."""
-    p = Path(text).expanduser()
+    p = _expanded(text)
     if p.is_dir():
         raise argparse.ArgumentTypeError(f"{text}: is a directory, not a file")
     return _writable_below(p.parent.resolve(), text)
 
 
+@_os_errors_refused
 def output_dir(text: str) -> str:
     """A directory to write into: it exists and is writable, or can be created under a writable one."""
-    p = Path(text).expanduser()
+    p = _expanded(text)
     if p.exists() and not p.is_dir():
         raise argparse.ArgumentTypeError(f"{text}: exists and is not a directory")
     return _writable_below(p.resolve(), text)
 
 
+@_os_errors_refused
 def input_file(text: str) -> str:
     """A file to be read: it exists, is a file and can be opened."""
-    p = Path(text).expanduser()
+    p = _expanded(text)
     if not p.exists():
         raise argparse.ArgumentTypeError(f"{text}: no such file")
     if not p.is_file():
@@ -116,9 +145,10 @@ def input_file(text: str) -> str:
     return text
 
 
+@_os_errors_refused
 def input_dir(text: str) -> str:
     """A directory to be read: it exists and is a directory."""
-    p = Path(text).expanduser()
+    p = _expanded(text)
     if not p.exists():
         raise argparse.ArgumentTypeError(f"{text}: no such directory")
     if not p.is_dir():
