@@ -157,7 +157,7 @@ def run(args) -> int:
             if timing is not None:
                 timing.save(args.timing_out, backend=handle.backend)
     summary = {"strategy": args.strategy, "backend": handle.backend, "param_version": node.param_version,
-               "degraded_cycles": node.degraded_cycles, "stats": asdict(stats)}
+               "degraded_cycles": node.degraded_cycles, "stats": asdict(stats), "rx": node.rx.counters()}
     if args.out:
         write_run_files(args.out, "controller", log.arrays(), summary)
     print(json.dumps(summary))

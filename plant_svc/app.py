@@ -89,7 +89,7 @@ def _summary(args, node: PlantNode, stats, backend: str) -> dict:
     return {"manoeuvre": args.manoeuvre, "passed": status.passed, "completed": status.completed,
             "cone_strikes": status.cone_strikes, "spun": status.spun, "off_course": status.off_course,
             "max_abs_beta_deg": float(np.degrees(status.max_abs_beta_rad)), "t_s": status.t_s,
-            "lockstep": args.lockstep, "backend": backend, "stats": asdict(stats)}
+            "lockstep": args.lockstep, "backend": backend, "stats": asdict(stats), "rx": node.rx.counters()}
 
 
 def run(args) -> int:

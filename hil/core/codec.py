@@ -434,3 +434,11 @@ class RxMonitor:
         totals[RxStatus.UNKNOWN_ID.value] = self.unknown_id
         totals["timeout"] = sum(s.timeouts for s in self.states.values())
         return totals
+
+    def counters(self) -> dict:
+        """Every frame fed so far, counted once (for a service's summary; issue 14): IDs outside the contract,
+        contract IDs this monitor does not watch, and per watched message its good frames, each rejection
+        status and its timeouts."""
+        return {"unknown_id": self.unknown_id, "unwatched": self.unwatched, "errors": self.error_totals(),
+                "messages": {name: {"good": s.good, **s.errors, "timeouts": s.timeouts}
+                             for name, s in self.states.items()}}
