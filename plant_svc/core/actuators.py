@@ -11,7 +11,9 @@ stop, so the second-order overshoot never carries the wheel past the stop.
 
 Motors, eq. (61): G(s) = 1/(1.25e-5 s² + 0.005 s + 1) (ω_n ≈ 283 rad/s, ζ ≈ 0.71). Command and
 output are limited to the torque–speed envelope min(T_peak, P/|ω|) at the present wheel speed
-(drive and regeneration alike), with the motoring torque faded to zero near the maximum speed
+(drive and regeneration alike), with the motoring torque faded to zero near the maximum speed and
+the braking torque faded to zero at standstill, so braking never turns a wheel backwards; the
+direction of travel (forward, or reverse when requested) decides which side is braking
 (MotorParams.torque_bounds_nm).
 """
 
@@ -104,7 +106,8 @@ class InWheelMotors:
         zeta = params.second_order_a1_s * omega_n / 2.0
         self._p = zoh_second_order(omega_n, zeta, dt_s)
         self._envelope = (params.peak_torque_nm, params.peak_power_w, params.speed_fade_start_radps,
-                          params.max_speed_radps, params.max_speed_radps - params.speed_fade_start_radps)
+                          params.max_speed_radps, params.max_speed_radps - params.speed_fade_start_radps,
+                          1.0 / params.standstill_fade_speed_radps)
         self.torque_nm = [0.0, 0.0, 0.0, 0.0]
         self.torque_rate_nmps = [0.0, 0.0, 0.0, 0.0]
 
@@ -112,20 +115,27 @@ class InWheelMotors:
         self.torque_nm = [0.0, 0.0, 0.0, 0.0]
         self.torque_rate_nmps = [0.0, 0.0, 0.0, 0.0]
 
-    def step(self, command_nm, wheel_speed_radps) -> None:
+    def step(self, command_nm, wheel_speed_radps, reverse: bool = False) -> None:
         p11, p12, p21, p22, g1, g2 = self._p
-        peak, power, fade_start, max_speed, fade_span = self._envelope
+        peak, power, fade_start, max_speed, fade_span, inv_stand = self._envelope
         out, vel = self.torque_nm, self.torque_rate_nmps
         for i in range(4):
-            # MotorParams.torque_bounds_nm, inlined (4 calls per 1 ms step).
+            # MotorParams.torque_bounds_nm, inlined (4 calls per 1 ms step), same operations.
             ws = wheel_speed_radps[i]
             w = abs(ws)
             env = peak if w * peak <= power else power / w
-            fade = max(0.0, (max_speed - w) / fade_span) if w > fade_start else 1.0
+            if reverse:
+                ws = -ws
             if ws >= 0.0:
-                lo, hi = -env, env * fade
+                fade = 1.0
+                if ws > fade_start:
+                    fade = max(0.0, (max_speed - ws) / fade_span)
+                brake = ws * inv_stand
+                lo, hi = -env * (brake if brake < 1.0 else 1.0), env * fade
             else:
-                lo, hi = -env * fade, env
+                lo, hi = 0.0, env
+            if reverse:
+                lo, hi = -hi, -lo
             u = command_nm[i]
             if u > hi:
                 u = hi

@@ -53,6 +53,7 @@ from scipy import sparse
 from scipy.optimize import linprog
 
 from hil.core.types import Manoeuvre, SteerModeRequest
+from plant_svc.core.params import check_mu
 
 BODY_WIDTH_M = 1.85
 # Body size the driver plans with (plant_svc.core.params.VehicleParams: CG 2.25 m behind the front
@@ -279,8 +280,7 @@ class Scenario:
     def __post_init__(self) -> None:
         if not (0.0 < self.entry_speed_mps <= 80.0):
             raise ValueError(f"Scenario {self.name}: entry_speed_mps {self.entry_speed_mps} not in (0, 80]")
-        if not (0.0 < self.mu <= 1.2):
-            raise ValueError(f"Scenario {self.name}: mu {self.mu} not in (0, 1.2]")
+        check_mu(self.mu, f"Scenario {self.name}")
         if self.preview_s <= 0.0:
             raise ValueError(f"Scenario {self.name}: preview_s must be > 0")
         if self.duration_s is None and not math.isfinite(self.course.end_x_m):

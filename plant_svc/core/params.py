@@ -15,6 +15,26 @@ from hil.core.steering_ratio import VariableRatioLaw, table2_law
 
 GRAVITY_MPS2 = 9.81
 
+# Road friction the plant supports (PHYSICS.md "Envelope"). Below 0.05 the μ-scaled slip axes of eq. (48)
+# put the tyre's peak at a fraction of a degree / a 1 % slip ratio, which the 1 ms step and the slip
+# floor no longer resolve; above 1.2 the tyre data (Table 1) ends.
+MU_MIN = 0.05
+MU_MAX = 1.2
+
+
+# Proposed "paper" grip calibration (TyreParams.friction_scale; not the default, not wired into the
+# evaluation): the tyre μ relative to the road's that brings the plant's ramp-steer peak lateral
+# acceleration to the paper's CarSim figures (PHYSICS.md, "Grip envelope"; scripts/grip_envelope.py).
+PAPER_FRICTION_SCALE = 1.55
+
+
+def check_mu(mu: float, where: str) -> float:
+    """Return μ as a float, or raise ValueError naming the supported range."""
+    mu = float(mu)
+    if not (MU_MIN <= mu <= MU_MAX):  # NaN fails too
+        raise ValueError(f"{where}: mu {mu} outside the supported range [{MU_MIN}, {MU_MAX}]")
+    return mu
+
 
 def _require(ok: bool, block: str, name: str, value: object, rule: str) -> None:
     if not ok:
@@ -173,6 +193,17 @@ class TyreParams:
     friction μ_eff = μ·(1 − k·F_z/F_z0) so a heavier-loaded tyre has a lower friction coefficient
     and the force never exceeds μ·F_z. The per-axle factors λ play the role of MF's user scaling
     factor λ_Kyα: they absorb compliance and roll steer so the static axle stiffness equals Table 2.
+
+    Low-speed damping (Pacejka, "Tyre and Vehicle Dynamics", the relaxation-length model at low speed,
+    as MF-Tyre's k_Vlow): the relaxed slip angle α' alone makes the carcass a pure spring C_α/σ as
+    v → 0 (the car rings on its tyres at ≈ 3 Hz). Below ``low_speed_damping_speed_mps`` = V_low the
+    tyre sees α'_d = α' + k(v)·v_cy/σ, k(v) = ½·t_d·(1 + cos(π·|v_cx|/V_low)), i.e. a damper
+    C_α·k/σ in parallel with the carcass spring, t_d = ``low_speed_damping_time_s`` its time constant
+    at standstill; it fades out smoothly and is zero above V_low.
+
+    Grip calibration: the tyre's friction is ``friction_scale``·μ_road (CarSim's tyre-data μ relative
+    to the road's). 1.0 ("physical", the default) takes the road μ at its word; PAPER_FRICTION_SCALE is
+    the proposed "paper" calibration (PHYSICS.md, "Grip envelope"; scripts/grip_envelope.py).
     """
 
     rolling_radius_m: float = 0.33
@@ -193,6 +224,9 @@ class TyreParams:
     combined_b_y_kappa: float = 10.0
     combined_c_y_kappa: float = 1.0
     relaxation_length_m: float = 0.45
+    friction_scale: float = 1.0
+    low_speed_damping_time_s: float = 0.12
+    low_speed_damping_speed_mps: float = 5.0
     slip_min_speed_mps: float = 0.5
     rolling_resistance_speed_mps: float = 0.5
 
@@ -209,6 +243,8 @@ class TyreParams:
             cornering_scale_rear=self.cornering_scale_rear,
             slip_stiffness_per_load=self.slip_stiffness_per_load,
             relaxation_length_m=self.relaxation_length_m,
+            friction_scale=self.friction_scale,
+            low_speed_damping_speed_mps=self.low_speed_damping_speed_mps,
             slip_min_speed_mps=self.slip_min_speed_mps,
             rolling_resistance_speed_mps=self.rolling_resistance_speed_mps,
         )
@@ -218,6 +254,7 @@ class TyreParams:
             combined_c_x_alpha=self.combined_c_x_alpha,
             combined_b_y_kappa=self.combined_b_y_kappa,
             combined_c_y_kappa=self.combined_c_y_kappa,
+            low_speed_damping_time_s=self.low_speed_damping_time_s,
         )
         for name in ("shape_c_lateral", "shape_c_longitudinal"):
             value = getattr(self, name)
@@ -263,6 +300,13 @@ class MotorParams:
     the same for driving and regeneration. Above ``speed_fade_start_radps`` the motoring torque (the
     one that would spin the wheel faster) fades linearly to zero at ``max_speed_radps``, so a wheel
     spinning free on ice cannot run away; regeneration stays on the constant-power curve.
+
+    Standstill: a braking torque (one that opposes the wheel's rotation in the selected direction of
+    travel) fades linearly to zero as the wheel speed falls below ``standstill_fade_speed_radps``, and
+    a torque that would turn a resting wheel against the direction of travel is not produced at all
+    (the inverter does not plug-brake into reverse). So a braking request brings the wheel to rest and
+    never reverses it; driving backwards needs the reverse direction (``reverse=True``), which mirrors
+    the envelope.
     """
 
     second_order_a2_s2: float = 1.25e-5
@@ -271,6 +315,7 @@ class MotorParams:
     peak_power_w: float = 60_000.0
     speed_fade_start_radps: float = 220.0
     max_speed_radps: float = 240.0
+    standstill_fade_speed_radps: float = 2.0
 
     def __post_init__(self) -> None:
         _positive(
@@ -280,6 +325,14 @@ class MotorParams:
             peak_torque_nm=self.peak_torque_nm,
             peak_power_w=self.peak_power_w,
             speed_fade_start_radps=self.speed_fade_start_radps,
+            standstill_fade_speed_radps=self.standstill_fade_speed_radps,
+        )
+        _require(
+            self.standstill_fade_speed_radps < self.base_speed_radps,
+            "MotorParams",
+            "standstill_fade_speed_radps",
+            self.standstill_fade_speed_radps,
+            "below the base speed",
         )
         _require(
             self.max_speed_radps > self.speed_fade_start_radps > self.base_speed_radps,
@@ -300,16 +353,20 @@ class MotorParams:
             return self.peak_torque_nm
         return self.peak_power_w / w
 
-    def torque_bounds_nm(self, wheel_speed_radps: float) -> tuple[float, float]:
-        """(lowest, highest) torque at a wheel speed, including the over-speed fade of motoring."""
+    def torque_bounds_nm(self, wheel_speed_radps: float, reverse: bool = False) -> tuple[float, float]:
+        """(lowest, highest) torque at a wheel speed: the envelope, the over-speed fade of motoring and
+        the standstill fade of braking, for the forward (default) or reverse direction of travel."""
         env = self.torque_limit_nm(wheel_speed_radps)
-        w = abs(wheel_speed_radps)
-        fade = 1.0
-        if w > self.speed_fade_start_radps:
-            fade = max(0.0, (self.max_speed_radps - w) / (self.max_speed_radps - self.speed_fade_start_radps))
-        if wheel_speed_radps >= 0.0:
-            return -env, env * fade
-        return -env * fade, env
+        ws = -wheel_speed_radps if reverse else wheel_speed_radps  # speed in the direction of travel
+        if ws >= 0.0:
+            fade = 1.0
+            if ws > self.speed_fade_start_radps:
+                fade = max(0.0, (self.max_speed_radps - ws) / (self.max_speed_radps - self.speed_fade_start_radps))
+            brake = ws * (1.0 / self.standstill_fade_speed_radps)  # as the motor loop computes it
+            lo, hi = -env * (brake if brake < 1.0 else 1.0), env * fade
+        else:  # rolling against the direction of travel: drive (which brakes it) only
+            lo, hi = 0.0, env
+        return (-hi, -lo) if reverse else (lo, hi)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -479,6 +536,16 @@ class PlantParams:
         _require(0.0 < self.dt_s <= 0.002, "PlantParams", "dt_s", self.dt_s, "in (0, 2 ms]")
         _require(
             self.control_period_steps >= 1, "PlantParams", "control_period_steps", self.control_period_steps, ">= 1"
+        )
+        # The standstill fade is applied at the start of each step (the motor reads the wheel speed), so
+        # on a locked wheel (bare inertia I_w) it must not overshoot zero in one step: dt·T_peak/ω_fade < I_w.
+        _require(
+            self.dt_s * self.motor.peak_torque_nm
+            < self.motor.standstill_fade_speed_radps * self.tyre.wheel_spin_inertia_kgm2,
+            "PlantParams",
+            "motor.standstill_fade_speed_radps",
+            self.motor.standstill_fade_speed_radps,
+            "> dt_s·peak_torque_nm/wheel_spin_inertia_kgm2 (else a braked wheel overshoots through zero)",
         )
         for name, cls in (
             ("vehicle", VehicleParams),

@@ -28,7 +28,7 @@ from hil.core.types import Wheel
 from plant_svc.core.actuators import InWheelMotors, SteeringActuators
 from plant_svc.core.driver import PreviewDriver
 from plant_svc.core.manoeuvres import Scenario, footprint_hits
-from plant_svc.core.params import GRAVITY_MPS2, PlantParams
+from plant_svc.core.params import GRAVITY_MPS2, PlantParams, check_mu
 from plant_svc.core.sensors import (
     RANGE_ACCEL_MPS2,
     RANGE_ACCEL_REQ_MPS2,
@@ -56,10 +56,15 @@ _STEER_RANGES = (RANGE_STEER_FRONT_RAD,) * 2 + (RANGE_STEER_REAR_RAD,) * 2
 
 @dataclass(frozen=True, kw_only=True)
 class ActuatorCommands:
-    """Per-wheel requests in Wheel order: road-wheel steer angle [rad], motor torque [N·m]."""
+    """Per-wheel requests in Wheel order: road-wheel steer angle [rad], motor torque [N·m].
+
+    ``reverse`` is the driver's direction of travel (gear selector; not on the CAN bus, the scenarios
+    drive forward): it decides which torque sign is braking, which fades out at standstill
+    (MotorParams)."""
 
     steer_rad: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     torque_nm: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    reverse: bool = False
 
     def __post_init__(self) -> None:
         steer = tuple(float(v) for v in self.steer_rad)
@@ -70,6 +75,7 @@ class ActuatorCommands:
             raise ValueError(f"ActuatorCommands: non-finite value in {steer} / {torque}")
         object.__setattr__(self, "steer_rad", steer)
         object.__setattr__(self, "torque_nm", torque)
+        object.__setattr__(self, "reverse", bool(self.reverse))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -141,9 +147,7 @@ class Plant:
         v0 = sc.entry_speed_mps if entry_speed_mps is None else float(entry_speed_mps)
         if not (0.0 <= v0 <= 80.0):
             raise ValueError(f"Plant.reset: entry_speed_mps {v0} not in [0, 80]")
-        self.mu = sc.mu if mu is None else float(mu)
-        if not (0.0 < self.mu <= 1.2):
-            raise ValueError(f"Plant.reset: mu {self.mu} not in (0, 1.2]")
+        self.mu = check_mu(sc.mu if mu is None else mu, "Plant.reset")
         self.mu_est_bias = float(mu_est_bias)
         if seed is not None:
             self._seed = seed
@@ -190,7 +194,7 @@ class Plant:
         veh = self.vehicle
         steering, motors = self.steering, self.motors
         steering.step(commands.steer_rad)
-        motors.step(commands.torque_nm, veh.omega)
+        motors.step(commands.torque_nm, veh.omega, commands.reverse)
         veh.step(steering.angle_rad, motors.torque_nm, self.mu)
         steps = self._steps = self._steps + 1
         self.driver.step(steps * self._dt, veh.x, veh.y, veh.psi, veh.v_x)

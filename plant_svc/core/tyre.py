@@ -19,6 +19,8 @@ Model (Pacejka, "Tyre and Vehicle Dynamics", simplified MF with MF-5.2 style com
   combined    F_x = G_xα·F_x0, G_xα = cos(C_xα·atan(B_xα·α/μ));
               F_y = G_yκ·F_y0, G_yκ = cos(C_yκ·atan(B_yκ·κ/μ));
   then a friction-ellipse clamp (F_x/μD)² + (F_y/μD)² ≤ 1, so |F| ≤ μ·D ≤ μ·F_z for every slip.
+  For μ below 0.01 the slip axes are evaluated at μ = 0.01 and the forces scaled by μ/0.01, so the
+  bound holds for every μ ≥ 0 (μ = 0: no force); the plant itself refuses μ outside [0.05, 1.2].
 F_x and F_y are odd in κ and α respectively; F_x is even in α and F_y even in κ.
 """
 
@@ -72,7 +74,7 @@ class MagicFormulaTyre:
         """Peak force μ·D(F_z): the radius of the friction ellipse."""
         if fz_n <= _MIN_LOAD_N:
             return 0.0
-        return max(mu, _MIN_MU) * fz_n * (1.0 - self._kmu * fz_n / self._fz0)
+        return mu * fz_n * (1.0 - self._kmu * fz_n / self._fz0)
 
     def cornering_stiffness_npr(self, fz_n: float, scale: float = 1.0) -> float:
         """Linear-range cornering stiffness magnitude K_y(F_z) [N/rad] (independent of μ)."""
@@ -86,7 +88,11 @@ class MagicFormulaTyre:
         """(F_x, F_y, F_x/κ secant stiffness) for one tyre; see the module docstring."""
         if fz_n <= _MIN_LOAD_N:
             return 0.0, 0.0, 0.0
-        mu = max(mu, _MIN_MU)
+        if not mu >= 0.0:
+            raise ValueError(f"MagicFormulaTyre.forces: mu {mu} must be >= 0")
+        mu_scale = 1.0
+        if mu < _MIN_MU:  # evaluate the μ-scaled slip axes at _MIN_MU, scale the forces: |F| <= μ·F_z still
+            mu, mu_scale = _MIN_MU, mu / _MIN_MU
         d1 = fz_n * (1.0 - self._kmu * fz_n / self._fz0)
         atan = math.atan
         # Lateral, pure slip. F_y opposes α, hence the leading minus (k < 0 convention).
@@ -116,4 +122,8 @@ class MagicFormulaTyre:
             fx *= shrink
             fy *= shrink
         secant = fx / kappa if abs(kappa) > 1e-09 else gxa * self._kx_per_load * fz_n
+        if mu_scale != 1.0:
+            fx *= mu_scale
+            fy *= mu_scale
+            secant *= mu_scale
         return fx, fy, secant

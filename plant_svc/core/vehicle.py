@@ -8,7 +8,7 @@ States (SI, ISO 8855, body axes except X, Y, ψ which are in the course frame):
     ω_i [rad/s]                wheel spin, hil.core.types.Wheel order
     α'_i [rad]                 relaxed (lagged) slip angle of each tyre
 Inputs: actual road-wheel steer angles δ_i [rad] and motor torques T_i [N·m] (from the actuator
-models), road friction μ.
+models), road friction μ (the tyre sees TyreParams.friction_scale·μ; 1.0 by default).
 
 Equations (small roll angle; roll-axis model of Gillespie, "Fundamentals of Vehicle Dynamics",
 ch. 8, and Kiencke & Nielsen, "Automotive Control Systems", ch. 7):
@@ -23,16 +23,27 @@ Vertical loads (no pitch DOF; accelerations from the previous step break the alg
 per axle a, so lateral load transfer splits by the roll-stiffness (and damping) distribution plus
 the roll-centre (geometric) and unsprung parts. F_z is floored at 0 (wheel lift).
 Tyre slips use v_den = sqrt(v_cx² + v_min²) (smooth low-speed floor): κ = (ωR − v_cx)/v_den,
-α = atan(v_cy/v_den); α' relaxes to α with length σ: dα'/dt = (α − α')·v_den/σ.
+α = atan(v_cy/v_den); α' relaxes to α with length σ: dα'/dt = (α − α')·v_den/σ. Below V_low the tyre
+sees α'_d = α' + ½t_d(1 + cos(π|v_cx|/V_low))·v_cy/σ (Pacejka's low-speed damping of the relaxation
+model: a damper C_α·t_d/σ in parallel with the carcass spring C_α/σ, which alone is undamped as v → 0).
 
 Integration: semi-implicit Euler. Body velocities are updated first (the yaw coupling r×v as an
 exact rotation, which conserves kinetic energy), then positions and roll angle with the new
-velocities. The wheel spin is linearly-implicit in its own slip (denominator I_w + dt·R²·S/v_den,
-S the secant slip stiffness F_x/κ), because at low speed its eigenvalue K_x·R²/(I_w·v) reaches
-several thousand per second and explicit Euler at 1 ms would diverge; the implicit form is
-unconditionally stable for this term and exact in steady state. The slip-angle lag uses the exact
-exponential update. Not modelled: pitch and heave, camber, roll and compliance steer (absorbed into
-the tyre's per-axle stiffness scale), aligning moment, reversing (slips assume v_x ≥ 0).
+velocities. The longitudinal contact force is one linearly-implicit step seen alike by wheel and
+body: F' = F + c·(R·Δω − g·Δu) with c = S/v_den (S the secant slip stiffness F_x/κ, ≥ 0),
+Δu = (Δv_x, Δv_y, Δr) and g = ∂v_cx/∂u = (cos δ, sin δ, x·sin δ − y·cos δ). Eliminating each wheel,
+I_w·Δω = dt·(T − T_rr − R·F'), leaves one symmetric 3x3 solve per step,
+    (M + dt·Σ k·g·gᵀ)·Δu = dt·(Q + Σ g·F̃),  k = c·I_w/D,  F̃ = F + c·R·dt·(T − T_rr − R·F)/D,
+    D = I_w + dt·R²·c,  M = diag(m, (m·I_φ − (m_s·h_s)²)/I_φ, I_z)  (the lateral mass with roll free),
+Q the other generalised forces (lateral tyre forces, drag, the roll reaction), and then
+Δω = dt·(T − T_rr − R·F + R·c·g·Δu)/D. ``fx``/``kappa``/``alpha_eff`` (and the snapshot) report the
+tyre law at the step's starting slips; F' is what acted over the step. It is unconditionally stable
+for the stiff slip mode (whose eigenvalue K_x·R²/(I_w·v) reaches several thousand per second at low speed) and, unlike
+an update implicit in the wheel alone, gives the wheel no phantom inertia dt·R²·S/v: with a stiff
+tyre it tends to rolling without slip, the wheel inertia I_w/R² joining the car's mass. The
+slip-angle lag uses the exact exponential update. Not modelled: pitch and heave, camber, roll and
+compliance steer (absorbed into the tyre's per-axle stiffness scale), aligning moment, reversing
+accuracy (slips assume v_x ≥ 0; the model stays finite backwards).
 """
 
 from __future__ import annotations
@@ -78,10 +89,13 @@ class VehicleDynamics:
 
     __slots__ = (
         "_c",
+        "_coupling",
+        "_friction_scale",
         "_k",
         "_tyre",
         "a_x",
         "a_y",
+        "alpha_eff",
         "alpha_lag",
         "fx",
         "fy",
@@ -146,7 +160,11 @@ class VehicleDynamics:
             tuple(sc * ty._pky1 * ty._fz0 for sc in c["scale"]),
             (ty._fz0, ty._kmu, ty._pky2_fz0, ty._cy, ty._ey, ty._cx, ty._ex, ty._kx_per_load, ty._bxa, ty._cxa,
              ty._by_k, ty._cy_k),
+            (t.low_speed_damping_speed_mps, math.pi / t.low_speed_damping_speed_mps,
+             0.5 * t.low_speed_damping_time_s / t.relaxation_length_m),
         )
+        self._coupling = [(0.0,) * 6] * 4
+        self._friction_scale = t.friction_scale
         self.reset(0.0)
 
     def reset(self, v_x_mps: float) -> None:
@@ -161,6 +179,7 @@ class VehicleDynamics:
         w = v_x_mps / self.tyre_params.rolling_radius_m
         self.omega = [w, w, w, w]
         self.alpha_lag = [0.0, 0.0, 0.0, 0.0]
+        self.alpha_eff = [0.0, 0.0, 0.0, 0.0]
         self.kappa = [0.0, 0.0, 0.0, 0.0]
         self.fx = [0.0, 0.0, 0.0, 0.0]
         self.fy = [0.0, 0.0, 0.0, 0.0]
@@ -172,8 +191,12 @@ class VehicleDynamics:
         # The tyre law is MagicFormulaTyre.forces inlined with the same operation order (bit-identical,
         # tests/plant/test_inlined_laws.py checks it): the four calls per 1 ms step cost ~15 % of it.
         (dt, R, iw, long_transfer, kf_t, cf_t, ayf_t, kr_t, cr_t, ayr_t, fzs, xs, ys, vmin2, inv_sigma, frR,
-         rr_gain, m, drag, msgh, kphi, cphi, msh, det, iroll, iz, t_ky, tyre) = self._k
+         rr_gain, m, drag, msgh, kphi, cphi, msh, det, iroll, iz, t_ky, tyre, lsd) = self._k
         (fz0, kmu, pky2_fz0, cy, ey, cx, ex, kx_per_load, bxa, cxa, by_k, cy_k) = tyre
+        v_low, inv_v_low_pi, lsd_gain = lsd
+        if not mu >= 0.0:
+            raise ValueError(f"VehicleDynamics.step: mu {mu} must be >= 0")
+        mu *= self._friction_scale  # tyre μ from road μ (TyreParams.friction_scale; 1.0 keeps it exact)
         vx, vy, r = self.v_x, self.v_y, self.r
         phi, phid = self.phi, self.phi_dot
         ay_prev = self.a_y
@@ -190,15 +213,23 @@ class VehicleDynamics:
         fz[2] = 0.0 if f < 0.0 else f
         f = fzs[3] + dlong + dlat_r
         fz[3] = 0.0 if f < 0.0 else f
-        omega, alag, kap, fxl, fyl = self.omega, self.alpha_lag, self.kappa, self.fx, self.fy
-        mu_t = max(mu, _MIN_MU)
-        dt_r2 = dt * R * R
+        omega, alag, aeff, kap, fxl, fyl = self.omega, self.alpha_lag, self.alpha_eff, self.kappa, self.fx, self.fy
+        # Below _MIN_MU the μ-scaled slip axes are evaluated at _MIN_MU and the forces scaled by μ/_MIN_MU,
+        # so |F| <= μ·F_z holds for every μ >= 0 (Plant refuses μ outside [MU_MIN, MU_MAX] anyway).
+        if mu < _MIN_MU:
+            mu_t, mu_scale = _MIN_MU, mu / _MIN_MU
+        else:
+            mu_t, mu_scale = mu, 1.0
+        dt_r = dt * R
+        dt_r2 = dt_r * R
         min_load = _MIN_LOAD_N
         sum_fx = 0.0
         sum_fy = 0.0
         sum_mz = 0.0
+        kxx = kxy = kxr = kyy = kyr = krr = 0.0
         cos, sin, sqrt, atan, atan2 = math.cos, math.sin, math.sqrt, math.atan, math.atan2
         exp, tanh = math.exp, math.tanh
+        coup = self._coupling
         for i in range(4):
             xi, yi = xs[i], ys[i]
             d = steer_rad[i]
@@ -213,6 +244,11 @@ class VehicleDynamics:
             al = alag[i]
             al += (atan2(vcy, vden) - al) * (1.0 - exp(-vden * dt * inv_sigma))
             alag[i] = al
+            # Low-speed damping of the carcass spring (TyreParams): α'_d = α' + k(v)·v_cy/σ below V_low.
+            avx = vcx if vcx >= 0.0 else -vcx
+            if avx < v_low:
+                al += lsd_gain * (1.0 + cos(avx * inv_v_low_pi)) * vcy
+            aeff[i] = al
             fzi = fz[i]
             if fzi <= min_load:
                 fx = fy = secant = 0.0
@@ -236,27 +272,68 @@ class VehicleDynamics:
                     fx *= shrink
                     fy *= shrink
                 secant = fx / k if abs(k) > 1e-09 else gxa * kx_per_load * fzi
+                if mu_scale != 1.0:
+                    fx *= mu_scale
+                    fy *= mu_scale
+                    secant *= mu_scale
             kap[i] = k
             fxl[i] = fx
             fyl[i] = fy
-            fxb = fx * cd - fy * sd
-            fyb = fx * sd + fy * cd
+            # Wheel-body coupling, one linearly-implicit step for the contact force both see (module doc):
+            # F' = F + c·(R·Δω − g·Δu), c = secant/v_den, g = ∂v_cx/∂(v_x, v_y, r).
+            gr = xi * sd - yi * cd
+            c = secant / vden
+            den = iw + dt_r2 * c
+            e = torque_nm[i] - frR * fzi * tanh(w * rr_gain) - R * fx
+            kc = c * iw / den
+            ft = fx + c * dt_r * e / den  # the force once the wheel has answered, body frozen
+            coup[i] = (den, e, c, cd, sd, gr)
+            kcd, ksd = kc * cd, kc * sd
+            kxx += kcd * cd
+            kxy += kcd * sd
+            kxr += kcd * gr
+            kyy += ksd * sd
+            kyr += ksd * gr
+            krr += kc * gr * gr
+            fxb = ft * cd - fy * sd
+            fyb = ft * sd + fy * cd
             sum_fx += fxb
             sum_fy += fyb
             sum_mz += xi * fyb - yi * fxb
-            t_rr = frR * fzi * tanh(w * rr_gain)
-            omega[i] = w + dt * (torque_nm[i] - R * fx - t_rr) / (iw + dt_r2 * secant / vden)
-        ax = (sum_fx - drag * vx * abs(vx)) / m
+        # Body response to the predicted forces, then the 3x3 solve (M + dt·K)·Δu = M·Δu_pred that lets
+        # the body's own motion during the step relax the contact forces (K = Σ k·g·gᵀ).
         rhs_roll = msgh * sin(phi) - kphi * phi - cphi * phid
-        ay = (iroll * sum_fy + msh * rhs_roll) / det
+        my = det / iroll  # effective lateral mass with the sprung mass free to roll
+        bx = dt * (sum_fx - drag * vx * abs(vx))
+        by_ = dt * (sum_fy + msh * rhs_roll / iroll)
+        br = dt * sum_mz
+        a11, a12, a13 = m + dt * kxx, dt * kxy, dt * kxr
+        a22, a23, a33 = my + dt * kyy, dt * kyr, iz + dt * krr
+        c11 = a22 * a33 - a23 * a23
+        c12 = a13 * a23 - a12 * a33
+        c13 = a12 * a23 - a13 * a22
+        c22 = a11 * a33 - a13 * a13
+        c23 = a12 * a13 - a11 * a23
+        c33 = a11 * a22 - a12 * a12
+        inv_det = 1.0 / (a11 * c11 + a12 * c12 + a13 * c13)
+        dvx = (c11 * bx + c12 * by_ + c13 * br) * inv_det
+        dvy = (c12 * bx + c22 * by_ + c23 * br) * inv_det
+        dr = (c13 * bx + c23 * by_ + c33 * br) * inv_det
+        # Corrected generalised forces: Σ g·F' = Σ g·F̃ − K·Δu.
+        sum_fx -= kxx * dvx + kxy * dvy + kxr * dr
+        sum_fy -= kxy * dvx + kyy * dvy + kyr * dr
+        for i in range(4):
+            den, e, c, cd, sd, gr = coup[i]
+            omega[i] += dt * (e + R * c * (cd * dvx + sd * dvy + gr * dr)) / den
+        ax = dvx / dt
+        ay = dvy / dt
         phidd = (msh * sum_fy + m * rhs_roll) / det
-        rdot = sum_mz / iz
-        vx += dt * ax
-        vy += dt * ay
+        vx += dvx
+        vy += dvy
         rot = r * dt
         cr_, sr_ = cos(rot), sin(rot)
         vx, vy = vx * cr_ + vy * sr_, vy * cr_ - vx * sr_
-        r += dt * rdot
+        r += dr
         phid += dt * phidd
         phi += dt * phid
         psi = self.psi

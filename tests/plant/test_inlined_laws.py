@@ -24,6 +24,7 @@ DT = 0.001
     mu=st.floats(min_value=0.0, max_value=1.2),
 )
 def test_vehicle_tyre_forces_are_the_tyre_law(speed, steer, torque, mu):
+    # The tyre sees the damped slip α'_d (alpha_eff; = α' above the low-speed damping band).
     p = PlantParams()
     veh = VehicleDynamics(p.vehicle, p.tyre, DT)
     tyre = MagicFormulaTyre(p.tyre)
@@ -32,7 +33,7 @@ def test_vehicle_tyre_forces_are_the_tyre_law(speed, steer, torque, mu):
     for k in range(40):
         veh.step((steer, steer, -0.1 * steer, -0.1 * steer), (torque, -torque * (k % 3), torque, 0.0), mu)
         for i in range(4):
-            fx, fy, _ = tyre.forces(veh.fz[i], veh.kappa[i], veh.alpha_lag[i], mu, scale[i])
+            fx, fy, _ = tyre.forces(veh.fz[i], veh.kappa[i], veh.alpha_eff[i], mu, scale[i])
             assert (veh.fx[i], veh.fy[i]) == (fx, fy)
 
 
