@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import platform
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +31,7 @@ from evaluation.batch import Batch, RunSummary
 from evaluation.metrics import INDEX_LABELS, INDEX_NAMES, Thresholds
 from evaluation.paper import CASES, PAPER_STRATEGIES, ROWS, STRATEGY_LABELS, PaperCase, ordering, paper_ordering
 from evaluation.runner import RunConfig
-from evaluation.search import SearchResult, SearchSpec, run_searches
+from evaluation.search import SEARCH_RANGES_KMH, SearchResult, SearchSpec, run_searches
 from evaluation.sweeps import (
     QUICK_REPORT_SWEEPS,
     SWEEP_NAMES,
@@ -45,13 +45,13 @@ from plant_svc.core.manoeuvres import get_scenario
 
 REPORT_STRATEGIES = ("passive", "mpc", "dyn", "proposed")
 COLOURS = {"passive": "tab:gray", "mpc": "tab:blue", "dyn": "tab:orange", "proposed": "tab:green"}
-SEARCH_RANGES_KMH = {"slalom": (40.0, 110.0), "hdlc": (40.0, 140.0), "ldlc": (20.0, 80.0)}
 
 
 @dataclass(frozen=True, kw_only=True)
 class ReportOptions:
     quick: bool = False
     seed: int = 0
+    seeds: int = 1                           # N seeds: seed, seed + 1, …; pass rates, means and t intervals
     sweeps: tuple[str, ...] | None = None    # None: the default set for quick/full
 
     @property
@@ -64,9 +64,11 @@ class ReportOptions:
 
     @property
     def sweep_names(self) -> tuple[str, ...]:
+        from evaluation.driver_robustness import NAME as DRIVER_SWEEP
+
         if self.sweeps is not None:
             return self.sweeps
-        return QUICK_REPORT_SWEEPS if self.quick else SWEEP_NAMES
+        return QUICK_REPORT_SWEEPS if self.quick else (*SWEEP_NAMES, DRIVER_SWEEP)
 
 
 @dataclass
@@ -75,6 +77,19 @@ class CaseResult:
     runs: dict[str, RunSummary]
     searches: dict[str, SearchResult]
     first_fail: dict[str, RunSummary | None]
+    # With N > 1 seeds: every seed's run at the paper's speed (seed order; runs[s] is the first), and the pass
+    # rate at each speed the search tried.
+    seed_runs: dict[str, list[RunSummary]] = field(default_factory=dict)
+    rates: dict[str, dict[float, float]] = field(default_factory=dict)
+
+    @property
+    def n_seeds(self) -> int:
+        return max((len(v) for v in self.seed_runs.values()), default=1)
+
+    def aggregate(self, strategy: str):
+        from evaluation.stats import aggregate
+
+        return aggregate(r.metrics for r in self.seed_runs.get(strategy) or [self.runs[strategy]])
 
 
 # ----------------------------------------------------------------------------------------------- running
@@ -83,11 +98,29 @@ def case_config(case: PaperCase, strategy: str, seed: int, speed_kmh: float | No
                      mu=case.mu, strategy=strategy, seed=seed)
 
 
-def run_cases(batch: Batch, opts: ReportOptions, search_batch: Batch | None = None) -> list[CaseResult]:
+def run_cases(batch: Batch, opts: ReportOptions, search_batch: Batch | None = None,
+              params: dict[str, tuple[tuple[str, float], ...]] | None = None) -> list[CaseResult]:
+    """`params`: per strategy, controller-parameter overrides (a tuned set); default Table 4's."""
+    from dataclasses import replace
+
+    from evaluation.stats import seeded_evaluate, seeds_from
+
     search_batch = search_batch or batch
-    configs = [case_config(c, s, opts.seed) for c in CASES for s in REPORT_STRATEGIES]
+    params = params or {}
+    seed_list = seeds_from(opts.seed, opts.seeds)
+
+    def cfg_for(case, strategy, seed, speed_kmh=None):
+        cfg = case_config(case, strategy, seed, speed_kmh)
+        return replace(cfg, controller_params=params[strategy]) if params.get(strategy) else cfg
+
+    configs = [cfg_for(c, s, opts.seed) for c in CASES for s in REPORT_STRATEGIES]
     summaries = batch.run(configs, series=True, label="paper cases")
     by_key = {(cfg.manoeuvre, cfg.strategy): s for cfg, s in zip(configs, summaries, strict=True)}
+    seed_runs = {k: [v] for k, v in by_key.items()}
+    if len(seed_list) > 1:
+        more = [cfg_for(c, s, sd) for c in CASES for s in REPORT_STRATEGIES for sd in seed_list[1:]]
+        for cfg, r in zip(more, batch.run(more, label="paper cases, more seeds"), strict=True):
+            seed_runs[(cfg.manoeuvre, cfg.strategy)].append(r)
 
     specs = {(c.manoeuvre, s): SearchSpec(lo_kmh=SEARCH_RANGES_KMH[c.manoeuvre][0],
                                           hi_kmh=SEARCH_RANGES_KMH[c.manoeuvre][1],
@@ -95,13 +128,16 @@ def run_cases(batch: Batch, opts: ReportOptions, search_batch: Batch | None = No
              for c in CASES for s in REPORT_STRATEGIES}
     cases = {c.manoeuvre: c for c in CASES}
     seen: dict[tuple[str, str, float], RunSummary] = {}
+    rates: dict[tuple[str, str], dict[float, float]] = {k: {} for k in specs}
 
     def evaluate(items):
-        cfgs = [case_config(cases[m], s, opts.seed, v) for (m, s), v in items]
-        out = search_batch.run(cfgs, stop_on_failure=True, label="max passing speed")
-        for ((m, s), v), r in zip(items, out, strict=True):
-            seen[(m, s, v)] = r
-        return [r.passed for r in out]
+        verdicts, rs, groups = seeded_evaluate(search_batch, items,
+                                               lambda key, v, sd: cfg_for(cases[key[0]], key[1], sd, v), seed_list)
+        for ((m, s), v), r, g in zip(items, rs, groups, strict=True):
+            rates[(m, s)][v] = r
+            # the failure mode shown is the first failing seed's (or the first seed's when all passed)
+            seen[(m, s, v)] = next((x for x in g if not x.passed), g[0])
+        return verdicts
 
     searches = run_searches(specs, evaluate)
     results = []
@@ -110,7 +146,9 @@ def run_cases(batch: Batch, opts: ReportOptions, search_batch: Batch | None = No
         srch = {s: searches[(c.manoeuvre, s)] for s in REPORT_STRATEGIES}
         ff = {s: (seen.get((c.manoeuvre, s, srch[s].first_fail_kmh)) if srch[s].first_fail_kmh is not None else None)
               for s in REPORT_STRATEGIES}
-        results.append(CaseResult(case=c, runs=runs, searches=srch, first_fail=ff))
+        results.append(CaseResult(case=c, runs=runs, searches=srch, first_fail=ff,
+                                  seed_runs={s: seed_runs[(c.manoeuvre, s)] for s in REPORT_STRATEGIES},
+                                  rates={s: rates[(c.manoeuvre, s)] for s in REPORT_STRATEGIES}))
     return results
 
 
@@ -317,6 +355,9 @@ def case_table(cr: CaseResult) -> str:
         for s in (*PAPER_STRATEGIES, "passive"):
             if key == "max_passing_speed_kmh":
                 ours = cr.searches[s].describe()
+            elif cr.n_seeds > 1:
+                nd = 3 if key == "max_abs_lateral_accel_g" else 2
+                ours = cr.aggregate(s).metrics[key].describe(nd)
             else:
                 nd = 3 if key == "max_abs_lateral_accel_g" else 2
                 ours = _f(getattr(cr.runs[s].metrics, key), nd)
@@ -325,6 +366,18 @@ def case_table(cr: CaseResult) -> str:
                 cells.append(f"{cr.case.values[key][s]:g}")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     m = {s: cr.runs[s].metrics for s in REPORT_STRATEGIES}
+    if cr.n_seeds > 1:
+        agg = {s: cr.aggregate(s) for s in REPORT_STRATEGIES}
+
+        def rate(s):
+            iv = agg[s].pass_interval
+            return f"pass rate {agg[s].passed}/{agg[s].n} (95 % {iv.lo:.2f}–{iv.hi:.2f})"
+
+        paper = {s: "pass" if cr.case.values["max_passing_speed_kmh"][s] >= cr.case.speed_kmh else "fail"
+                 for s in PAPER_STRATEGIES}
+        verdict = " | ".join(f"{rate(s)} | {paper[s]}" for s in PAPER_STRATEGIES)
+        lines.append(f"| Verdict at {cr.case.speed_kmh:g} km/h | {verdict} | {rate('passive')} |")
+        return head + "\n".join(lines) + "\n"
     verdict = " | ".join(
         f"{'pass' if m[s].passed else 'FAIL'} ({m[s].cone_strikes} cones{', spun' if m[s].spun else ''}) | "
         + ("pass" if cr.case.values["max_passing_speed_kmh"][s] >= cr.case.speed_kmh else "fail")
@@ -401,17 +454,19 @@ def explain(cr: CaseResult) -> str:
 
 
 def write_readme(out: Path, results: list[CaseResult], sweep_sections: list[str], opts: ReportOptions,
-                 runtime_s: float, batch: Batch, search_batch: Batch, backend: str) -> None:
+                 runtime_s: float, batch: Batch, search_batch: Batch, backend: str,
+                 tuned_sections: list[str] | None = None) -> None:
     th = Thresholds()
     executed = batch.runs_executed + (search_batch.runs_executed if search_batch is not batch else 0)
     cached = batch.runs_cached + (search_batch.runs_cached if search_batch is not batch else 0)
     sim = batch.sim_s_executed + (search_batch.sim_s_executed if search_batch is not batch else 0.0)
     md = [f"# Paper reproduction report ({'quick' if opts.quick else 'full'})", ""]
     md.append(f"Generated by `hil report paper{' --quick' if opts.quick else ''}` in **{runtime_s:.0f} s** wall time "
-              f"on {batch.workers} worker(s) ({platform.machine()}, Python {platform.python_version()}): "
+              f"on {batch.describe_executor()} ({platform.machine()}, Python {platform.python_version()}): "
               f"{executed} runs executed ({sim:.0f} s simulated), {cached} taken from the cache. "
               f"Backend for the paper-case runs: {backend}; passing-speed searches and sweeps in-process. "
-              f"Seed {opts.seed}, sensor noise on (Table 3).")
+              + (f"Seed {opts.seed}" if opts.seeds == 1 else f"Seeds {opts.seed}–{opts.seed + opts.seeds - 1}")
+              + ", sensor noise on (Table 3).")
     if batch.mixed_versions or search_batch.mixed_versions:
         md.append("")
         md.append("**Warning: the sources changed while this report ran; some runs used another code version. "
@@ -433,6 +488,14 @@ def write_readme(out: Path, results: list[CaseResult], sweep_sections: list[str]
               "above the lowest passing speed. Passes above that first failure are reported, not used. Ranges: "
               + ", ".join(f"{m} {lo:g}–{hi:g} km/h" for m, (lo, hi) in SEARCH_RANGES_KMH.items()) + ". "
               "'≥ X' means it still passed at the top of the range.")
+    if opts.seeds > 1:
+        md.append(f"* {opts.seeds} seeds per configuration (noise realisations {opts.seed}–"
+                  f"{opts.seed + opts.seeds - 1}). "
+                  "Tables 7–9 give the mean over the seeds ± the half-width of a Student-t 95 % interval "
+                  "(mean ± t(0.975, N−1)·s/√N); the verdict row the pass rate with its Wilson 95 % interval. A "
+                  "speed passes the search when its pass rate is ≥ 0.5; the passing speed is the top of the first "
+                  "band of such speeds (`evaluation/stats.py`). Sweep cells show means and the pass rate; ✗ marks "
+                  "a pass rate below 0.5. The time series and radar charts are the first seed's runs.")
     md.append("* A run passes when it completes the course without a cone strike, without spinning (|β| over "
               "the scenario's spin threshold) and without leaving the course (CG more than 3 m off its centre "
               "line; an open slalom has no outer cones).")
@@ -458,6 +521,16 @@ def write_readme(out: Path, results: list[CaseResult], sweep_sections: list[str]
         ok, ours = ordering_verdict(cr)
         md.append(f"| {cr.case.manoeuvre} | {ours} | {paper_ordering(cr.case)} | {'yes' if ok else 'no'} |")
     md.append("")
+    if opts.seeds > 1:
+        md.append("Pass rate at each speed the search tried (speed: rate):")
+        md.append("")
+        for cr in results:
+            for s in REPORT_STRATEGIES:
+                rates = ", ".join(f"{v:g}: {r:.2f}" for v, r in sorted(cr.rates.get(s, {}).items()))
+                md.append(f"* {cr.case.manoeuvre} {STRATEGY_LABELS[s]}: {rates}")
+        md.append("")
+    if tuned_sections:
+        md.extend(tuned_sections)
     if sweep_sections:
         md.append("## Sweeps")
         md.append("")
@@ -469,9 +542,12 @@ def sweep_section(name: str, result, out: Path) -> str:
     spec = result.spec
     write_csv(result, out / f"sweep_{name}.csv")
     plot_sweep(result, out / f"sweep_{name}.png")
+    n_seeds = len(result.seeds)
     lines = [f"### {spec.figure}: {spec.title}", "",
              f"{len(spec.x.values)} × {len(spec.y.values)} grid on {', '.join(c.label for c in spec.cases)}; "
-             f"strategy {spec.strategy}. Data: [sweep_{name}.csv](sweep_{name}.csv).", "",
+             f"strategy {spec.strategy}"
+             + (f"; means over {n_seeds} seeds, pass rate per cell (third column)" if n_seeds > 1 else "")
+             + f". Data: [sweep_{name}.csv](sweep_{name}.csv).", "",
              f"![{name}](sweep_{name}.png)", ""]
     for case in spec.cases:
         g = result.grids[case.label]
@@ -492,16 +568,24 @@ def sweep_section(name: str, result, out: Path) -> str:
 
 
 def paper_report(out: Path, opts: ReportOptions, *, workers: int = 2, cache_dir=None, service_pair: bool = False,
-                 progress: bool = True, use_cache: bool = True) -> dict:
-    """Write the report folder; returns a dict of the headline numbers (also for tests and the CLI)."""
+                 progress: bool = True, use_cache: bool = True, executor=None, tuned=None) -> dict:
+    """Write the report folder; returns a dict of the headline numbers (also for tests and the CLI).
+
+    `executor` (`evaluation.executors`): where the runs execute, shared by all batches of the report and owned
+    by the caller; None: a local spawn pool of `workers` processes per batch.
+    `tuned` (`evaluation.tune.TunedSets`): per strategy a tuned parameter set, whose Tables 7–9 are added."""
     from evaluation.batch import DEFAULT_CACHE_DIR
+    from evaluation.driver_robustness import NAME as DRIVER_SWEEP
+    from evaluation.driver_robustness import run_driver_robustness
+    from evaluation.driver_robustness import write_section as write_driver_section
 
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     cdir = (cache_dir or DEFAULT_CACHE_DIR) if use_cache else None
     backend = "service-pair" if service_pair else "in-process"
-    batch = Batch(workers=workers, backend=backend, cache_dir=cdir, progress=progress)
-    search_batch = Batch(workers=workers, cache_dir=cdir, progress=progress) if service_pair else batch
+    batch = Batch(workers=workers, backend=backend, cache_dir=cdir, progress=progress, executor=executor)
+    search_batch = (Batch(workers=workers, cache_dir=cdir, progress=progress, executor=executor) if service_pair
+                    else batch)
     try:
         results = run_cases(batch, opts, search_batch)
         for cr in results:
@@ -509,11 +593,22 @@ def paper_report(out: Path, opts: ReportOptions, *, workers: int = 2, cache_dir=
             plot_radar(cr, out / f"{cr.case.manoeuvre}_radar.png")
         specs = sweep_specs("quick" if opts.quick else "full")
         sections = []
+        driver_holds = None
         for name in opts.sweep_names:
-            res = run_sweep(specs[name], search_batch, seed=opts.seed)
+            if name == DRIVER_SWEEP:
+                res = run_driver_robustness(search_batch, grid="quick" if opts.quick else "full", seed=opts.seed,
+                                            seeds=opts.seeds, coarse_kmh=opts.coarse_kmh,
+                                            resolution_kmh=opts.resolution_kmh)
+                sections.append(write_driver_section(res, out))
+                driver_holds = [r["claim_holds"] for r in res.rows()]
+                continue
+            res = run_sweep(specs[name], search_batch, seed=opts.seed, seeds=opts.seeds)
             sections.append(sweep_section(name, res, out))
+        tuned_sections, tuned_results = [], []
+        if tuned is not None:
+            tuned_sections, tuned_results = tuned_study(out, opts, tuned, batch, search_batch, results)
         runtime = time.perf_counter() - t0
-        write_readme(out, results, sections, opts, runtime, batch, search_batch, backend)
+        write_readme(out, results, sections, opts, runtime, batch, search_batch, backend, tuned_sections)
         executed = batch.runs_executed + (search_batch.runs_executed if search_batch is not batch else 0)
     finally:
         batch.close()
@@ -524,4 +619,58 @@ def paper_report(out: Path, opts: ReportOptions, *, workers: int = 2, cache_dir=
         "passing_speed_kmh": {cr.case.manoeuvre: {s: cr.searches[s].speed_kmh for s in REPORT_STRATEGIES}
                               for cr in results},
         "ordering_holds": {cr.case.manoeuvre: ordering_verdict(cr)[0] for cr in results},
+        "seeds": opts.seeds,
+        **({"tuned_passing_speed_kmh": {cr.case.manoeuvre: {s: cr.searches[s].speed_kmh for s in PAPER_STRATEGIES}
+                                        for cr in tuned_results},
+            "tuned_ordering_holds": {cr.case.manoeuvre: ordering_verdict(cr)[0] for cr in tuned_results}}
+           if tuned_results else {}),
+        **({} if driver_holds is None
+           else {"driver_robustness_claim_holds": f"{sum(driver_holds)}/{len(driver_holds)}"}),
     }
+
+
+def _value(cr: CaseResult, s: str, key: str) -> str:
+    if key == "max_passing_speed_kmh":
+        return cr.searches[s].describe()
+    nd = 3 if key == "max_abs_lateral_accel_g" else 2
+    if cr.n_seeds > 1:
+        return cr.aggregate(s).metrics[key].describe(nd)
+    return _f(getattr(cr.runs[s].metrics, key), nd)
+
+
+def tuned_study(out: Path, opts: ReportOptions, tuned, batch: Batch, search_batch: Batch,
+                default_results: list[CaseResult]) -> tuple[list[str], list[CaseResult]]:
+    """Tables 7–9 with each strategy's tuned set (`evaluation.tune.TunedSets`) beside Table 4's: the markdown
+    lines and the tuned sets' case results."""
+    results = run_cases(batch, opts, search_batch, params={s: tuned.overrides.get(s, ()) for s in PAPER_STRATEGIES})
+    first = tuned.summaries[PAPER_STRATEGIES[0]]
+    md = ["## Tuned parameter sets (`hil tune`)", "",
+          f"Read from `{tuned.root}`. Every strategy was tuned with the same budget, {first['trials']} trials, and "
+          f"objective ({first['objective']}); the Table 4 set was each study's first trial.", ""]
+    for s in PAPER_STRATEGIES:
+        sm = tuned.summaries[s]
+        md.append(f"**{STRATEGY_LABELS[s]}** ({sm['method']}): {sm['verdict']}.")
+        md.append("")
+        md.append("| Parameter | Table 4 | tuned |")
+        md.append("|---|---|---|")
+        for name in sm["params"]:
+            md.append(f"| `{name}` | {sm['default_params'][name]:g} | {sm['best_params'][name]:g} |")
+        md.append("")
+    for cr_d, cr_t in zip(default_results, results, strict=True):
+        c = cr_d.case
+        md.append(f"### {c.table} tuned: {c.title}, {c.speed_kmh:g} km/h, μ {c.mu:g}")
+        md.append("")
+        md.append("| Row | " + " | ".join(f"{STRATEGY_LABELS[s]} Table 4 | {STRATEGY_LABELS[s]} tuned | "
+                                          f"{STRATEGY_LABELS[s]} paper" for s in PAPER_STRATEGIES) + " |")
+        md.append("|---|" + "---|" * (3 * len(PAPER_STRATEGIES)))
+        for key, label in ROWS:
+            cells = [f"{_cell(_value(cr_d, s, key))} | {_cell(_value(cr_t, s, key))} | {c.values[key][s]:g}"
+                     for s in PAPER_STRATEGIES]
+            md.append(f"| {label} | " + " | ".join(cells) + " |")
+        ok_d, ord_d = ordering_verdict(cr_d)
+        ok_t, ord_t = ordering_verdict(cr_t)
+        md.append("")
+        md.append(f"Ordering of passing speeds: Table 4 **{ord_d}** (claim {'holds' if ok_d else 'fails'}); tuned "
+                  f"**{ord_t}** (claim {'holds' if ok_t else 'fails'}); paper **{paper_ordering(c)}**.")
+        md.append("")
+    return md, results

@@ -25,7 +25,8 @@ from plant_svc.node import PlantNode
 
 STRATEGIES = ("passive", "proposed", "dyn", "mpc")
 
-MU_HAT_MAX = 1.2  # the DBC's RoadMuEst range is [0, 1.2]
+MU_HAT_MAX = 1.2
+DRIVER_FIELDS = ("driver_preview_s", "driver_lag_s", "driver_line_margin_m")  # the DBC's RoadMuEst range is [0, 1.2]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -41,12 +42,25 @@ class RunConfig:
     noise: bool = True
     mass_kg: float | None = None            # plant truth; the controller keeps its nominal belief
     controller_params: tuple[tuple[str, float], ...] = ()   # store overrides, ("smc.c...", value)
+    # The driver (plant_svc.core.driver; None: the plant's DriverParams / the scenario's preview time), for the
+    # driver-robustness sweep: preview window T [s], steering lag T_lag [s], the planned line's minimum cone
+    # clearance [m]. Not carried by the service pair's command line (refused there).
+    driver_preview_s: float | None = None
+    driver_lag_s: float | None = None
+    driver_line_margin_m: float | None = None
 
     def __post_init__(self):
         if self.manoeuvre not in SCENARIOS:
             raise ValueError(f"unknown manoeuvre {self.manoeuvre!r}; choose from {', '.join(SCENARIOS)}")
         if self.strategy not in STRATEGIES:
             raise ValueError(f"unknown strategy {self.strategy!r}; choose from {', '.join(STRATEGIES)}")
+        for name, lo_open, hi in (("driver_preview_s", True, 5.0), ("driver_lag_s", True, 1.0),
+                                  ("driver_line_margin_m", False, 0.3)):
+            v = getattr(self, name)
+            if (v is not None and not ((v > 0.0) if lo_open else (v >= 0.0))) or (v is not None and v > hi):
+                raise ValueError(f"{name} {v} not in {'(' if lo_open else '['}0, {hi:g}]")
+        if self.driver_lag_s is not None or self.driver_line_margin_m is not None:
+            replace(PlantParams().driver, **self._driver_fields())  # the plant's own range checks, here
         if self.speed_kmh is not None and not 0 < self.speed_kmh <= 250:
             raise ValueError(f"speed_kmh {self.speed_kmh} not in (0, 250]")
         if self.mu is not None and not 0 < self.mu <= 1.2:
@@ -59,12 +73,25 @@ class RunConfig:
             parameter_store(self)
 
     def key(self) -> str:
-        blob = json.dumps(asdict(self), sort_keys=True, default=str).encode()
+        d = asdict(self)
+        for name in DRIVER_FIELDS:  # unset driver fields leave the key of every earlier config as it was
+            if d[name] is None:
+                del d[name]
+        blob = json.dumps(d, sort_keys=True, default=str).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
     @property
     def scenario(self):
-        return get_scenario(self.manoeuvre)
+        sc = get_scenario(self.manoeuvre)
+        return sc if self.driver_preview_s is None else replace(sc, preview_s=self.driver_preview_s)
+
+    def _driver_fields(self) -> dict:
+        return {k: v for k, v in (("steer_lag_s", self.driver_lag_s),
+                                  ("planned_line_margin_m", self.driver_line_margin_m)) if v is not None}
+
+    @property
+    def driver_overrides(self) -> bool:
+        return any(getattr(self, name) is not None for name in DRIVER_FIELDS)
 
     @property
     def entry_speed_mps(self) -> float:
@@ -89,6 +116,9 @@ def make_plant(config: RunConfig) -> Plant:
     params = PlantParams()
     if config.mass_kg is not None:
         params = replace(params, vehicle=replace(params.vehicle, mass_kg=config.mass_kg))
+    driver = config._driver_fields()
+    if driver:
+        params = replace(params, driver=replace(params.driver, **driver))
     return Plant(params, config.scenario, seed=config.seed)
 
 

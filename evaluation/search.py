@@ -24,6 +24,9 @@ import math
 from collections.abc import Callable, Generator, Iterable
 from dataclasses import dataclass, field
 
+# Ranges of the passing-speed searches per course (km/h), used by the report and the driver-robustness sweep.
+SEARCH_RANGES_KMH = {"slalom": (40.0, 110.0), "hdlc": (40.0, 140.0), "ldlc": (20.0, 80.0)}
+
 
 @dataclass(frozen=True, kw_only=True)
 class SearchSpec:

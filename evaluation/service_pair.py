@@ -37,6 +37,9 @@ DEFAULT_SPIN_US = 1000
 
 
 def _plant_argv(config: RunConfig, out: Path, lockstep: bool) -> list[str]:
+    if config.driver_overrides:
+        raise ValueError("the plant service's command line cannot set the driver (preview, lag, line margin); "
+                         "run driver studies in-process")
     argv = ["--manoeuvre", config.manoeuvre, "--seed", str(config.seed), "--mu-bias", repr(config.mu_est_bias),
             "--out", str(out)]
     if config.speed_kmh is not None:

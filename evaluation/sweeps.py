@@ -186,8 +186,11 @@ def sweep_specs(grid: str = "quick", overrides: dict[str, tuple[float, ...]] | N
 @dataclass
 class SweepResult:
     spec: SweepSpec
-    # per case label: metric name -> 2-D array [len(y), len(x)]; plus "passed"
+    # per case label: metric name -> 2-D array [len(y), len(x)] (means over the seeds); "<metric>_lo"/"_hi" the
+    # Student-t 95 % interval (nan for one seed); "pass_rate", "passed" (pass rate ≥ 0.5), "cone_strikes" (mean),
+    # "spun" (rate)
     grids: dict[str, dict[str, np.ndarray]]
+    seeds: tuple[int, ...] = (0,)
 
     def rows(self) -> list[dict]:
         out = []
@@ -195,28 +198,45 @@ class SweepResult:
             g = self.grids[case.label]
             for iy, yv in enumerate(self.spec.y.values):
                 for ix, xv in enumerate(self.spec.x.values):
-                    out.append({"case": case.label, "manoeuvre": case.manoeuvre, "mu": case.mu,
-                                self.spec.x.name: xv, self.spec.y.name: yv,
-                                **{m: float(g[m][iy, ix]) for m, _ in METRICS}, "passed": bool(g["passed"][iy, ix]),
-                                "cone_strikes": int(g["cone_strikes"][iy, ix]), "spun": bool(g["spun"][iy, ix])})
+                    row = {"case": case.label, "manoeuvre": case.manoeuvre, "mu": case.mu,
+                           self.spec.x.name: xv, self.spec.y.name: yv}
+                    for m, _ in METRICS:
+                        row[m] = float(g[m][iy, ix])
+                        if len(self.seeds) > 1:
+                            row[f"{m}_ci95_lo"] = float(g[f"{m}_lo"][iy, ix])
+                            row[f"{m}_ci95_hi"] = float(g[f"{m}_hi"][iy, ix])
+                    row.update({"passed": bool(g["passed"][iy, ix]), "pass_rate": float(g["pass_rate"][iy, ix]),
+                                "seeds": len(self.seeds), "cone_strikes": float(g["cone_strikes"][iy, ix]),
+                                "spun": float(g["spun"][iy, ix])})
+                    out.append(row)
         return out
 
 
-def run_sweep(spec: SweepSpec, batch, seed: int = 0) -> SweepResult:
+def run_sweep(spec: SweepSpec, batch, seed: int = 0, seeds: int = 1) -> SweepResult:
+    """Every cell under `seeds` seeds (seed, seed + 1, …): per cell the means, t intervals and the pass rate."""
+    from evaluation.stats import aggregate, seeds_from
+
+    seed_list = seeds_from(seed, seeds)
     cells = spec.configs(seed)
-    summaries = batch.run([c[3] for c in cells], label=f"sweep {spec.name}")
+    configs = [replace(c[3], seed=s) for c in cells for s in seed_list]
+    summaries = batch.run(configs, label=f"sweep {spec.name}")
     nx, ny = len(spec.x.values), len(spec.y.values)
-    grids = {case.label: {k: np.full((ny, nx), np.nan) for k in (*(m for m, _ in METRICS), "passed", "cone_strikes",
-                                                               "spun")} for case in spec.cases}
-    for (case, xv, yv, _), s in zip(cells, summaries, strict=True):
+    keys = (*(m for m, _ in METRICS), *(f"{m}_{e}" for m, _ in METRICS for e in ("lo", "hi")), "passed",
+            "pass_rate", "cone_strikes", "spun")
+    grids = {case.label: {k: np.full((ny, nx), np.nan) for k in keys} for case in spec.cases}
+    n = len(seed_list)
+    for i, (case, xv, yv, _) in enumerate(cells):
+        agg = aggregate(s.metrics for s in summaries[i * n:(i + 1) * n])
         iy, ix = spec.y.values.index(yv), spec.x.values.index(xv)
         g = grids[case.label]
         for m, _ in METRICS:
-            g[m][iy, ix] = getattr(s.metrics, m)
-        g["passed"][iy, ix] = s.metrics.passed
-        g["cone_strikes"][iy, ix] = s.metrics.cone_strikes
-        g["spun"][iy, ix] = s.metrics.spun
-    return SweepResult(spec=spec, grids=grids)
+            iv = agg.metrics[m]
+            g[m][iy, ix], g[f"{m}_lo"][iy, ix], g[f"{m}_hi"][iy, ix] = iv.mean, iv.lo, iv.hi
+        g["pass_rate"][iy, ix] = agg.pass_rate
+        g["passed"][iy, ix] = agg.verdict
+        g["cone_strikes"][iy, ix] = agg.mean("cone_strikes")
+        g["spun"][iy, ix] = agg.spun / agg.n
+    return SweepResult(spec=spec, grids=grids, seeds=seed_list)
 
 
 def admissible_bias(biases: tuple[float, ...], max_beta_deg: np.ndarray, max_yaw_err_degps: np.ndarray,
@@ -261,13 +281,17 @@ def plot_sweep(result: SweepResult, path: Path) -> None:
 
     spec = result.spec
     nrows = len(spec.cases)
-    fig, axes = plt.subplots(nrows, 2, figsize=(11, 3.6 * nrows + 0.6), squeeze=False)
+    n_seeds = len(result.seeds)
+    panels = (*METRICS, ("pass_rate", f"pass rate ({n_seeds} seed{'s' if n_seeds > 1 else ''})"))
+    fig, axes = plt.subplots(nrows, 3, figsize=(16, 3.6 * nrows + 0.6), squeeze=False)
     for r, case in enumerate(spec.cases):
         g = result.grids[case.label]
-        for c, (m, mlabel) in enumerate(METRICS):
+        for c, (m, mlabel) in enumerate(panels):
             ax = axes[r][c]
             data = g[m]
-            im = ax.imshow(data, origin="lower", aspect="auto", cmap="viridis")
+            rate = m == "pass_rate"
+            im = ax.imshow(data, origin="lower", aspect="auto", cmap="RdYlGn" if rate else "viridis",
+                           vmin=0.0 if rate else None, vmax=1.0 if rate else None)
             ax.set_xticks(range(len(spec.x.values)), [f"{v:g}" for v in spec.x.values])
             ax.set_yticks(range(len(spec.y.values)), [f"{v:g}" for v in spec.y.values])
             ax.set_xlabel(spec.x.label)
@@ -280,10 +304,12 @@ def plot_sweep(result: SweepResult, path: Path) -> None:
                 mid = lo + 0.6 * (hi - lo)  # viridis is dark below about 60 % of its range
                 for iy in range(data.shape[0]):
                     for ix in range(data.shape[1]):
-                        txt = _fmt(data[iy, ix]) + ("" if g["passed"][iy, ix] else "✗")
+                        txt = (f"{data[iy, ix]:.2f}" if rate else _fmt(data[iy, ix])) + \
+                            ("" if g["passed"][iy, ix] else "✗")
                         ax.text(ix, iy, txt, ha="center", va="center", fontsize=7,
-                                color="white" if data[iy, ix] < mid else "black")
-    fig.suptitle(f"{spec.figure}-style sweep: {spec.title} ({spec.strategy}); ✗ = did not pass the course",
+                                color="black" if rate or data[iy, ix] >= mid else "white")
+    means = f"means over {n_seeds} seeds, " if n_seeds > 1 else ""
+    fig.suptitle(f"{spec.figure}-style sweep: {spec.title} ({spec.strategy}); {means}✗ = pass rate < 0.5",
                  fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

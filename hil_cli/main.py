@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -282,6 +283,18 @@ def build_parser() -> argparse.ArgumentParser:
     _report_app().add_sweep_arguments(sw)
     sw.set_defaults(func=lambda a: _report_app().run(a))
 
+    from evaluation import tune_cli
+
+    tn = sub.add_parser("tune", help="optimise a strategy's parameters (PSO, CMA, DE) against Table 5 and speed",
+                        description="Optimise a strategy's controller parameters from the parameter store (PSO as "
+                                    "the paper's [38], CMA-ES or DE via nevergrad) against the Table 5 indices and "
+                                    "the passing speed over manoeuvres and seeds; a resumable study folder with the "
+                                    "best set as a parameter file (JSON + DCM), a convergence plot and a summary.",
+                        epilog=tune_cli.__doc__.split("\n\n", 1)[1],
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    tune_cli.add_arguments(tn)
+    tn.set_defaults(func=tune_cli.run)
+
     from hil.recording import recorder
 
     rec = sub.add_parser("record", help="record the bus and the telemetry to MCAP (like CANape's recorder)",
@@ -324,6 +337,23 @@ def build_parser() -> argparse.ArgumentParser:
     exchange.add_arguments(ex)
     ex.set_defaults(func=_cmd_exchange)
 
+    import argparse as _ap
+
+    from hil.faults import proxy as fault_proxy
+
+    inj = sub.add_parser("inject", help="a fault-injecting proxy in front of one service (drop, delay, CRC, ...)",
+                         description=fault_proxy.__doc__.split("\n\n")[0], epilog=fault_proxy.epilog(),
+                         formatter_class=_ap.RawDescriptionHelpFormatter)
+    fault_proxy.add_arguments(inj)
+    inj.set_defaults(func=fault_proxy.run)
+
+    from hil_cli import campaign
+
+    camp = sub.add_parser("campaign", help="run every fault against the live stack and tabulate the reactions",
+                          description=campaign.__doc__.split("\n\n")[0])
+    campaign.add_arguments(camp)
+    camp.set_defaults(func=campaign.run)
+
     from controller_svc.xcp import cli as xcp_cli  # `hil a2l`, `hil dcm` (issue 13)
 
     xcp_cli.add_parsers(sub)
@@ -333,7 +363,16 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)  # `hil bench --load browser` re-runs itself
-    return args.func(args)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:  # the last line of defence (issue 14): no traceback reaches a user
+        if os.environ.get("HIL_DEBUG") == "1":
+            raise
+        print(f"hil {args.command}: unexpected {type(exc).__name__}: {exc} (HIL_DEBUG=1 shows the traceback)",
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -95,4 +95,4 @@ def test_commands_can_be_wired_one_by_one():
     add_report_arguments(sub.add_parser("report"))
     add_sweep_arguments(sub.add_parser("sweep"))
     assert hil.parse_args(["report", "paper", "--quick"]).eval_command == "report"
-    assert hil.parse_args(["sweep", "all"]).names == SWEEP_NAMES
+    assert hil.parse_args(["sweep", "all"]).names == (*SWEEP_NAMES, "driver-robustness")
