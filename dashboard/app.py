@@ -58,6 +58,7 @@ from dashboard.auth import DashboardAuth
 from dashboard.model import (
     COUNTERS,
     MU_MAX,
+    MU_MIN,
     PAGE_PROBE_S,
     PAGE_PROBE_TIMEOUT_S,
     PLOTS,
@@ -162,7 +163,7 @@ class Dashboard:
         run_settle_s: float = 3.0,
         adaptive_rate: bool = True,
         plot_hz: float = PLOT_HZ,
-        shadows: bool = False,
+        light_scene: bool = True,
         token: str | None = None,
     ) -> None:
         """``token``: the shared token; with one, only pages that entered it may change anything (dashboard.auth)."""
@@ -181,7 +182,7 @@ class Dashboard:
         self.plot_hz = plot_hz  # live plots: at most this often, and only when a new sample came
         self._plot_next_s = -math.inf
         self._plot_last_t: float | None = None
-        self.shadows = shadows
+        self.light_scene = light_scene
         self.model = DashboardModel(window_s=window_s)
         self.vehicle = VehicleParams()
         self.calib = CalibrationClient(session, timeout_s=calib_timeout_s, source="dashboard")
@@ -223,9 +224,12 @@ class Dashboard:
         self.last_calib_error: str | None = None
 
         server.scene.set_up_direction("+z")
-        # Shadow maps render the scene again per light each frame: on software WebGL that alone made the page
-        # fall behind the plant (benchmarks/bench_live_dashboard.py); the car reads as well without them.
-        server.scene.configure_default_lights(enabled=True, cast_shadow=shadows)
+        if light_scene:
+            # Per-pixel work is what a software-rendered page (Debian chromium's SwiftShader) cannot keep up with:
+            # shadow maps, image-based lighting from the environment map and the grid's shader each cost more than
+            # the rest of the scene (benchmarks/bench_live_dashboard.py). Plain lights and line marks instead.
+            server.scene.configure_default_lights(enabled=True, cast_shadow=False)
+            server.scene.configure_environment_map(None)
         self._build_gui(scenario)
         self._build_scene()
         self._draw_course(get_scenario(scenario).course, scenario)
@@ -352,7 +356,7 @@ class Dashboard:
         # (hil.telemetry.run.check_run_request) and says what it refused.
         self.run_speed = gui.add_number("Entry speed [km/h]", round(sc.entry_speed_mps * 3.6, 1), step=1.0,
                                         hint=f"accepted: (0, {SPEED_MAX_KMH:g}] km/h")
-        self.run_mu = gui.add_number("Road mu [-]", sc.mu, step=0.05, hint=f"accepted: (0, {MU_MAX:g}]")
+        self.run_mu = gui.add_number("Road mu [-]", sc.mu, step=0.05, hint=f"accepted: [{MU_MIN:g}, {MU_MAX:g}]")
         self.run_strategy = gui.add_dropdown("Strategy", tuple(s.name for s in Strategy),
                                              initial_value=Strategy.PROPOSED.name)
         buttons = gui.add_button_group("Run", ("Start", "Stop", "Reset"))
@@ -567,8 +571,13 @@ class Dashboard:
         with self.server.atomic():
             sc.add_box("/course/road", color=(120, 120, 120), dimensions=(x1 - x0, 16.0, 0.02),
                        position=((x0 + x1) / 2, 0.0, -0.012))
-            sc.add_grid("/course/grid", width=x1 - x0, height=40.0, plane="xy", position=((x0 + x1) / 2, 0.0, -0.001),
-                        cell_size=1.0, section_size=10.0)
+            if self.light_scene:  # a mark across the road every 5 m: the motion cue of the grid, as lines
+                marks = [((x, -8.0, 0.005), (x, 8.0, 0.005)) for x in np.arange(math.ceil(x0 / 5) * 5, x1, 5.0)]
+                sc.add_line_segments("/course/grid", np.array(marks, dtype=np.float32), (200, 200, 200),
+                                     thickness=0.03)
+            else:
+                sc.add_grid("/course/grid", width=x1 - x0, height=40.0, plane="xy",
+                            position=((x0 + x1) / 2, 0.0, -0.001), cell_size=1.0, section_size=10.0)
             xs = np.arange(x0, x1, 0.5)
             ys = np.array([course.y_ref(x) for x in xs])
             pts = np.c_[xs, ys, np.full_like(xs, 0.01)]

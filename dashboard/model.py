@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hil.core.types import CtrlMode, PlantMode
+from hil.core.types import MU_MAX, MU_MIN, CtrlMode, PlantMode
 from hil.telemetry import payloads as p
 from hil.timing import HIST_EDGES_US, hist_quantile_bound_us
 
@@ -475,9 +475,8 @@ def run_outcome_of(st: p.PlantState, *, stopped: bool) -> tuple[str, str]:
 
 
 # === run request validation (issue 12, point 5): the plant's accepted ranges, in the user's units ==========
-# hil.telemetry.run.check_run_request: entry speed in (0, 80] m/s, mu in (0, 1.2].
+# hil.telemetry.run.check_run_request: entry speed in (0, 80] m/s, mu in [MU_MIN, MU_MAX].
 SPEED_MAX_KMH = 80.0 * 3.6
-MU_MAX = 1.2
 
 
 def parse_run_inputs(speed_text: str, mu_text: str) -> tuple[float, float] | str:
@@ -492,8 +491,8 @@ def parse_run_inputs(speed_text: str, mu_text: str) -> tuple[float, float] | str
         mu = float(str(mu_text).strip())
     except ValueError:
         return f"road mu {mu_text!r} is not a number"
-    if not (math.isfinite(mu) and 0.0 < mu <= MU_MAX):
-        return f"road mu {mu:g} out of range (0, {MU_MAX:g}]"
+    if not (math.isfinite(mu) and MU_MIN <= mu <= MU_MAX):
+        return f"road mu {mu:g} out of range [{MU_MIN:g}, {MU_MAX:g}]"
     return min(kmh / 3.6, 80.0), mu
 
 

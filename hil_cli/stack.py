@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from hil import argtypes as at
 from hil import proc
 from hil.bus import BusError, add_bus_arguments, bus_argv, bus_config_from_args, open_bus, resolve_backend
+from hil.core.types import MU_MAX, MU_MIN
 from hil.hub import hub_reachable, is_loopback
 from hil.security import SecurityError, add_exposure_arguments, is_wildcard, resolve_token
 
@@ -45,8 +46,8 @@ def add_arguments(parser) -> None:
                         help="manoeuvre of the runs (default hdlc = ISO 3888-1)")
     parser.add_argument("--speed", type=at.kmh, default=90.0, metavar="KMH", help="entry speed in km/h, (0, 250] "
                         "(default 90)")
-    parser.add_argument("--mu", type=at.number(float, lo=0, hi=1.2, lo_open=True), default=0.85, metavar="MU",
-                        help="road adhesion, (0, 1.2] (default 0.85)")
+    parser.add_argument("--mu", type=at.number(float, lo=MU_MIN, hi=MU_MAX), default=0.85, metavar="MU",
+                        help=f"road adhesion, [{MU_MIN:g}, {MU_MAX:g}] (default 0.85)")
     parser.add_argument("--strategy", default="proposed", choices=["proposed", "dyn", "mpc", "passive"],
                         help="control strategy (default proposed)")
     parser.add_argument("--no-autostart", action="store_true", help="wait for Start on the dashboard")

@@ -14,6 +14,7 @@ with counts before the third. If the loop is not healthy within `--timeout`, it 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import subprocess
@@ -42,6 +43,7 @@ def main() -> int:
             return 2
         return subprocess.call(["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$@"', "sh",
                                 sys.executable, *sys.argv], env=dict(os.environ, **{NETNS_ENV: "1"}))
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import sync_playwright
 
     out = Path(args.out)
@@ -61,6 +63,12 @@ def main() -> int:
             page = ctx.new_page()
             page.goto(f"http://127.0.0.1:{port}/", wait_until="domcontentloaded")
             page.wait_for_selector("#hil-status", timeout=90_000)
+            # viser's own "Software WebGL rendering detected" toast would cover the scene in every picture
+            toast = page.get_by_text("Software WebGL rendering detected")
+            with contextlib.suppress(PlaywrightTimeout):
+                toast.wait_for(timeout=20_000)
+                toast.locator("xpath=ancestor::*[@role='alert'][1]//button").first.click()
+                toast.wait_for(state="hidden", timeout=30_000)
             # Frames the page has drawn: the scene fades in over its first frames, and software WebGL draws few.
             page.evaluate("window.__hilFrames = 0; "
                           "(function f() { window.__hilFrames++; requestAnimationFrame(f); })()")
@@ -85,8 +93,13 @@ def main() -> int:
             field.fill("12.5")
             field.press("Enter")
             page.get_by_role("button", name="Apply changes").click()
-            page.locator(f"#hil-param-table tr[data-name='{LAMBDA}'][data-changed='true']").wait_for(
-                state="visible", timeout=60_000)
+            changed = page.locator(f"#hil-param-table tr[data-name='{LAMBDA}'][data-changed='true']")
+            changed.wait_for(state="visible", timeout=60_000)
+            # the SMC block of the table, λ's row marked changed, without scrolling the banner away
+            search = page.locator("label", has_text="Search parameters").locator("xpath=following::input[1]")
+            search.fill("smc.")
+            search.press("Enter")
+            page.locator("#hil-param-table[data-rows='9']").wait_for(state="visible", timeout=60_000)
             page.wait_for_function("document.querySelector('#hil-status').dataset.level === 'ok'", timeout=60_000)
             page.screenshot(path=str(out / "dashboard_calibration.png"))
             page.get_by_role("tab", name="Timing").click()

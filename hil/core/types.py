@@ -7,6 +7,10 @@ the DBC carries degrees for angles, and only the service edge converts.
 
 from enum import IntEnum, IntFlag
 
+# Road friction the plant supports (plant_svc/PHYSICS.md "Envelope"); every path that accepts a road μ checks it.
+MU_MIN = 0.05
+MU_MAX = 1.2
+
 
 class Wheel(IntEnum):
     """Index of a wheel in every length-4 array: front-left, front-right, rear-left, rear-right."""

@@ -2,7 +2,7 @@
 
 The plant serves the queryable (``rpc.Server(session, RUN, handler)``); ``check_run_request`` is the
 validation it (and the fake stack) applies before accepting: a known scenario name, entry speed in
-(0, 80] m/s (DBC v_x range), mu in (0, 1.2] (DBC mu range), a known strategy.
+(0, 80] m/s (DBC v_x range), mu in [0.05, 1.2] (hil.core.types.MU_MIN/MU_MAX, the plant's range), a known strategy.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import time
 
 import zenoh
 
-from hil.core.types import Strategy
+from hil.core.types import MU_MAX, MU_MIN, Strategy
 from hil.telemetry import payloads as p
 from hil.telemetry import rpc
 from hil.telemetry.topics import RUN
@@ -27,8 +27,8 @@ def check_run_request(req: p.RunRequest, scenario_names: frozenset[str] | set[st
         return f"unknown manoeuvre {req.manoeuvre!r}; known: {sorted(scenario_names)}"
     if req.speed_mps is not None and not (math.isfinite(req.speed_mps) and 0.0 < req.speed_mps <= 80.0):
         return f"speed {req.speed_mps!r} m/s out of range (0, 80]"
-    if req.mu is not None and not (math.isfinite(req.mu) and 0.0 < req.mu <= 1.2):
-        return f"mu {req.mu!r} out of range (0, 1.2]"
+    if req.mu is not None and not (math.isfinite(req.mu) and MU_MIN <= req.mu <= MU_MAX):
+        return f"mu {req.mu!r} out of range [{MU_MIN:g}, {MU_MAX:g}]"
     if req.strategy is not None and req.strategy not in tuple(Strategy):
         return f"unknown strategy {req.strategy!r}"
     return None

@@ -12,14 +12,14 @@ import math
 from dataclasses import dataclass, field
 
 from hil.core.steering_ratio import VariableRatioLaw, table2_law
+from hil.core.types import MU_MAX, MU_MIN
 
 GRAVITY_MPS2 = 9.81
 
 # Road friction the plant supports (PHYSICS.md "Envelope"). Below 0.05 the μ-scaled slip axes of eq. (48)
 # put the tyre's peak at a fraction of a degree / a 1 % slip ratio, which the 1 ms step and the slip
-# floor no longer resolve; above 1.2 the tyre data (Table 1) ends.
-MU_MIN = 0.05
-MU_MAX = 1.2
+# floor no longer resolve; above 1.2 the tyre data (Table 1) ends. MU_MIN and MU_MAX live in hil.core.types,
+# shared with the run plane and the dashboard.
 
 
 # Proposed "paper" grip calibration (TyreParams.friction_scale; not the default, not wired into the

@@ -141,8 +141,9 @@ def test_model_tracks_how_the_run_ended():
     (-5, "0.85", "out of range"),
     ("fast", "0.85", "not a number"),
     ("nan", "0.85", "out of range"),
-    ("90", "1.25", "road mu 1.25 out of range (0, 1.2]"),
-    ("90", "0", "out of range (0, 1.2]"),
+    ("90", "1.25", "road mu 1.25 out of range [0.05, 1.2]"),
+    ("90", "0", "out of range [0.05, 1.2]"),
+    ("90", "0.04", "out of range [0.05, 1.2]"),
 ])
 def test_run_inputs_use_the_plants_ranges(speed, mu, expect):
     from hil.telemetry.run import check_run_request
