@@ -50,6 +50,9 @@ def add_arguments(parser) -> None:
                         help=f"road adhesion, [{MU_MIN:g}, {MU_MAX:g}] (default 0.85)")
     parser.add_argument("--strategy", default="proposed", choices=["proposed", "dyn", "mpc", "passive"],
                         help="control strategy (default proposed)")
+    parser.add_argument("--params-file", metavar="JSON", type=at.input_file,
+                        help="start the controller on this parameter set (a JSON file written by the dashboard's "
+                             "Save set, the calibration plane or `hil tune`); checked before anything starts")
     parser.add_argument("--no-autostart", action="store_true", help="wait for Start on the dashboard")
     parser.add_argument("--once", action="store_true", help="do not repeat the run when it finishes")
     parser.add_argument("--port", type=at.port, default=8080, help="dashboard HTTP port on 127.0.0.1, or on ADDR "
@@ -141,6 +144,16 @@ def run(args) -> int:
         if args.expose_hub and not args.expose:
             raise SecurityError("--expose-hub needs --expose ADDR")
         config = bus_config_from_args(args)
+        if args.params_file:  # the controller would refuse it after the bus is up: say so now
+            from controller_svc.params.store import ParameterError, ParameterStore
+
+            try:
+                store = ParameterStore()
+                store.load_json(args.params_file)
+                if (err := store.commit().error) is not None:
+                    raise ParameterError(err)
+            except ParameterError as exc:
+                raise ValueError(f"--params-file: {exc}") from exc
         if args.expose_hub and resolve_backend(config) != "hub":
             raise SecurityError(f"--expose-hub: the bus is {resolve_backend(config)}, not the hub (the local bus is "
                                 "a Unix socket and listens on no network); add --bus hub")
@@ -227,7 +240,8 @@ def run(args) -> int:
                 raise RuntimeError("the recorder did not start:\n" + "\n".join(recorder.lines[-20:]))
             ready = next(line for line in recorder.lines if line.startswith("READY"))
             console.say(f"hil up: recording to {ready.removeprefix('READY').strip()}")
-        ctrl = spawn("controller", ["controller_svc", "--strategy", args.strategy, "--telemetry",
+        params_args = ["--params-file", os.path.abspath(args.params_file)] if args.params_file else []
+        ctrl = spawn("controller", ["controller_svc", "--strategy", args.strategy, "--telemetry", *params_args,
                                     *rt_args, *expose_args, *bus_args])
         if not _wait_for(ctrl, "READY", 30, stop):
             raise RuntimeError("the controller did not start:\n" + "\n".join(ctrl.lines[-20:]))

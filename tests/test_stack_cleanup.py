@@ -318,3 +318,35 @@ def test_a_second_hil_up_on_the_same_bus_is_refused(tracked, tmp_path):
     assert "already carries a plant's PLANT_STATUS" in second.stderr and "Traceback" not in second.stderr
     assert t.proc.poll() is None, "the first stack must keep running"
     assert sum("plant serve" in c for c in t.alive().values()) == 1
+
+
+@pytest.mark.slow
+def test_hil_up_starts_the_controller_on_a_params_file(tracked, tmp_path, monkeypatch):
+    """`hil up --params-file` (what `hil tune` and the dashboard's Save set write): the running controller's
+    working page holds the file's value, read back over the calibration plane; a refused file stops nothing."""
+    from controller_svc.calibration import CalibrationClient
+    from controller_svc.params.store import ParameterStore
+    from hil.telemetry.session import open_session
+
+    name, value = "smc.reaching_gain_lambda_1ps", 37.0
+    store = ParameterStore()
+    store.stage(name, value, source="test")
+    assert store.commit().error is None
+    path = tmp_path / "tuned.json"
+    store.save_json(path)
+    bad = subprocess.run([sys.executable, "-m", "hil_cli", "up", "--params-file", str(tmp_path / "up.err"),
+                          "--channel", f"params-{uuid.uuid4().hex[:8]}"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert bad.returncode == 2 and "--params-file" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+
+    t, _, ports, _ = _up(tracked, tmp_path, "--no-autostart", "--params-file", str(path))
+    http = int(t.proc.args[t.proc.args.index("--port") + 1])
+    monkeypatch.setenv("HIL_ZENOH_BASE_PORT", str(min(ports - {http})))  # the stack's Zenoh port plan
+    session = open_session("recorder")
+    try:
+        got = CalibrationClient(session, timeout_s=10.0).get(name)
+    finally:
+        session.close()
+    assert got == value
+    t.proc.send_signal(signal.SIGINT)
+    assert t.proc.wait(30) == 0
