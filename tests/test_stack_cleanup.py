@@ -315,7 +315,9 @@ def test_a_second_hil_up_on_the_same_bus_is_refused(tracked, tmp_path):
                              "--duration", "30"], cwd=ROOT, env=env, stdin=subprocess.DEVNULL, capture_output=True,
                             text=True, timeout=120)
     assert second.returncode == 2, second.stdout + second.stderr
-    assert "already carries a plant's PLANT_STATUS" in second.stderr and "Traceback" not in second.stderr
+    # whichever of the first stack's two status frames the check heard first
+    assert re.search(r"already carries a (plant's PLANT_STATUS|controller's CTRL_STATUS)", second.stderr), second.stderr
+    assert "Traceback" not in second.stderr
     assert t.proc.poll() is None, "the first stack must keep running"
     assert sum("plant serve" in c for c in t.alive().values()) == 1
 
