@@ -104,8 +104,8 @@ class DriverRobustnessResult:
 
 
 def run_driver_robustness(batch, *, grid: str = "quick", seed: int = 0, seeds: int = 1,
-                          coarse_kmh: float | None = None, resolution_kmh: float | None = None
-                          ) -> DriverRobustnessResult:
+                          coarse_kmh: float | None = None, resolution_kmh: float | None = None,
+                          grip: str = "physical") -> DriverRobustnessResult:
     cells = driver_cells(grid)
     manoeuvres = MANOEUVRES[grid]
     coarse = coarse_kmh if coarse_kmh is not None else (10.0 if grid == "quick" else 5.0)
@@ -118,7 +118,8 @@ def run_driver_robustness(batch, *, grid: str = "quick", seed: int = 0, seeds: i
 
     def make(key, v, sd):
         i, m, s = key
-        return cells[i].apply(RunConfig(manoeuvre=m, speed_kmh=v, mu=CASE_BY_MANOEUVRE[m].mu, strategy=s, seed=sd))
+        return cells[i].apply(RunConfig(manoeuvre=m, speed_kmh=v, mu=CASE_BY_MANOEUVRE[m].mu, strategy=s, seed=sd,
+                                        grip=grip))
 
     def evaluate(items):
         verdicts, rs, _ = seeded_evaluate(batch, items, make, seed_list, label=f"sweep {NAME}")

@@ -44,6 +44,8 @@ from evaluation.sweeps import (
 from plant_svc.core.manoeuvres import get_scenario
 
 REPORT_STRATEGIES = ("passive", "mpc", "dyn", "proposed")
+# The study's default plant grip (RunConfig.grip; docs/evaluation.md "Grip calibration" gives the reasons).
+REPORT_GRIP = "paper"
 COLOURS = {"passive": "tab:gray", "mpc": "tab:blue", "dyn": "tab:orange", "proposed": "tab:green"}
 
 
@@ -53,6 +55,7 @@ class ReportOptions:
     seed: int = 0
     seeds: int = 1                           # N seeds: seed, seed + 1, …; pass rates, means and t intervals
     sweeps: tuple[str, ...] | None = None    # None: the default set for quick/full
+    grip: str = REPORT_GRIP                  # the plant's grip calibration for every run (RunConfig.grip)
 
     @property
     def coarse_kmh(self) -> float:
@@ -81,6 +84,8 @@ class CaseResult:
     # rate at each speed the search tried.
     seed_runs: dict[str, list[RunSummary]] = field(default_factory=dict)
     rates: dict[str, dict[float, float]] = field(default_factory=dict)
+    # The search's run at each strategy's passing speed (the first seed's; None: never passed).
+    at_pass: dict[str, RunSummary | None] = field(default_factory=dict)
 
     @property
     def n_seeds(self) -> int:
@@ -93,9 +98,10 @@ class CaseResult:
 
 
 # ----------------------------------------------------------------------------------------------- running
-def case_config(case: PaperCase, strategy: str, seed: int, speed_kmh: float | None = None) -> RunConfig:
+def case_config(case: PaperCase, strategy: str, seed: int, speed_kmh: float | None = None,
+                grip: str = "physical") -> RunConfig:
     return RunConfig(manoeuvre=case.manoeuvre, speed_kmh=case.speed_kmh if speed_kmh is None else speed_kmh,
-                     mu=case.mu, strategy=strategy, seed=seed)
+                     mu=case.mu, strategy=strategy, seed=seed, grip=grip)
 
 
 def run_cases(batch: Batch, opts: ReportOptions, search_batch: Batch | None = None,
@@ -110,7 +116,7 @@ def run_cases(batch: Batch, opts: ReportOptions, search_batch: Batch | None = No
     seed_list = seeds_from(opts.seed, opts.seeds)
 
     def cfg_for(case, strategy, seed, speed_kmh=None):
-        cfg = case_config(case, strategy, seed, speed_kmh)
+        cfg = case_config(case, strategy, seed, speed_kmh, opts.grip)
         return replace(cfg, controller_params=params[strategy]) if params.get(strategy) else cfg
 
     configs = [cfg_for(c, s, opts.seed) for c in CASES for s in REPORT_STRATEGIES]
@@ -128,6 +134,7 @@ def run_cases(batch: Batch, opts: ReportOptions, search_batch: Batch | None = No
              for c in CASES for s in REPORT_STRATEGIES}
     cases = {c.manoeuvre: c for c in CASES}
     seen: dict[tuple[str, str, float], RunSummary] = {}
+    first_seed: dict[tuple[str, str, float], RunSummary] = {}
     rates: dict[tuple[str, str], dict[float, float]] = {k: {} for k in specs}
 
     def evaluate(items):
@@ -137,6 +144,7 @@ def run_cases(batch: Batch, opts: ReportOptions, search_batch: Batch | None = No
             rates[(m, s)][v] = r
             # the failure mode shown is the first failing seed's (or the first seed's when all passed)
             seen[(m, s, v)] = next((x for x in g if not x.passed), g[0])
+            first_seed[(m, s, v)] = g[0]
         return verdicts
 
     searches = run_searches(specs, evaluate)
@@ -146,9 +154,12 @@ def run_cases(batch: Batch, opts: ReportOptions, search_batch: Batch | None = No
         srch = {s: searches[(c.manoeuvre, s)] for s in REPORT_STRATEGIES}
         ff = {s: (seen.get((c.manoeuvre, s, srch[s].first_fail_kmh)) if srch[s].first_fail_kmh is not None else None)
               for s in REPORT_STRATEGIES}
+        at_pass = {s: next((r for (m, st, v), r in first_seed.items() if m == c.manoeuvre and st == s
+                            and srch[s].speed_kmh is not None and abs(v - srch[s].speed_kmh) < 1e-6), None)
+                   for s in REPORT_STRATEGIES}
         results.append(CaseResult(case=c, runs=runs, searches=srch, first_fail=ff,
                                   seed_runs={s: seed_runs[(c.manoeuvre, s)] for s in REPORT_STRATEGIES},
-                                  rates={s: rates[(c.manoeuvre, s)] for s in REPORT_STRATEGIES}))
+                                  rates={s: rates[(c.manoeuvre, s)] for s in REPORT_STRATEGIES}, at_pass=at_pass))
     return results
 
 
@@ -422,6 +433,55 @@ def case_words(cr: CaseResult) -> str:
     return "\n".join(lines) + "\n"
 
 
+def envelope_section(results: list[CaseResult], grip: str, ramp: dict[tuple[float, str], dict] | None = None
+                     ) -> list[str]:
+    """The "Vehicle envelope" section: the plant's slow ramp-steer ceiling under both grips beside the paper's
+    reported range per road μ, then per manoeuvre and strategy the peak |a_y| and max |β| of ours (at the paper's
+    speed and at the strategy's passing speed) beside the paper's. `ramp`: {(μ, grip): ramp_steer_peak(...)},
+    measured here when None."""
+    from evaluation.envelope import PAPER_MUS, RAMP_RATE_DEGPS, RAMP_SPEED_KMH, paper_ay_range, ramp_steer_peak
+    from evaluation.runner import GRIP_FRICTION_SCALE, GRIPS
+
+    if ramp is None:
+        ramp = {(mu, g): ramp_steer_peak(mu, grip=g) for mu in PAPER_MUS for g in GRIPS}
+    md = ["## Vehicle envelope", "",
+          f"This report's plant grip: **{grip}** (tyre μ = {GRIP_FRICTION_SCALE[grip]:g} × road μ; "
+          "docs/evaluation.md \"Grip calibration\"). The controller's μ̂ is the road's μ in both.", "",
+          f"Slow ramp steer (`evaluation/envelope.py`: {RAMP_SPEED_KMH:g} km/h held, {RAMP_RATE_DEGPS:g} °/s "
+          "road-wheel ramp on both fronts, no controller, noise off; the peak of the 50 ms mean |a_y|) against "
+          "the range of maximum |a_y| the paper reports on that road (Tables 7–9, all strategies):", "",
+          "| road μ | " + " | ".join(f"ceiling, {g} (g)" for g in GRIPS) + " | paper's reported max \\|a_y\\| (g) |",
+          "|---|" + "---|" * (len(GRIPS) + 1)]
+    for mu in PAPER_MUS:
+        lo, hi = paper_ay_range(mu)
+        cells = []
+        for g in GRIPS:
+            r = ramp[(mu, g)]
+            txt = f"{r['a_y_g']:.3f} ({r['a_y_g'] / mu:.2f} μg, β {r['beta_deg']:+.1f}°)"
+            cells.append(f"**{txt}**" if g == grip else txt)
+        md.append(f"| {mu:g} | " + " | ".join(cells) + f" | {lo:.3f}–{hi:.3f} ({lo / mu:.2f}–{hi / mu:.2f} μg) |")
+    md += ["", "Closed loop, per manoeuvre: max |a_y| (g) / max |β| (deg) of our runs at the paper's speed and at "
+           "each strategy's passing speed (the search's run there, first seed), beside the paper's (its "
+           "tables are at its test speed):", "",
+           "| Manoeuvre | Strategy | ours at the paper's speed | ours at the passing speed | paper |",
+           "|---|---|---|---|---|"]
+    for cr in results:
+        c = cr.case
+        for s in PAPER_STRATEGIES:
+            m = cr.runs[s].metrics
+            at = cr.at_pass.get(s)
+            at_txt = ("—" if at is None else
+                      f"{at.metrics.max_abs_lateral_accel_g:.3f} / {at.metrics.max_abs_beta_deg:.2f} "
+                      f"({at.config.speed_kmh:g} km/h)")
+            md.append(f"| {c.manoeuvre} μ {c.mu:g} | {STRATEGY_LABELS[s]} | "
+                      f"{m.max_abs_lateral_accel_g:.3f} / {m.max_abs_beta_deg:.2f} ({c.speed_kmh:g} km/h"
+                      f"{'' if m.passed else ', failed'}) | {at_txt} | "
+                      f"{c.values['max_abs_lateral_accel_g'][s]:g} / {c.values['max_abs_beta_deg'][s]:g} "
+                      f"({c.speed_kmh:g} km/h) |")
+    md.append("")
+    return md
+
+
 def explain(cr: CaseResult) -> str:
     """Evidence-based sentences where ours departs from the paper (generated from the data, not written in)."""
     v = {s: cr.searches[s].speed_kmh for s in REPORT_STRATEGIES}
@@ -466,7 +526,7 @@ def write_readme(out: Path, results: list[CaseResult], sweep_sections: list[str]
               f"{executed} runs executed ({sim:.0f} s simulated), {cached} taken from the cache. "
               f"Backend for the paper-case runs: {backend}; passing-speed searches and sweeps in-process. "
               + (f"Seed {opts.seed}" if opts.seeds == 1 else f"Seeds {opts.seed}–{opts.seed + opts.seeds - 1}")
-              + ", sensor noise on (Table 3).")
+              + f", sensor noise on (Table 3). Plant grip: {opts.grip} (see \"Vehicle envelope\").")
     if batch.mixed_versions or search_batch.mixed_versions:
         md.append("")
         md.append("**Warning: the sources changed while this report ran; some runs used another code version. "
@@ -529,6 +589,7 @@ def write_readme(out: Path, results: list[CaseResult], sweep_sections: list[str]
                 rates = ", ".join(f"{v:g}: {r:.2f}" for v, r in sorted(cr.rates.get(s, {}).items()))
                 md.append(f"* {cr.case.manoeuvre} {STRATEGY_LABELS[s]}: {rates}")
         md.append("")
+    md.extend(envelope_section(results, opts.grip))
     if tuned_sections:
         md.extend(tuned_sections)
     if sweep_sections:
@@ -598,11 +659,11 @@ def paper_report(out: Path, opts: ReportOptions, *, workers: int = 2, cache_dir=
             if name == DRIVER_SWEEP:
                 res = run_driver_robustness(search_batch, grid="quick" if opts.quick else "full", seed=opts.seed,
                                             seeds=opts.seeds, coarse_kmh=opts.coarse_kmh,
-                                            resolution_kmh=opts.resolution_kmh)
+                                            resolution_kmh=opts.resolution_kmh, grip=opts.grip)
                 sections.append(write_driver_section(res, out))
                 driver_holds = [r["claim_holds"] for r in res.rows()]
                 continue
-            res = run_sweep(specs[name], search_batch, seed=opts.seed, seeds=opts.seeds)
+            res = run_sweep(specs[name], search_batch, seed=opts.seed, seeds=opts.seeds, grip=opts.grip)
             sections.append(sweep_section(name, res, out))
         tuned_sections, tuned_results = [], []
         if tuned is not None:

@@ -5,8 +5,9 @@ with `add_report_arguments(hil_report_parser)` and `add_sweep_arguments(hil_swee
 The lead wires them into the `hil` CLI; meanwhile `python -m evaluation.report_cli report paper --quick` works.
 
     report paper [--quick] [--out DIR] [--workers N] [--seed S] [--seeds N] [--service-pair] [--no-cache]
-                 [--sweeps A,B] [--tuned DIR]
+                 [--sweeps A,B] [--tuned DIR] [--grip physical|paper]
     sweep NAME[,NAME...]|all [--grid quick|full] [--axis NAME=v1,v2,...] [--seeds N] [--out DIR] [--workers N]
+          [--grip physical|paper]
         (NAME also driver-robustness: passing speeds of MPC, Dyn, Proposed under other drivers)
     both: [--dask local | --scheduler tcp://HOST:PORT [--scheduler-timeout S]]  (evaluation.executors)
 """
@@ -22,6 +23,8 @@ from pathlib import Path
 from evaluation.batch import DEFAULT_CACHE_DIR, Batch
 from evaluation.driver_robustness import NAME as DRIVER_SWEEP
 from evaluation.executors import add_executor_arguments, executor_from_args
+from evaluation.report import REPORT_GRIP
+from evaluation.runner import GRIPS
 from evaluation.sweeps import SWEEP_NAMES, run_sweep, sweep_specs
 from hil import argtypes as at
 
@@ -40,6 +43,13 @@ def _common(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--no-cache", action="store_true", help="run everything again, store nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_executor_arguments(p)
+
+
+def _grip(p: argparse.ArgumentParser, default: str) -> None:
+    p.add_argument("--grip", choices=GRIPS, default=default,
+                   help="plant tyre grip calibration for every run: physical (tyre mu = road mu, Table 1 as measured) "
+                        "or paper (tyre mu = 1.55 road mu, fitted to the paper's CarSim lateral accelerations; "
+                        f"docs/evaluation.md 'Grip calibration'; default {default})")
 
 
 ALL_SWEEPS = (*SWEEP_NAMES, DRIVER_SWEEP)
@@ -78,6 +88,7 @@ def add_report_arguments(rep: argparse.ArgumentParser) -> None:
                           "`hil tune STRATEGY --out DIR/STRATEGY`, all with the same budget and objective) and its "
                           "Tables 7–9 beside Table 4's")
     _common(rep, "out/report")
+    _grip(rep, REPORT_GRIP)
 
 
 def add_sweep_arguments(sw: argparse.ArgumentParser) -> None:
@@ -88,6 +99,7 @@ def add_sweep_arguments(sw: argparse.ArgumentParser) -> None:
     sw.add_argument("--axis", action="append", default=[], metavar="NAME=v1,v2,...",
                     help="override an axis's values (axis names: parameter names or speed_kmh, mu_est_bias, mass_kg)")
     _common(sw, "out/sweeps")
+    _grip(sw, "physical")
 
 
 def _parse_axes(items: list[str]) -> dict[str, tuple[float, ...]]:
@@ -109,7 +121,7 @@ def _parse_axes(items: list[str]) -> dict[str, tuple[float, ...]]:
 def run_report(args) -> int:
     from evaluation.report import ReportOptions, paper_report
 
-    opts = ReportOptions(quick=args.quick, seed=args.seed, seeds=args.seeds, sweeps=args.sweeps)
+    opts = ReportOptions(quick=args.quick, seed=args.seed, seeds=args.seeds, sweeps=args.sweeps, grip=args.grip)
     tuned = None
     if args.tuned:
         from evaluation.tune import load_tuned
@@ -149,12 +161,13 @@ def run_sweeps(args) -> int:
             if name == DRIVER_SWEEP:
                 from evaluation.driver_robustness import run_driver_robustness, write_section
 
-                res = run_driver_robustness(batch, grid=args.grid, seed=args.seed, seeds=args.seeds)
+                res = run_driver_robustness(batch, grid=args.grid, seed=args.seed, seeds=args.seeds, grip=args.grip)
                 sections.append(write_section(res, out))
                 continue
-            sections.append(sweep_section(name, run_sweep(specs[name], batch, seed=args.seed, seeds=args.seeds), out))
+            sections.append(sweep_section(name, run_sweep(specs[name], batch, seed=args.seed, seeds=args.seeds,
+                                                          grip=args.grip), out))
         wall = time.perf_counter() - t0
-        (out / "README.md").write_text(f"# Sweeps ({args.grid} grid, {args.seeds} seed(s))\n\n"
+        (out / "README.md").write_text(f"# Sweeps ({args.grid} grid, {args.seeds} seed(s), grip {args.grip})\n\n"
                                        f"{batch.runs_executed} runs executed, "
                                        f"{batch.runs_cached} cached, {wall:.0f} s wall.\n\n" + "\n".join(sections))
         print(json.dumps({"sweeps": list(args.names), "out": str(out), "runtime_s": round(wall, 1),

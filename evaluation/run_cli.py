@@ -56,7 +56,7 @@ def run(args) -> int:
                 raise ValueError(f"--param {item!r}: {value!r} is not a number") from None
         config = RunConfig(manoeuvre=args.manoeuvre, speed_kmh=args.speed, mu=args.mu, mu_est_bias=args.mu_bias,
                            strategy=args.strategy, seed=args.seed, noise=not args.no_noise, mass_kg=args.mass,
-                           controller_params=tuple(params))
+                           controller_params=tuple(params), grip=args.grip)
         t0 = time.perf_counter()
         if args.in_process:
             result = run_in_process(config)

@@ -18,8 +18,9 @@ from controller_svc.core.controller import Controller
 from controller_svc.node import ControllerNode, CycleLog
 from controller_svc.params.store import ParameterStore
 from hil.contract import load_codec
+from hil.core.types import MU_MAX, MU_MIN
 from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
-from plant_svc.core.params import PlantParams
+from plant_svc.core.params import PAPER_FRICTION_SCALE, PlantParams
 from plant_svc.core.plant import Plant
 from plant_svc.node import PlantNode
 
@@ -27,6 +28,14 @@ STRATEGIES = ("passive", "proposed", "dyn", "mpc")
 
 MU_HAT_MAX = 1.2
 DRIVER_FIELDS = ("driver_preview_s", "driver_lag_s", "driver_line_margin_m")  # the DBC's RoadMuEst range is [0, 1.2]
+# Grip calibration of the plant's tyres (docs/evaluation.md "Grip calibration"; plant_svc/PHYSICS.md "Grip envelope"):
+# "physical" takes the road μ at its word (tyre μ = road μ), "paper" sets TyreParams.friction_scale to
+# PAPER_FRICTION_SCALE (tyre μ = 1.55·road μ, CarSim's tyre-data μ against the road's), fitted so a slow ramp steer
+# peaks inside the paper's reported lateral accelerations on μ 0.85 and 0.35. Plant only: the controller keeps its
+# own tyre model, and its μ̂ (the plant's RoadMuEst) stays the road's μ (+ bias), as the paper's controller is told.
+GRIPS = ("physical", "paper")
+GRIP_FRICTION_SCALE = {"physical": 1.0, "paper": PAPER_FRICTION_SCALE}
+DEFAULT_GRIP = "physical"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -48,8 +57,11 @@ class RunConfig:
     driver_preview_s: float | None = None
     driver_lag_s: float | None = None
     driver_line_margin_m: float | None = None
+    grip: str = DEFAULT_GRIP                # plant tyre grip calibration, GRIPS (see above)
 
     def __post_init__(self):
+        if self.grip not in GRIPS:
+            raise ValueError(f"unknown grip {self.grip!r}; choose from {', '.join(GRIPS)}")
         if self.manoeuvre not in SCENARIOS:
             raise ValueError(f"unknown manoeuvre {self.manoeuvre!r}; choose from {', '.join(SCENARIOS)}")
         if self.strategy not in STRATEGIES:
@@ -63,8 +75,8 @@ class RunConfig:
             replace(PlantParams().driver, **self._driver_fields())  # the plant's own range checks, here
         if self.speed_kmh is not None and not 0 < self.speed_kmh <= 250:
             raise ValueError(f"speed_kmh {self.speed_kmh} not in (0, 250]")
-        if self.mu is not None and not 0 < self.mu <= 1.2:
-            raise ValueError(f"mu {self.mu} not in (0, 1.2]")
+        if self.mu is not None and not MU_MIN <= self.mu <= MU_MAX:
+            raise ValueError(f"mu {self.mu} not in [{MU_MIN:g}, {MU_MAX:g}]")
         mu_hat = (self.scenario.mu if self.mu is None else self.mu) + self.mu_est_bias
         if not 0 <= mu_hat <= MU_HAT_MAX:  # what the DBC's RoadMuEst can carry; beyond, the codec would clip it
             raise ValueError(f"mu-hat = mu + bias = {mu_hat:g} is outside the range RoadMuEst carries, "
@@ -77,6 +89,8 @@ class RunConfig:
         for name in DRIVER_FIELDS:  # unset driver fields leave the key of every earlier config as it was
             if d[name] is None:
                 del d[name]
+        if d["grip"] == DEFAULT_GRIP:  # likewise the default grip: every earlier key stays valid
+            del d["grip"]
         blob = json.dumps(d, sort_keys=True, default=str).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
@@ -116,6 +130,8 @@ def make_plant(config: RunConfig) -> Plant:
     params = PlantParams()
     if config.mass_kg is not None:
         params = replace(params, vehicle=replace(params.vehicle, mass_kg=config.mass_kg))
+    if config.grip != DEFAULT_GRIP:
+        params = replace(params, tyre=replace(params.tyre, friction_scale=GRIP_FRICTION_SCALE[config.grip]))
     driver = config._driver_fields()
     if driver:
         params = replace(params, driver=replace(params.driver, **driver))

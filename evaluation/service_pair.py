@@ -48,6 +48,8 @@ def _plant_argv(config: RunConfig, out: Path, lockstep: bool) -> list[str]:
         argv += ["--mu", repr(config.mu)]
     if config.mass_kg is not None:
         argv += ["--mass", repr(config.mass_kg)]
+    if config.grip != "physical":
+        argv += ["--grip", config.grip]
     if not config.noise:
         argv.append("--no-noise")
     if lockstep:

@@ -212,13 +212,14 @@ class SweepResult:
         return out
 
 
-def run_sweep(spec: SweepSpec, batch, seed: int = 0, seeds: int = 1) -> SweepResult:
-    """Every cell under `seeds` seeds (seed, seed + 1, …): per cell the means, t intervals and the pass rate."""
+def run_sweep(spec: SweepSpec, batch, seed: int = 0, seeds: int = 1, grip: str = "physical") -> SweepResult:
+    """Every cell under `seeds` seeds (seed, seed + 1, …): per cell the means, t intervals and the pass rate.
+    `grip`: the plant's grip calibration (RunConfig.grip) for every cell."""
     from evaluation.stats import aggregate, seeds_from
 
     seed_list = seeds_from(seed, seeds)
     cells = spec.configs(seed)
-    configs = [replace(c[3], seed=s) for c in cells for s in seed_list]
+    configs = [replace(c[3], seed=s, grip=grip) for c in cells for s in seed_list]
     summaries = batch.run(configs, label=f"sweep {spec.name}")
     nx, ny = len(spec.x.values), len(spec.y.values)
     keys = (*(m for m, _ in METRICS), *(f"{m}_{e}" for m, _ in METRICS for e in ("lo", "hi")), "passed",

@@ -91,6 +91,7 @@ class Objective:
     ladder: int = 2
     fail_weight: float = 1.0
     speed_weight: float = 0.25
+    grip: str = "physical"   # the plant's grip calibration (RunConfig.grip); a study saved before it had physical
 
     def with_seeds(self, seeds: Sequence[int]) -> Objective:
         return replace(self, seeds=tuple(seeds))
@@ -98,7 +99,8 @@ class Objective:
     def describe(self) -> str:
         return (f"{self.name}: {', '.join(c.label for c in self.cases)}; seeds {list(self.seeds)}; ladder "
                 f"{self.ladder} step(s) of {', '.join(f'{c.step_kmh:g}' for c in self.cases)} km/h; "
-                f"w_fail {self.fail_weight:g}, w_speed {self.speed_weight:g} per step")
+                f"w_fail {self.fail_weight:g}, w_speed {self.speed_weight:g} per step"
+                + ("" if self.grip == "physical" else f"; grip {self.grip}"))
 
     @classmethod
     def from_dict(cls, d: dict) -> Objective:
@@ -128,9 +130,10 @@ def _round_sig(v: float, sig: int = 4) -> float:
     return 0.0 if v == 0 else float(f"{v:.{sig - 1}e}")
 
 
-def _config(strategy: str, case: ObjectiveCase, params: dict[str, float], seed: int, speed: float) -> RunConfig:
+def _config(strategy: str, case: ObjectiveCase, params: dict[str, float], seed: int, speed: float,
+            grip: str = "physical") -> RunConfig:
     return RunConfig(manoeuvre=case.manoeuvre, speed_kmh=speed, mu=case.mu, strategy=strategy, seed=seed,
-                     controller_params=tuple(sorted(params.items())))
+                     controller_params=tuple(sorted(params.items())), grip=grip)
 
 
 def valid(params: dict[str, float]) -> str | None:
@@ -152,7 +155,8 @@ def measure(batch, objective: Objective, strategy: str, candidates: Sequence[dic
     jobs = [(i, c) for i in ok for c in objective.cases]
     if on_round:
         on_round(f"{len(jobs) * n_s} runs at the cases' speeds")
-    cfgs = [_config(strategy, case, candidates[i], s, case.speed_kmh) for i, case in jobs for s in seeds]
+    cfgs = [_config(strategy, case, candidates[i], s, case.speed_kmh, objective.grip) for i, case in jobs
+            for s in seeds]
     out = batch.run(cfgs, label="tune") if cfgs else []
     runs = {i: len(objective.cases) * n_s for i in ok}
     indices: dict[int, dict[str, dict[str, float]]] = {i: {} for i in ok}
@@ -169,7 +173,7 @@ def measure(batch, objective: Objective, strategy: str, candidates: Sequence[dic
             break
         if on_round:
             on_round(f"ladder step {k}: {len(climbing) * n_s} runs")
-        cfgs = [_config(strategy, case, candidates[i], s, case.speed_kmh + k * case.step_kmh)
+        cfgs = [_config(strategy, case, candidates[i], s, case.speed_kmh + k * case.step_kmh, objective.grip)
                 for i, case in climbing for s in seeds]
         out = batch.run(cfgs, stop_on_failure=True, label="tune ladder")
         for j, (i, case) in enumerate(climbing):
@@ -352,8 +356,9 @@ def load_study(out: Path, *, budget: int | None = None, expect: dict | None = No
     if s.get("format") != STUDY_FORMAT:
         raise ValueError(f"{path}: not a {STUDY_FORMAT} state")
     for key, want in (expect or {}).items():
-        if want is not None and s.get(key) != want:
-            raise ValueError(f"--resume: the study in {out} has {key} = {s.get(key)!r}, not {want!r}")
+        have = s["objective"].get("grip", "physical") if key == "grip" else s.get(key)
+        if want is not None and have != want:
+            raise ValueError(f"--resume: the study in {out} has {key} = {have!r}, not {want!r}")
     study = Study(strategy=s["strategy"], method=s["method"], dims=[Dimension(**d) for d in s["space"]],
                   objective=Objective.from_dict(s["objective"]), budget=s["budget"] if budget is None else budget,
                   popsize=s["popsize"], seed=s["seed"], span=s["span"], trials=list(state["trials"]),

@@ -11,10 +11,12 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from evaluation.batch import DEFAULT_CACHE_DIR, Batch
 from evaluation.executors import add_executor_arguments, executor_from_args
+from evaluation.runner import GRIPS
 from evaluation.tune import DEFAULT_PARAMS, FULL, METHODS, QUICK, TUNABLE_STRATEGIES
 from hil import argtypes as at
 
@@ -50,6 +52,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "here) instead of the full one (slalom too, 3 seeds, 4 steps)")
     p.add_argument("--seeds", type=at.number(int, lo=1, hi=100), default=None, metavar="N",
                    help="noise seeds per case in the objective (default: quick 1, full 3)")
+    p.add_argument("--grip", choices=GRIPS, default=None,
+                   help="plant tyre grip calibration of the objective's runs: physical (tyre mu = road mu; default) "
+                        "or paper (tyre mu = 1.55 road mu, docs/evaluation.md 'Grip calibration'); with --resume: the "
+                        "saved study's")
     p.add_argument("--validate-seeds", type=at.number(int, lo=0, hi=100), default=2, metavar="N",
                    help="re-measure default and best on N held-out seeds at the end (default 2; 0: skip)")
     p.add_argument("--seed", type=at.number(int, lo=0, hi=2**32 - 1), default=0, metavar="S",
@@ -76,10 +82,13 @@ def run(args) -> int:
         objective = QUICK if args.quick else FULL
         if args.seeds is not None:
             objective = objective.with_seeds(range(args.seeds))
+        if args.grip is not None:
+            objective = replace(objective, grip=args.grip)
         params = tuple(args.param) if args.param else DEFAULT_PARAMS[args.strategy]
         if args.resume:
             study = tune.load_study(out, budget=args.budget,
                                     expect={"strategy": args.strategy, "method": args.method,
+                                            "grip": args.grip,
                                             "params": list(params) if args.param else None})
         else:
             study = tune.new_study(out, strategy=args.strategy, method=args.method or "pso", params=params,

@@ -19,15 +19,17 @@ import numpy as np
 from hil import argtypes
 from hil.bus import BusError, add_bus_arguments, bus_config_from_args, open_bus
 from hil.contract import load_codec
+from hil.core.types import MU_MAX, MU_MIN
 from hil.orders import ArgvParser, argv_of, serve_orders
 from hil.proc import stop_on_signals
 from hil.run_files import write_run_files
 from hil.timing import add_realtime_arguments, apply_realtime_arguments
 from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
+from plant_svc.core.params import PAPER_FRICTION_SCALE
 from plant_svc.node import PlantNode, PlantNodeConfig
 from plant_svc.service import PlantService
 
-_MU = argtypes.number(float, lo=0, hi=1.2, lo_open=True)
+_MU = argtypes.number(float, lo=MU_MIN, hi=MU_MAX)
 _SEED = argtypes.number(int, lo=0, hi=2**32 - 1)
 
 
@@ -37,13 +39,18 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="manoeuvre (default hdlc = ISO 3888-1)")
     parser.add_argument("--speed", type=argtypes.kmh, metavar="KMH",
                         help="entry speed in km/h, (0, 250] (default: the scenario's)")
-    parser.add_argument("--mu", type=_MU, metavar="MU", help="road adhesion, (0, 1.2] (default: the scenario's)")
+    parser.add_argument("--mu", type=_MU, metavar="MU",
+                        help=f"road adhesion, [{MU_MIN:g}, {MU_MAX:g}] (default: the scenario's)")
     parser.add_argument("--mu-bias", type=argtypes.number(float, lo=-1.2, hi=1.2), default=0.0, metavar="B",
                         help="mu-hat = mu + bias, which must stay within [0, 1.2] (default 0)")
     parser.add_argument("--mass", type=argtypes.number(float, lo=500, hi=5000, unit="kg"), metavar="KG",
                         help="plant vehicle mass, 500..5000 kg (default 1830)")
     parser.add_argument("--seed", type=_SEED, default=0, metavar="S", help="noise seed (default 0)")
     parser.add_argument("--no-noise", action="store_true", help="noise-free sensors")
+    parser.add_argument("--grip", choices=("physical", "paper"), default="physical",
+                        help="plant tyre grip calibration: physical (tyre mu = road mu, Table 1 as measured; "
+                             f"default) or paper (tyre mu = {PAPER_FRICTION_SCALE:g} x road mu, the paper's CarSim "
+                             "envelope; the controller's mu-hat stays the road's; docs/evaluation.md)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -77,7 +84,7 @@ def build_node(args) -> PlantNode:
     from evaluation.runner import RunConfig, make_plant
 
     config = RunConfig(manoeuvre=args.manoeuvre, speed_kmh=args.speed, mu=args.mu, mu_est_bias=args.mu_bias,
-                       seed=args.seed, noise=not args.no_noise, mass_kg=args.mass, strategy="passive")
+                       seed=args.seed, noise=not args.no_noise, mass_kg=args.mass, strategy="passive", grip=args.grip)
     node = PlantNode(make_plant(config), load_codec(), PlantNodeConfig(command_timeout_cycles=args.command_timeout))
     node.start(scenario=get_scenario(args.manoeuvre), entry_speed_mps=config.entry_speed_mps, mu=args.mu,
                mu_est_bias=args.mu_bias, seed=args.seed, noise=not args.no_noise)
@@ -162,7 +169,8 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--manoeuvre", default="hdlc", choices=sorted(SCENARIOS), help="default hdlc")
     parser.add_argument("--speed", type=argtypes.kmh, default=90.0, metavar="KMH",
                         help="entry speed in km/h, (0, 250] (default 90)")
-    parser.add_argument("--mu", type=_MU, default=0.85, metavar="MU", help="road adhesion, (0, 1.2] (default 0.85)")
+    parser.add_argument("--mu", type=_MU, default=0.85, metavar="MU",
+                        help=f"road adhesion, [{MU_MIN:g}, {MU_MAX:g}] (default 0.85)")
     parser.add_argument("--seed", type=_SEED, default=0, metavar="S", help="noise seed (default 0)")
     parser.add_argument("--no-noise", action="store_true", help="noise-free sensors")
     parser.add_argument("--autostart", action="store_true", help="start the first run at once")

@@ -105,6 +105,8 @@ def test_every_output_option_refuses_an_unwritable_path(path, parser, capsys):
     (["up", "--manoeuvre", "nosuch"], "invalid choice: 'nosuch'"),
     (["up", "--speed", "-5"], "-5 km/h is not in (0, 250] km/h"),
     (["run", "--mu-bias", "5"], "5 is not in [-1.2, 1.2]"),
+    (["run", "--mu", "0.02"], "0.02 is not in [0.05, 1.2]"),
+    (["up", "--mu", "0"], "0 is not in [0.05, 1.2]"),
     (["bus", "dump", "--channel", "../../x/y"], "must be absolute and without '..'"),
     (["bus", "dump", "--channel", "a b"], "a channel is a name"),
     # Issue 14, item 5: the exposure flags.
@@ -120,6 +122,10 @@ def test_every_output_option_refuses_an_unwritable_path(path, parser, capsys):
     (["tune", "mpc", "--method", "annealing"], "invalid choice: 'annealing'"),
     (["report", "paper", "--tuned", "/proc/hil-no-such-dir"], "no such directory"),
     (["report", "paper", "--seeds", "0"], "0 is not in [1, 100]"),
+    # Issue 15, item 5: the grip calibration.
+    (["report", "paper", "--grip", "wet"], "invalid choice: 'wet'"),
+    (["run", "--grip", "CarSim"], "invalid choice: 'CarSim'"),
+    (["tune", "dyn", "--grip", "1.55"], "invalid choice: '1.55'"),
 ])
 def test_the_reported_refusals(argv, message, capsys):
     assert message in _parse_fails(argv, capsys)

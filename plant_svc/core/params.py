@@ -22,9 +22,10 @@ GRAVITY_MPS2 = 9.81
 # shared with the run plane and the dashboard.
 
 
-# Proposed "paper" grip calibration (TyreParams.friction_scale; not the default, not wired into the
-# evaluation): the tyre μ relative to the road's that brings the plant's ramp-steer peak lateral
-# acceleration to the paper's CarSim figures (PHYSICS.md, "Grip envelope"; scripts/grip_envelope.py).
+# The "paper" grip calibration (TyreParams.friction_scale; not the plant's default): the tyre μ relative
+# to the road's that brings the plant's ramp-steer peak lateral acceleration to the paper's CarSim figures
+# (PHYSICS.md, "Grip envelope"; evaluation/envelope.py). Used through evaluation's RunConfig.grip = "paper"
+# (`--grip paper`, the default of `hil report paper`; docs/evaluation.md, "Grip calibration").
 PAPER_FRICTION_SCALE = 1.55
 
 
@@ -203,7 +204,7 @@ class TyreParams:
 
     Grip calibration: the tyre's friction is ``friction_scale``·μ_road (CarSim's tyre-data μ relative
     to the road's). 1.0 ("physical", the default) takes the road μ at its word; PAPER_FRICTION_SCALE is
-    the proposed "paper" calibration (PHYSICS.md, "Grip envelope"; scripts/grip_envelope.py).
+    the "paper" calibration (PHYSICS.md, "Grip envelope"; RunConfig.grip = "paper").
     """
 
     rolling_radius_m: float = 0.33
