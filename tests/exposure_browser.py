@@ -15,36 +15,16 @@ import json
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tests.conftest import free_port  # noqa: E402
+from tests.dashboard.dashlib import click, wait_until  # noqa: E402
 
 LAMBDA = "smc.reaching_gain_lambda_1ps"
 TOKEN = "browser-" + os.urandom(6).hex()
-
-
-def wait_until(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.05)
-    return False
-
-
-def click(locator, attempts: int = 3) -> None:
-    for i in range(attempts):
-        try:
-            locator.click(timeout=60_000, no_wait_after=True)
-            return
-        except Exception:
-            if i == attempts - 1:
-                raise
-            time.sleep(0.5)
 
 
 def main() -> int:

@@ -11,6 +11,30 @@ from tests.conftest import free_port
 VIEWPORT = {"width": 1500, "height": 950}
 
 
+def wait_until(predicate, timeout_s: float, poll_s: float = 0.05) -> bool:
+    """Poll ``predicate`` until it is true (True) or ``timeout_s`` passes (False): for scenario scripts that
+    report what went wrong instead of failing at the first miss."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(poll_s)
+    return False
+
+
+def click(locator, attempts: int = 3) -> None:
+    """Click without waiting for navigations afterwards (none comes: a button or a checkbox), retrying only
+    what failed before the click (a software-rendered page under load re-lays out while it streams)."""
+    for i in range(attempts):
+        try:
+            locator.click(timeout=60_000, no_wait_after=True)
+            return
+        except Exception:
+            if i == attempts - 1:
+                raise
+            time.sleep(0.5)
+
+
 def wait_for(cond, timeout_s: float = 20.0, what: str = "condition", poll_s: float = 0.05):
     """Poll ``cond`` until it returns something true (returned), failing after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s

@@ -25,6 +25,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from hil_cli import bench  # noqa: E402
+from tests.dashboard.dashlib import wait_until  # noqa: E402
 
 LAMBDA = "smc.reaching_gain_lambda_1ps"
 CHROMIUM_FLAGS = list(bench.CHROMIUM_FLAGS)  # one set of flags, hil bench's
@@ -75,15 +76,6 @@ def click(locator, attempts: int = 4) -> None:
             if i == attempts - 1:
                 raise
             time.sleep(0.5)
-
-
-def wait_until(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def main() -> int:

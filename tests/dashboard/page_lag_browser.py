@@ -19,6 +19,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from tests.conftest import free_port  # noqa: E402
+from tests.dashboard.dashlib import wait_until  # noqa: E402
 
 OBSERVE_JS = """() => {
   window.__hilObs = [];
@@ -34,15 +35,6 @@ OBSERVE_JS = """() => {
                                                      characterData: true});
   grab();
 }"""
-
-
-def wait_until(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.1)
-    return False
 
 
 def main() -> int:

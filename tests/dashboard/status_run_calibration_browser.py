@@ -22,38 +22,16 @@ import argparse
 import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from tests.conftest import free_port  # noqa: E402
+from tests.dashboard.dashlib import click, wait_until  # noqa: E402
 
 LAMBDA = "smc.reaching_gain_lambda_1ps"
 FRONT = "limits.front_steer_limit_rad"
-
-
-def wait_until(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.05)
-    return False
-
-
-def click(locator, attempts: int = 3) -> None:
-    """Click without waiting for navigations afterwards (none comes: a button or a checkbox), retrying only
-    what failed before the click (a software-rendered page under load re-lays out while it streams)."""
-    for i in range(attempts):
-        try:
-            locator.click(timeout=60_000, no_wait_after=True)
-            return
-        except Exception:
-            if i == attempts - 1:
-                raise
-            time.sleep(0.5)
 
 
 def box(locator) -> dict:
