@@ -16,6 +16,7 @@ and with a token nothing answers a peer or a page that does not have it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
@@ -60,6 +61,31 @@ def _with_channel(channel: str) -> list[psutil.Process]:
 # --- defaults: loopback only, no multicast -----------------------------------------------------------------------
 
 
+@contextlib.contextmanager
+def _hil_up(argv: list[str], env: dict):
+    """`hil up` (argv), once it printed its ready line (after the dashboard answers); then stopped with SIGTERM
+    (killed by PID if it hangs), and it must have exited 0. Yields (proc, its output lines so far)."""
+    proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: [lines.append(x.rstrip()) for x in proc.stdout], daemon=True).start()
+    try:
+        deadline = time.monotonic() + 120
+        while not any("hil up: controller pid" in x for x in lines):
+            assert proc.poll() is None and time.monotonic() < deadline, "\n".join(lines[-30:])
+            time.sleep(0.1)
+        yield proc, lines
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(40)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    assert proc.returncode == 0, "\n".join(lines[-30:])
+
+
 @pytest.fixture
 def lo_only_netns():
     if os.geteuid() != 0:
@@ -86,27 +112,10 @@ def test_hil_up_defaults_listen_on_loopback_only_and_join_no_multicast(lo_only_n
             "--duration", "120", "--bus", bus, "--channel", channel, "--port", str(free_port()),
             "--hub-port", str(free_port()), "--record", str(tmp_path / "rec")]
     groups0 = netcheck.netns_igmp_groups(ns)
-    proc = subprocess.Popen(argv, cwd=ROOT, env=_env(HIL_ZENOH_BASE_PORT=_base()), stdin=subprocess.DEVNULL,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines: list[str] = []
-    threading.Thread(target=lambda: [lines.append(x.rstrip()) for x in proc.stdout], daemon=True).start()
-    try:
-        deadline = time.monotonic() + 120
-        while not any("hil up: controller pid" in x for x in lines):  # printed once the dashboard answers
-            assert proc.poll() is None and time.monotonic() < deadline, "\n".join(lines[-30:])
-            time.sleep(0.1)
+    with _hil_up(argv, _env(HIL_ZENOH_BASE_PORT=_base())) as (proc, _):
         pids = netcheck.tree_pids(proc.pid)
         socks = [s for pid in pids for s in netcheck.proc_sockets(pid)]
         groups1 = netcheck.netns_igmp_groups(ns)
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(40)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-    assert proc.returncode == 0, "\n".join(lines[-30:])
     listening = [s for s in socks if s["state"] == "LISTEN"]
     # The tree holds the hub (with --bus hub), the four Zenoh roles (plant, controller, dashboard, recorder) and the
     # dashboard's web server: all listening, all on loopback.
@@ -320,27 +329,10 @@ def test_hil_up_expose_with_a_token_binds_addr_and_says_so(lo_only_netns, tmp_pa
             pytest.skip(f"cannot set up a veth pair here: {r.stderr.strip()}")
     port, base = free_port(), int(_base())
     channel = f"exp-{os.getpid()}-{random.randrange(10**6)}"
-    proc = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "hil_cli", "up", "--no-autostart",
-                             "--no-rt", "--duration", "120", "--channel", channel, "--port", str(port),
-                             "--expose", addr], cwd=ROOT, env=_env(HIL_TOKEN=TOKEN, HIL_ZENOH_BASE_PORT=str(base)),
-                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines: list[str] = []
-    threading.Thread(target=lambda: [lines.append(x.rstrip()) for x in proc.stdout], daemon=True).start()
-    try:
-        deadline = time.monotonic() + 120
-        while not any("hil up: controller pid" in x for x in lines):
-            assert proc.poll() is None and time.monotonic() < deadline, "\n".join(lines[-30:])
-            time.sleep(0.1)
+    argv = ["ip", "netns", "exec", ns, sys.executable, "-m", "hil_cli", "up", "--no-autostart", "--no-rt",
+            "--duration", "120", "--channel", channel, "--port", str(port), "--expose", addr]
+    with _hil_up(argv, _env(HIL_TOKEN=TOKEN, HIL_ZENOH_BASE_PORT=str(base))) as (proc, lines):
         socks = [s for pid in netcheck.tree_pids(proc.pid) for s in netcheck.proc_sockets(pid)]
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(40)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-    assert proc.returncode == 0, "\n".join(lines[-30:])
     listening = {s["laddr"] for s in socks if s["state"] == "LISTEN"}
     assert (addr, port) in listening and ("127.0.0.1", port) not in listening  # the dashboard: on ADDR
     for p in (base, base + 1, base + 2):  # plant, controller, dashboard (no recorder without --record)
