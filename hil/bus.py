@@ -23,6 +23,7 @@ import can
 
 from hil import argtypes, localbus, proc
 from hil.hub import DEFAULT_HOST, DEFAULT_PORT, hub_reachable, hub_url, is_loopback
+from hil.hubclient import HubBus
 
 
 class BusError(RuntimeError):
@@ -148,7 +149,7 @@ def _open_hub(config: BusConfig) -> can.BusABC:
     if not is_loopback(config.hub_host) and not config.allow_remote_hub:
         raise _remote_hub_refused(config.hub_host)
     try:
-        return can.Bus(interface="remote", channel=hub_url(config.hub_host, config.hub_port))
+        return HubBus(hub_url(config.hub_host, config.hub_port))
     except (OSError, can.CanError) as exc:
         raise BusError(f"cannot connect to the CAN hub at {hub_url(config.hub_host, config.hub_port)}: "
                        f"{exc}; start it with `hil bus up`") from exc

@@ -63,6 +63,7 @@ class Case:
     modes: tuple[str, ...] = ("lockstep", "realtime")
     argv: tuple[str, ...] = ()                 # file: the command (after `python -m`)
     window: tuple[int, int] = (ONSET, CLEAR)
+    backend: str = "local"                     # the bus: the local bus, or the loopback hub (python-can-remote)
 
 
 def _w(spec: str, window=(ONSET, CLEAR)) -> str:
@@ -103,6 +104,18 @@ PROCESS_CASES = [
     # Lockstep: without the broker no plant frame arrives, and no time passes for the controller (as for the plant).
     Case("restart-broker", "process", "local bus broker SIGKILLed, restarted", sides=("controller", "plant"),
          modes=("realtime",)),
+    Case("restart-hub", "process", "loopback hub (python-can-remote) SIGKILLed, restarted",
+         sides=("controller", "plant"), modes=("realtime",), backend="hub"),
+]
+RESTARTS = ("restart-broker", "restart-hub")   # the bus itself goes away: nothing can be seen on it meanwhile
+# The services around the loop (hil_cli.campaign_services): none of these may touch the loop.
+SERVICE_CASES = [
+    Case("recorder-disk-full", "service", "the recorder's file system fills up (a 64 kB tmpfs)", sides=()),
+    # Telemetry re-linking is a matter of wall-clock time; a lockstep run is over before a new peer is up.
+    Case("restart-zenoh-peer", "service", "the recorder, a Zenoh peer with telemetry, SIGKILLed and restarted",
+         sides=(), modes=("realtime",)),
+    Case("calibration-malformed", "service", "malformed calibration requests on the live plane (not MessagePack, "
+         "wrong types, unknown names, NaN, out of range, 3 MB, paths outside)", sides=()),
 ]
 
 
@@ -127,7 +140,7 @@ def _file_cases() -> list[Case]:
     ]
 
 
-ALL_CASES = BUS_CASES + PROCESS_CASES + _file_cases()
+ALL_CASES = BUS_CASES + PROCESS_CASES + SERVICE_CASES + _file_cases()
 NAMES = [c.name for c in ALL_CASES]
 
 
@@ -197,10 +210,8 @@ class Service:
 class Observer:
     """A bus node that records every frame (receipt time, ID, data), reconnecting across broker restarts."""
 
-    def __init__(self, channel: str, status_id: int):
-        from hil.localbus import LocalBus
-
-        self.bus = LocalBus(channel, reconnect_s=60.0)
+    def __init__(self, bus, status_id: int):
+        self.bus = bus
         self.frames: list[tuple[int, int, bytes]] = []
         self.status_id = status_id
         self.last_counter = -1
@@ -298,10 +309,8 @@ def _judge(res: Result, case: Case) -> None:
 class Stack:
     """One fault run's processes, started and stopped here (by PID, even on failure)."""
 
-    def __init__(self, workdir: Path, mode: str, *, rt: bool):
-        from hil.bus import LocalBrokerProcess
-
-        self._broker_cls = LocalBrokerProcess
+    def __init__(self, workdir: Path, mode: str, *, rt: bool, backend: str = "local"):
+        self.backend = backend
         self.workdir = workdir
         self.mode = mode
         self.lockstep = mode == "lockstep"
@@ -311,12 +320,36 @@ class Stack:
         self.brokers: dict[str, object] = {}
         self.services: dict[str, Service] = {}
         self.observers: list[Observer] = []
+        self.hub_ports: dict[str, int] = {}
 
     def broker(self, channel: str) -> None:
-        self.brokers[channel] = self._broker_cls(channel)
+        from hil.bus import HubProcess, LocalBrokerProcess
+
+        if self.backend == "hub":
+            port = self.hub_ports.setdefault(channel, _free_tcp_port())
+            self.brokers[channel] = HubProcess("127.0.0.1", port)
+        else:
+            self.brokers[channel] = LocalBrokerProcess(channel)
 
     def bus_args(self, channel: str) -> list[str]:
+        if self.backend == "hub":
+            return ["--bus", "hub", "--hub-port", str(self.hub_ports[channel]), "--no-autostart-hub"]
         return ["--bus", "local", "--channel", channel, "--no-autostart-hub"]
+
+    def observer(self, channel: str, status_id: int) -> Observer:
+        """A bus node on `channel` that records every frame and outlives a restart of the broker or hub."""
+        if self.backend == "hub":
+            from hil.hub import hub_url
+            from hil.hubclient import HubBus
+
+            bus = HubBus(hub_url("127.0.0.1", self.hub_ports[channel]), reconnect_s=60.0)
+        else:
+            from hil.localbus import LocalBus
+
+            bus = LocalBus(channel, reconnect_s=60.0)
+        obs = Observer(bus, status_id)
+        self.observers.append(obs)
+        return obs
 
     def controller_argv(self, channel: str) -> list[str]:
         argv = ["controller_svc", "--strategy", "proposed", *self.bus_args(channel)]
@@ -349,6 +382,14 @@ class Stack:
             b.close()
 
 
+def _free_tcp_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def _recording_valid(directory: Path) -> bool | None:
     from hil.recording.reader import RecordingReadError, scan
 
@@ -378,9 +419,8 @@ def run_bus_case(case: Case, mode: str, workdir: Path, *, rt: bool, seed: int = 
     try:
         st.broker(st.main)
         st.broker(st.svc)
-        main_obs = Observer(st.main, status_id)
-        svc_obs = Observer(st.svc, status_id)
-        st.observers += [main_obs, svc_obs]
+        main_obs = st.observer(st.main, status_id)
+        svc_obs = st.observer(st.svc, status_id)
         ctrl_ch = st.svc if case.receiver == "controller" else st.main
         plant_ch = st.svc if case.receiver == "plant" else st.main
         faults = [a for spec in case.specs for a in ("--fault", spec)]
@@ -450,15 +490,14 @@ def run_process_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
 
     codec = load_codec()
     res = Result(case.name, mode, case.what, case.kind)
-    st = Stack(workdir, mode, rt=rt)
+    st = Stack(workdir, mode, rt=rt, backend=case.backend)
     rec_dir = workdir / f"{case.name}-{mode}-rec"
     status_id = codec.spec("PLANT_STATUS").frame_id
     t_kill = t_clear = None
     kept = True
     try:
         st.broker(st.main)
-        obs = Observer(st.main, status_id)
-        st.observers.append(obs)
+        obs = st.observer(st.main, status_id)
         st.start("recorder", ["hil_cli", "record", "--no-telemetry", "--out", str(rec_dir), "--flush-interval",
                               "0.2", *st.bus_args(st.main)], ready=None)
         ctrl = st.start("controller", st.controller_argv(st.main), ready=None)
@@ -479,7 +518,7 @@ def run_process_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
             t_spawn = time.monotonic_ns()
             plant = st.start("plant", st.plant_argv(st.main, PROCESS_CYCLES - KILL_AT), ready=None)
             t_clear = t_spawn   # refined below: the new plant's first PLANT_STATUS
-        elif case.name == "restart-broker":
+        elif case.name in RESTARTS:
             broker = st.brokers.pop(st.main)
             broker.proc.kill()
             broker.proc.wait(10)
@@ -507,7 +546,7 @@ def run_process_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
             clear = min(new) if new else None
         else:
             clear = tl.cycle_at(t_clear)
-        if case.name == "restart-broker" and onset is not None:
+        if case.name in RESTARTS and onset is not None:
             # Without the broker the bus carries nothing, so the reaction inside the outage cannot be seen on it:
             # what can be seen is that the first frames after it already show the safe state. The window on the
             # bus is the outage; detection and safe state are judged at its first observed cycle.
@@ -521,7 +560,7 @@ def run_process_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
             res.onset, res.clear = onset, clear
             affected = list(range(onset, clear))
             res.sustained = fa.sustained_start(affected) is not None
-            if case.name == "restart-broker":
+            if case.name in RESTARTS:
                 affected = list(range(onset, onset + 3))   # the outage outlasted the hold: safe state required
                 res.sustained = True
             for side in ("controller", "plant"):
@@ -680,6 +719,10 @@ def run_case(case: Case, mode: str, workdir: Path, *, rt: bool = True, seed: int
         res, extra = run_bus_case(case, mode, workdir, rt=rt, seed=seed)
     elif case.kind == "process":
         res, extra = run_process_case(case, mode, workdir, rt=rt)
+    elif case.kind == "service":
+        from hil_cli.campaign_services import run_service_case
+
+        res, extra = run_service_case(case, mode, workdir, rt=rt)
     else:
         res, extra = run_file_case(case, workdir)
     res.wall_s = round(time.monotonic() - t0, 1)
@@ -708,7 +751,8 @@ def run(args) -> int:
         return 0
     import logging
 
-    logging.getLogger("hil.localbus").setLevel(logging.ERROR)   # the observers' reconnect notices
+    for name in ("hil.localbus", "hil.hubclient"):   # the observers' reconnect notices
+        logging.getLogger(name).setLevel(logging.ERROR)
     console = Console(stderr=True)
     runs = plan(args.only, args.mode)
     out = Path(args.out)

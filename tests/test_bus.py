@@ -122,3 +122,51 @@ def test_a_hub_started_for_a_process_ends_when_that_process_is_killed():
         if hub_pid is not None:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(hub_pid, signal.SIGKILL)  # only if the lifeline failed: the test then fails above
+
+
+def test_hub_clients_reconnect_to_a_restarted_hub_and_count_what_they_lost():
+    from hil.bus import HubProcess
+
+    port = free_port()
+    hub = HubProcess("127.0.0.1", port)
+    cfg = BusConfig(backend="hub", hub_port=port, autostart_hub=False)
+    try:
+        with open_bus(cfg) as a, open_bus(cfg) as b:
+            a.bus.send(can.Message(arbitration_id=0x101, data=bytes(8), is_extended_id=False))
+            assert b.bus.recv(5.0).arbitration_id == 0x101
+            hub.proc.kill()
+            hub.proc.wait(10)
+            hub.close()
+            assert b.bus.recv(0.3) is None          # the loss is noticed, not raised
+            a.bus.recv(0.3)
+            assert not b.bus.connected
+            hub = HubProcess("127.0.0.1", port)
+            deadline = time.monotonic() + 20
+            got = None
+            while got is None and time.monotonic() < deadline:   # both reconnect by themselves
+                a.bus.send(can.Message(arbitration_id=0x102, data=bytes(8), is_extended_id=False))
+                got = b.bus.recv(0.2)
+            assert got is not None and got.arbitration_id == 0x102
+            assert a.bus.reconnects >= 1 and b.bus.reconnects >= 1
+    finally:
+        hub.close()
+
+
+def test_a_hub_client_raises_once_the_hub_stays_away_longer_than_its_reconnect_window():
+    from hil.bus import HubProcess
+    from hil.hub import hub_url
+    from hil.hubclient import HubBus
+
+    port = free_port()
+    hub = HubProcess("127.0.0.1", port)
+    try:
+        bus = HubBus(hub_url("127.0.0.1", port), reconnect_s=0.3)
+        hub.proc.kill()
+        hub.proc.wait(10)
+        deadline = time.monotonic() + 20
+        with pytest.raises(can.CanOperationError, match="gone for"):
+            while time.monotonic() < deadline:
+                bus.recv(0.1)
+        bus.shutdown()
+    finally:
+        hub.close()

@@ -8,6 +8,7 @@ runs are asserted against the specified bounds."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -129,6 +130,65 @@ def test_restart_the_broker_every_client_reconnects_realtime(tmp_path):
     for side in ("controller", "plant"):
         assert res.sides[side]["recover"] is not None and res.sides[side]["recover"] <= cp.RECOVER_WITHIN, side
     assert not res.traceback
+
+
+@pytest.mark.slow
+def test_restart_the_hub_every_client_reconnects_realtime(tmp_path):
+    res, _ = run("restart-hub", "realtime", tmp_path)
+    assert res.services_kept_running, "a service did not survive the hub restart"
+    assert res.recording_valid, "the recorder did not survive the hub restart"
+    for side in ("controller", "plant"):
+        assert res.sides[side]["recover"] is not None and res.sides[side]["recover"] <= cp.RECOVER_WITHIN, side
+    assert not res.traceback
+
+
+def assert_loop_untouched(res):
+    """A fault of a service around the loop: in lockstep no cycle may react, nothing may be lost."""
+    assert not res.traceback, "a traceback reached an output"
+    assert res.services_kept_running
+    assert res.lost_outside == 0
+    if res.mode == "lockstep":
+        assert res.false_alarms == 0 and all(s["detect"] is None for s in res.sides.values()), res.sides
+
+
+@pytest.mark.slow
+def test_a_full_recorder_disk_is_reported_and_leaves_the_loop_alone_lockstep(tmp_path):
+    res, _ = cp.run_case(CASES["recorder-disk-full"], "lockstep", tmp_path, rt=True)
+    if res.error.startswith("cannot mount"):
+        if os.environ.get("CI"):
+            pytest.fail(res.error)
+        pytest.skip(res.error)
+    assert not res.error, res.error
+    assert_loop_untouched(res)
+    assert "No space left on device" in res.message and "hil mcap recover" in res.message
+    assert res.recording_valid, "the file on the full disk did not recover"
+    assert res.verdict == "met", res.failures
+
+
+@pytest.mark.slow
+def test_a_restarted_zenoh_peer_gets_telemetry_again_and_the_loop_never_notices_realtime(tmp_path):
+    res, _ = run("restart-zenoh-peer", "realtime", tmp_path)
+    assert_loop_untouched(res)
+    assert res.recording_valid
+    assert "controller telemetry back at the restarted peer" in res.message, res.failures
+
+
+@pytest.mark.slow
+def test_malformed_calibration_requests_are_each_refused_and_change_nothing_lockstep(tmp_path):
+    from hil_cli.campaign_services import _malformed
+
+    res, extra = run("calibration-malformed", "lockstep", tmp_path)
+    assert_loop_untouched(res)
+    answers = extra["answers"]
+    assert [a["request"] for a in answers] == [w for w, _, _ in _malformed()]
+    assert all(a["reply"] not in (None, "accepted") for a in answers), answers
+    by = {a["request"]: a["reply"] for a in answers}
+    assert "unknown parameter 'no.such_parameter'" in by["an unknown parameter"]
+    assert "not finite" in by["NaN"] and "out of range" in by["out of range"]
+    assert "outside the parameter directory" in by["a save outside the parameter folder"]
+    assert "outside the parameter directory" in by["a load from outside the parameter folder"]
+    assert not (tmp_path / "escaped.json").exists()
+    assert res.recording_valid and res.verdict == "met", res.failures
 
 
 @pytest.mark.parametrize("name", ["bad-params-json", "bad-params-unknown", "bad-dbc", "bad-mcap-replay"])
