@@ -86,6 +86,13 @@ class CaseResult:
     rates: dict[str, dict[float, float]] = field(default_factory=dict)
     # The search's run at each strategy's passing speed (the first seed's; None: never passed).
     at_pass: dict[str, RunSummary | None] = field(default_factory=dict)
+    # Every seed's verdict at each speed the search tried (seed order): each seed's own passing speed.
+    seed_verdicts: dict[str, dict[float, list[bool]]] = field(default_factory=dict)
+
+    def speed_spread(self, strategy: str):
+        from evaluation.stats import seed_speeds
+
+        return seed_speeds(self.seed_verdicts.get(strategy, {}))
 
     @property
     def n_seeds(self) -> int:
@@ -136,12 +143,14 @@ def run_cases(batch: Batch, opts: ReportOptions, search_batch: Batch | None = No
     seen: dict[tuple[str, str, float], RunSummary] = {}
     first_seed: dict[tuple[str, str, float], RunSummary] = {}
     rates: dict[tuple[str, str], dict[float, float]] = {k: {} for k in specs}
+    seed_verdicts: dict[tuple[str, str], dict[float, list[bool]]] = {k: {} for k in specs}
 
     def evaluate(items):
         verdicts, rs, groups = seeded_evaluate(search_batch, items,
                                                lambda key, v, sd: cfg_for(cases[key[0]], key[1], sd, v), seed_list)
         for ((m, s), v), r, g in zip(items, rs, groups, strict=True):
             rates[(m, s)][v] = r
+            seed_verdicts[(m, s)][v] = [bool(x.passed) for x in g]
             # the failure mode shown is the first failing seed's (or the first seed's when all passed)
             seen[(m, s, v)] = next((x for x in g if not x.passed), g[0])
             first_seed[(m, s, v)] = g[0]
@@ -159,7 +168,8 @@ def run_cases(batch: Batch, opts: ReportOptions, search_batch: Batch | None = No
                    for s in REPORT_STRATEGIES}
         results.append(CaseResult(case=c, runs=runs, searches=srch, first_fail=ff,
                                   seed_runs={s: seed_runs[(c.manoeuvre, s)] for s in REPORT_STRATEGIES},
-                                  rates={s: rates[(c.manoeuvre, s)] for s in REPORT_STRATEGIES}, at_pass=at_pass))
+                                  rates={s: rates[(c.manoeuvre, s)] for s in REPORT_STRATEGIES}, at_pass=at_pass,
+                                  seed_verdicts={s: seed_verdicts[(c.manoeuvre, s)] for s in REPORT_STRATEGIES}))
     return results
 
 
@@ -366,6 +376,8 @@ def case_table(cr: CaseResult) -> str:
         for s in (*PAPER_STRATEGIES, "passive"):
             if key == "max_passing_speed_kmh":
                 ours = cr.searches[s].describe()
+                if cr.n_seeds > 1 and cr.seed_verdicts.get(s):
+                    ours += f" ({cr.speed_spread(s).describe()})"
             elif cr.n_seeds > 1:
                 nd = 3 if key == "max_abs_lateral_accel_g" else 2
                 ours = cr.aggregate(s).metrics[key].describe(nd)
@@ -554,7 +566,9 @@ def write_readme(out: Path, results: list[CaseResult], sweep_sections: list[str]
                   "Tables 7–9 give the mean over the seeds ± the half-width of a Student-t 95 % interval "
                   "(mean ± t(0.975, N−1)·s/√N); the verdict row the pass rate with its Wilson 95 % interval. A "
                   "speed passes the search when its pass rate is ≥ 0.5; the passing speed is the top of the first "
-                  "band of such speeds (`evaluation/stats.py`). Sweep cells show means and the pass rate; ✗ marks "
+                  "band of such speeds (`evaluation/stats.py`); in brackets each seed's own passing speed on the "
+                  "speeds the search tried (their range, and their mean with its t interval). Sweep cells show "
+                  "means and the pass rate; ✗ marks "
                   "a pass rate below 0.5. The time series and radar charts are the first seed's runs.")
     md.append("* A run passes when it completes the course without a cone strike, without spinning (|β| over "
               "the scenario's spin threshold) and without leaving the course (CG more than 3 m off its centre "

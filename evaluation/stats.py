@@ -19,6 +19,10 @@ The passing speed on pass rates (`passing_speed`, and `evaluation.search` with `
     passing); the passing speed is the top of the first band of passing speeds, counted from the lowest
     passing speed of the range (the single-seed rule of `evaluation.search`, on that verdict).
 
+Each seed's own passing speed (`seed_speeds`) is the same rule on that seed's verdicts alone, at the speeds the
+search tested; the report gives their range and the t interval of their mean beside the pass-rate speed, so the
+passing speed has an interval too.
+
 Why 0.5: it estimates the speed at which passing becomes less likely than failing, which does not drift with
 N. A rule "every seed passes" (rate = 1) estimates the minimum over seeds and falls as N grows; "any seed
 passes" rises with N. With N = 1 the rule is exactly the single-seed verdict, so one-seed numbers are unchanged.
@@ -160,6 +164,42 @@ def passing_speed(rates: Mapping[float, float]) -> SpeedVerdict:
         return SpeedVerdict(speeds[-1], True, None)
     return SpeedVerdict(speeds[fail - 1], False, speeds[fail],
                         [speeds[i] for i in range(fail + 1, len(ok)) if ok[i]])
+
+
+@dataclass(frozen=True)
+class SpeedSpread:
+    """Each seed's own passing speed (None: it never passed) and the t interval of their mean (module docstring)."""
+
+    speeds: tuple[float | None, ...]
+    censored: tuple[bool, ...]
+    interval: Interval
+
+    def describe(self) -> str:
+        known = [v for v in self.speeds if v is not None]
+        if not known:
+            return "no seed passed"
+        lo, hi = min(known), max(known)
+        span = f"{lo:g}" if lo == hi else f"{lo:g}–{hi:g}"
+        never = len(self.speeds) - len(known)
+        extra = f", {never} never passed" if never else ""
+        capped = " (≥: top of the range)" if any(self.censored) else ""
+        return f"seeds {span}{capped}{extra}; mean {self.interval.describe(1)}"
+
+
+def seed_speeds(verdicts: Mapping[float, Sequence[bool]]) -> SpeedSpread:
+    """Per seed, the passing-speed rule on that seed's own verdicts at the speeds the pass-rate search tested.
+
+    `verdicts`: speed -> one verdict per seed (seed order). Near the limit the search tested every `resolution`
+    km/h, so a seed whose own limit lies there is placed to the resolution; a seed whose first failure lies between
+    two coarse speeds gets the last tested pass below it (a lower bound)."""
+    if not verdicts:
+        return SpeedSpread((), (), t_interval([]))
+    n = {len(v) for v in verdicts.values()}
+    if len(n) != 1:
+        raise ValueError(f"seed_speeds: every speed needs the same number of seeds, got {sorted(n)}")
+    per = [passing_speed({v: float(vs[i]) for v, vs in verdicts.items()}) for i in range(n.pop())]
+    speeds = tuple(p.speed_kmh for p in per)
+    return SpeedSpread(speeds, tuple(p.censored for p in per), t_interval([v for v in speeds if v is not None]))
 
 
 def seeded_evaluate(batch, items: Sequence[tuple[object, float]], make_config, seeds: Sequence[int], *,

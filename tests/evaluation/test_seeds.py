@@ -82,6 +82,26 @@ def test_the_search_on_pass_rates_finds_the_rule_s_speed():
     assert found.first_fail_kmh == rule.first_fail_kmh == 68
 
 
+def test_each_seed_gets_its_own_passing_speed_and_the_spread_an_interval():
+    from evaluation.stats import seed_speeds
+
+    # three seeds with limits 60, 62 and 64 on the tested speeds; a bump at 80 for seed 1 is above its first failure
+    tested = (40, 50, 60, 61, 62, 63, 64, 65, 70, 80)
+    limits = (60, 62, 64)
+    verdicts = {v: [v <= lim or (i == 1 and v == 80) for i, lim in enumerate(limits)] for v in tested}
+    spread = seed_speeds(verdicts)
+    assert spread.speeds == (60, 62, 64) and spread.censored == (False, False, False)
+    # mean 62, s = 2, t(0.975, 2) = 4.3027: half-width 4.3027 * 2 / sqrt(3) = 4.968
+    assert spread.interval.mean == 62 and abs(spread.interval.half_width - 4.968) < 1e-3
+    assert spread.describe() == "seeds 60–64; mean 62.0 ± 5.0"
+    never = seed_speeds({40: [True, False], 50: [False, False]})
+    assert never.speeds == (40, None) and "1 never passed" in never.describe()
+    top = seed_speeds({40: [True], 50: [True]})
+    assert top.speeds == (50,) and top.censored == (True,) and "top of the range" in top.describe()
+    with pytest.raises(ValueError, match="same number of seeds"):
+        seed_speeds({40: [True], 50: [True, False]})
+
+
 class FakeBatch:
     """Batch.run on a verdict function of the config; records every config it was asked for."""
 
@@ -175,6 +195,10 @@ def test_case_table_shows_means_and_pass_rates_with_several_seeds():
     rms = next(ln for ln in table.splitlines() if ln.startswith("| Sideslip angle RMS"))
     assert "0.60 ± 0.50" in rms   # mean 0.6, s = 0.2, t(0.975, 2) · 0.2 / sqrt(3) = 0.4968
     assert "pass rate 2/3" in table
+    cr.seed_verdicts = {s: {70.0: [True, True, True], 72.0: [True, False, False], 74.0: [False, False, False]}
+                        for s in cr.runs}
+    speed = next(ln for ln in case_table(cr).splitlines() if ln.startswith("| Maximum passing speed"))
+    assert "(seeds 70–72; mean 70.7 ± 2.9)" in speed   # s = 1.155: 4.3027 · 1.155 / sqrt(3) = 2.87
 
 
 def test_sweep_and_driver_sections_write_their_files(tmp_path):
