@@ -371,12 +371,11 @@ class Dashboard:
             self.run_speed.value = round(s.entry_speed_mps * 3.6, 1)
             self.run_mu.value = s.mu
 
-        @buttons.on_click
-        def _(_event) -> None:
-            if not self.auth.allowed(_event, f"run {buttons.value}"):
-                return
-            action = buttons.value
-            self._submit(lambda: self.send_run(action))
+        def run(_event) -> None:
+            action, fields = buttons.value, self._run_fields()
+            self._submit(lambda: self.send_run(action, fields))
+
+        buttons.on_click(self.auth.acting(lambda _e: f"run {buttons.value}", run))
 
         self.auth.guard(self.run_manoeuvre, self.run_speed, self.run_mu, self.run_strategy)
 
@@ -446,12 +445,11 @@ class Dashboard:
                                and self._submit(lambda: self.recorder_control(p.RecorderAction.STOP)))
         self.auth.guard(self.rec_comment)
 
-        @self.rec_marker.on_click
-        def _(_event) -> None:
-            if not self.auth.allowed(_event, "Marker"):
-                return
+        def marker(_event) -> None:
             comment = str(self.rec_comment.value)
             self._submit(lambda: self.recorder_control(p.RecorderAction.MARKER, comment))
+
+        self.rec_marker.on_click(self.auth.acting("Marker", marker))
 
     def _build_calibration(self) -> None:
         gui = self.server.gui
@@ -463,16 +461,25 @@ class Dashboard:
             self.calib_path = gui.add_text("Parameter file", "hil-params.json")
             self.calib_save = gui.add_button("Save set")
             self.calib_load = gui.add_button("Load set")
-        ok = self.auth.allowed
-        self.calib_apply.on_click(lambda e: ok(e, "Apply changes") and self.apply_changes())
-        self.calib_revert.on_click(lambda e: ok(e, "Revert all") and self._calib_action("revert",
-                                                                                       lambda: self.calib.revert()))
-        self.calib_to_ref.on_click(lambda e: ok(e, "Copy working to reference") and self._calib_action(
-            "copy working to reference", self.calib.copy_working_to_reference))
-        self.calib_save.on_click(lambda e: ok(e, "Save set") and self._calib_action(
-            "save", lambda: self.calib.save(self.calib_path.value)))
-        self.calib_load.on_click(lambda e: ok(e, "Load set") and self._calib_action(
-            "load", lambda: self.calib.load(self.calib_path.value)))
+        acting = self.auth.acting
+
+        def apply(_event) -> None:
+            texts = self._param_texts()
+            self._submit(lambda: self.apply_changes(texts))
+
+        def on_file(what: str, call):
+            def act(_event) -> None:
+                path = str(self.calib_path.value)
+                self._submit(lambda: self._calib_action(what, lambda: call(path)))
+            return act
+
+        self.calib_apply.on_click(acting("Apply changes", apply))
+        self.calib_revert.on_click(acting("Revert all", lambda _e: self._submit(
+            lambda: self._calib_action("revert", lambda: self.calib.revert()))))
+        self.calib_to_ref.on_click(acting("Copy working to reference", lambda _e: self._submit(
+            lambda: self._calib_action("copy working to reference", self.calib.copy_working_to_reference))))
+        self.calib_save.on_click(acting("Save set", on_file("save", lambda path: self.calib.save(path))))
+        self.calib_load.on_click(acting("Load set", on_file("load", lambda path: self.calib.load(path))))
         self.auth.guard(self.calib_path)
         with gui.add_folder("Parameter table"):
             self.calib_search = gui.add_text("Search parameters", "", hint="name, readable name or symbol")
@@ -938,13 +945,21 @@ class Dashboard:
         with self._calib_lock:
             self._sync_inputs(dict(w.values), dict(r.values))
 
-    def _edits(self) -> tuple[dict[str, float | int], dict[str, str]]:
-        """(changes in SI, refusals by name) from what the inputs show against the running values."""
+    def _param_texts(self) -> dict[str, str]:
+        """What every parameter input shows now (no lock: it runs on viser's event loop, see auth.acting)."""
+        return {name: str(row.handle.value) for name, row in list(self.params.items())}
+
+    def _edits(self, texts: dict[str, str] | None = None) -> tuple[dict[str, float | int], dict[str, str]]:
+        """(changes in SI, refusals by name) from what the inputs show (or ``texts`` showed) against the running
+        values."""
         changes: dict[str, float | int] = {}
         refused: dict[str, str] = {}
         with self._calib_lock:
             for name, row in list(self.params.items()):
-                info, text = row.info, str(row.handle.value)
+                info = row.info
+                text = str(row.handle.value) if texts is None else texts.get(name)
+                if text is None:
+                    continue
                 working = self._working.get(name)
                 if working is None or text == fmt_param(working, info.unit, info.type):
                     continue
@@ -970,11 +985,11 @@ class Dashboard:
                 if n in self._working:
                     row.handle.value = fmt_param(self._working[n], row.info.unit, row.info.type)
 
-    def apply_changes(self) -> p.CalibSetReply | None:
+    def apply_changes(self, texts: dict[str, str] | None = None) -> p.CalibSetReply | None:
         """Send every edited parameter in one all-or-nothing ``set``; on refusal (text that is no number, a
         read-only parameter, the controller's range check) show the error and put the refused inputs back to
-        the running values."""
-        changes, refused = self._edits()
+        the running values. ``texts``: the inputs as read when Apply was clicked (default: as they are now)."""
+        changes, refused = self._edits(texts)
         if refused:
             self._restore(refused)
             self._calib_error("; ".join(refused.values()) + " (field restored to the running value; nothing sent)")
@@ -1162,12 +1177,17 @@ class Dashboard:
             self.replay_speed.value = speed
 
     # === run control =================================================================================
-    def send_run(self, action_name: str) -> p.RunReply | None:
+    def _run_fields(self) -> tuple[str, object, object, str]:
+        return (self.run_manoeuvre.value, self.run_speed.value, self.run_mu.value, self.run_strategy.value)
+
+    def send_run(self, action_name: str, fields: tuple[str, object, object, str] | None = None
+                 ) -> p.RunReply | None:
         """One run request. The fields are checked against the plant's ranges first (a refusal names the
         field and the range, nothing is clamped); an accepted request waits (up to ``run_settle_s``) for the
         plant to report the mode it asked for, and the reply says the mode after the request."""
         action = {"Start": p.RunAction.START, "Stop": p.RunAction.STOP, "Reset": p.RunAction.RESET}[action_name]
-        parsed = parse_run_inputs(self.run_speed.value, self.run_mu.value)
+        manoeuvre, speed, mu_text, strategy = fields if fields is not None else self._run_fields()
+        parsed = parse_run_inputs(speed, mu_text)
         if isinstance(parsed, str):
             self._run_reply(action_name, False, f"{action_name} not sent: {parsed}")
             return None
@@ -1175,8 +1195,7 @@ class Dashboard:
         sent_ns = time.monotonic_ns()
         try:
             reply = self.run_client.request(
-                action, manoeuvre=self.run_manoeuvre.value, speed_mps=speed_mps, mu=mu,
-                strategy=Strategy[self.run_strategy.value])
+                action, manoeuvre=manoeuvre, speed_mps=speed_mps, mu=mu, strategy=Strategy[strategy])
         except (rpc.RemoteError, rpc.RequestTimeout) as exc:
             self._run_reply(action_name, False, f"{action_name} failed: {exc}")
             return None

@@ -8,6 +8,12 @@ refuses that page's events with a notification naming what was refused, and the 
 edits (parameter values, the parameter file path, the run fields, the marker comment) are put back, so a
 viewer's typing can never reach another user's Apply. Events the dashboard itself raises (``event.client`` None)
 pass. Without a token nothing is checked and no prompt is shown.
+
+viser shares an input's value between all pages: a viewer's edit is on the server (and broadcast) before any
+callback runs. The guard is therefore a coroutine callback, which viser runs on its event loop while it handles
+that edit, before the next message from any page; and the dashboard's acting handlers (``DashboardAuth.acting``)
+read the inputs there too, then hand the work to a thread. So an authorised Apply that comes after a viewer's
+edit reads the value put back, not the viewer's (a plain threaded callback could read it in between).
 """
 
 from __future__ import annotations
@@ -84,8 +90,18 @@ class DashboardAuth:
             self._last[id(h)] = h.value
             h.on_update(self._guard_cb(h))
 
+    def acting(self, what, act):
+        """A click handler for a state-changing button (``what``: its name, or a function of the event giving it):
+        refused without the token, else ``act(event)`` on viser's event loop (after any guard's put-back; it must
+        only read inputs and hand blocking work to a thread)."""
+        async def cb(event) -> None:
+            if self.allowed(event, what(event) if callable(what) else what):
+                act(event)
+
+        return cb
+
     def _guard_cb(self, handle):
-        def cb(event) -> None:
+        async def cb(event) -> None:   # on viser's event loop: before the next message is handled
             client = event.client
             if client is None or self.is_authorised(client.client_id):
                 self._last[id(handle)] = handle.value
