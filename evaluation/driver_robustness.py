@@ -13,6 +13,14 @@ strikes (docs/evaluation.md, Caveats), so the driver sets part of every limit. T
 
 Per cell, the maximum passing speed of MPC, Dyn and Proposed on each course (`evaluation.search`, on pass rates
 over the seeds, `evaluation.stats`) and whether the paper's claim Proposed ≥ Dyn > MPC holds there.
+
+Cost (the full report must run on two cores within the hour, issue 16): 12 drivers × 3 courses × 3 strategies are
+108 searches, five times the paper cases'. Two choices keep the answer and cut the runs: the coarse scan steps
+10 km/h on both grids (the bisection still ends at the grid's resolution, 1 km/h full, 2 km/h quick; what a 10 km/h
+scan can miss is a failing island between two coarse speeds, which the search's single-change assumption ignores
+anyway), and the seeds are curtailed (`seeded_evaluate(curtail=True)`): a speed whose first three of five seeds
+agree stops there, which gives the verdict all five would give. The pass rates kept per speed are then over the
+seeds run.
 """
 
 from __future__ import annotations
@@ -24,7 +32,7 @@ from pathlib import Path
 from evaluation.paper import CASE_BY_MANOEUVRE, PAPER_STRATEGIES, STRATEGY_LABELS, ordering
 from evaluation.runner import RunConfig
 from evaluation.search import SEARCH_RANGES_KMH, SearchResult, SearchSpec, run_searches
-from evaluation.stats import seeded_evaluate, seeds_from
+from evaluation.stats import curtail_after, seeded_evaluate, seeds_from
 
 NAME = "driver-robustness"
 NOMINAL_LAG_S = 0.10
@@ -34,6 +42,7 @@ GRIDS = {
     "full": {"preview_scale": (0.6, 0.8, 1.2, 1.4), "lag_s": (0.125, 0.15, 0.175, 0.2), "margin_m": (0.025, 0.05, 0.1)},
 }
 MANOEUVRES = {"quick": ("hdlc", "ldlc"), "full": ("slalom", "hdlc", "ldlc")}
+COARSE_KMH = 10.0   # both grids (module docstring, "Cost")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -105,10 +114,10 @@ class DriverRobustnessResult:
 
 def run_driver_robustness(batch, *, grid: str = "quick", seed: int = 0, seeds: int = 1,
                           coarse_kmh: float | None = None, resolution_kmh: float | None = None,
-                          grip: str = "physical") -> DriverRobustnessResult:
+                          grip: str = "physical", curtail: bool = True) -> DriverRobustnessResult:
     cells = driver_cells(grid)
     manoeuvres = MANOEUVRES[grid]
-    coarse = coarse_kmh if coarse_kmh is not None else (10.0 if grid == "quick" else 5.0)
+    coarse = coarse_kmh if coarse_kmh is not None else COARSE_KMH
     resolution = resolution_kmh if resolution_kmh is not None else (2.0 if grid == "quick" else 1.0)
     seed_list = seeds_from(seed, seeds)
     specs = {(i, m, s): SearchSpec(lo_kmh=SEARCH_RANGES_KMH[m][0], hi_kmh=SEARCH_RANGES_KMH[m][1], coarse_kmh=coarse,
@@ -122,7 +131,7 @@ def run_driver_robustness(batch, *, grid: str = "quick", seed: int = 0, seeds: i
                                         grip=grip))
 
     def evaluate(items):
-        verdicts, rs, _ = seeded_evaluate(batch, items, make, seed_list, label=f"sweep {NAME}")
+        verdicts, rs, _ = seeded_evaluate(batch, items, make, seed_list, label=f"sweep {NAME}", curtail=curtail)
         for (key, v), r in zip(items, rs, strict=True):
             rates[key][v] = r
         return verdicts
@@ -179,8 +188,11 @@ def write_section(result: DriverRobustnessResult, out: Path) -> str:
     n_seeds = len(result.seeds)
     lines = ["### Driver robustness: preview time, steering lag, line margin", "",
              f"{len(result.cells)} drivers (nominal, then one parameter at a time) × {len(result.manoeuvres)} courses "
-             f"× MPC, Dyn, Proposed; passing speed by the search of the paper cases"
-             + (f", a speed passing at pass rate ≥ 0.5 over {n_seeds} seeds" if n_seeds > 1 else "")
+             f"× MPC, Dyn, Proposed; passing speed by the search of the paper cases with a {COARSE_KMH:g} km/h "
+             "coarse scan"
+             + (f", a speed passing at pass rate ≥ 0.5 over {n_seeds} seeds (curtailed: a speed stops at the first "
+                f"{curtail_after(n_seeds)} seeds when they agree, the verdict all {n_seeds} would give)"
+                if n_seeds > 1 else "")
              + f". Data: [sweep_{NAME}.csv](sweep_{NAME}.csv).", "", f"![{NAME}](sweep_{NAME}.png)", ""]
     for m in result.manoeuvres:
         lines += [f"**{m.upper()}** (μ {CASE_BY_MANOEUVRE[m].mu:g})", "",

@@ -202,15 +202,38 @@ def seed_speeds(verdicts: Mapping[float, Sequence[bool]]) -> SpeedSpread:
     return SpeedSpread(speeds, tuple(p.censored for p in per), t_interval([v for v in speeds if v is not None]))
 
 
+def curtail_after(n: int) -> int:
+    """How many of N seeds can decide the verdict "pass rate ≥ 0.5" on their own: the smaller of the passes a pass
+    needs and the failures a failure needs (3 of 5, 1 of 1, 1 of 2: one pass of two already passes)."""
+    need_pass = math.ceil(PASS_RATE_THRESHOLD * n - 1e-12)
+    return max(1, min(need_pass, n - need_pass + 1))
+
+
 def seeded_evaluate(batch, items: Sequence[tuple[object, float]], make_config, seeds: Sequence[int], *,
-                    stop_on_failure: bool = True, label: str = "max passing speed"):
+                    stop_on_failure: bool = True, label: str = "max passing speed", curtail: bool = False):
     """One search round over N seeds: every (key, speed) under every seed in one `Batch.run`.
 
     `make_config(key, speed, seed)` builds the `RunConfig`. Returns (verdicts, rates, summaries): per item the
-    verdict rate ≥ 0.5, the pass rate, and the list of its N `RunSummary`s (seed order)."""
-    configs = [make_config(key, v, s) for key, v in items for s in seeds]
-    out = batch.run(configs, stop_on_failure=stop_on_failure, label=label)
+    verdict rate ≥ 0.5, the pass rate, and the list of its `RunSummary`s (seed order).
+
+    `curtail`: a curtailed (sequential) design with the same verdicts: first `curtail_after(N)` seeds for every
+    item; an item whose verdict they already decide (all pass, or all fail) stops there, the others run the rest
+    of the seeds. Its rate and summaries are then over the seeds it ran (3 of 5 for a unanimous speed)."""
     n = len(seeds)
-    groups = [out[i * n:(i + 1) * n] for i in range(len(items))]
-    rates = [sum(r.passed for r in g) / n for g in groups]
-    return [passes(r) for r in rates], rates, groups
+    m = curtail_after(n) if curtail else n
+    configs = [make_config(key, v, s) for key, v in items for s in seeds[:m]]
+    out = batch.run(configs, stop_on_failure=stop_on_failure, label=label)
+    groups = [list(out[i * m:(i + 1) * m]) for i in range(len(items))]
+    need_pass = math.ceil(PASS_RATE_THRESHOLD * n - 1e-12)
+    open_ = [i for i, g in enumerate(groups)
+             if m < n and not (sum(r.passed for r in g) >= need_pass or m - sum(r.passed for r in g) > n - need_pass)]
+    if open_:
+        rest = [make_config(items[i][0], items[i][1], s) for i in open_ for s in seeds[m:]]
+        more = batch.run(rest, stop_on_failure=stop_on_failure, label=label)
+        k = n - m
+        for j, i in enumerate(open_):
+            groups[i] += more[j * k:(j + 1) * k]
+    rates = [sum(r.passed for r in g) / len(g) for g in groups]
+    verdicts = [sum(r.passed for r in g) >= need_pass if len(g) < n else passes(rate)
+                for g, rate in zip(groups, rates, strict=True)]
+    return verdicts, rates, groups

@@ -124,6 +124,40 @@ def test_seeded_evaluate_runs_every_seed_and_uses_the_majority_rule():
     assert [len(g) for g in groups] == [2, 2, 2] and [r.config.seed for r in groups[1]] == [0, 1]
 
 
+def test_curtailed_seeds_give_the_verdicts_of_all_seeds_with_fewer_runs():
+    from evaluation.stats import curtail_after
+
+    assert [curtail_after(n) for n in (1, 2, 3, 4, 5, 10)] == [1, 1, 2, 2, 3, 5]
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 3, 4, 5, 6):
+        for _ in range(40):
+            table = {(v, sd): bool(rng.random() < p) for v, p in zip((50.0, 60.0, 70.0, 80.0), rng.random(4),
+                                                                      strict=True) for sd in range(n)}
+
+            def passed(c, table=table):
+                return table[(c.speed_kmh, c.seed)]
+
+            items = [("a", v) for v in (50.0, 60.0, 70.0, 80.0)]
+
+            def make(key, v, sd):
+                return RunConfig(manoeuvre="hdlc", speed_kmh=v, seed=sd)
+
+            full_batch, cut_batch = FakeBatch(passed), FakeBatch(passed)
+            full = seeded_evaluate(full_batch, items, make, seeds_from(0, n))
+            cut = seeded_evaluate(cut_batch, items, make, seeds_from(0, n), curtail=True)
+            # the verdict of all N seeds, by the test's own count
+            own = [sum(table[(v, sd)] for sd in range(n)) >= n / 2 for _, v in items]
+            assert full[0] == own and cut[0] == own, (n, table)
+            assert len(cut_batch.asked) <= len(full_batch.asked)
+            for (_, v), rate, group in zip(items, cut[1], cut[2], strict=True):
+                assert [r.config.seed for r in group] == list(range(len(group)))   # the first seeds, in order
+                assert rate == sum(table[(v, sd)] for sd in range(len(group))) / len(group)
+    unanimous = FakeBatch(lambda c: c.speed_kmh < 65)
+    seeded_evaluate(unanimous, [("a", 50.0), ("a", 80.0)], lambda k, v, sd: RunConfig(speed_kmh=v, seed=sd),
+                    seeds_from(0, 5), curtail=True)
+    assert len(unanimous.asked) == 6   # 3 + 3 instead of 10
+
+
 def test_multi_seed_sweep_grids_hold_pass_rates_and_means():
     spec = SweepSpec(name="t", figure="F", title="t", x=Axis(name="mass_kg", values=(1500.0, 2000.0)),
                      y=Axis(name="mu_est_bias", values=(0.0, 0.1)), cases=(HDLC_90,))
