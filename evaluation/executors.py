@@ -36,6 +36,7 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures import as_completed as _pool_as_completed
 
 from hil import argtypes as at
+from hil.proc import exit_with_parent
 
 DEFAULT_CONNECT_TIMEOUT_S = 10.0
 EXECUTOR_KINDS = ("pool", "dask-local", "dask")
@@ -93,8 +94,10 @@ class LocalPool(Executor):
 
     def start(self) -> LocalPool:
         if self._pool is None:
+            # A worker outliving a killed report would go on computing for nobody.
             self._pool = ProcessPoolExecutor(max_workers=self.workers,
-                                             mp_context=multiprocessing.get_context("spawn"))
+                                             mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=exit_with_parent)
         return self
 
     def inline(self, n_runs: int) -> bool:

@@ -199,6 +199,21 @@ def watch_lifeline(fd: int = 0, grace_s: float = LIFELINE_GRACE_S) -> threading.
     return thread
 
 
+def exit_with_parent(poll_s: float = 0.5) -> threading.Thread:
+    """In a thread: exit at once when the process that started this one has gone (this one was reparented). For
+    children that cannot have a lifeline pipe, such as a multiprocessing pool's workers (its initializer)."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    thread = threading.Thread(target=watch, name="parent-watch", daemon=True)
+    thread.start()
+    return thread
+
+
 def spawn(module_argv: list[str], **popen_kwargs) -> subprocess.Popen:
     """Start ``python -m MODULE ARGS`` with a lifeline: it ends when this process ends, whatever ends it.
     The pipe is `proc.stdin`; close it (or end) to stop the child."""

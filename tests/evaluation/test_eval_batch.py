@@ -91,3 +91,51 @@ def test_service_pair_batch_on_private_local_buses_runs_in_parallel_and_matches_
     assert [r.metrics for r in via_pairs] == [r.metrics for r in in_process]
     # The workers closed their pairs as they exited: no broker socket is left behind.
     assert set(socket_dir().glob("can-pair-*")) <= sockets_before
+
+
+def test_pool_workers_end_when_the_process_that_started_them_is_killed(tmp_path):
+    """SIGKILL of a report leaves no spawn worker computing for nobody (hil.proc.exit_with_parent)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.conftest import ROOT
+
+    pids = tmp_path / "pids"
+    script = (
+        "import os, sys, time\n"
+        "from evaluation.executors import LocalPool\n"
+        "pool = LocalPool(2).start()\n"
+        "futs = [pool.submit(os.getpid) for _ in range(8)]\n"
+        f"open({str(pids)!r}, 'w').write(' '.join(str(p) for p in {{f.result() for f in futs}}))\n"
+        "pool.submit(time.sleep, 600)\n"
+        "time.sleep(600)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 120
+        while not (pids.exists() and pids.read_text()):
+            assert parent.poll() is None and time.monotonic() < deadline, "the pool never answered"
+            time.sleep(0.05)
+        workers = [int(p) for p in pids.read_text().split()]
+        assert workers and parent.pid not in workers
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.monotonic() + 30
+        alive = workers
+        while alive and time.monotonic() < deadline:
+            alive = [p for p in workers if _running(p)]
+            time.sleep(0.1)
+        assert not alive, f"workers {alive} outlived their pool's process"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
