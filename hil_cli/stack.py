@@ -53,6 +53,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--params-file", metavar="JSON", type=at.input_file,
                         help="start the controller on this parameter set (a JSON file written by the dashboard's "
                              "Save set, the calibration plane or `hil tune`); checked before anything starts")
+    parser.add_argument("--param-dir", metavar="DIR", type=at.output_dir,
+                        help="the only folder the calibration plane's save/load (the dashboard's Save set / Load set) "
+                             "may write and read; relative paths resolve there (default: anywhere the controller "
+                             f"may, or {EXPOSED_PARAM_DIR} with --expose)")
     parser.add_argument("--no-autostart", action="store_true", help="wait for Start on the dashboard")
     parser.add_argument("--once", action="store_true", help="do not repeat the run when it finishes")
     parser.add_argument("--port", type=at.port, default=8080, help="dashboard HTTP port on 127.0.0.1, or on ADDR "
@@ -73,6 +77,19 @@ def add_arguments(parser) -> None:
                         help="with --expose and --bus hub: the CAN hub listens on ADDR too (python-can-remote has NO "
                              "authentication: whoever reaches its port shares the bus)")
     add_bus_arguments(parser)
+
+
+EXPOSED_PARAM_DIR = "out/params"   # an exposed stack's save/load stay inside it unless --param-dir says otherwise
+
+
+def param_dir_argv(args) -> list[str]:
+    """The controller's --param-dir: the user's, or on an exposed stack EXPOSED_PARAM_DIR, so that a page with the
+    token cannot have the controller read or write files anywhere its user may."""
+    directory = args.param_dir or (EXPOSED_PARAM_DIR if args.expose else None)
+    if directory is None:
+        return []
+    os.makedirs(directory, exist_ok=True)
+    return ["--param-dir", os.path.abspath(directory)]
 
 
 def _exposure_argv(args) -> list[str]:
@@ -242,7 +259,7 @@ def run(args) -> int:
             console.say(f"hil up: recording to {ready.removeprefix('READY').strip()}")
         params_args = ["--params-file", os.path.abspath(args.params_file)] if args.params_file else []
         ctrl = spawn("controller", ["controller_svc", "--strategy", args.strategy, "--telemetry", *params_args,
-                                    *rt_args, *expose_args, *bus_args])
+                                    *param_dir_argv(args), *rt_args, *expose_args, *bus_args])
         if not _wait_for(ctrl, "READY", 30, stop):
             raise RuntimeError("the controller did not start:\n" + "\n".join(ctrl.lines[-20:]))
         plant_argv = ["hil_cli", "plant", "serve", "--manoeuvre", args.manoeuvre, "--speed", str(args.speed),

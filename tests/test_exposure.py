@@ -343,3 +343,21 @@ def test_hil_up_expose_with_a_token_binds_addr_and_says_so(lo_only_netns, tmp_pa
     for role, p in (("plant", base), ("controller", base + 1), ("dashboard", base + 2)):
         assert f"listening beyond loopback: Zenoh tcp/{addr}:{p}" in text, (role, text)
     assert f"dashboard http://{addr}:{port}/" in text
+
+
+def test_an_exposed_stack_keeps_calibration_files_in_one_folder(tmp_path, monkeypatch):
+    """`hil up --expose` starts the controller with --param-dir (out/params unless --param-dir says otherwise), so a
+    page with the token cannot have the controller save or load files anywhere its user may."""
+    import argparse
+
+    from hil_cli.stack import EXPOSED_PARAM_DIR, add_arguments, param_dir_argv
+
+    monkeypatch.chdir(tmp_path)
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert param_dir_argv(parser.parse_args([])) == []
+    exposed = param_dir_argv(parser.parse_args(["--expose", "127.0.0.2"]))
+    assert exposed == ["--param-dir", str(tmp_path / EXPOSED_PARAM_DIR)] and (tmp_path / EXPOSED_PARAM_DIR).is_dir()
+    mine = param_dir_argv(parser.parse_args(["--expose", "127.0.0.2", "--param-dir", "sets"]))
+    assert mine == ["--param-dir", str(tmp_path / "sets")]
+    assert param_dir_argv(parser.parse_args(["--param-dir", "sets"])) == ["--param-dir", str(tmp_path / "sets")]
