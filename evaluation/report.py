@@ -672,8 +672,7 @@ def paper_report(out: Path, opts: ReportOptions, *, workers: int = 2, cache_dir=
         for name in opts.sweep_names:
             if name == DRIVER_SWEEP:
                 res = run_driver_robustness(search_batch, grid="quick" if opts.quick else "full", seed=opts.seed,
-                                            seeds=opts.seeds, coarse_kmh=opts.coarse_kmh,
-                                            resolution_kmh=opts.resolution_kmh, grip=opts.grip)
+                                            seeds=opts.seeds, resolution_kmh=opts.resolution_kmh, grip=opts.grip)
                 sections.append(write_driver_section(res, out))
                 driver_holds = [r["claim_holds"] for r in res.rows()]
                 continue
