@@ -16,6 +16,12 @@ kills and restarts a service or the broker, a file fault starts a command on a m
 - whether the recording stayed valid (the MCAP reads to its footer), the other services kept running, and no
   traceback reached any output.
 
+A restart of the bus itself (the local broker, the hub) leaves nothing on the bus to measure during the outage, so
+those two are judged on the services' own per-cycle records: the controller's `--timing-out` record (cycle, mode,
+flags) and the plant's `--out` log (safe state, command held); the frames lost are still counted on the bus. The
+faults of the services around the loop (recorder disk full, a Zenoh peer restarted, malformed calibration requests)
+are in `hil_cli.campaign_services`.
+
 The specified behaviour (issue 14): detection within 2 cycles, safe state within 3, recovery within 10 after the fault
 clears, nothing lost outside the fault window, the other services keep running, every service reconnects to a
 restarted broker by itself, no traceback. Unknown IDs and babble must cause no reaction at all (no false alarm).
@@ -382,6 +388,35 @@ class Stack:
             b.close()
 
 
+def _own_timeline(directory: Path):
+    """The services' own per-cycle view (what each decided, whether or not the bus carried it): the controller's
+    timing record (`--timing-out`: cycle, mode, flags; compute start as the cycle's time) and the plant's log
+    (`--out`: safe and command_held; row k, sampled at the start of cycle k, describes interval k - 1)."""
+    import numpy as np
+
+    from hil.core.types import PlantFlags, PlantMode
+    from hil.timing import load_timing
+    from hil_cli.fault_analysis import Timeline
+
+    try:
+        ctrl = load_timing(directory, "controller")
+        with np.load(directory / "plant_log.npz") as data:
+            plant = {k: data[k] for k in ("t_s", "safe", "command_held")}
+    except (OSError, KeyError, ValueError):
+        return None
+    tl = Timeline()
+    last = round(float(plant["t_s"][-1]) / 0.01) if len(plant["t_s"]) else -1
+    for c, mode, flags, t in zip(ctrl["cycle"], ctrl["mode"], ctrl["flags"], ctrl["start_ns"], strict=True):
+        if c <= last:   # after the plant's last cycle the controller's deadline timer runs on: not the run
+            tl.ctrl[int(c)] = (int(mode), int(flags))
+            tl.status_t_ns[int(c)] = int(t)
+    for t_s, safe, held in zip(plant["t_s"], plant["safe"], plant["command_held"], strict=True):
+        k = round(float(t_s) / 0.01)
+        flags = (PlantFlags.COMMAND_TIMEOUT if safe else 0) | (PlantFlags.COMMAND_HELD if held else 0)
+        tl.plant[k - 1] = (int(PlantMode.SAFE if safe else PlantMode.RUNNING), int(flags))
+    return tl if tl.ctrl and tl.plant else None
+
+
 def _free_tcp_port() -> int:
     import socket
 
@@ -492,6 +527,7 @@ def run_process_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
     res = Result(case.name, mode, case.what, case.kind)
     st = Stack(workdir, mode, rt=rt, backend=case.backend)
     rec_dir = workdir / f"{case.name}-{mode}-rec"
+    own_dir = workdir / f"{case.name}-{mode}-own"
     status_id = codec.spec("PLANT_STATUS").frame_id
     t_kill = t_clear = None
     kept = True
@@ -500,10 +536,13 @@ def run_process_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
         obs = st.observer(st.main, status_id)
         st.start("recorder", ["hil_cli", "record", "--no-telemetry", "--out", str(rec_dir), "--flush-interval",
                               "0.2", *st.bus_args(st.main)], ready=None)
-        ctrl = st.start("controller", st.controller_argv(st.main), ready=None)
+        own = case.name in RESTARTS   # the services' own records of the outage (nothing is on the bus)
+        ctrl = st.start("controller", [*st.controller_argv(st.main),
+                                       *(["--timing-out", str(own_dir)] if own else [])], ready=None)
         st.services["recorder"].wait_line("READY", 60)
         ctrl.wait_line("READY", 60)
-        plant = st.start("plant", st.plant_argv(st.main, PROCESS_CYCLES), ready=None)
+        plant = st.start("plant", [*st.plant_argv(st.main, PROCESS_CYCLES), *(["--out", str(own_dir)] if own else [])],
+                         ready=None)
         if not obs.wait_cycle(KILL_AT, 120):
             raise RuntimeError("the plant did not reach the fault's cycle")
         t_kill = time.monotonic_ns()
@@ -539,6 +578,7 @@ def run_process_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
     res.traceback = _tracebacks([s for s in services if not s.name.endswith("-old")])
     res.recording_valid = _recording_valid(rec_dir) if rec_dir.exists() else False
     tl = fa.build_timeline(obs.frames, codec, lockstep=st.lockstep)
+    own_tl = None
     if t_kill is not None and t_clear is not None:
         onset = kill_cycle = tl.cycle_at(t_kill)
         if case.name == "kill-plant":
@@ -547,22 +587,31 @@ def run_process_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
         else:
             clear = tl.cycle_at(t_clear)
         if case.name in RESTARTS and onset is not None:
-            # Without the broker the bus carries nothing, so the reaction inside the outage cannot be seen on it:
-            # what can be seen is that the first frames after it already show the safe state. The window on the
-            # bus is the outage; detection and safe state are judged at its first observed cycle.
-            seen = sorted(tl.status_t_ns)
-            back = [c for p, c in itertools.pairwise(seen) if c - p > 3 and tl.status_t_ns[c] >= t_kill]
-            if back:
-                onset = clear = back[0] - 1
-        if onset is not None and clear is not None:
+            # Without the broker the bus carries nothing, so the reaction inside the outage cannot be seen on it;
+            # it is judged on the services' own per-cycle records (_own_timeline), the frames lost on the bus.
+            own_tl = _own_timeline(own_dir)
+            if own_tl is None:
+                res.error = res.error or "the services' own records of the outage are missing"
+            else:
+                o_kill, o_clear = own_tl.cycle_at(t_kill), own_tl.cycle_at(t_clear)
+                o_onset, o_clear = o_kill + 1, max(o_clear, o_kill + 1)
+                res.onset, res.clear = o_onset, o_clear
+                affected = list(range(o_onset, o_clear))
+                res.sustained = fa.sustained_start(affected) is not None
+                for side in ("controller", "plant"):
+                    res.sides[side] = fa.as_dict(fa.measure_side(own_tl, side, o_onset, o_clear, affected,
+                                                                 stable=10))
+                _summarise(res, case)
+                seen = sorted(tl.status_t_ns)
+                back = [c for p, c in itertools.pairwise(seen) if c - p > 3 and tl.status_t_ns[c] >= t_kill]
+                bus_back = back[0] if back else clear
+                res.lost_outside = fa.lost_frames(tl, codec, exclude=(kill_cycle, bus_back + 1))
+        elif onset is not None and clear is not None:
             onset += 1   # the cycle running at the kill still got (most of) its frames
             clear = max(clear, onset)
             res.onset, res.clear = onset, clear
             affected = list(range(onset, clear))
             res.sustained = fa.sustained_start(affected) is not None
-            if case.name in RESTARTS:
-                affected = list(range(onset, onset + 3))   # the outage outlasted the hold: safe state required
-                res.sustained = True
             for side in ("controller", "plant"):
                 res.sides[side] = fa.as_dict(fa.measure_side(tl, side, onset, clear, affected,
                                                              stable=20 if st.lockstep else 10))
@@ -571,7 +620,7 @@ def run_process_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
         else:
             res.error = res.error or "the fault's cycles could not be placed on the bus"
     _judge(res, case)
-    return res, {"main": tl, "actions": []}
+    return res, {"main": own_tl if own_tl is not None else tl, "actions": []}
 
 
 def _make_bad_files(d: Path) -> dict[str, str]:

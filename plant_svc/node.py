@@ -228,13 +228,14 @@ class PlantNode:
             self.plant.t_s, veh.x, veh.y, veh.psi, veh.v_x, veh.v_y, veh.r, beta, veh.a_x, veh.a_y, veh.phi,
             self.plant.driver.steer_wheel_rad, self.plant.driver.steer_wheel_rate_radps,
             *self.plant.steering.angle_rad, *self.plant.motors.torque_nm, *self.command.steer_rad,
-            *self.command.torque_nm, float(self.safe),
+            *self.command.torque_nm, float(self.safe), float(self.command_held),
         ))
 
     LOG_COLUMNS = ("t_s", "x_m", "y_m", "psi_rad", "v_x_mps", "v_y_mps", "yaw_rate_radps", "beta_rad", "a_x_mps2",
                    "a_y_mps2", "roll_rad", "delta_sw_rad", "delta_sw_rate_radps",
                    *(f"steer_actual_{w}_rad" for w in WHEELS), *(f"torque_actual_{w}_nm" for w in WHEELS),
-                   *(f"steer_cmd_{w}_rad" for w in WHEELS), *(f"torque_cmd_{w}_nm" for w in WHEELS), "safe")
+                   *(f"steer_cmd_{w}_rad" for w in WHEELS), *(f"torque_cmd_{w}_nm" for w in WHEELS), "safe",
+                   "command_held")
 
     def log(self) -> dict[str, np.ndarray]:
         """The per-cycle trajectory recorded at each sensor sample (true state, not the noisy sensors)."""

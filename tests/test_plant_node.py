@@ -116,6 +116,11 @@ def test_hold_last_command_for_timeout_cycles_then_safe_then_recover(timeout):
     node.advance()
     assert not node.safe
     assert plant_status(node.sensor_frames())["PlantMode"] == PlantMode.RUNNING
+    # The log holds what each status said (row k describes interval k - 1): answered, held × timeout, safe, back.
+    if node.record:
+        log = node.log()
+        said = [(bool(h), bool(sf)) for h, sf in zip(log["command_held"], log["safe"], strict=True)][1:]
+        assert said == [(False, False)] + [(True, False)] * timeout + [(False, True), (False, False)]
 
 
 def test_motor_torque_decays_to_zero_in_safe_state():

@@ -123,22 +123,18 @@ def test_kill_and_restart_the_controller_realtime(tmp_path):
 
 
 @pytest.mark.slow
-def test_restart_the_broker_every_client_reconnects_realtime(tmp_path):
-    res, _ = run("restart-broker", "realtime", tmp_path)
-    assert res.services_kept_running, "a service did not survive the broker restart"
-    assert res.recording_valid, "the recorder did not survive the broker restart"
+@pytest.mark.parametrize("name", ["restart-broker", "restart-hub"])
+def test_a_restarted_bus_is_detected_made_safe_and_every_client_reconnects_realtime(name, tmp_path):
+    res, _ = run(name, "realtime", tmp_path)
+    assert res.services_kept_running, "a service did not survive the restart"
+    assert res.recording_valid, "the recorder did not survive the restart"
+    assert res.sustained, "the outage should outlast the hold"
+    # judged on the services' own per-cycle records: the bus carried nothing during the outage
     for side in ("controller", "plant"):
-        assert res.sides[side]["recover"] is not None and res.sides[side]["recover"] <= cp.RECOVER_WITHIN, side
-    assert not res.traceback
-
-
-@pytest.mark.slow
-def test_restart_the_hub_every_client_reconnects_realtime(tmp_path):
-    res, _ = run("restart-hub", "realtime", tmp_path)
-    assert res.services_kept_running, "a service did not survive the hub restart"
-    assert res.recording_valid, "the recorder did not survive the hub restart"
-    for side in ("controller", "plant"):
-        assert res.sides[side]["recover"] is not None and res.sides[side]["recover"] <= cp.RECOVER_WITHIN, side
+        s = res.sides[side]
+        assert s["detect"] is not None and s["detect"] <= cp.DETECT_WITHIN, (side, s)
+        assert s["safe"] is not None and s["safe"] <= cp.SAFE_WITHIN, (side, s)
+        assert s["recover"] is not None and s["recover"] <= cp.RECOVER_WITHIN, (side, s)
     assert not res.traceback
 
 
