@@ -332,14 +332,16 @@ class Stack:
         from hil.bus import HubProcess, LocalBrokerProcess
 
         if self.backend == "hub":
-            port = self.hub_ports.setdefault(channel, _free_tcp_port())
-            self.brokers[channel] = HubProcess("127.0.0.1", port)
+            self.brokers[channel] = HubProcess("127.0.0.1", self._hub_port(channel))
         else:
             self.brokers[channel] = LocalBrokerProcess(channel)
 
+    def _hub_port(self, channel: str) -> int:
+        return self.hub_ports.setdefault(channel, _free_tcp_port())
+
     def bus_args(self, channel: str) -> list[str]:
         if self.backend == "hub":
-            return ["--bus", "hub", "--hub-port", str(self.hub_ports[channel]), "--no-autostart-hub"]
+            return ["--bus", "hub", "--hub-port", str(self._hub_port(channel)), "--no-autostart-hub"]
         return ["--bus", "local", "--channel", channel, "--no-autostart-hub"]
 
     def observer(self, channel: str, status_id: int) -> Observer:
@@ -348,7 +350,7 @@ class Stack:
             from hil.hub import hub_url
             from hil.hubclient import HubBus
 
-            bus = HubBus(hub_url("127.0.0.1", self.hub_ports[channel]), reconnect_s=60.0)
+            bus = HubBus(hub_url("127.0.0.1", self._hub_port(channel)), reconnect_s=60.0)
         else:
             from hil.localbus import LocalBus
 
@@ -378,6 +380,26 @@ class Stack:
         if ready:
             s.wait_line(ready, timeout_s)
         return s
+
+    def start_loop(self, recorder_argv: list[str], controller_argv: list[str], plant_argv: list[str]):
+        """The main bus with an observer, the recorder and the controller (both ready), then the plant; returns
+        (observer, controller, plant) once the plant has reached the fault's cycle KILL_AT."""
+        self.broker(self.main)
+        obs = self.observer(self.main, self._status_id())
+        self.start("recorder", recorder_argv, ready=None)
+        ctrl = self.start("controller", controller_argv, ready=None)
+        self.services["recorder"].wait_line("READY", 60)
+        ctrl.wait_line("READY", 60)
+        plant = self.start("plant", plant_argv, ready=None)
+        if not obs.wait_cycle(KILL_AT, 120):
+            raise RuntimeError("the plant did not reach the fault's cycle")
+        return obs, ctrl, plant
+
+    @staticmethod
+    def _status_id() -> int:
+        from hil.contract import load_codec
+
+        return load_codec().spec("PLANT_STATUS").frame_id
 
     def close(self) -> None:
         for obs in self.observers:
@@ -528,23 +550,15 @@ def run_process_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
     st = Stack(workdir, mode, rt=rt, backend=case.backend)
     rec_dir = workdir / f"{case.name}-{mode}-rec"
     own_dir = workdir / f"{case.name}-{mode}-own"
-    status_id = codec.spec("PLANT_STATUS").frame_id
     t_kill = t_clear = None
     kept = True
     try:
-        st.broker(st.main)
-        obs = st.observer(st.main, status_id)
-        st.start("recorder", ["hil_cli", "record", "--no-telemetry", "--out", str(rec_dir), "--flush-interval",
-                              "0.2", *st.bus_args(st.main)], ready=None)
         own = case.name in RESTARTS   # the services' own records of the outage (nothing is on the bus)
-        ctrl = st.start("controller", [*st.controller_argv(st.main),
-                                       *(["--timing-out", str(own_dir)] if own else [])], ready=None)
-        st.services["recorder"].wait_line("READY", 60)
-        ctrl.wait_line("READY", 60)
-        plant = st.start("plant", [*st.plant_argv(st.main, PROCESS_CYCLES), *(["--out", str(own_dir)] if own else [])],
-                         ready=None)
-        if not obs.wait_cycle(KILL_AT, 120):
-            raise RuntimeError("the plant did not reach the fault's cycle")
+        obs, ctrl, plant = st.start_loop(
+            ["hil_cli", "record", "--no-telemetry", "--out", str(rec_dir), "--flush-interval", "0.2",
+             *st.bus_args(st.main)],
+            [*st.controller_argv(st.main), *(["--timing-out", str(own_dir)] if own else [])],
+            [*st.plant_argv(st.main, PROCESS_CYCLES), *(["--out", str(own_dir)] if own else [])])
         t_kill = time.monotonic_ns()
         if case.name == "kill-controller":
             ctrl.kill()

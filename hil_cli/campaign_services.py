@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 from hil_cli.campaign import (
-    KILL_AT,
     PROCESS_CYCLES,
     Case,
     Result,
@@ -129,7 +128,6 @@ def run_service_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
     codec = load_codec()
     res = Result(case.name, mode, case.what, case.kind)
     st = Stack(workdir, mode, rt=rt)
-    status_id = codec.spec("PLANT_STATUS").frame_id
     rec_dir = workdir / f"{case.name}-{mode}-rec"
     rec2_dir = workdir / f"{case.name}-{mode}-rec2"
     telemetry = case.name != "recorder-disk-full"
@@ -147,19 +145,11 @@ def run_service_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
         if case.name == "recorder-disk-full":
             _mount_small_fs(rec_dir)
             mounted = True
-        st.broker(st.main)
-        obs = st.observer(st.main, status_id)
-        st.start("recorder", recorder_argv(rec_dir), ready=None)
         ctrl_argv = [*st.controller_argv(st.main), *(["--telemetry"] if telemetry else [])]
         if case.name == "calibration-malformed":
             (workdir / "params").mkdir(exist_ok=True)
             ctrl_argv += ["--param-dir", str(workdir / "params")]
-        ctrl = st.start("controller", ctrl_argv, ready=None)
-        st.services["recorder"].wait_line("READY", 60)
-        ctrl.wait_line("READY", 60)
-        plant = st.start("plant", st.plant_argv(st.main, PROCESS_CYCLES), ready=None)
-        if not obs.wait_cycle(KILL_AT, 120):
-            raise RuntimeError("the plant did not reach the fault's cycle")
+        _, ctrl, plant = st.start_loop(recorder_argv(rec_dir), ctrl_argv, st.plant_argv(st.main, PROCESS_CYCLES))
         t_action = time.monotonic_ns()
         if case.name == "restart-zenoh-peer":
             old = st.services.pop("recorder")
