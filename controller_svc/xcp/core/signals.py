@@ -105,8 +105,9 @@ SIGNALS: tuple[SignalSpec, ...] = (
     _f("allocation", "force_x_req_n", "N", -50000, 50000, "longitudinal force demand", _tel("force_x_req_n")),
     _f("allocation", "yaw_moment_allocated_nm", "N*m", -20000, 20000, "yaw moment the allocation achieved",
        _tel("yaw_moment_allocated_nm")),
-    _i("allocation", "qp_status", "-", -100, 100, "OSQP status value", _tel("qp_status")),
-    _u("allocation", "qp_iterations", "-", 100000, "OSQP iterations", _tel("qp_iterations")),
+    _i("allocation", "qp_status", "-", -100, 100, "allocation QP status (DAQP exit flag: 1 optimal; -99 data not "
+       "finite)", _tel("qp_status")),
+    _u("allocation", "qp_iterations", "-", 100000, "allocation QP iterations (DAQP)", _tel("qp_iterations")),
     # commands sent this cycle
     *(_f("commands", f"steer_{w}_rad", "rad", -1, 1, f"steer command {w.upper()}",
          lambda r, i=i: r.commands.steer_rad[i]) for i, w in enumerate(_WHEELS)),
