@@ -18,7 +18,7 @@ import can
 
 from hil.localbus import DEFAULT_RECONNECT_S
 
-RECONNECT_POLL_S = 0.05   # a websocket handshake costs a few ms: not worth trying more often
+RECONNECT_POLL_S = 0.01   # a refused connect costs microseconds; a restarted hub is found within a cycle
 
 log = logging.getLogger(__name__)
 
