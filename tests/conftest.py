@@ -55,6 +55,19 @@ def hub_port():
             proc.wait()
 
 
+def stop_process(proc: subprocess.Popen, sig: int, timeout_s: float) -> int | None:
+    """Ask a process this test started to stop with `sig`; kill it (by PID) if it has not ended after `timeout_s`.
+    Returns its exit code (negative: the signal that ended it)."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+    return proc.returncode
+
+
 @pytest.fixture
 def procs():
     """Processes a test starts; killed (by PID) at the end if still running, even when the test fails."""

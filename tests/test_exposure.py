@@ -30,7 +30,7 @@ import psutil
 import pytest
 
 from tests import netcheck
-from tests.conftest import ROOT
+from tests.conftest import ROOT, stop_process
 
 TOKEN = "exposure-" + os.urandom(6).hex()
 
@@ -76,13 +76,7 @@ def _hil_up(argv: list[str], env: dict):
             time.sleep(0.1)
         yield proc, lines
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(40)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        stop_process(proc, signal.SIGTERM, 40)
     assert proc.returncode == 0, "\n".join(lines[-30:])
 
 
@@ -249,13 +243,7 @@ def test_with_a_token_zenoh_peers_and_requests_without_it_are_refused(monkeypatc
     finally:
         for s in sessions:
             s.close()
-        if ctrl.poll() is None:
-            ctrl.send_signal(signal.SIGTERM)
-        try:
-            ctrl.wait(20)
-        except subprocess.TimeoutExpired:
-            ctrl.kill()
-            ctrl.wait(5)
+        stop_process(ctrl, signal.SIGTERM, 20)
 
 
 def test_rpc_token_check_in_process(monkeypatch):

@@ -18,7 +18,7 @@ from controller_svc.calibration import CalibrationClient, CalibrationTimeout
 from hil.recording import format as F
 from hil.recording.tools import summarize
 from hil_cli.main import main
-from tests.conftest import ROOT
+from tests.conftest import ROOT, stop_process
 from tests.recording.reclib import free_port_range, validate_all
 
 pytestmark = pytest.mark.slow
@@ -67,12 +67,7 @@ def recorded_session(tmp_path_factory, monkeypatch):
         assert proc.wait(120) == 0, "\n".join(lines[-20:])
     finally:
         if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            stop_process(proc, signal.SIGINT, 20)
     files = sorted(out.glob("*.mcap"))
     assert len(files) == 1, (files, lines[-20:])
     return files[0], (first, second), lines
