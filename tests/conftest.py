@@ -1,4 +1,5 @@
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -11,6 +12,65 @@ from hil.contract import load_codec
 from hil.hub import hub_reachable
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# The suite under load (issue 14): `--cpu-hogs N` (or HIL_TEST_CPU_HOGS=N) runs N CPU-bound processes beside
+# the whole session, so `./dev test --cpu-hogs 2` is the busy-machine run. HIL_TEST_TIMEOUT_SCALE stretches
+# the guard timeouts of the waiting helpers (`scaled`); with hogs and no explicit scale it is 2.
+_HOG = "while True:\n    pass\n"
+
+
+def _env_number(name: str, kind, default):
+    raw = os.environ.get(name, "").strip()
+    if not raw:
+        return default
+    try:
+        value = kind(raw)
+    except ValueError:
+        raise pytest.UsageError(f"{name}={raw!r} is not {'a whole number' if kind is int else 'a number'}") from None
+    if value < 0 or (kind is float and not value > 0):
+        raise pytest.UsageError(f"{name}={raw!r} must be positive")
+    return value
+
+
+def pytest_addoption(parser):
+    parser.addoption("--cpu-hogs", type=int, metavar="N", default=None,
+                     help="run N CPU-bound processes beside the session (default: $HIL_TEST_CPU_HOGS or 0)")
+
+
+def _timeout_scale(hogs: int) -> float:
+    return _env_number("HIL_TEST_TIMEOUT_SCALE", float, 2.0 if hogs else 1.0)
+
+
+TIMEOUT_SCALE = _timeout_scale(_env_number("HIL_TEST_CPU_HOGS", int, 0))
+
+
+def scaled(seconds: float) -> float:
+    """A guard timeout stretched by the session's timeout scale (a busy machine is slower, not wrong)."""
+    return seconds * TIMEOUT_SCALE
+
+
+def pytest_configure(config):
+    global TIMEOUT_SCALE
+    hogs = config.getoption("--cpu-hogs")
+    hogs = _env_number("HIL_TEST_CPU_HOGS", int, 0) if hogs is None else hogs
+    if hogs < 0 or hogs > 64:
+        raise pytest.UsageError(f"--cpu-hogs {hogs}: allowed 0..64")
+    TIMEOUT_SCALE = _timeout_scale(hogs)
+    # Subprocess-started test helpers read the same scale.
+    os.environ["HIL_TEST_TIMEOUT_SCALE"] = repr(TIMEOUT_SCALE)
+    config._hil_hogs = [subprocess.Popen([sys.executable, "-c", _HOG], stdin=subprocess.DEVNULL)
+                        for _ in range(hogs)]
+
+
+def pytest_report_header(config):
+    hogs = getattr(config, "_hil_hogs", [])
+    pids = ", ".join(str(h.pid) for h in hogs) or "none"
+    return f"hil: {len(hogs)} CPU hog(s) beside the suite (PIDs {pids}); timeout scale {TIMEOUT_SCALE:g}"
+
+
+def pytest_unconfigure(config):
+    for hog in getattr(config, "_hil_hogs", []):
+        stop_process(hog, signal.SIGTERM, 5)
 
 
 def assert_identical_runs(a, b) -> None:

@@ -59,7 +59,7 @@ import pytest
 from hil import localbus
 from hil.contract import load_codec
 from hil.core.types import CtrlMode, PlantMode
-from tests.conftest import ROOT
+from tests.conftest import ROOT, scaled
 
 pytestmark = pytest.mark.slow
 
@@ -88,7 +88,7 @@ class LineReader:
         self.lines.put(None)
 
     def wait_for(self, predicate, guard_s: float) -> str:
-        deadline = time.monotonic() + guard_s
+        deadline = time.monotonic() + scaled(guard_s)
         while True:
             try:
                 line = self.lines.get(timeout=max(deadline - time.monotonic(), 0.01))
@@ -143,7 +143,7 @@ class StatusListener:
 
     def wait_for(self, predicate, what: str, guard_s: float = 60.0):
         with self._cond:
-            if not self._cond.wait_for(lambda: predicate(self), guard_s):
+            if not self._cond.wait_for(lambda: predicate(self), scaled(guard_s)):
                 raise TimeoutError(f"the bus never showed {what} ({len(self.ctrl)} CTRL_STATUS, "
                                    f"{len(self.plant)} PLANT_STATUS, {self.frames} frames)")
 

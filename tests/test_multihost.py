@@ -28,7 +28,7 @@ import time
 import pytest
 
 from tests import netcheck
-from tests.conftest import ROOT
+from tests.conftest import ROOT, scaled
 
 pytestmark = pytest.mark.slow
 
@@ -94,7 +94,7 @@ class _Started:
             self.lines[name].append(line.rstrip("\n"))
 
     def wait_line(self, name: str, marker: str, timeout_s: float) -> str:
-        deadline = time.monotonic() + timeout_s
+        deadline = time.monotonic() + scaled(timeout_s)
         while time.monotonic() < deadline:
             for line in self.lines[name]:
                 if marker in line:

@@ -6,7 +6,7 @@ import contextlib
 import time
 
 from hil_cli.bench import CHROMIUM, CHROMIUM_FLAGS
-from tests.conftest import free_port
+from tests.conftest import free_port, scaled
 
 VIEWPORT = {"width": 1500, "height": 950}
 
@@ -14,7 +14,7 @@ VIEWPORT = {"width": 1500, "height": 950}
 def wait_until(predicate, timeout_s: float, poll_s: float = 0.05) -> bool:
     """Poll ``predicate`` until it is true (True) or ``timeout_s`` passes (False): for scenario scripts that
     report what went wrong instead of failing at the first miss."""
-    deadline = time.monotonic() + timeout_s
+    deadline = time.monotonic() + scaled(timeout_s)
     while time.monotonic() < deadline:
         if predicate():
             return True
@@ -37,7 +37,7 @@ def click(locator, attempts: int = 3) -> None:
 
 def wait_for(cond, timeout_s: float = 20.0, what: str = "condition", poll_s: float = 0.05):
     """Poll ``cond`` until it returns something true (returned), failing after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
+    deadline = time.monotonic() + scaled(timeout_s)
     while True:
         value = cond()
         if value:

@@ -25,6 +25,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import scaled
+
 ROOT = Path(__file__).resolve().parents[2]
 ZENOH_ROLES = 4  # plant, controller, dashboard, recorder: the port plan's size
 
@@ -43,7 +45,7 @@ def free_port() -> int:
 
 
 def wait_for(cond, timeout_s=20.0, what="condition"):
-    deadline = time.monotonic() + timeout_s
+    deadline = time.monotonic() + scaled(timeout_s)
     while True:
         value = cond()
         if value:

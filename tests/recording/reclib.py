@@ -19,7 +19,7 @@ from hil.bus import BusConfig, open_bus
 from hil.recording import format as F
 from hil.recording.reader import ReadResult, read
 from hil.telemetry.session import free_base_port
-from tests.conftest import ROOT
+from tests.conftest import ROOT, scaled
 
 
 def free_port_range(n: int) -> int:
@@ -28,7 +28,7 @@ def free_port_range(n: int) -> int:
 
 def wait_for(cond, timeout_s=20.0, what="condition"):
     """Poll ``cond`` until it returns something true (returned) or ``timeout_s`` passes (fails naming ``what``)."""
-    deadline = time.monotonic() + timeout_s
+    deadline = time.monotonic() + scaled(timeout_s)
     while True:
         value = cond()
         if value:
@@ -65,7 +65,7 @@ class Reader:
 
     def wait_for(self, n_more: int, timeout_s: float = 60.0) -> None:
         target = self.count() + n_more
-        deadline = time.monotonic() + timeout_s
+        deadline = time.monotonic() + scaled(timeout_s)
         while self.count() < target:
             assert time.monotonic() < deadline, f"the bus carried {self.count()} of {target} frames in {timeout_s} s"
             time.sleep(0.02)

@@ -7,6 +7,7 @@ import pytest
 
 from controller_svc.calibration import CalibrationClient, CalibrationError, CalibrationServer, CalibrationTimeout
 from controller_svc.params.store import ParameterStore, parameter_specs
+from tests.conftest import scaled
 
 LAMBDA = "smc.reaching_gain_lambda_1ps"
 
@@ -32,7 +33,7 @@ def _wait_for_server(client, limit_s=10.0):
     """A query sent before the queryable's declaration has reached this peer finds no server; retry."""
     import time
 
-    deadline = time.monotonic() + limit_s
+    deadline = time.monotonic() + scaled(limit_s)
     while True:
         try:
             return client.list()

@@ -27,7 +27,7 @@ import numpy as np
 from hil import localbus
 from hil.bus import LocalBrokerProcess
 from hil.contract import load_codec
-from tests.conftest import ROOT
+from tests.conftest import ROOT, scaled
 
 XCP_CMD, XCP_RES = 0x7E0, 0x7E1
 
@@ -246,7 +246,7 @@ class BusListener:
     def wait_for(self, predicate, what: str, guard_s: float = 120.0):
         """Wait until ``predicate(self)`` is true (called with the lock held) and return its value."""
         with self._cond:
-            value = self._cond.wait_for(lambda: predicate(self), guard_s)
+            value = self._cond.wait_for(lambda: predicate(self), scaled(guard_s))
             if not value:
                 raise TimeoutError(f"the bus never showed {what} ({len(self.frames)} frames, "
                                    f"{len(self.statuses)} CTRL_STATUS)")
