@@ -15,17 +15,16 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import threading
-import time
 from pathlib import Path
 
 import pytest
 
-from tests.conftest import scaled
+from tests.conftest import free_port, stop_process
+from tests.dashboard.dashlib import wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 ZENOH_ROLES = 4  # plant, controller, dashboard, recorder: the port plan's size
@@ -36,22 +35,6 @@ def free_base_port() -> int:
     from hil.telemetry.session import free_base_port as free
 
     return free(ZENOH_ROLES)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond, timeout_s=20.0, what="condition"):
-    deadline = time.monotonic() + scaled(timeout_s)
-    while True:
-        value = cond()
-        if value:
-            return value
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.02)
 
 
 def make_recording(directory, cycles=400) -> Path:
@@ -276,14 +259,7 @@ def scenario(out_dir: str) -> dict:
         return proc, lines
 
     def stop(proc: subprocess.Popen) -> int:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        return proc.returncode
+        return stop_process(proc, signal.SIGINT, 30)
 
     def check(what: str, ok: bool) -> bool:
         if not ok:
