@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import logging
 import multiprocessing
+import sys
 import uuid
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -114,6 +115,11 @@ class LocalPool(Executor):
 
     def close(self) -> None:
         if self._pool is not None:
+            if sys.exc_info()[0] is not None:
+                # Closed while an exception (Ctrl-C, a failed run) propagates: the runs in flight are not wanted,
+                # and shutdown would wait for each to finish. The workers are this process's children.
+                for proc in list((getattr(self._pool, "_processes", None) or {}).values()):
+                    proc.terminate()
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 

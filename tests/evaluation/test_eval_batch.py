@@ -133,6 +133,43 @@ def test_pool_workers_end_when_the_process_that_started_them_is_killed(tmp_path)
             parent.wait()
 
 
+def test_ctrl_c_ends_a_pool_without_waiting_for_the_runs_in_flight(tmp_path):
+    """SIGINT to the process alone (Ctrl-C of `hil report`): closing the pool while the KeyboardInterrupt
+    propagates ends its workers instead of waiting for their runs (a 600 s one here) to finish."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.conftest import ROOT, scaled
+
+    pids = tmp_path / "pids"
+    script = (
+        "import os, time\n"
+        "from evaluation.executors import LocalPool\n"
+        "with LocalPool(2) as pool:\n"
+        "    futs = [pool.submit(os.getpid) for _ in range(8)]\n"
+        "    workers = {f.result() for f in futs}\n"
+        "    slow = [pool.submit(time.sleep, 600) for _ in range(2)]\n"
+        f"    open({str(pids)!r}, 'w').write(' '.join(str(p) for p in workers))\n"
+        "    slow[0].result()\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + scaled(120)
+        while not (pids.exists() and pids.read_text()):
+            assert parent.poll() is None and time.monotonic() < deadline, "the pool never answered"
+            time.sleep(0.05)
+        workers = [int(p) for p in pids.read_text().split()]
+        parent.send_signal(signal.SIGINT)
+        _, err = parent.communicate(timeout=scaled(60))  # far below the 600 s runs: the close did not wait
+        assert "KeyboardInterrupt" in err
+        assert not [p for p in workers if _running(p)], "a worker outlived the interrupted pool"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()
+
+
 def _running(pid: int) -> bool:
     try:
         with open(f"/proc/{pid}/stat") as f:
