@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import logging
 import multiprocessing
+import os
 import sys
 import uuid
 from collections.abc import Callable, Iterable, Iterator
@@ -98,7 +99,7 @@ class LocalPool(Executor):
             # A worker outliving a killed report would go on computing for nobody.
             self._pool = ProcessPoolExecutor(max_workers=self.workers,
                                              mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=exit_with_parent)
+                                             initializer=exit_with_parent, initargs=(os.getpid(),))
         return self
 
     def inline(self, n_runs: int) -> bool:

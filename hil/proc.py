@@ -199,10 +199,13 @@ def watch_lifeline(fd: int = 0, grace_s: float = LIFELINE_GRACE_S) -> threading.
     return thread
 
 
-def exit_with_parent(poll_s: float = 0.5) -> threading.Thread:
+def exit_with_parent(parent_pid: int | None = None, poll_s: float = 0.5) -> threading.Thread:
     """In a thread: exit at once when the process that started this one has gone (this one was reparented). For
-    children that cannot have a lifeline pipe, such as a multiprocessing pool's workers (its initializer)."""
-    parent = os.getppid()
+    children that cannot have a lifeline pipe, such as a multiprocessing pool's workers (its initializer).
+
+    ``parent_pid``: the starter's PID as the starter knows it. Without it a child that starts after its starter
+    died would take its new parent (init) for the starter and never exit."""
+    parent = os.getppid() if parent_pid is None else parent_pid
 
     def watch() -> None:
         while os.getppid() == parent:

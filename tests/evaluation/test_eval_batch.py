@@ -100,6 +100,8 @@ def test_pool_workers_end_when_the_process_that_started_them_is_killed(tmp_path)
     import sys
     import time
 
+    import psutil
+
     from tests.conftest import ROOT
 
     pids = tmp_path / "pids"
@@ -117,8 +119,10 @@ def test_pool_workers_end_when_the_process_that_started_them_is_killed(tmp_path)
         while not (pids.exists() and pids.read_text()):
             assert parent.poll() is None and time.monotonic() < deadline, "the pool never answered"
             time.sleep(0.05)
-        workers = [int(p) for p in pids.read_text().split()]
-        assert workers and parent.pid not in workers
+        answered = [int(p) for p in pids.read_text().split()]
+        assert answered and parent.pid not in answered
+        # Every child, also one still starting (it would run its initializer after the kill).
+        workers = sorted({*answered, *(c.pid for c in psutil.Process(parent.pid).children())})
         parent.send_signal(signal.SIGKILL)
         parent.wait(10)
         deadline = time.monotonic() + 30
@@ -168,6 +172,28 @@ def test_ctrl_c_ends_a_pool_without_waiting_for_the_runs_in_flight(tmp_path):
         if parent.poll() is None:
             parent.kill()
             parent.wait()
+
+
+def test_a_worker_that_starts_after_its_starter_died_exits_too():
+    """A pool worker whose initializer runs only after the pool's process was killed sees init as its parent:
+    given the starter's PID it still knows it was orphaned."""
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT, scaled
+
+    script = ("import os, time\n"
+              "from hil.proc import exit_with_parent\n"
+              "exit_with_parent(parent_pid=os.getppid() + 1, poll_s=0.01)  # not who started us: gone\n"
+              "time.sleep(600)\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = proc.communicate(timeout=scaled(60))
+        assert proc.returncode == 1 and err == ""  # the watch's os._exit(1), not an exception
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 def _running(pid: int) -> bool:
