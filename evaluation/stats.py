@@ -63,6 +63,8 @@ class Interval:
             return "—"
         if not math.isfinite(self.lo):
             return f"{self.mean:.{nd}f}"
+        if self.half_width == 0.0:  # "± 0.00" reads like a missing value
+            return f"{self.mean:.{nd}f} (all {self.n} equal)"
         return f"{self.mean:.{nd}f} ± {self.half_width:.{nd}f}"
 
 
@@ -183,6 +185,8 @@ class SpeedSpread:
         never = len(self.speeds) - len(known)
         extra = f", {never} never passed" if never else ""
         capped = " (≥: top of the range)" if any(self.censored) else ""
+        if lo == hi and not never:
+            return f"all {len(known)} seeds {lo:g}{capped}"
         return f"seeds {span}{capped}{extra}; mean {self.interval.describe(1)}"
 
 

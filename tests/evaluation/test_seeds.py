@@ -96,6 +96,9 @@ def test_each_seed_gets_its_own_passing_speed_and_the_spread_an_interval():
     assert spread.describe() == "seeds 60–64; mean 62.0 ± 5.0"
     never = seed_speeds({40: [True, False], 50: [False, False]})
     assert never.speeds == (40, None) and "1 never passed" in never.describe()
+    agree = seed_speeds({40: [True] * 5, 50: [False] * 5})
+    assert agree.interval.half_width == 0.0 and agree.describe() == "all 5 seeds 40"
+    assert agree.interval.describe(1) == "40.0 (all 5 equal)"
     top = seed_speeds({40: [True], 50: [True]})
     assert top.speeds == (50,) and top.censored == (True,) and "top of the range" in top.describe()
     with pytest.raises(ValueError, match="same number of seeds"):
