@@ -607,8 +607,13 @@ def run_process_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
             if own_tl is None:
                 res.error = res.error or "the services' own records of the outage are missing"
             else:
+                seen = sorted(tl.status_t_ns)
+                gaps = [(p, c) for p, c in itertools.pairwise(seen) if c - p > 3 and tl.status_t_ns[c] >= t_kill]
                 o_kill, o_clear = own_tl.cycle_at(t_kill), own_tl.cycle_at(t_clear)
-                o_onset, o_clear = o_kill + 1, max(o_clear, o_kill + 1)
+                # The first cycle the bus lost: a cycle the observer still heard after the kill went through the
+                # dying bus (on a busy machine the kill lands a cycle or two before the bus stops carrying frames).
+                o_onset = max(o_kill + 1, gaps[0][0] + 1) if gaps else o_kill + 1
+                o_clear = max(o_clear, o_onset)
                 res.onset, res.clear = o_onset, o_clear
                 affected = list(range(o_onset, o_clear))
                 res.sustained = fa.sustained_start(affected) is not None
@@ -616,9 +621,7 @@ def run_process_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
                     res.sides[side] = fa.as_dict(fa.measure_side(own_tl, side, o_onset, o_clear, affected,
                                                                  stable=10))
                 _summarise(res, case)
-                seen = sorted(tl.status_t_ns)
-                back = [c for p, c in itertools.pairwise(seen) if c - p > 3 and tl.status_t_ns[c] >= t_kill]
-                bus_back = back[0] if back else clear
+                bus_back = gaps[0][1] if gaps else clear
                 res.lost_outside = fa.lost_frames(tl, codec, exclude=(kill_cycle, bus_back + 1))
         elif onset is not None and clear is not None:
             onset += 1   # the cycle running at the kill still got (most of) its frames

@@ -15,8 +15,9 @@ import pytest
 from evaluation.runner import RunConfig, run_in_process
 from evaluation.service_pair import ServiceError, ServicePair
 from hil import localbus
-from hil.bus import LocalBrokerProcess
-from tests.conftest import ROOT, assert_identical_runs
+from hil.bus import LocalBrokerProcess, open_bus
+from hil.contract import load_codec
+from tests.conftest import ROOT, assert_identical_runs, scaled
 
 pytestmark = pytest.mark.slow
 
@@ -124,13 +125,30 @@ def test_a_cycle_the_controller_left_unanswered_fails_the_run_loudly_and_the_pai
             except ServiceError as exc:
                 outcome["error"] = str(exc)
 
-        t = threading.Thread(target=run)
-        t.start()
-        time.sleep(0.4)
-        controller_pid = pair.controller.proc.pid
-        os.kill(controller_pid, signal.SIGSTOP)   # longer than the plant's 1 s reply timeout
-        time.sleep(1.6)
-        os.kill(controller_pid, signal.SIGCONT)
+        status_id = load_codec().spec("PLANT_STATUS").frame_id
+        with open_bus(pair.bus) as watch:
+            def plant_cycles(guard_s: float) -> int:
+                """PLANT_STATUS frames heard until one arrives (or `guard_s` passes)."""
+                deadline = time.monotonic() + scaled(guard_s)
+                while time.monotonic() < deadline:
+                    msg = watch.bus.recv(0.1)
+                    if msg is not None and msg.arbitration_id == status_id:
+                        return 1
+                return 0
+
+            t = threading.Thread(target=run)
+            t.start()
+            assert plant_cycles(60), "the run never started cycling"  # mid-flight, by the bus, not by a sleep
+            controller_pid = pair.controller.proc.pid
+            os.kill(controller_pid, signal.SIGSTOP)
+            # Stopped until the plant gives up on an answer (its 1 s reply timeout) and sends its next cycle: the
+            # first cycle after the stop may still have its answer, the second cannot.
+            try:
+                while watch.bus.recv(0) is not None:   # what was sent before the stop
+                    pass
+                assert plant_cycles(60) + plant_cycles(60) == 2, "the plant never moved on without its answer"
+            finally:
+                os.kill(controller_pid, signal.SIGCONT)
         t.join(120)
         assert "unanswered" in outcome.get("error", ""), outcome.keys()
         good = RunConfig(manoeuvre="hdlc", speed_kmh=60, strategy="dyn", seed=2)

@@ -22,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from hil_cli import bench  # noqa: E402
+from tests.dashboard.dashlib import ms  # noqa: E402
 
 LAMBDA = "smc.reaching_gain_lambda_1ps"
 CHROMIUM_FLAGS = list(bench.CHROMIUM_FLAGS)  # one set of flags, hil bench's
@@ -70,13 +71,14 @@ def main() -> int:
                                                             args=CHROMIUM_FLAGS,
                                                             viewport={"width": 1500, "height": 950})
             page = browser.new_page()
+            page.set_default_timeout(ms(30))
             page.goto(f"http://127.0.0.1:{server.get_port()}/", wait_until="domcontentloaded")
-            page.wait_for_selector("canvas", timeout=30_000)
-            page.wait_for_selector(".uplot canvas", timeout=30_000)
+            page.wait_for_selector("canvas", timeout=ms(30))
+            page.wait_for_selector(".uplot canvas", timeout=ms(30))
             # The plots mount one after another: wait for all of them (the counts are checked by the test).
             with contextlib.suppress(PlaywrightTimeout):
                 page.wait_for_function("document.querySelectorAll('.uplot').length >= 7 && "
-                                       "document.querySelectorAll('canvas').length >= 8", timeout=30_000)
+                                       "document.querySelectorAll('canvas').length >= 8", timeout=ms(30))
             out["canvas_count"] = page.locator("canvas").count()
             out["uplot_count"] = page.locator(".uplot").count()
             time.sleep(3.0)  # let the plots fill and the car move
@@ -87,12 +89,12 @@ def main() -> int:
             page.get_by_text("smc", exact=True).click()
             # A text input (viser 1.1's carries no id): the input after its label.
             field = page.locator("label", has_text="λ reaching gain").locator("xpath=following::input[1]")
-            field.wait_for(state="visible", timeout=10_000)
+            field.wait_for(state="visible", timeout=ms(10))
             field.fill(str(new_value))
             field.press("Enter")
             time.sleep(0.3)
             page.get_by_role("button", name="Apply changes").click()
-            page.wait_for_selector("#hil-calib-ok", timeout=10_000)
+            page.wait_for_selector("#hil-calib-ok", timeout=ms(10))
             out["lambda_after_apply_store"] = stack.store.get(LAMBDA)
             out["lambda_after_apply_client"] = client.get(LAMBDA)
             out["lambda_expected"] = new_value
@@ -101,7 +103,7 @@ def main() -> int:
             time.sleep(0.3)
             page.get_by_role("button", name="Apply changes").click()
             err = page.locator("#hil-calib-error")
-            err.wait_for(state="visible", timeout=10_000)
+            err.wait_for(state="visible", timeout=ms(10))
             out["error_text"] = err.inner_text()
             out["lambda_after_refused"] = client.get(LAMBDA)
             browser.close()

@@ -11,6 +11,11 @@ from tests.conftest import free_port, scaled
 VIEWPORT = {"width": 1500, "height": 950}
 
 
+def ms(seconds: float) -> int:
+    """A Playwright timeout (ms) for a wait of `seconds` on an idle machine, stretched by the session's scale."""
+    return int(scaled(seconds) * 1000)
+
+
 def wait_until(predicate, timeout_s: float, poll_s: float = 0.05) -> bool:
     """Poll ``predicate`` until it is true (True) or ``timeout_s`` passes (False): for scenario scripts that
     report what went wrong instead of failing at the first miss."""

@@ -25,7 +25,8 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from hil_cli import bench  # noqa: E402
-from tests.dashboard.dashlib import wait_until  # noqa: E402
+from tests.conftest import scaled  # noqa: E402
+from tests.dashboard.dashlib import ms, wait_until  # noqa: E402
 
 LAMBDA = "smc.reaching_gain_lambda_1ps"
 CHROMIUM_FLAGS = list(bench.CHROMIUM_FLAGS)  # one set of flags, hil bench's
@@ -70,7 +71,7 @@ def click(locator, attempts: int = 4) -> None:
     moving or briefly covered when the first click comes."""
     for i in range(attempts):
         try:
-            locator.click(timeout=20_000)
+            locator.click(timeout=ms(20))
             return
         except Exception:
             if i == attempts - 1:
@@ -116,13 +117,14 @@ def main() -> int:
                                                             args=CHROMIUM_FLAGS,
                                                             viewport={"width": 1500, "height": 950})
             page = browser.new_page()
+            page.set_default_timeout(ms(30))
             page.goto(f"http://127.0.0.1:{HTTP_PORT}/", wait_until="domcontentloaded")
-            page.wait_for_selector("canvas", timeout=60_000)
-            page.wait_for_selector(".uplot canvas", timeout=60_000)
+            page.wait_for_selector("canvas", timeout=ms(60))
+            page.wait_for_selector(".uplot canvas", timeout=ms(60))
             # The plots mount one after another: wait for all of them (the counts are checked by the test).
             with contextlib.suppress(PlaywrightTimeout):
                 page.wait_for_function("document.querySelectorAll('.uplot').length >= 7 && "
-                                       "document.querySelectorAll('canvas').length >= 8", timeout=30_000)
+                                       "document.querySelectorAll('canvas').length >= 8", timeout=ms(30))
             out["canvas_count"] = page.locator("canvas").count()
             out["uplot_count"] = page.locator(".uplot").count()
             click(page.get_by_role("tab", name="Run"))
@@ -135,12 +137,12 @@ def main() -> int:
             click(page.get_by_text("smc", exact=True))
             # A text input (viser 1.1's carries no id): the input after its label.
             field = page.locator("label", has_text="λ reaching gain").locator("xpath=following::input[1]")
-            field.wait_for(state="visible", timeout=10_000)
+            field.wait_for(state="visible", timeout=ms(10))
             field.fill(str(new_value))
             field.press("Enter")
             time.sleep(0.3)
             click(page.get_by_role("button", name="Apply changes"))
-            page.wait_for_selector("#hil-calib-ok", timeout=10_000)
+            page.wait_for_selector("#hil-calib-ok", timeout=ms(10))
             after = client.get_many([LAMBDA])
             out["lambda_expected"] = new_value
             out["lambda_after"], out["version_after"] = after.values[LAMBDA], after.version
@@ -150,7 +152,7 @@ def main() -> int:
             time.sleep(0.3)
             click(page.get_by_role("button", name="Apply changes"))
             err = page.locator("#hil-calib-error")
-            err.wait_for(state="visible", timeout=10_000)
+            err.wait_for(state="visible", timeout=ms(10))
             out["error_text"] = err.inner_text()
             time.sleep(0.5)
             refused = client.get_many([LAMBDA])
@@ -164,7 +166,7 @@ def main() -> int:
             session.close()
         up.send_signal(signal.SIGINT)
         try:
-            up.wait(30)
+            up.wait(scaled(30))
         except subprocess.TimeoutExpired:
             up.kill()
             up.wait()

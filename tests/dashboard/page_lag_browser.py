@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from tests.conftest import free_port  # noqa: E402
-from tests.dashboard.dashlib import wait_until  # noqa: E402
+from tests.dashboard.dashlib import ms, wait_until  # noqa: E402
 
 OBSERVE_JS = """() => {
   window.__hilObs = [];
@@ -60,16 +60,24 @@ def main() -> int:
                                                             headless=True, args=CHROMIUM_FLAGS,
                                                             viewport={"width": 1500, "height": 950})
             page = browser.new_page()
+            page.set_default_timeout(ms(30))
             page.goto(f"http://127.0.0.1:{server.get_port()}/", wait_until="domcontentloaded")
-            page.wait_for_selector("#hil-status[data-push-ms]", timeout=60_000)
-            page.wait_for_selector(".uplot canvas", timeout=60_000)
+            page.wait_for_selector("#hil-status[data-push-ms]", timeout=ms(60))
+            page.wait_for_selector(".uplot canvas", timeout=ms(60))
             page.evaluate(OBSERVE_JS)
             # Both sides have measured for a while: the page's updates and the dashboard's probes.
-            if not wait_until(lambda: len(dash.page_lag.pages(time.monotonic_ns())) == 1, 60):
+            heard: dict = {}
+
+            def page_heard() -> bool:
+                heard.update(dash.page_lag.pages(time.monotonic_ns()))
+                return len(heard) == 1
+
+            if not wait_until(page_heard, 60):
                 out["errors"].append("the dashboard's probe never heard the page")
-            page.wait_for_function("() => window.__hilObs.length >= 12", timeout=180_000, polling=500)
+            page.wait_for_function("() => window.__hilObs.length >= 12", timeout=ms(180), polling=500)
             obs = page.evaluate("() => window.__hilObs")
-            cid = next(iter(dash.page_lag.pages(time.monotonic_ns())), None)
+            # The page heard above: on a busy machine its latest probe may just have timed out (not fresh now).
+            cid = next(iter(heard), None)
             with dash.page_lag._lock:
                 probes = [r for _, r in dash.page_lag._rtt.get(cid, [])]
             out["push_hz_with_page"] = dash.push_hz

@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from tests.conftest import free_port  # noqa: E402
-from tests.dashboard.dashlib import wait_until  # noqa: E402
+from tests.dashboard.dashlib import ms, wait_until  # noqa: E402
 
 
 def log(msg: str) -> None:
@@ -66,12 +66,13 @@ def main() -> int:
                                                             headless=True, args=CHROMIUM_FLAGS,
                                                             viewport={"width": 1500, "height": 950})
             page = browser.new_page()
+            page.set_default_timeout(ms(30))
             page.goto(f"http://127.0.0.1:{server.get_port()}/", wait_until="domcontentloaded")
-            page.wait_for_selector(".uplot canvas", timeout=60_000)
-            page.wait_for_function("() => document.querySelectorAll('.uplot').length >= 7", timeout=60_000)
+            page.wait_for_selector(".uplot canvas", timeout=ms(60))
+            page.wait_for_function("() => document.querySelectorAll('.uplot').length >= 7", timeout=ms(60))
             log('legend = page.locato')
             legend = page.locator(".uplot").first.locator(".u-legend")
-            legend.wait_for(state="visible", timeout=30_000)
+            legend.wait_for(state="visible", timeout=ms(30))
             text = legend.inner_text()
             out["legend_has_shading"] = "not NORMAL" in text
             out["legend_units"] = "[deg/s]" in text
@@ -89,7 +90,7 @@ def main() -> int:
             log('click(page.locator(f')
             click(page.locator(f"[id='{dash.plot_pause._impl.uuid}']"))
             view = page.locator("#hil-plot-view")
-            page.locator("#hil-plot-view[data-mode='paused']").wait_for(state="visible", timeout=30_000)
+            page.locator("#hil-plot-view[data-mode='paused']").wait_for(state="visible", timeout=ms(30))
             out["paused_mode"] = view.get_attribute("data-mode")
             frozen = np.array(dash.plots["yaw"].data[0])
             t_pause = plant_t()
@@ -99,7 +100,7 @@ def main() -> int:
             out["scrub_min"] = float(dash.plot_scrub.min)
             # A click on the track, 40 % of the way: the page's ~1 frame/s makes 100 key presses too slow.
             thumb = page.get_by_role("slider").first
-            thumb.wait_for(state="visible", timeout=30_000)
+            thumb.wait_for(state="visible", timeout=ms(30))
             track = thumb.locator("xpath=ancestor::*[contains(@class, 'mantine-Slider-root')][1]")
             tb = track.bounding_box()
             before = float(dash.plot_scrub.value)
@@ -109,14 +110,14 @@ def main() -> int:
             out["scrub_target"] = target
             out["scrub_max"] = float(dash.plot_scrub.max)
             log(f"scrub to {target}")
-            page.locator(f"#hil-plot-view[data-t1='{target:.1f}']").wait_for(state="visible", timeout=60_000)
+            page.locator(f"#hil-plot-view[data-t1='{target:.1f}']").wait_for(state="visible", timeout=ms(60))
             out["scrubbed_t1"] = float(view.get_attribute("data-t1"))
             log('shot = str(')
             shot = str(Path(args.out) / "plots-paused.png")
             page.screenshot(path=shot)
             out["screenshot"] = shot
             click(page.locator(f"[id='{dash.plot_pause._impl.uuid}']"))
-            page.locator("#hil-plot-view[data-mode='live']").wait_for(state="visible", timeout=30_000)
+            page.locator("#hil-plot-view[data-mode='live']").wait_for(state="visible", timeout=ms(30))
             out["live_mode"] = view.get_attribute("data-mode")
             log('out["moving_again"]')
             out["moving_again"] = wait_until(lambda: dash.plots["yaw"].data[0][-1] > frozen[-1], 30)

@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from tests.conftest import free_port  # noqa: E402
-from tests.dashboard.dashlib import click, wait_until  # noqa: E402
+from tests.dashboard.dashlib import click, ms, wait_until  # noqa: E402
 
 LAMBDA = "smc.reaching_gain_lambda_1ps"
 FRONT = "limits.front_steer_limit_rad"
@@ -37,6 +37,19 @@ FRONT = "limits.front_steer_limit_rad"
 def box(locator) -> dict:
     b = locator.bounding_box()
     return {k: round(v) for k, v in b.items()} if b else {}
+
+
+def settled_box(locator, timeout_s: float = 30) -> dict:
+    """The box once the page has finished laying it out (the same on two reads 0.5 s apart): a page that is
+    still building its panels on a busy machine moves everything below them."""
+    seen: list[dict] = []
+
+    def same() -> bool:
+        seen.append(box(locator))
+        return len(seen) >= 2 and seen[-1] == seen[-2] and bool(seen[-1])
+
+    wait_until(same, timeout_s, poll_s=0.5)
+    return seen[-1]
 
 
 HEALTH_OVERFLOW_JS = """() => {
@@ -89,22 +102,23 @@ def scenario(out_dir: Path, chromium: str) -> dict:
                                                             args=CHROMIUM_FLAGS,
                                                             viewport={"width": 1500, "height": 950})
             page = browser.new_page()
+            page.set_default_timeout(ms(30))
             page.goto(f"http://127.0.0.1:{server.get_port()}/", wait_until="domcontentloaded")
-            page.wait_for_selector("canvas", timeout=60_000)
+            page.wait_for_selector("canvas", timeout=ms(60))
 
             # --- A: status banner and health -----------------------------------------------------------
             status = page.locator("#hil-status")
             page.wait_for_function("() => { const e = document.querySelector('#hil-status');"
-                                   " return e && ['ok', 'warn'].includes(e.dataset.level); }", timeout=60_000)
+                                   " return e && ['ok', 'warn'].includes(e.dataset.level); }", timeout=ms(60))
             # Counts in the first health the dashboard hears are "since start" only: inject after it.
             if not wait_until(lambda: {"plant", "controller"} <= set(dash.model.counters), 30):
                 raise RuntimeError("no health reached the dashboard")
             tabs = page.get_by_role("tablist").first
-            out["tabs_box_before"] = box(tabs)
+            out["tabs_box_before"] = settled_box(tabs)
             stack.add_counts("plant", e2e_errors=5)
             # The finding shows; the tab bar's box is read at once, while it does.
             finding = page.locator("#hil-status .hil-finding", has_text="E2E").first
-            finding.wait_for(state="visible", timeout=60_000)
+            finding.wait_for(state="visible", timeout=ms(60))
             warned = page.evaluate(
                 "() => { const f = [...document.querySelectorAll('#hil-status .hil-finding')]"
                 ".find(e => e.textContent.includes('E2E'));"
@@ -116,33 +130,33 @@ def scenario(out_dir: Path, chromium: str) -> dict:
             out["banner_warned_level"] = warned["level"]
             out["tabs_box_warned"] = warned["box"]
             page.wait_for_function("() => !document.querySelector('#hil-status').textContent.includes('E2E')",
-                                   timeout=60_000)
+                                   timeout=ms(60))
             out["tabs_box_cleared"] = box(tabs)
             out["banner_cleared_level"] = status.get_attribute("data-level")
             out["banner_cleared_text"] = status.inner_text()
             click(page.get_by_role("tab", name="Status"))
             e2e = page.locator("#hil-health [data-service='plant'] tr[data-counter='e2e_errors']")
-            e2e.wait_for(state="visible", timeout=30_000)
+            e2e.wait_for(state="visible", timeout=ms(30))
             page.wait_for_function(
                 "() => { const r = document.querySelector(\"#hil-health [data-service='plant'] "
                 "tr[data-counter='e2e_errors'] td[data-total]\"); return r && r.dataset.total === '5'; }",
-                timeout=30_000)
+                timeout=ms(30))
             out["health_e2e"] = {"recent": e2e.locator("td[data-recent]").get_attribute("data-recent"),
                                  "total": e2e.locator("td[data-total]").get_attribute("data-total")}
             page.wait_for_function("() => document.querySelectorAll('#hil-health table').length >= 2",
-                                   timeout=30_000)
+                                   timeout=ms(30))
             out["health_overflow"] = page.evaluate(HEALTH_OVERFLOW_JS)
 
             # --- B: run control --------------------------------------------------------------------------
             click(page.get_by_role("tab", name="Run"))
             speed = page.locator(f"[id='{dash.run_speed._impl.uuid}']")
-            speed.wait_for(state="visible", timeout=20_000)
+            speed.wait_for(state="visible", timeout=ms(20))
             speed.fill("300")
             check("speed 300 reached the server", wait_until(lambda: dash.run_speed.value == 300, 20))
             out["mode_before"] = stack.mode.name
             click(page.get_by_role("button", name="Start", exact=True))
             refused = page.locator("#hil-run-reply[data-ok='false'][data-action='Start']")
-            refused.wait_for(state="visible", timeout=30_000)
+            refused.wait_for(state="visible", timeout=ms(30))
             out["speed_refused"] = refused.inner_text().strip()
             out["mode_after_refusal"] = stack.mode.name
             speed.fill("90")
@@ -150,12 +164,12 @@ def scenario(out_dir: Path, chromium: str) -> dict:
             stack.time_budget_s = 2.0
             click(page.get_by_role("button", name="Start", exact=True))
             started = page.locator("#hil-run-reply[data-ok='true'][data-action='Start']")
-            started.wait_for(state="visible", timeout=30_000)
+            started.wait_for(state="visible", timeout=ms(30))
             out["start_reply"] = started.inner_text().strip()
             outcome = page.locator("#hil-run-outcome[data-kind='timed_out']")
-            outcome.wait_for(state="visible", timeout=60_000)
+            outcome.wait_for(state="visible", timeout=ms(60))
             out["timed_out"] = outcome.locator("div").first.inner_text().strip()
-            page.locator("#hil-run-outcome [data-event='run_end']").wait_for(state="visible", timeout=30_000)
+            page.locator("#hil-run-outcome [data-event='run_end']").wait_for(state="visible", timeout=ms(30))
             out["timed_out_event"] = page.locator("#hil-run-outcome [data-event]").inner_text().strip()
             stack.time_budget_s = None
             # Slow (about 90 s), so that the run is still going when Stop comes (a loaded page is slow to click).
@@ -164,20 +178,20 @@ def scenario(out_dir: Path, chromium: str) -> dict:
             seq = int(started.get_attribute("data-seq"))
             click(page.get_by_role("button", name="Start", exact=True))
             page.locator(f"#hil-run-reply[data-seq='{seq + 1}'][data-ok='true']").wait_for(state="visible",
-                                                                                         timeout=30_000)
+                                                                                         timeout=ms(30))
             check("running", wait_until(lambda: stack.mode is PlantMode.RUNNING, 10))
             click(page.get_by_role("button", name="Stop", exact=True))
             stopped = page.locator("#hil-run-reply[data-action='Stop']")
-            stopped.wait_for(state="visible", timeout=30_000)
+            stopped.wait_for(state="visible", timeout=ms(30))
             out["stop_reply"] = stopped.inner_text().strip()
             outcome = page.locator("#hil-run-outcome[data-kind='stopped']")
-            outcome.wait_for(state="visible", timeout=30_000)
+            outcome.wait_for(state="visible", timeout=ms(30))
             out["stopped"] = outcome.locator("div").first.inner_text().strip()
 
             # --- C: the parameter table ------------------------------------------------------------------
             click(page.get_by_role("tab", name="Calibration"))
             table = page.locator("#hil-param-table")
-            table.wait_for(state="visible", timeout=30_000)
+            table.wait_for(state="visible", timeout=ms(30))
             out["table_total"] = int(table.get_attribute("data-total"))
             out["param_table_overflow"] = page.evaluate(
                 "() => { const e = document.querySelector('#hil-param-table'); const t = e.querySelector('table');"
@@ -191,21 +205,21 @@ def scenario(out_dir: Path, chromium: str) -> dict:
                                       "working": front.get_attribute("data-working")}
             search = page.locator("label", has_text="Search parameters").locator("xpath=following::input[1]")
             search.fill("lambda")
-            page.locator("#hil-param-table[data-rows='1']").wait_for(state="visible", timeout=30_000)
+            page.locator("#hil-param-table[data-rows='1']").wait_for(state="visible", timeout=ms(30))
             out["search_rows"] = page.locator("#hil-param-table tr.hil-param").count()
             search.fill("")
             page.locator(f"#hil-param-table[data-rows='{out['table_total']}']").wait_for(state="visible",
-                                                                                       timeout=30_000)
+                                                                                       timeout=ms(30))
             click(page.get_by_text("smc", exact=True))
             ts = page.locator("label", has_text="T_s sample time").locator("xpath=following::input[1]")
-            ts.wait_for(state="visible", timeout=20_000)
+            ts.wait_for(state="visible", timeout=ms(20))
             out["sample_time_disabled"] = ts.is_disabled()
             field = page.locator("label", has_text="λ reaching gain").locator("xpath=following::input[1]")
             field.fill("abc")
             check("'abc' reached the server", wait_until(lambda: dash.params[LAMBDA].handle.value == "abc", 20))
             click(page.get_by_role("button", name="Apply changes"))
             err = page.locator("#hil-calib-error")
-            err.wait_for(state="visible", timeout=30_000)
+            err.wait_for(state="visible", timeout=ms(30))
             out["bad_text_error"] = err.inner_text().strip()
             check("field restored", wait_until(lambda: field.input_value() == "10", 30))
             out["field_after_bad_text"] = field.input_value()
@@ -213,13 +227,13 @@ def scenario(out_dir: Path, chromium: str) -> dict:
             field.fill("12.5")
             check("12.5 reached the server", wait_until(lambda: dash.params[LAMBDA].handle.value == "12.5", 20))
             click(page.get_by_role("button", name="Apply changes"))
-            page.locator("#hil-calib-ok").wait_for(state="visible", timeout=30_000)
+            page.locator("#hil-calib-ok").wait_for(state="visible", timeout=ms(30))
             out["store_after_apply"] = stack.store.get(LAMBDA)
             changed = page.locator(f"#hil-param-table tr[data-name='{LAMBDA}'][data-changed='true']")
-            changed.wait_for(state="visible", timeout=30_000)
+            changed.wait_for(state="visible", timeout=ms(30))
             out["lambda_changed"] = changed.get_attribute("data-changed")
             click(page.locator(f"[id='{dash.calib_diff._impl.uuid}']"))
-            page.locator("#hil-param-table[data-diff='true']").wait_for(state="visible", timeout=30_000)
+            page.locator("#hil-param-table[data-diff='true']").wait_for(state="visible", timeout=ms(30))
             out["diff_rows"] = int(table.get_attribute("data-rows"))
             out["diff_names"] = [r.get_attribute("data-name") for r in
                                  page.locator("#hil-param-table tr.hil-param").all()]

@@ -14,6 +14,7 @@ from dashboard.model import Ch, DashboardModel, RollingBuffer, assess
 from hil.core.types import CtrlMode
 from hil.telemetry import payloads as p
 from hil.timing import HIST_EDGES_US, histogram_us
+from tests.conftest import scaled
 from tests.dashboard.browser_env import require_browser
 from tests.dashboard.dashlib import fake_dashboard, wait_for
 from tests.netcheck import listening_addresses, non_loopback
@@ -103,7 +104,7 @@ def test_server_binds_only_loopback(stack):
 
 def test_cli_help_and_refusal_of_a_public_bind():
     out = subprocess.run([sys.executable, "-m", "dashboard", "--help"], cwd=ROOT, capture_output=True, text=True,
-                         timeout=30)
+                         timeout=scaled(30))
     assert out.returncode == 0 and "--port" in out.stdout and "127.0.0.1" in out.stdout
     out = subprocess.run([sys.executable, "-m", "dashboard", "--host", "0.0.0.0"], cwd=ROOT, capture_output=True,
                          text=True, timeout=30)
@@ -211,7 +212,8 @@ def test_browser_end_to_end(tmp_path):
     require_browser()
     shot = str(tmp_path / "dashboard.png")  # the committed docs/dashboard.png comes from the live-stack test
     cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/browser_scenario.py --screenshot {shot}"
-    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True, timeout=240)
+    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
+                         timeout=scaled(240))
     assert out.returncode == 0, out.stderr[-3000:]
     import json
 

@@ -11,7 +11,7 @@ import time
 import psutil
 import pytest
 
-from tests.conftest import ROOT, free_port
+from tests.conftest import ROOT, free_port, scaled
 from tests.dashboard.browser_env import require_browser
 from tests.netcheck import igmp_groups, listening_addresses, non_loopback
 
@@ -26,7 +26,8 @@ def test_browser_drives_a_live_stack_and_calibration_reaches_the_controller(tmp_
             else str(tmp_path / "dashboard.png"))
     cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/live_stack_scenario.py --screenshot {shot}"
     # Chromium, the stack and the checks all run in a fresh network namespace that has only loopback.
-    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True, timeout=420)
+    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
+                         timeout=scaled(420))
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["canvas_count"] >= 1 + 7 and res["uplot_count"] == 7  # the 3D canvas and the plots
@@ -56,7 +57,7 @@ class Up:
         threading.Thread(target=lambda: [self.lines.append(x) for x in self.proc.stdout], daemon=True).start()
 
     def wait_ready(self, timeout_s=90):
-        deadline = time.monotonic() + timeout_s
+        deadline = time.monotonic() + scaled(timeout_s)
         while time.monotonic() < deadline:
             if any("dashboard http" in line for line in self.lines):
                 return
@@ -71,7 +72,7 @@ class Up:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
             try:
-                self.proc.wait(40)
+                self.proc.wait(scaled(40))
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
@@ -114,7 +115,7 @@ def test_ctrl_c_stops_everything_and_leaves_no_process(up):
     children = stack.descendants()
     assert len(children) >= 4
     stack.proc.send_signal(signal.SIGINT)
-    stack.proc.wait(40)
+    stack.proc.wait(scaled(40))
     assert stack.proc.returncode == 0, "".join(stack.lines)
     time.sleep(0.5)
     alive = [c for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]

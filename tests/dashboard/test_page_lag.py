@@ -17,7 +17,7 @@ import time
 import pytest
 
 from dashboard.model import PAGE_FRESH_S, AdaptiveRate, PageLag
-from tests.conftest import free_port
+from tests.conftest import free_port, scaled
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 S = 1_000_000_000
@@ -104,7 +104,8 @@ def test_browser_page_lag_agrees_with_the_dom(tmp_path):
 
     require_browser()
     cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/page_lag_browser.py"
-    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True, timeout=420)
+    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
+                         timeout=scaled(420))
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["errors"] == [], res

@@ -21,6 +21,7 @@ import pytest
 from dashboard.model import PLOTS, Ch, DashboardModel
 from hil.core.types import CtrlMode
 from hil.telemetry import payloads as p
+from tests.conftest import scaled
 from tests.dashboard.dashlib import fake_dashboard, wait_for
 from tests.telemetry.test_payloads_topics import _plant
 
@@ -125,7 +126,8 @@ def test_browser_pause_scrub_resume(tmp_path):
 
     require_browser()
     cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/plots_browser.py --out {tmp_path}"
-    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True, timeout=420)
+    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
+                         timeout=scaled(420))
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["errors"] == [], res

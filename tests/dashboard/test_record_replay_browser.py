@@ -23,10 +23,13 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import free_port, stop_process
-from tests.dashboard.dashlib import wait_for
-
 ROOT = Path(__file__).resolve().parents[2]
+if __name__ == "__main__":  # run as the browser scenario: the project's packages, as under pytest
+    sys.path.insert(0, str(ROOT))
+
+from tests.conftest import free_port, scaled, stop_process  # noqa: E402
+from tests.dashboard.dashlib import ms, wait_for  # noqa: E402
+
 ZENOH_ROLES = 4  # plant, controller, dashboard, recorder: the port plan's size
 
 
@@ -210,7 +213,7 @@ def test_browser_shows_replay_and_drives_the_recorder():
         cmd = (f"ip link set lo up && exec {sys.executable} tests/dashboard/test_record_replay_browser.py "
                f"--out {tmp}")
         out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
-                             timeout=420)
+                             timeout=scaled(420))
         assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
         res = json.loads(out.stdout.strip().splitlines()[-1])
         assert res["errors"] == [], res
@@ -277,10 +280,11 @@ def scenario(out_dir: str) -> dict:
                                                             headless=True, args=CHROMIUM_FLAGS,
                                                             viewport={"width": 1500, "height": 950})
             page = browser.new_page()
+            page.set_default_timeout(ms(30))
             page.goto(f"http://127.0.0.1:{http}/", wait_until="domcontentloaded")
-            page.wait_for_selector("canvas", timeout=60_000)
+            page.wait_for_selector("canvas", timeout=ms(60))
             marker = page.locator(f"#hil-replay[data-file='{recording.name}']")
-            marker.wait_for(state="visible", timeout=60_000)
+            marker.wait_for(state="visible", timeout=ms(60))
             out["replay_marker"] = marker.inner_text().strip()
             overlay = page.locator("#hil-replay-overlay")
             out["overlay"] = overlay.inner_text().strip()
@@ -293,16 +297,16 @@ def scenario(out_dir: str) -> dict:
             # Record panel: nobody records yet.
             click(page.get_by_role("tab", name="Record"))
             status = page.locator("#hil-recorder")
-            page.locator("#hil-recorder[data-state='none']").wait_for(state="visible", timeout=20_000)
+            page.locator("#hil-recorder[data-state='none']").wait_for(state="visible", timeout=ms(20))
             out["no_recorder_text"] = status.inner_text().strip()
             rec_dir = Path(out_dir) / "recordings"
             recorder, rec_lines = start(["-m", "hil_cli", "record", "--bus", "local", "--channel",
                                          f"replaytest{os.getpid()}", "--out", str(rec_dir), "--paused"],
                                         "READY paused")
-            page.locator("#hil-recorder[data-state='idle']").wait_for(state="visible", timeout=30_000)
+            page.locator("#hil-recorder[data-state='idle']").wait_for(state="visible", timeout=ms(30))
             out["idle_text"] = status.inner_text().strip()
             click(page.get_by_role("button", name="Start recording"))
-            page.locator("#hil-recorder[data-state='recording']").wait_for(state="visible", timeout=20_000)
+            page.locator("#hil-recorder[data-state='recording']").wait_for(state="visible", timeout=ms(20))
             out["recording_text"] = status.inner_text().strip()
             out["recorded_file"] = page.locator("#hil-recorder").get_attribute("data-file")
             # viser 1.1's text input does not carry the handle's uuid that its label points at: find it by position.
@@ -311,20 +315,20 @@ def scenario(out_dir: str) -> dict:
             field.press("Enter")
             click(page.get_by_role("button", name="Marker", exact=True))
             reply = page.locator("#hil-recorder-reply[data-accepted='true']")
-            reply.wait_for(state="visible", timeout=20_000)
+            reply.wait_for(state="visible", timeout=ms(20))
             out["marker_reply"] = reply.inner_text().strip()
             # The recorder records what the replay publishes (200 states/s; its own /log lines are a few): wait
             # until it has written some, then stop. The replayer's session finds the recorder started after it
             # when it next retries its connect endpoint.
             check("recorder wrote telemetry", wait_until(lambda: messages_shown(status.inner_text()) > 100, 60))
             click(page.get_by_role("button", name="Stop recording"))
-            page.locator("#hil-recorder[data-state='idle']").wait_for(state="visible", timeout=20_000)
+            page.locator("#hil-recorder[data-state='idle']").wait_for(state="visible", timeout=ms(20))
 
             # Replay controls.
             player = replay.player
             click(page.get_by_role("button", name="Pause", exact=True))
             out["paused"] = check("paused", wait_until(lambda: player.status().paused, 20))
-            page.locator("#hil-replay[data-paused='true']").wait_for(state="visible", timeout=20_000)
+            page.locator("#hil-replay[data-paused='true']").wait_for(state="visible", timeout=ms(20))
             slider = page.get_by_role("slider").first
             slider.focus()
             slider.press("Home")  # to the start of the timeline: a seek to 0
@@ -336,7 +340,7 @@ def scenario(out_dir: str) -> dict:
             out["speed"] = player.status().speed
             click(page.get_by_role("button", name="Play", exact=True))
             out["resumed"] = check("resumed", wait_until(lambda: not player.status().paused, 20))
-            page.locator("#hil-replay[data-paused='false']").wait_for(state="visible", timeout=20_000)
+            page.locator("#hil-replay[data-paused='false']").wait_for(state="visible", timeout=ms(20))
             shot = str(Path(out_dir) / "record-replay.png")
             page.screenshot(path=shot)
             out["screenshot"] = shot

@@ -34,6 +34,7 @@ from dashboard.model import (
 )
 from hil.core.types import PlantFlags, PlantMode
 from hil.telemetry import payloads as p
+from tests.conftest import scaled
 from tests.dashboard.dashlib import fake_dashboard, wait_for
 from tests.telemetry.test_payloads_topics import _plant
 
@@ -346,7 +347,8 @@ def test_browser_status_run_and_parameter_table(tmp_path):
     require_browser()
     cmd = (f"ip link set lo up && exec {sys.executable} tests/dashboard/status_run_calibration_browser.py "
            f"--out {tmp_path}")
-    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True, timeout=480)
+    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
+                         timeout=scaled(480))
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["errors"] == [], res
