@@ -607,13 +607,8 @@ def run_process_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
             if own_tl is None:
                 res.error = res.error or "the services' own records of the outage are missing"
             else:
-                seen = sorted(tl.status_t_ns)
-                gaps = [(p, c) for p, c in itertools.pairwise(seen) if c - p > 3 and tl.status_t_ns[c] >= t_kill]
                 o_kill, o_clear = own_tl.cycle_at(t_kill), own_tl.cycle_at(t_clear)
-                # The first cycle the bus lost: a cycle the observer still heard after the kill went through the
-                # dying bus (on a busy machine the kill lands a cycle or two before the bus stops carrying frames).
-                o_onset = max(o_kill + 1, gaps[0][0] + 1) if gaps else o_kill + 1
-                o_clear = max(o_clear, o_onset)
+                o_onset, o_clear = o_kill + 1, max(o_clear, o_kill + 1)
                 res.onset, res.clear = o_onset, o_clear
                 affected = list(range(o_onset, o_clear))
                 res.sustained = fa.sustained_start(affected) is not None
@@ -621,11 +616,21 @@ def run_process_case(case: Case, mode: str, workdir: Path, *, rt: bool) -> tuple
                     res.sides[side] = fa.as_dict(fa.measure_side(own_tl, side, o_onset, o_clear, affected,
                                                                  stable=10))
                 _summarise(res, case)
-                bus_back = gaps[0][1] if gaps else clear
+                seen = sorted(tl.status_t_ns)
+                back = [c for p, c in itertools.pairwise(seen) if c - p > 3 and tl.status_t_ns[c] >= t_kill]
+                bus_back = back[0] if back else clear
                 res.lost_outside = fa.lost_frames(tl, codec, exclude=(kill_cycle, bus_back + 1))
         elif onset is not None and clear is not None:
             onset += 1   # the cycle running at the kill still got (most of) its frames
             clear = max(clear, onset)
+            unanswered = {c for c in tl.status_t_ns if c >= kill_cycle and c not in tl.ctrl}
+            if st.lockstep and unanswered:
+                # A lockstep plant waits for each answer (its reply timeout; no simulated time passes), so the
+                # outage is the cycles it ran without one, as seen on the bus, not the wall-clock window, which
+                # the plant runs through at full speed once the new controller answers.
+                onset = clear = min(unanswered)
+                while clear in unanswered:
+                    clear += 1
             res.onset, res.clear = onset, clear
             affected = list(range(onset, clear))
             res.sustained = fa.sustained_start(affected) is not None

@@ -123,6 +123,18 @@ def test_kill_and_restart_the_controller_realtime(tmp_path):
 
 
 @pytest.mark.slow
+def test_kill_and_restart_the_controller_lockstep(tmp_path):
+    """A lockstep plant waits for each answer: the restart costs the cycles it ran without one (seen on the bus),
+    each held and flagged, and the new controller answers the next."""
+    res, _ = run("kill-controller", "lockstep", tmp_path)
+    assert res.onset is not None and res.clear > res.onset, (res.onset, res.clear)   # some cycles went unanswered
+    plant = res.sides["plant"]
+    assert plant["detect"] == 1 and plant["recover"] <= cp.RECOVER_WITHIN and plant["false_alarms"] == 0
+    assert res.lost_outside == 0 and res.verdict == "met", res.failures
+    assert not res.traceback and res.services_kept_running and res.recording_valid
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["restart-broker", "restart-hub"])
 def test_a_restarted_bus_is_detected_made_safe_and_every_client_reconnects_realtime(name, tmp_path):
     res, _ = run(name, "realtime", tmp_path)
