@@ -149,7 +149,10 @@ def test_ctrl_c_ends_a_pool_without_waiting_for_the_runs_in_flight(tmp_path):
 
     pids = tmp_path / "pids"
     script = (
-        "import os, time\n"
+        "import os, signal, time\n"
+        # As at a terminal: a shell's background job (CI's, for one) inherits SIGINT ignored, so Python would
+        # never raise KeyboardInterrupt.
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "from evaluation.executors import LocalPool\n"
         "with LocalPool(2) as pool:\n"
         "    futs = [pool.submit(os.getpid) for _ in range(8)]\n"
