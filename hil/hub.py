@@ -55,8 +55,15 @@ def make_server(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_rem
 
     for name in ("can_remote", "can_remote.server", "can_remote.protocol"):
         logging.getLogger(name).setLevel(logging.WARNING)
+
+    class Server(RemoteServer):
+        # socketserver's backlog is 5. Every client of a restarted hub probes it every few ms until it accepts:
+        # a full queue drops their SYNs, and the kernel retries one only after a second (seen: one service
+        # reconnected 0.5 s after the others).
+        request_queue_size = 128
+
     # A virtual channel per hub port, so two hubs in one process never share frames.
-    return RemoteServer(host, port, channel=f"hil-hub-{port}", bustype="virtual")
+    return Server(host, port, channel=f"hil-hub-{port}", bustype="virtual")
 
 
 def serve(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, allow_remote: bool = False,

@@ -2,23 +2,30 @@
 
 python-can-remote's `RemoteBus` raises `WebsocketClosed` from every receive once the hub has gone, and a send
 on the dead socket is lost without a word; a service on it would crash or talk to nobody. `HubBus` wraps it: when
-the connection is lost it closes it, and for `reconnect_s` keeps trying to open a new one every
-`RECONNECT_POLL_S`. Meanwhile receives return nothing and sends are dropped, counted in `frames_dropped_offline`
+the connection is lost it closes it, and a background thread tries to open a new one every `RECONNECT_POLL_S` for
+`reconnect_s`. Meanwhile receives return nothing and sends are dropped, counted in `frames_dropped_offline`
 (a CAN controller off the bus loses them too); once the hub has been gone longer than `reconnect_s` a receive
 raises `can.CanOperationError`. The first connection must succeed at once, as before.
+
+The reconnection runs beside the caller because a successful connect (TCP, the websocket upgrade and
+python-can-remote's bus handshake) takes 35-40 ms against a hub that has just started: done in a service's cycle
+thread it stalled the loop for four cycles, which the plant then ran through late, in a burst, without answers.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import socket
+import threading
 import time
+import urllib.parse
 
 import can
 
 from hil.localbus import DEFAULT_RECONNECT_S
 
-RECONNECT_POLL_S = 0.01   # a refused connect costs microseconds; a restarted hub is found within a cycle
+RECONNECT_POLL_S = 0.002   # a refused TCP probe costs tens of microseconds; the websocket handshake follows it
 
 log = logging.getLogger(__name__)
 
@@ -39,11 +46,16 @@ class HubBus(can.BusABC):
         self.url = url
         self._reconnect_s = float(reconnect_s)
         self._errors = _lost_errors()
+        self._lock = threading.Lock()           # guards _bus, _down_since and _reconnector against the thread
+        self._up = threading.Event()
+        self._closing = threading.Event()
         self._down_since: float | None = None
-        self._next_try = 0.0
+        self._gave_up: float | None = None      # seconds the hub had been gone when the reconnector stopped
+        self._reconnector: threading.Thread | None = None
         self.reconnects = 0
         self.frames_dropped_offline = 0
         self._bus: can.BusABC | None = self._connect()
+        self._up.set()
         self.channel_info = f"hil hub client {url}"
         super().__init__(url, **kwargs)
 
@@ -54,76 +66,114 @@ class HubBus(can.BusABC):
     def connected(self) -> bool:
         return self._bus is not None
 
-    def _lost(self, why: BaseException) -> None:
+    def _lost(self, bus: can.BusABC, why: BaseException) -> None:
         if self._reconnect_s <= 0:
             raise can.CanOperationError(f"the CAN hub at {self.url} went away: {why}") from why
-        self._close_inner()
-        self._down_since = time.monotonic()
-        self._next_try = 0.0
+        with self._lock:
+            if self._bus is not bus:   # the other of receive and send noticed it first
+                return
+            self._bus = None
+            self._up.clear()
+            self._down_since = time.monotonic()
+            self._reconnector = threading.Thread(target=self._reconnect, name="hub-reconnect", daemon=True)
+            self._reconnector.start()
+        self._close(bus)
         log.warning("the CAN hub at %s went away (%s); reconnecting for up to %g s", self.url, why,
                     self._reconnect_s)
 
-    def _close_inner(self) -> None:
-        bus, self._bus = self._bus, None
-        if bus is not None:
-            try:
-                bus.shutdown()
-            except self._errors:
-                # RemoteBus.shutdown raises on a dead socket before it marks itself shut down, and its __del__
-                # would try (and raise) again; close the socket and mark it so that it does not.
-                with contextlib.suppress(OSError):
-                    bus.socket.close()
-                bus._is_shutdown = True
-
-    def _ensure(self) -> bool:
-        """Connected, or reconnected now (tried at most every RECONNECT_POLL_S); raises once the hub has been gone
-        for longer than reconnect_s."""
-        if self._bus is not None:
-            return True
-        now = time.monotonic()
-        if now - self._down_since > self._reconnect_s:
-            raise can.CanOperationError(f"the CAN hub at {self.url} has been gone for {now - self._down_since:.0f} s")
-        if now < self._next_try:
-            return False
-        self._next_try = now + RECONNECT_POLL_S
+    def _close(self, bus: can.BusABC) -> None:
         try:
-            self._bus = self._connect()
+            bus.shutdown()
         except self._errors:
+            # RemoteBus.shutdown raises on a dead socket before it marks itself shut down, and its __del__
+            # would try (and raise) again; close the socket and mark it so that it does not.
+            with contextlib.suppress(OSError):
+                bus.socket.close()
+            bus._is_shutdown = True
+
+    def _reconnect(self) -> None:
+        """The reconnector thread: a new connection every RECONNECT_POLL_S until one holds or the window ends."""
+        down_since = self._down_since
+        while not self._closing.is_set():
+            gone = time.monotonic() - down_since
+            if gone > self._reconnect_s:
+                self._gave_up = gone
+                return
+            try:
+                if self._listening():
+                    bus = self._connect()
+                else:
+                    self._closing.wait(RECONNECT_POLL_S)
+                    continue
+            except self._errors:
+                self._closing.wait(RECONNECT_POLL_S)
+                continue
+            with self._lock:
+                if self._closing.is_set():
+                    break
+                self._bus = bus
+                self.reconnects += 1
+                self._down_since = None
+                self._up.set()
+            log.warning("reconnected to the CAN hub at %s after %.3f s", self.url, time.monotonic() - down_since)
+            return
+        else:
+            return
+        self._close(bus)   # shut down while the connection was being made
+
+    def _listening(self) -> bool:
+        """Whether the hub accepts TCP connections: a refused probe is far cheaper than a refused handshake."""
+        parts = urllib.parse.urlsplit(self.url)
+        try:
+            with socket.create_connection((parts.hostname, parts.port), timeout=0.5):
+                return True
+        except OSError:
             return False
-        self.reconnects += 1
-        log.warning("reconnected to the CAN hub at %s after %.3f s", self.url, now - self._down_since)
-        self._down_since = None
-        return True
+
+    def _current(self) -> can.BusABC | None:
+        """The live connection, or None while reconnecting; raises once the reconnector has given up."""
+        bus = self._bus
+        if bus is None and self._gave_up is not None:
+            raise can.CanOperationError(f"the CAN hub at {self.url} has been gone for {self._gave_up:.0f} s")
+        return bus
 
     def fileno(self) -> int:
-        return self._bus.fileno() if self._bus is not None else -1
+        bus = self._bus
+        return bus.fileno() if bus is not None else -1
 
     def _recv_internal(self, timeout: float | None):
-        if not self._ensure():
-            # Wait for the next reconnection attempt (or the timeout); python-can's recv() calls again for the
-            # rest of its timeout.
-            wait = max(self._next_try - time.monotonic(), 0.0)
-            time.sleep(wait if timeout is None else min(wait, timeout))
+        bus = self._current()
+        if bus is None:
+            # Until the reconnector succeeds (or the timeout); python-can's recv() calls again for the rest of it.
+            self._up.wait(RECONNECT_POLL_S if timeout is None else min(RECONNECT_POLL_S, timeout))
             return None, False
         try:
-            msg = self._bus.recv(timeout)
+            msg = bus.recv(timeout)
         except self._errors as exc:
-            self._lost(exc)
+            self._lost(bus, exc)
             return None, False
         return msg, False
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if not self._ensure():
+        bus = self._current()
+        if bus is None:
             self.frames_dropped_offline += 1
             return
         try:
-            self._bus.send(msg, timeout)
+            bus.send(msg, timeout)
         except self._errors as exc:
-            self._lost(exc)
+            self._lost(bus, exc)
             self.frames_dropped_offline += 1
 
     def shutdown(self) -> None:
         if self._is_shutdown:
             return
         super().shutdown()
-        self._close_inner()
+        self._closing.set()
+        with self._lock:
+            bus, self._bus = self._bus, None
+            reconnector = self._reconnector
+        if reconnector is not None:
+            reconnector.join(5.0)
+        if bus is not None:
+            self._close(bus)

@@ -12,7 +12,7 @@ from hil.bus import BusConfig, BusError, kernel_has_can, open_bus, resolve_backe
 from hil.contract import load_codec
 from hil.core.codec import RxMonitor, RxStatus
 from hil.hub import hub_reachable, make_server
-from tests.conftest import free_port
+from tests.conftest import free_port, scaled
 
 
 def test_virtual_backend_delivers_between_two_buses():
@@ -170,3 +170,72 @@ def test_a_hub_client_raises_once_the_hub_stays_away_longer_than_its_reconnect_w
         bus.shutdown()
     finally:
         hub.close()
+
+
+def test_a_hub_client_reconnects_beside_its_caller_so_a_slow_handshake_never_blocks_a_receive_or_send():
+    """The handshake with a restarted hub takes tens of ms; done in a service's cycle thread it stalled the loop
+    (the plant then ran its missed cycles in a burst, unanswered). Here the handshake blocks until released."""
+    import threading
+
+    from hil.bus import HubProcess
+    from hil.hub import hub_url
+    from hil.hubclient import HubBus
+
+    class HeldHandshake(HubBus):
+        first = True
+        release = threading.Event()
+        entered = threading.Event()
+
+        def _connect(self):
+            if not self.first:
+                self.entered.set()
+                assert self.release.wait(60), "the test never released the handshake"
+            self.first = False
+            return super()._connect()
+
+    port = free_port()
+    hub = HubProcess("127.0.0.1", port)
+    bus = HeldHandshake(hub_url("127.0.0.1", port), reconnect_s=60)
+    try:
+        hub.proc.kill()
+        hub.proc.wait(10)
+        hub.close()
+        assert bus.recv(0.05) is None           # the loss is noticed
+        hub = HubProcess("127.0.0.1", port)
+        assert bus.entered.wait(scaled(20)), "no reconnection was attempted"
+        results = []
+
+        def caller():   # what a cycle thread does while the handshake is held
+            results.append(bus.recv(0.01))
+            bus.send(can.Message(arbitration_id=0x101, data=bytes(8), is_extended_id=False))
+            results.append(bus.frames_dropped_offline)
+
+        t = threading.Thread(target=caller, daemon=True)
+        t.start()
+        t.join(scaled(10))
+        assert not t.is_alive(), "a receive or send waited for the held handshake"
+        assert results == [None, 1] and not bus.connected
+        bus.release.set()
+        deadline = time.monotonic() + scaled(20)
+        while not bus.connected and time.monotonic() < deadline:
+            bus.recv(0.01)
+        assert bus.connected and bus.reconnects == 1
+    finally:
+        bus.release.set()
+        bus.shutdown()
+        hub.close()
+
+
+def test_the_hub_queues_every_client_that_connects_before_it_serves():
+    """All clients of a restarted hub probe it at once; with socketserver's backlog of 5 the kernel dropped the
+    SYNs beyond it, and those clients waited a second for the retry."""
+    import socket
+
+    server = make_server("127.0.0.1", free_port())
+    try:
+        port = server.server_port
+        socks = [socket.create_connection(("127.0.0.1", port), timeout=0.5) for _ in range(24)]  # none times out
+        for s in socks:
+            s.close()
+    finally:
+        server.server_close()
