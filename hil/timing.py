@@ -28,6 +28,7 @@ import ctypes.util
 import gc
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -105,6 +106,10 @@ def load_timing(directory: str | Path, role: str) -> dict[str, np.ndarray]:
 # ------------------------------------------------------------------------------------------ real-time set-up
 MCL_CURRENT, MCL_FUTURE = 1, 2
 DEFAULT_FIFO_PRIORITY = 10  # above normal tasks, far below the kernel's own threads (50) and watchdogs (99)
+# With memory locked (MCL_FUTURE) every new thread's stack is faulted in whole when the thread is created, in the
+# creating thread: 5.6 ms for the default 8 MiB, 0.5 ms for 512 KiB (measured here with threads alive at once). The
+# hub creates two threads per client, so a restarted hub took 50-60 ms to take its four clients back.
+LOCKED_THREAD_STACK_BYTES = 1024 * 1024
 
 
 @dataclass
@@ -147,6 +152,7 @@ def realtime_setup(*, fifo_priority: int | None = DEFAULT_FIFO_PRIORITY, lock_me
                 res.notices.append(f"mlockall not permitted ({os.strerror(err)}); pages may be swapped out")
             else:
                 res.memory_locked = True
+                threading.stack_size(LOCKED_THREAD_STACK_BYTES)
         except OSError as exc:
             res.notices.append(f"mlockall unavailable: {exc}")
     if freeze_gc:

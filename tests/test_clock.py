@@ -1,4 +1,13 @@
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
 from hil.clock import FakeClock, RateKeeper
+from tests.conftest import ROOT, scaled
 
 
 def test_rate_keeper_hits_absolute_deadlines_on_a_fake_clock():
@@ -24,3 +33,37 @@ def test_rate_keeper_counts_lateness_and_skips_after_a_stall():
     assert rate.stats.late == 1 and rate.stats.skipped == 9
     # The next deadline is back on the 10 ms grid, not a burst of catch-up cycles.
     assert rate.next_deadline_ns % 10_000_000 == 0 and rate.next_deadline_ns > clock.now_ns()
+
+
+def test_a_memory_locked_process_gives_new_threads_small_stacks_that_still_hold_deep_work():
+    """mlockall(MCL_FUTURE) faults a new thread's whole stack in when it is created (5.6 ms for 8 MiB): the real-time
+    setup makes new stacks small, and they must still carry deep recursion (Python and the json C encoder)."""
+    code = textwrap.dedent("""
+        import json, sys, threading
+        from hil.timing import LOCKED_THREAD_STACK_BYTES, realtime_setup
+        res = realtime_setup(fifo_priority=None, freeze_gc=False)
+        if not res.memory_locked:
+            print("NOT LOCKED", res.notices)
+            sys.exit(0)
+        out = {"stack": threading.stack_size() == LOCKED_THREAD_STACK_BYTES, "limit": sys.getrecursionlimit()}
+        def work():
+            def down(n):
+                return 0 if n == 0 else 1 + down(n - 1)
+            nested = []
+            for _ in range(900):
+                nested = [nested]
+            out["depth"] = down(out["limit"] - 50)
+            out["json"] = len(json.dumps(nested))
+        t = threading.Thread(target=work)
+        t.start()
+        t.join()
+        print(json.dumps(out))
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=scaled(60), cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    if proc.stdout.startswith("NOT LOCKED"):
+        if os.environ.get("CI"):
+            pytest.fail(proc.stdout)
+        pytest.skip(proc.stdout)
+    out = json.loads(proc.stdout)
+    assert out["stack"] and out["depth"] == out["limit"] - 50 and out["json"] == 2 * 900 + 2, out
