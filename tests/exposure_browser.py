@@ -14,14 +14,13 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tests.conftest import free_port  # noqa: E402
-from tests.dashboard.dashlib import click, wait_until  # noqa: E402
+from tests.dashboard.dashlib import chromium_profile, click, wait_until  # noqa: E402
 
 LAMBDA = "smc.reaching_gain_lambda_1ps"
 TOKEN = "browser-" + os.urandom(6).hex()
@@ -54,7 +53,7 @@ def main() -> int:
         if not wait_until(lambda: len(dash.params) == len(stack.store.specs()), 30):
             raise RuntimeError("the parameter inputs were not built")
         out["store_before"] = stack.store.get(LAMBDA)
-        with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+        with sync_playwright() as pw, chromium_profile() as profile:
             browser = pw.chromium.launch_persistent_context(profile, executable_path=args.chromium, headless=True,
                                                             args=CHROMIUM_FLAGS,
                                                             viewport={"width": 1500, "height": 950})

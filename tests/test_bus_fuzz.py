@@ -13,7 +13,7 @@ What must hold:
 * both services live through the fuzz: still running when it ends, exit 0 on SIGTERM, no traceback or internal
   error on their stderr;
 * the loop returns to NORMAL within a few cycles of the fuzzer's last frame (its marker): CtrlMode NORMAL
-  (5 valid cycles recover from DEGRADED, CONTROL.md) and PlantMode RUNNING within ``RECOVERY_CYCLES``, and stays
+  (3 valid cycles recover from DEGRADED, CONTROL.md) and PlantMode RUNNING within ``RECOVERY_CYCLES``, and stays
   so over the next ``STEADY_CYCLES``;
 * every rejection is counted. Each service writes its receive monitor's counters into its ``*_summary.json``
   (``rx``: unknown_id, unwatched, per watched message good and per-status errors). They are checked against the

@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from controller_svc.core.config import SupervisorParams
 from controller_svc.core.types import FaultFlags
 from evaluation.runner import RunConfig, run_in_process
 from evaluation.service_pair import run_service_pair
@@ -137,8 +138,8 @@ def test_killing_the_sensor_stream_degrades_within_three_cycles_and_recovers_wit
     assert first_normal - 190 < 10, answers[:12]
     if not any(e[3] & FaultFlags.INPUT_TIMEOUT for e in answers if e[1] < first_normal):
         # No stall after the stream returned: the inputs resynchronised after their timeout, so NORMAL
-        # comes exactly on the 5th valid cycle.
-        assert first_normal - 190 == 4, answers[:12]
+        # comes exactly on the n-th valid cycle.
+        assert first_normal - 190 == SupervisorParams().recovery_cycles - 1, answers[:12]
     degraded_after = next(i for i, e in enumerate(after_gap[1:], 1) if e[2] is CtrlMode.DEGRADED)
     print(f"degraded at controller answer {degraded_after} after the stream stopped; "
           f"normal again {first_normal - 190 + 1} plant cycles after it resumed")

@@ -4,6 +4,7 @@ import math
 
 import pytest
 
+from controller_svc.core.config import SupervisorParams
 from controller_svc.core.controller import Controller
 from controller_svc.core.types import FaultFlags
 from controller_svc.node import ControllerNode, inputs_from_messages
@@ -101,13 +102,14 @@ def test_one_missing_or_bad_input_frame_is_bridged_on_the_last_valid_inputs(faul
 
 
 @pytest.mark.parametrize("fault", ["drop", "corrupt"])
-def test_a_lasting_input_fault_degrades_on_the_third_cycle_and_recovery_takes_five(fault):
+def test_a_lasting_input_fault_degrades_on_the_third_cycle_and_recovers_on_the_nth_valid_cycle(fault):
+    n = SupervisorParams().recovery_cycles
     modes, flags = _run_with_faults(fault, {3, 4, 5})
     assert modes[:5] == [CtrlMode.NORMAL] * 5 and flags[3] & flags[4] & FaultFlags.INPUTS_HELD
     assert modes[5] is CtrlMode.DEGRADED and not flags[5] & FaultFlags.INPUTS_HELD
-    # Cycle 6 is invalid (the counter jump after the fault); valid from 7: NORMAL on the 5th valid cycle (11).
-    assert modes[6:11] == [CtrlMode.DEGRADED] * 5 and modes[11] is CtrlMode.NORMAL
-    assert not flags[11] & (FaultFlags.INPUT_E2E_INVALID | FaultFlags.INPUT_TIMEOUT | FaultFlags.INPUTS_HELD)
+    # Cycle 6 is invalid (the counter jump after the fault); valid from 7: NORMAL on the n-th valid cycle (6 + n).
+    assert modes[6:6 + n] == [CtrlMode.DEGRADED] * n and modes[6 + n] is CtrlMode.NORMAL
+    assert not flags[6 + n] & (FaultFlags.INPUT_E2E_INVALID | FaultFlags.INPUT_TIMEOUT | FaultFlags.INPUTS_HELD)
 
 
 def test_deadline_cycles_hold_two_cycles_then_degrade_with_the_timeout_flag():
@@ -147,13 +149,14 @@ def test_after_a_long_silence_the_first_cycle_back_resynchronises_instead_of_cou
         ctrl.on_deadline(10_000_000 * (k + 2))
         plant.sensor_frames()  # produced but never delivered
         plant.advance()
+    n = SupervisorParams().recovery_cycles
     modes = []
-    for _ in range(6):
+    for _ in range(n + 1):
         frames = feed_cycle(ctrl, plant.sensor_frames())
         modes.append(CtrlMode(int(status_of(frames)["CtrlMode"])))
         plant.advance()
     assert ctrl.rx.error_totals()["counter_jump"] == 0
-    assert modes == [CtrlMode.DEGRADED] * 4 + [CtrlMode.NORMAL] * 2  # normal on the 5th valid cycle
+    assert modes == [CtrlMode.DEGRADED] * (n - 1) + [CtrlMode.NORMAL] * 2  # normal on the n-th valid cycle
 
 
 def test_a_step_over_its_compute_budget_is_flagged_only_where_a_budget_is_set():

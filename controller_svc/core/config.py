@@ -317,7 +317,7 @@ class SupervisorParams(ParamBlock):
     """Degraded-mode supervision."""
 
     BLOCK: ClassVar[str] = "supervisor"
-    recovery_cycles: int = _p(5, unit="cycles", lo=1, hi=1000, step=1, desc="valid cycles before leaving DEGRADED")
+    recovery_cycles: int = _p(3, unit="cycles", lo=1, hi=1000, step=1, desc="valid cycles before leaving DEGRADED")
     hold_cycles: int = _p(2, unit="cycles", lo=0, hi=5, step=1,
                           desc="invalid input cycles bridged on the last valid inputs before DEGRADED")
 

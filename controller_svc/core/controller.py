@@ -5,7 +5,7 @@
    frame missing, late or failing its E2E check) is bridged on the last valid inputs, which the codec holds,
    for up to ``hold_cycles`` (2) cycles in a row while NORMAL, flagged INPUTS_HELD with their age; the next
    invalid cycle drops to DEGRADED. Non-finite inputs drop to DEGRADED at once (there is nothing valid to
-   hold), and so does an invalid cycle in INIT. DEGRADED returns to NORMAL on the ``recovery_cycles``-th (5)
+   hold), and so does an invalid cycle in INIT. DEGRADED returns to NORMAL on the ``recovery_cycles``-th (3)
    consecutive valid cycle, with the strategy's internal state reset.
    DEGRADED output: front = delta_sw / i_w, rear 0, equal torques from a_x,req, yaw control off.
 2. Shared derivations: v_eff = max(v_x, v_min), i_w (8)-(11), delta_f, its rate, mu clamped, dt from t_ns.

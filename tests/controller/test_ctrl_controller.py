@@ -105,19 +105,27 @@ def test_non_finite_inputs_are_never_held():
     assert tel.mode is CtrlMode.DEGRADED and tel.inputs_nonfinite
 
 
-def test_recovery_after_exactly_five_valid_cycles():
-    c = Controller()
+@pytest.mark.parametrize("n", [None, 1, 5])
+def test_recovery_after_exactly_recovery_cycles_valid_cycles(n):
+    params = ControllerParams()
+    if n is not None:
+        params = dataclasses.replace(params, supervisor=dataclasses.replace(params.supervisor, recovery_cycles=n))
+    n = params.supervisor.recovery_cycles
+    c = Controller(params)
     inp = _inputs()
     c.step(inp, 0, inputs_valid=False)
-    modes = [c.step(inp, (k + 1) * 10_000_000)[1].mode for k in range(6)]
-    assert modes == [CtrlMode.DEGRADED] * 4 + [CtrlMode.NORMAL] * 2
+    modes = [c.step(inp, (k + 1) * 10_000_000)[1].mode for k in range(n + 1)]
+    assert modes == [CtrlMode.DEGRADED] * (n - 1) + [CtrlMode.NORMAL] * 2
     # an invalid cycle during recovery restarts the count (NORMAL bridges two, the third degrades)
+    t = (n + 2) * 10_000_000
     for k in range(3):
-        c.step(inp, 70_000_000 + k * 10_000_000, inputs_valid=False)
-    modes = [c.step(inp, 110_000_000 + k * 10_000_000)[1].mode for k in range(3)]
-    c.step(inp, 200_000_000, inputs_valid=False)
-    modes += [c.step(inp, 210_000_000 + k * 10_000_000)[1].mode for k in range(5)]
-    assert modes == [CtrlMode.DEGRADED] * 7 + [CtrlMode.NORMAL]
+        c.step(inp, t + k * 10_000_000, inputs_valid=False)
+    t += 40_000_000
+    modes = [c.step(inp, t + k * 10_000_000)[1].mode for k in range(n - 1)]
+    t += n * 10_000_000
+    c.step(inp, t, inputs_valid=False)
+    modes += [c.step(inp, t + (k + 1) * 10_000_000)[1].mode for k in range(n)]
+    assert modes == [CtrlMode.DEGRADED] * (2 * n - 2) + [CtrlMode.NORMAL]
 
 
 def test_non_finite_input_is_treated_as_invalid():

@@ -14,7 +14,6 @@ import contextlib
 import json
 import socket
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -22,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from hil_cli import bench  # noqa: E402
-from tests.dashboard.dashlib import ms  # noqa: E402
+from tests.dashboard.dashlib import chromium_profile, ms  # noqa: E402
 
 LAMBDA = "smc.reaching_gain_lambda_1ps"
 CHROMIUM_FLAGS = list(bench.CHROMIUM_FLAGS)  # one set of flags, hil bench's
@@ -65,7 +64,7 @@ def main() -> int:
         before = stack.store.get(LAMBDA)
         out["lambda_before"] = before
         new_value = round(before + 2.5, 1)
-        with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+        with sync_playwright() as pw, chromium_profile() as profile:
             # A fresh profile directory per run (Playwright passes it as --user-data-dir).
             browser = pw.chromium.launch_persistent_context(profile, executable_path=args.chromium, headless=True,
                                                             args=CHROMIUM_FLAGS,

@@ -3,12 +3,37 @@
 from __future__ import annotations
 
 import contextlib
+import shutil
+import tempfile
 import time
 
 from hil_cli.bench import CHROMIUM, CHROMIUM_FLAGS
 from tests.conftest import free_port, scaled
 
 VIEWPORT = {"width": 1500, "height": 950}
+
+
+@contextlib.contextmanager
+def chromium_profile():
+    """A throwaway Chromium profile directory. Chromium's helper processes can still write into it for a moment
+    after the browser has closed (under load: "OSError: Directory not empty: 'Default'" from TemporaryDirectory,
+    failing a scenario that had passed), so its removal is retried for a while, then left to /tmp's cleaning."""
+    path = tempfile.mkdtemp(prefix="hil-chromium-")
+    try:
+        yield path
+    finally:
+        deadline = time.monotonic() + scaled(10)
+        while True:
+            try:
+                shutil.rmtree(path)
+                break
+            except FileNotFoundError:
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    shutil.rmtree(path, ignore_errors=True)
+                    break
+                time.sleep(0.2)
 
 
 def ms(seconds: float) -> int:

@@ -16,7 +16,6 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -26,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 from hil_cli import bench  # noqa: E402
 from tests.conftest import scaled  # noqa: E402
-from tests.dashboard.dashlib import ms, wait_until  # noqa: E402
+from tests.dashboard.dashlib import chromium_profile, ms, wait_until  # noqa: E402
 
 LAMBDA = "smc.reaching_gain_lambda_1ps"
 CHROMIUM_FLAGS = list(bench.CHROMIUM_FLAGS)  # one set of flags, hil bench's
@@ -112,7 +111,7 @@ def main() -> int:
         out["lambda_before"], out["version_before"] = before.values[LAMBDA], before.version
         out["bus_version_before"] = bus.versions[-1]
         new_value = round(before.values[LAMBDA] + 2.5, 1)
-        with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+        with sync_playwright() as pw, chromium_profile() as profile:
             browser = pw.chromium.launch_persistent_context(profile, executable_path=args.chromium, headless=True,
                                                             args=CHROMIUM_FLAGS,
                                                             viewport={"width": 1500, "height": 950})

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -19,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from tests.conftest import free_port  # noqa: E402
-from tests.dashboard.dashlib import ms, wait_until  # noqa: E402
+from tests.dashboard.dashlib import chromium_profile, ms, wait_until  # noqa: E402
 
 OBSERVE_JS = """() => {
   window.__hilObs = [];
@@ -55,7 +54,7 @@ def main() -> int:
     dash = Dashboard(server, dash_session, scenario="hdlc").start()
     out["max_hz"] = dash.frame_hz
     try:
-        with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+        with sync_playwright() as pw, chromium_profile() as profile:
             browser = pw.chromium.launch_persistent_context(profile, executable_path="/usr/bin/chromium",
                                                             headless=True, args=CHROMIUM_FLAGS,
                                                             viewport={"width": 1500, "height": 950})

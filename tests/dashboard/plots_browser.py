@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -21,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from tests.conftest import free_port  # noqa: E402
-from tests.dashboard.dashlib import ms, wait_until  # noqa: E402
+from tests.dashboard.dashlib import chromium_profile, ms, wait_until  # noqa: E402
 
 
 def log(msg: str) -> None:
@@ -61,7 +60,7 @@ def main() -> int:
     server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     dash = Dashboard(server, dash_session, scenario="hdlc", frame_hz=10.0).start()
     try:
-        with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+        with sync_playwright() as pw, chromium_profile() as profile:
             browser = pw.chromium.launch_persistent_context(profile, executable_path="/usr/bin/chromium",
                                                             headless=True, args=CHROMIUM_FLAGS,
                                                             viewport={"width": 1500, "height": 950})

@@ -21,14 +21,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from tests.conftest import free_port  # noqa: E402
-from tests.dashboard.dashlib import click, ms, wait_until  # noqa: E402
+from tests.dashboard.dashlib import chromium_profile, click, ms, wait_until  # noqa: E402
 
 LAMBDA = "smc.reaching_gain_lambda_1ps"
 FRONT = "limits.front_steer_limit_rad"
@@ -97,7 +96,7 @@ def scenario(out_dir: Path, chromium: str) -> dict:
     try:
         if not wait_until(lambda: len(dash.params) == len(stack.store.specs()), 30):
             raise RuntimeError("the parameter inputs were not built")
-        with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+        with sync_playwright() as pw, chromium_profile() as profile:
             browser = pw.chromium.launch_persistent_context(profile, executable_path=chromium, headless=True,
                                                             args=CHROMIUM_FLAGS,
                                                             viewport={"width": 1500, "height": 950})

@@ -28,7 +28,7 @@ if __name__ == "__main__":  # run as the browser scenario: the project's package
     sys.path.insert(0, str(ROOT))
 
 from tests.conftest import free_port, scaled, stop_process  # noqa: E402
-from tests.dashboard.dashlib import ms, wait_for  # noqa: E402
+from tests.dashboard.dashlib import chromium_profile, ms, wait_for  # noqa: E402
 
 ZENOH_ROLES = 4  # plant, controller, dashboard, recorder: the port plan's size
 
@@ -275,7 +275,7 @@ def scenario(out_dir: str) -> dict:
         dash, _ = start(["-m", "dashboard", "--port", str(http), "--frame-hz", "10"], "dashboard on http")
         session = open_session("replay")
         replay = ReplayThread(recording, session, loop=True)
-        with sync_playwright() as pw, tempfile.TemporaryDirectory() as profile:
+        with sync_playwright() as pw, chromium_profile() as profile:
             browser = pw.chromium.launch_persistent_context(profile, executable_path="/usr/bin/chromium",
                                                             headless=True, args=CHROMIUM_FLAGS,
                                                             viewport={"width": 1500, "height": 950})

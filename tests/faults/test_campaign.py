@@ -14,6 +14,7 @@ import sys
 
 import pytest
 
+from controller_svc.core.config import SupervisorParams
 from hil_cli import campaign as cp
 from hil_cli.main import main
 from tests.conftest import ROOT
@@ -47,8 +48,9 @@ def test_corrupt_sensor_crc_lockstep(tmp_path):
     res, extra = run("crc", "lockstep", tmp_path)
     assert (res.onset, res.clear) == (100, 150)
     # flagged in the onset cycle, held for two cycles, DEGRADED in the third; after the window one frame resyncs
-    # the counter (COUNTER_JUMP), then NORMAL on the fifth valid cycle: 1 + 4 cycles after the fault cleared
-    assert (res.detect, res.safe, res.recover) == (1, 3, 5)
+    # the counter (COUNTER_JUMP), then NORMAL on the n-th valid cycle: 1 + (n - 1) cycles after the fault cleared
+    n = SupervisorParams().recovery_cycles
+    assert (res.detect, res.safe, res.recover) == (1, 3, n)
     ctrl = extra["main"].ctrl
     assert all(ctrl[c][0] == 2 for c in range(102, 151))                 # DEGRADED throughout
     assert ctrl[100][1] & 0x81 == 0x81 and ctrl[101][1] & 0x81 == 0x81   # E2E invalid + held
