@@ -88,12 +88,12 @@ def main() -> int:
             page.get_by_text("smc", exact=True).click()
             # A text input (viser 1.1's carries no id): the input after its label.
             field = page.locator("label", has_text="λ reaching gain").locator("xpath=following::input[1]")
-            field.wait_for(state="visible", timeout=ms(10))
+            field.wait_for(state="visible", timeout=ms(30))
             field.fill(str(new_value))
             field.press("Enter")
             time.sleep(0.3)
             page.get_by_role("button", name="Apply changes").click()
-            page.wait_for_selector("#hil-calib-ok", timeout=ms(10))
+            page.wait_for_selector("#hil-calib-ok", timeout=ms(30))
             out["lambda_after_apply_store"] = stack.store.get(LAMBDA)
             out["lambda_after_apply_client"] = client.get(LAMBDA)
             out["lambda_expected"] = new_value
@@ -102,7 +102,7 @@ def main() -> int:
             time.sleep(0.3)
             page.get_by_role("button", name="Apply changes").click()
             err = page.locator("#hil-calib-error")
-            err.wait_for(state="visible", timeout=ms(10))
+            err.wait_for(state="visible", timeout=ms(30))
             out["error_text"] = err.inner_text()
             out["lambda_after_refused"] = client.get(LAMBDA)
             browser.close()

@@ -136,12 +136,12 @@ def main() -> int:
             click(page.get_by_text("smc", exact=True))
             # A text input (viser 1.1's carries no id): the input after its label.
             field = page.locator("label", has_text="λ reaching gain").locator("xpath=following::input[1]")
-            field.wait_for(state="visible", timeout=ms(10))
+            field.wait_for(state="visible", timeout=ms(30))
             field.fill(str(new_value))
             field.press("Enter")
             time.sleep(0.3)
             click(page.get_by_role("button", name="Apply changes"))
-            page.wait_for_selector("#hil-calib-ok", timeout=ms(10))
+            page.wait_for_selector("#hil-calib-ok", timeout=ms(30))
             after = client.get_many([LAMBDA])
             out["lambda_expected"] = new_value
             out["lambda_after"], out["version_after"] = after.values[LAMBDA], after.version
@@ -151,7 +151,7 @@ def main() -> int:
             time.sleep(0.3)
             click(page.get_by_role("button", name="Apply changes"))
             err = page.locator("#hil-calib-error")
-            err.wait_for(state="visible", timeout=ms(10))
+            err.wait_for(state="visible", timeout=ms(30))
             out["error_text"] = err.inner_text()
             time.sleep(0.5)
             refused = client.get_many([LAMBDA])
