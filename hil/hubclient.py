@@ -44,6 +44,8 @@ class HubBus(can.BusABC):
         if not 0.0 <= reconnect_s <= 86_400:
             raise ValueError(f"reconnect_s {reconnect_s} not in [0, 86400] s")
         self.url = url
+        parts = urllib.parse.urlsplit(url)
+        self._address = (parts.hostname, parts.port)
         self._reconnect_s = float(reconnect_s)
         self._errors = _lost_errors()
         self._lock = threading.Lock()           # guards _bus, _down_since and _reconnector against the thread
@@ -99,33 +101,31 @@ class HubBus(can.BusABC):
             if gone > self._reconnect_s:
                 self._gave_up = gone
                 return
+            if not self._listening():
+                self._closing.wait(RECONNECT_POLL_S)
+                continue
             try:
-                if self._listening():
-                    bus = self._connect()
-                else:
-                    self._closing.wait(RECONNECT_POLL_S)
-                    continue
+                bus = self._connect()
             except self._errors:
                 self._closing.wait(RECONNECT_POLL_S)
                 continue
             with self._lock:
-                if self._closing.is_set():
-                    break
-                self._bus = bus
-                self.reconnects += 1
-                self._down_since = None
-                self._up.set()
-            log.warning("reconnected to the CAN hub at %s after %.3f s", self.url, time.monotonic() - down_since)
+                installed = not self._closing.is_set()
+                if installed:
+                    self._bus = bus
+                    self.reconnects += 1
+                    self._down_since = None
+                    self._up.set()
+            if installed:
+                log.warning("reconnected to the CAN hub at %s after %.3f s", self.url, time.monotonic() - down_since)
+            else:
+                self._close(bus)   # shut down while the connection was being made
             return
-        else:
-            return
-        self._close(bus)   # shut down while the connection was being made
 
     def _listening(self) -> bool:
         """Whether the hub accepts TCP connections: a refused probe is far cheaper than a refused handshake."""
-        parts = urllib.parse.urlsplit(self.url)
         try:
-            with socket.create_connection((parts.hostname, parts.port), timeout=0.5):
+            with socket.create_connection(self._address, timeout=0.5):
                 return True
         except OSError:
             return False
