@@ -47,7 +47,15 @@ def main() -> int:
     def check(what: str, ok: bool) -> bool:
         if not ok:
             out["errors"].append(what)
+            log(f"missed: {what}; {state()}")
         return ok
+
+    def state() -> str:
+        """What a missed wait needs to be explained: is the stack still stepping, the dashboard still ticking?"""
+        alive = stack._thread is not None and stack._thread.is_alive()
+        return (f"stack thread alive {alive}, cycle {stack.cycle}, t {stack.t_s:.2f} s, mode {stack.mode.name}; "
+                f"plant telemetry {stack.plant_pub.stats}; "
+                f"dashboard frames {dash.frames}, history to {plant_t():.2f} s, push {dash.push_hz:.1f} Hz")
 
     def plant_t() -> float:
         span = dash.model.history_span()
@@ -123,6 +131,7 @@ def main() -> int:
             browser.close()
     except Exception as exc:
         out["errors"].append(f"{type(exc).__name__}: {exc}")
+        log(f"failed: {state()}")
     finally:
         dash.close()
         server.stop()

@@ -130,7 +130,7 @@ def test_browser_pause_scrub_resume(tmp_path):
                          timeout=scaled(420))
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res["errors"] == [], res
+    assert res["errors"] == [], (res, out.stderr[-3000:])
     assert res["legend_has_shading"] and res["legend_units"]
     assert res["paused_mode"] == "paused" and res["frozen"]
     # Scrubbed back (a click 40 % along the track) and the plots end where the slider says.
