@@ -108,6 +108,7 @@ log = logging.getLogger(__name__)
 COLOURS = {"ok": "#2b8a3e", "warn": "#e67700", "error": "#c92a2a"}
 DEGRADED_FILL = "rgba(201,42,42,0.18)"
 PLOT_HZ = 10.0  # live plot pushes per second at most (a person reads a chart at far less)
+PLOT_INFO_S = 1.0  # the plot view's line ("live, 12.0 s … 22.0 s"), while live: this often
 SLOW_PERIOD_S = 0.2  # status, trail, replay, recorder, timing: at most 5 Hz whatever the push rate
 LINE_EM = 1.4
 BANNER_LINES = 3  # findings the status banner shows; its height is fixed for them
@@ -182,6 +183,7 @@ class Dashboard:
         self.plot_hz = plot_hz  # live plots: at most this often, and only when a new sample came
         self._plot_next_s = -math.inf
         self._plot_last_t: float | None = None
+        self._plot_info_mode, self._plot_info_next_s = "", -math.inf
         self.light_scene = light_scene
         self.model = DashboardModel(window_s=window_s)
         self.vehicle = VehicleParams()
@@ -669,17 +671,22 @@ class Dashboard:
         else:
             # Seven charts of a few hundred points, redrawn on every push, cost a software-rendered page more than
             # the scene: live plots go at plot_hz, and not at all while no new sample came (a stopped loop).
-            now_s = time.monotonic()
             newest = self.model.newest_t()
-            if now_s < self._plot_next_s or newest == self._plot_last_t:
+            # Half a frame early still counts: frames come on a fixed grid, and a frame a little late must not
+            # push every later one past the mark (live plots at half of plot_hz when push_hz equals it).
+            if time.monotonic() + 0.5 / self.push_hz < self._plot_next_s or newest == self._plot_last_t:
                 return
-            self._plot_next_s = now_s + 1.0 / self.plot_hz
+            self._plot_next_s = time.monotonic() + 1.0 / self.plot_hz
             self._plot_last_t = newest
             t, data = self.model.window(self.plot_stride)
             mode = "live"
         if len(t) < 2:
             return
-        if mode != "live" or self.frames % 10 == 0:
+        # The view's line: at once when the mode changes, then about once a second while live. (It went by the
+        # frame count once, and a plot updating only on odd frames never said "live" again after a pause.)
+        now_s = time.monotonic()
+        if mode != "live" or mode != self._plot_info_mode or now_s >= self._plot_info_next_s:
+            self._plot_info_mode, self._plot_info_next_s = mode, now_s + PLOT_INFO_S
             info = self._plot_info_html(mode, float(t[0]), float(t[-1]), len(t))
             if info != self.plot_info.content:
                 self.plot_info.content = info
