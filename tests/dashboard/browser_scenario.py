@@ -1,4 +1,4 @@
-"""Browser scenario for tests/dashboard/test_browser.py (run it inside ``unshare -n``).
+"""Browser scenario for test_browser_scenarios.py::test_browser_end_to_end (run it inside ``unshare -n``).
 
 Starts a fake stack, a ParameterStore-backed calibration plane and the dashboard in this process, on
 loopback, then drives headless Debian Chromium through Playwright: page loads, the 3D canvas and the

@@ -1,4 +1,4 @@
-"""Browser scenario for test_plots.py::test_browser_pause_scrub_resume (run it inside ``unshare -n``).
+"""Browser scenario for test_browser_scenarios.py::test_browser_pause_scrub_resume (run it inside ``unshare -n``).
 
 A FakeStack driving slowly (a long history) with a stretch of DEGRADED controller cycles, the dashboard in this
 process, headless Debian Chromium through Playwright: the legends carry units and the shading series; Pause

@@ -1,4 +1,4 @@
-"""Browser scenario for test_status_run_calibration.py::test_browser_status_run_and_parameter_table (run it inside
+"""Browser scenario for test_browser_scenarios.py::test_browser_status_run_and_parameter_table (run it inside
 ``unshare -n``).
 
 One process: a FakeStack (idle, no looping runs), a Zenoh calibration plane over its ParameterStore and the

@@ -15,7 +15,6 @@ from hil.core.types import CtrlMode
 from hil.telemetry import payloads as p
 from hil.timing import HIST_EDGES_US, histogram_us
 from tests.conftest import scaled
-from tests.dashboard.browser_env import require_browser
 from tests.dashboard.dashlib import fake_dashboard, wait_for
 from tests.netcheck import listening_addresses, non_loopback
 
@@ -201,31 +200,3 @@ def test_model_converts_units_and_holds_the_controller_sample():
     assert d[Ch.FRONT_CMD][-1] == pytest.approx(math.degrees(0.2))
     assert d[Ch.REAR_CMD][-1] == pytest.approx(math.degrees(-0.03))
     assert d[Ch.ETA_4WD][-1] == 0.25
-
-
-# --- browser ------------------------------------------------------------------------------------------
-
-
-
-@pytest.mark.slow
-def test_browser_end_to_end(tmp_path):
-    require_browser()
-    shot = str(tmp_path / "dashboard.png")  # the committed docs/dashboard.png comes from the live-stack test
-    cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/browser_scenario.py --screenshot {shot}"
-    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
-                         timeout=scaled(240))
-    assert out.returncode == 0, out.stderr[-3000:]
-    import json
-
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res["bound_host"] == "127.0.0.1"
-    from controller_svc.params.store import ParameterStore
-
-    assert res["gui_params"] == len(ParameterStore.specs())
-    assert res["canvas_count"] >= 1 + 7  # the 3D canvas and one per plot
-    assert res["uplot_count"] == 7 and res["plot_updates"] > 10
-    assert res["lambda_after_apply_store"] == res["lambda_expected"] == res["lambda_after_apply_client"]
-    assert res["lambda_expected"] != res["lambda_before"]
-    assert "out of range" in res["error_text"]
-    assert res["lambda_after_refused"] == res["lambda_expected"]
-    assert os.path.getsize(res["screenshot"]) > 20_000

@@ -2,17 +2,13 @@
 and the controller's non-NORMAL cycles shaded (its references of 0 then are not drawn).
 
 Model level: the history buffer and its windows; the shading channel. Dashboard level (FakeStack, no browser):
-the same through the plot handles. The browser scenario (``tests/dashboard/plots_browser.py``, in ``unshare -n``)
-pauses, scrubs and resumes in Chromium.
+the same through the plot handles. The browser scenario (``tests/dashboard/plots_browser.py``, run by
+test_browser_scenarios.py) pauses, scrubs and resumes in Chromium.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -21,11 +17,8 @@ import pytest
 from dashboard.model import PLOTS, Ch, DashboardModel
 from hil.core.types import CtrlMode
 from hil.telemetry import payloads as p
-from tests.conftest import scaled
 from tests.dashboard.dashlib import fake_dashboard, wait_for
 from tests.telemetry.test_payloads_topics import _plant
-
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def _ctrl(mode=CtrlMode.NORMAL, ref=0.2):
@@ -118,26 +111,6 @@ def test_pause_scrub_whole_run_and_resume(stack):
     wait_for(lambda: 'data-mode="live"' in dash.plot_info.content, what="live again")
     assert not dash.plot_scrub.visible
     wait_for(lambda: dash.plots["yaw"].data[0][-1] > frozen[-1], what="moving again")
-
-
-@pytest.mark.slow
-def test_browser_pause_scrub_resume(tmp_path):
-    from tests.dashboard.browser_env import require_browser
-
-    require_browser()
-    cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/plots_browser.py --out {tmp_path}"
-    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
-                         timeout=scaled(420))
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res["errors"] == [], (res, out.stderr[-3000:])
-    assert res["legend_has_shading"] and res["legend_units"]
-    assert res["paused_mode"] == "paused" and res["frozen"]
-    # Scrubbed back (a click 40 % along the track) and the plots end where the slider says.
-    assert res["scrub_min"] < res["scrub_target"] < res["scrub_max"] - 1.0
-    assert res["scrubbed_t1"] == pytest.approx(res["scrub_target"], abs=0.15)
-    assert res["live_mode"] == "live" and res["moving_again"]
-    assert os.path.getsize(res["screenshot"]) > 20_000
 
 
 def test_live_plots_keep_their_rate_and_say_live_at_once_after_a_pause(monkeypatch):

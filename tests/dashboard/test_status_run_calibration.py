@@ -9,11 +9,7 @@ scenario (``tests/dashboard/status_run_calibration_browser.py``, run in ``unshar
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import subprocess
-import sys
 
 import pytest
 
@@ -34,11 +30,9 @@ from dashboard.model import (
 )
 from hil.core.types import PlantFlags, PlantMode
 from hil.telemetry import payloads as p
-from tests.conftest import scaled
 from tests.dashboard.dashlib import fake_dashboard, wait_for
 from tests.telemetry.test_payloads_topics import _plant
 
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 LAMBDA = "smc.reaching_gain_lambda_1ps"
 S = 1_000_000_000
 
@@ -335,45 +329,3 @@ def test_status_counts_recent_and_since_start_and_the_warning_clears(stack):
     assert 'data-recent="0"' in e2e and 'data-total="4"' in e2e
     ov = plant.split('data-counter="overruns"', 1)[1].split("</tr>", 1)[0]
     assert 'data-total="2"' in ov
-
-
-# --- browser -------------------------------------------------------------------------------------------------
-
-
-@pytest.mark.slow
-def test_browser_status_run_and_parameter_table(tmp_path):
-    from tests.dashboard.browser_env import require_browser
-
-    require_browser()
-    cmd = (f"ip link set lo up && exec {sys.executable} tests/dashboard/status_run_calibration_browser.py "
-           f"--out {tmp_path}")
-    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
-                         timeout=scaled(480))
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res["errors"] == [], res
-    # A: the banner warns and clears; the tabs never move; the health table fits the panel.
-    assert res["banner_warned"] == "⚠ plant: 5 E2E errors in the last 10 s" and res["banner_warned_level"] == "error"
-    assert res["banner_cleared_level"] in ("ok", "warn") and "E2E" not in res["banner_cleared_text"]
-    assert res["tabs_box_before"] == res["tabs_box_warned"] == res["tabs_box_cleared"]
-    assert res["health_e2e"] == {"recent": "0", "total": "5"}
-    assert res["health_overflow"] == [], res["health_overflow"]
-    # B: refused speed, timed-out run, stop, mode after the request.
-    assert "out of range (0, 288] km/h" in res["speed_refused"] and res["mode_after_refusal"] == res["mode_before"]
-    assert res["start_reply"].startswith("Start accepted: plant now RUNNING")
-    assert res["timed_out"].startswith("Last run: timed out at")
-    assert "timed out" in res["timed_out_event"]
-    assert res["stop_reply"].startswith("Stop accepted: plant now IDLE")
-    assert res["stopped"].startswith("Last run: stopped by request")
-    # C: the table, search, diff, degrees, read-only, refused text restored.
-    assert res["table_total"] == len(ParameterStore.specs())
-    assert max(res["param_table_overflow"]) <= 1, res["param_table_overflow"]  # no sideways scrolling
-    assert res["lambda_row"]["symbol"] == "λ" and res["lambda_row"]["unit"] == "1/s"
-    assert res["search_rows"] == 1
-    assert res["front_limit_row"] == {"unit": "deg", "working": "30"}
-    assert res["sample_time_disabled"]
-    assert "not a number" in res["bad_text_error"] and res["field_after_bad_text"] == "10"
-    assert res["store_after_bad_text"] == 10.0
-    assert res["store_after_apply"] == 12.5 and res["lambda_changed"] == "true"
-    assert res["diff_rows"] == 1 and res["diff_names"] == [LAMBDA]
-    assert os.path.getsize(res["screenshot"]) > 20_000

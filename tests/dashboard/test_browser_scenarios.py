@@ -1,0 +1,103 @@
+"""The dashboard's three whole-page browser scenarios: end to end; status, run control and the parameter table;
+plots paused, scrubbed and resumed. Each runs a scenario script in ``unshare -n`` with headless Chromium.
+
+They have a module of their own because pytest keeps a module-scoped fixture alive until its module ends, not
+until its last user: in test_dashboard.py, test_plots.py and test_status_run_calibration.py a fake stack and a
+dashboard (100 Hz telemetry, a 25 Hz render thread, a Zenoh pair) went on running in the pytest process beside
+Chromium, on the two cores a software-rendered page already has to share.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from controller_svc.params.store import ParameterStore
+from tests.conftest import scaled
+from tests.dashboard.browser_env import require_browser
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+LAMBDA = "smc.reaching_gain_lambda_1ps"
+
+
+@pytest.mark.slow
+def test_browser_end_to_end(tmp_path):
+    require_browser()
+    shot = str(tmp_path / "dashboard.png")  # the committed docs/dashboard.png comes from the live-stack test
+    cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/browser_scenario.py --screenshot {shot}"
+    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
+                         timeout=scaled(240))
+    assert out.returncode == 0, out.stderr[-3000:]
+
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["bound_host"] == "127.0.0.1"
+
+    assert res["gui_params"] == len(ParameterStore.specs())
+    assert res["canvas_count"] >= 1 + 7  # the 3D canvas and one per plot
+    assert res["uplot_count"] == 7 and res["plot_updates"] > 10
+    assert res["lambda_after_apply_store"] == res["lambda_expected"] == res["lambda_after_apply_client"]
+    assert res["lambda_expected"] != res["lambda_before"]
+    assert "out of range" in res["error_text"]
+    assert res["lambda_after_refused"] == res["lambda_expected"]
+    assert os.path.getsize(res["screenshot"]) > 20_000
+
+
+@pytest.mark.slow
+def test_browser_status_run_and_parameter_table(tmp_path):
+
+    require_browser()
+    cmd = (f"ip link set lo up && exec {sys.executable} tests/dashboard/status_run_calibration_browser.py "
+           f"--out {tmp_path}")
+    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
+                         timeout=scaled(480))
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["errors"] == [], res
+    # A: the banner warns and clears; the tabs never move; the health table fits the panel.
+    assert res["banner_warned"] == "⚠ plant: 5 E2E errors in the last 10 s" and res["banner_warned_level"] == "error"
+    assert res["banner_cleared_level"] in ("ok", "warn") and "E2E" not in res["banner_cleared_text"]
+    assert res["tabs_box_before"] == res["tabs_box_warned"] == res["tabs_box_cleared"]
+    assert res["health_e2e"] == {"recent": "0", "total": "5"}
+    assert res["health_overflow"] == [], res["health_overflow"]
+    # B: refused speed, timed-out run, stop, mode after the request.
+    assert "out of range (0, 288] km/h" in res["speed_refused"] and res["mode_after_refusal"] == res["mode_before"]
+    assert res["start_reply"].startswith("Start accepted: plant now RUNNING")
+    assert res["timed_out"].startswith("Last run: timed out at")
+    assert "timed out" in res["timed_out_event"]
+    assert res["stop_reply"].startswith("Stop accepted: plant now IDLE")
+    assert res["stopped"].startswith("Last run: stopped by request")
+    # C: the table, search, diff, degrees, read-only, refused text restored.
+    assert res["table_total"] == len(ParameterStore.specs())
+    assert max(res["param_table_overflow"]) <= 1, res["param_table_overflow"]  # no sideways scrolling
+    assert res["lambda_row"]["symbol"] == "λ" and res["lambda_row"]["unit"] == "1/s"
+    assert res["search_rows"] == 1
+    assert res["front_limit_row"] == {"unit": "deg", "working": "30"}
+    assert res["sample_time_disabled"]
+    assert "not a number" in res["bad_text_error"] and res["field_after_bad_text"] == "10"
+    assert res["store_after_bad_text"] == 10.0
+    assert res["store_after_apply"] == 12.5 and res["lambda_changed"] == "true"
+    assert res["diff_rows"] == 1 and res["diff_names"] == [LAMBDA]
+    assert os.path.getsize(res["screenshot"]) > 20_000
+
+
+@pytest.mark.slow
+def test_browser_pause_scrub_resume(tmp_path):
+
+    require_browser()
+    cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/plots_browser.py --out {tmp_path}"
+    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
+                         timeout=scaled(420))
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["errors"] == [], (res, out.stderr[-3000:])
+    assert res["legend_has_shading"] and res["legend_units"]
+    assert res["paused_mode"] == "paused" and res["frozen"]
+    # Scrubbed back (a click 40 % along the track) and the plots end where the slider says.
+    assert res["scrub_min"] < res["scrub_target"] < res["scrub_max"] - 1.0
+    assert res["scrubbed_t1"] == pytest.approx(res["scrub_target"], abs=0.15)
+    assert res["live_mode"] == "live" and res["moving_again"]
+    assert os.path.getsize(res["screenshot"]) > 20_000
