@@ -673,8 +673,11 @@ class Dashboard:
             # the scene: live plots go at plot_hz, and not at all while no new sample came (a stopped loop).
             newest = self.model.newest_t()
             # Half a frame early still counts: frames come on a fixed grid, and a frame a little late must not
-            # push every later one past the mark (live plots at half of plot_hz when push_hz equals it).
-            if time.monotonic() + 0.5 / self.push_hz < self._plot_next_s or newest == self._plot_last_t:
+            # push every later one past the mark (live plots at half of plot_hz when push_hz equals it). The first
+            # frame after a pause always draws: a run that ended meanwhile brings no new sample, and the view
+            # would stay paused.
+            if self._plot_info_mode == "live" and (time.monotonic() + 0.5 / self.push_hz < self._plot_next_s
+                                                   or newest == self._plot_last_t):
                 return
             self._plot_next_s = time.monotonic() + 1.0 / self.plot_hz
             self._plot_last_t = newest

@@ -84,8 +84,10 @@ def main() -> int:
             out["legend_has_shading"] = "not NORMAL" in text
             out["legend_units"] = "[deg/s]" in text
             # A stretch of DEGRADED cycles, then NORMAL again, then enough history to scrub 10 s into.
-            # The run starts once the page is up; slow (2.5 m/s: about 50 s) to leave a history to scrub through.
-            RunClient(dash_session).start("hdlc", speed_mps=2.5)
+            # The run starts once the page is up, slow (1 m/s: the course takes 123 s) so that it still runs while
+            # the plots are paused: on a loaded machine the clicks up to unpausing took over 50 s, and a 2.5 m/s run
+            # had ended by then.
+            RunClient(dash_session).start("hdlc", speed_mps=1.0)
             log('check("3 s of histor')
             check("3 s of history", wait_until(lambda: plant_t() > 3.0, 60))
             stack.ctrl_mode = CtrlMode.DEGRADED

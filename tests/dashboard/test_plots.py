@@ -116,7 +116,8 @@ def test_pause_scrub_whole_run_and_resume(stack):
 def test_live_plots_keep_their_rate_and_say_live_at_once_after_a_pause(monkeypatch):
     """Frames on a 10 Hz grid, a few ms late now and then, with plots at 10 Hz too: every frame with a new sample
     updates the plots (not every other one), and unpausing says "live" on the first frame, whatever the frame
-    count. Driven frame by frame on a clock of the test's own (dashboard.app's `time`)."""
+    count, and also once the run has ended (no new sample comes). Driven frame by frame on a clock of the test's
+    own (dashboard.app's `time`)."""
     import types
 
     import viser
@@ -135,11 +136,11 @@ def test_live_plots_keep_their_rate_and_say_live_at_once_after_a_pause(monkeypat
     try:
         k = 0
 
-        def frame(late_s: float = 0.0) -> None:
+        def frame(late_s: float = 0.0, running: bool = True) -> None:
             nonlocal k
             k += 1
             clock["s"] = 1000.0 + 0.1 * k + late_s
-            for c in range(10):   # the plant's 10 ms cycles since the last frame
+            for c in range(10 if running else 0):   # the plant's 10 ms cycles since the last frame
                 dash.model.ingest_plant(_plant(t_ns=(10 * k + c) * 10_000_000), 0)
             dash.tick()
 
@@ -154,6 +155,12 @@ def test_live_plots_keep_their_rate_and_say_live_at_once_after_a_pause(monkeypat
             frame()
         dash.plot_pause.value = False
         frame()
+        assert 'data-mode="live"' in dash.plot_info.content
+        dash.plot_pause.value = True   # the run is over: no sample comes any more
+        frame(running=False)
+        assert 'data-mode="paused"' in dash.plot_info.content
+        dash.plot_pause.value = False
+        frame(running=False)
         assert 'data-mode="live"' in dash.plot_info.content
     finally:
         dash.close()
