@@ -269,10 +269,19 @@ def scenario(out_dir: str) -> dict:
             out["errors"].append(what)
         return ok
 
+    outputs: dict[str, list[str]] = {}
+
+    def context() -> None:
+        """What a failed step needs to be explained: the replay's state and the services' last lines."""
+        out["context"] = {name: "".join(lines[-15:]) for name, lines in outputs.items()}
+        if replay is not None:
+            out["context"]["replay"] = repr(replay.player.status())
+
     session = None
     replay = None
     try:
-        dash, _ = start(["-m", "dashboard", "--port", str(http), "--frame-hz", "10"], "dashboard on http")
+        dash, outputs["dashboard"] = start(["-m", "dashboard", "--port", str(http), "--frame-hz", "10"],
+                                           "dashboard on http")
         session = open_session("replay")
         replay = ReplayThread(recording, session, loop=True)
         with sync_playwright() as pw, chromium_profile() as profile:
@@ -303,6 +312,7 @@ def scenario(out_dir: str) -> dict:
             recorder, rec_lines = start(["-m", "hil_cli", "record", "--bus", "local", "--channel",
                                          f"replaytest{os.getpid()}", "--out", str(rec_dir), "--paused"],
                                         "READY paused")
+            outputs["recorder"] = rec_lines
             page.locator("#hil-recorder[data-state='idle']").wait_for(state="visible", timeout=ms(30))
             out["idle_text"] = status.inner_text().strip()
             click(page.get_by_role("button", name="Start recording"))
@@ -361,6 +371,8 @@ def scenario(out_dir: str) -> dict:
     except Exception as exc:
         out["errors"].append(f"{type(exc).__name__}: {exc}")
     finally:
+        if out["errors"]:
+            context()
         if replay is not None:
             replay.close()
         if session is not None:
