@@ -17,7 +17,6 @@ and with a token nothing answers a peer or a page that does not have it.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import random
 import signal
@@ -278,15 +277,9 @@ def test_rpc_token_check_in_process(monkeypatch):
 
 @pytest.mark.slow
 def test_dashboard_with_a_token_refuses_changes_from_a_page_without_it(tmp_path):
-    from tests.dashboard.browser_env import require_browser
+    from tests.dashboard.browser_env import run_browser_scenario
 
-    require_browser()
-    cmd = f"ip link set lo up && exec {sys.executable} tests/exposure_browser.py --out {tmp_path}"
-    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True, timeout=480,
-                         env=_env())
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res["errors"] == [], res
+    res = run_browser_scenario("tests/exposure_browser.py", "--out", str(tmp_path), timeout_s=480, env=_env())
     # The page without the token: it saw the prompt and the parameters, its Apply was refused with a message, and
     # nothing changed, not even the shared field it typed into.
     assert res["viewer_prompt_seen"] and res["viewer_params_seen"] > 50

@@ -1,5 +1,6 @@
 """The dashboard's three whole-page browser scenarios: end to end; status, run control and the parameter table;
-plots paused, scrubbed and resumed. Each runs a scenario script in ``unshare -n`` with headless Chromium.
+plots paused, scrubbed and resumed. Each runs a scenario script with headless Chromium in ``unshare -n``
+(browser_env.run_browser_scenario).
 
 They have a module of their own because pytest keeps a module-scoped fixture alive until its module ends, not
 until its last user: in test_dashboard.py, test_plots.py and test_status_run_calibration.py a fake stack and a
@@ -9,33 +10,21 @@ Chromium, on the two cores a software-rendered page already has to share.
 
 from __future__ import annotations
 
-import json
 import os
-import subprocess
-import sys
 
 import pytest
 
 from controller_svc.params.store import ParameterStore
-from tests.conftest import scaled
-from tests.dashboard.browser_env import require_browser
+from tests.dashboard.browser_env import run_browser_scenario
 
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 LAMBDA = "smc.reaching_gain_lambda_1ps"
 
 
 @pytest.mark.slow
 def test_browser_end_to_end(tmp_path):
-    require_browser()
     shot = str(tmp_path / "dashboard.png")  # the committed docs/dashboard.png comes from the live-stack test
-    cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/browser_scenario.py --screenshot {shot}"
-    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
-                         timeout=scaled(240))
-    assert out.returncode == 0, out.stderr[-3000:]
-
-    res = json.loads(out.stdout.strip().splitlines()[-1])
+    res = run_browser_scenario("tests/dashboard/browser_scenario.py", "--screenshot", shot, timeout_s=240)
     assert res["bound_host"] == "127.0.0.1"
-
     assert res["gui_params"] == len(ParameterStore.specs())
     assert res["canvas_count"] >= 1 + 7  # the 3D canvas and one per plot
     assert res["uplot_count"] == 7 and res["plot_updates"] > 10
@@ -48,15 +37,8 @@ def test_browser_end_to_end(tmp_path):
 
 @pytest.mark.slow
 def test_browser_status_run_and_parameter_table(tmp_path):
-
-    require_browser()
-    cmd = (f"ip link set lo up && exec {sys.executable} tests/dashboard/status_run_calibration_browser.py "
-           f"--out {tmp_path}")
-    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
-                         timeout=scaled(480))
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res["errors"] == [], res
+    res = run_browser_scenario("tests/dashboard/status_run_calibration_browser.py", "--out", str(tmp_path),
+                               timeout_s=480)
     # A: the banner warns and clears; the tabs never move; the health table fits the panel.
     assert res["banner_warned"] == "⚠ plant: 5 E2E errors in the last 10 s" and res["banner_warned_level"] == "error"
     assert res["banner_cleared_level"] in ("ok", "warn") and "E2E" not in res["banner_cleared_text"]
@@ -86,14 +68,7 @@ def test_browser_status_run_and_parameter_table(tmp_path):
 
 @pytest.mark.slow
 def test_browser_pause_scrub_resume(tmp_path):
-
-    require_browser()
-    cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/plots_browser.py --out {tmp_path}"
-    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
-                         timeout=scaled(420))
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res["errors"] == [], (res, out.stderr[-3000:])
+    res = run_browser_scenario("tests/dashboard/plots_browser.py", "--out", str(tmp_path), timeout_s=420)
     assert res["legend_has_shading"] and res["legend_units"]
     assert res["paused_mode"] == "paused" and res["frozen"]
     # Scrubbed back (a click 40 % along the track) and the plots end where the slider says.

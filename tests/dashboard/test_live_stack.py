@@ -1,6 +1,5 @@
 """Acceptance of the main job against a live `hil up`: browser end to end, loopback only, clean Ctrl-C."""
 
-import json
 import os
 import signal
 import subprocess
@@ -12,7 +11,7 @@ import psutil
 import pytest
 
 from tests.conftest import ROOT, free_port, scaled
-from tests.dashboard.browser_env import require_browser
+from tests.dashboard.browser_env import run_browser_scenario
 from tests.netcheck import igmp_groups, listening_addresses, non_loopback
 
 pytestmark = pytest.mark.slow
@@ -21,15 +20,10 @@ pytestmark = pytest.mark.slow
 
 
 def test_browser_drives_a_live_stack_and_calibration_reaches_the_controller(tmp_path):
-    require_browser()
     shot = (os.path.join(ROOT, "docs", "dashboard.png") if os.environ.get("HIL_UPDATE_SCREENSHOT") == "1"
             else str(tmp_path / "dashboard.png"))
-    cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/live_stack_scenario.py --screenshot {shot}"
     # Chromium, the stack and the checks all run in a fresh network namespace that has only loopback.
-    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
-                         timeout=scaled(420))
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
+    res = run_browser_scenario("tests/dashboard/live_stack_scenario.py", "--screenshot", shot, timeout_s=420)
     assert res["canvas_count"] >= 1 + 7 and res["uplot_count"] == 7  # the 3D canvas and the plots
     assert res["run_started"], "Start did not put the plant into RUNNING on the bus"
     # Calibration: the dashboard's write is what the controller runs, per the calibration plane and the bus.

@@ -8,18 +8,13 @@ minus the server's push time is the page-side lag the dashboard's probe has to a
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
 import time
 
 import pytest
 
 from dashboard.model import PAGE_FRESH_S, AdaptiveRate, PageLag
-from tests.conftest import free_port, scaled
+from tests.conftest import free_port
 
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 S = 1_000_000_000
 
 
@@ -100,15 +95,9 @@ def test_probe_measures_pages_and_sets_the_push_rate():
 
 @pytest.mark.slow
 def test_browser_page_lag_agrees_with_the_dom(tmp_path):
-    from tests.dashboard.browser_env import require_browser
+    from tests.dashboard.browser_env import run_browser_scenario
 
-    require_browser()
-    cmd = f"ip link set lo up && exec {sys.executable} tests/dashboard/page_lag_browser.py"
-    out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
-                         timeout=scaled(420))
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert res["errors"] == [], res
+    res = run_browser_scenario("tests/dashboard/page_lag_browser.py", timeout_s=420)
     dom, probe = res["dom_push_to_render_p50_ms"], res["probe_p50_ms"]
     assert res["dom_samples"] >= 5 and res["probes"] >= 3
     assert dom >= 0 and res["dom_pub_to_render_p50_ms"] >= dom - 5  # publish precedes push

@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if __name__ == "__main__":  # run as the browser scenario: the project's packages, as under pytest
     sys.path.insert(0, str(ROOT))
 
-from tests.conftest import free_port, scaled, stop_process  # noqa: E402
+from tests.conftest import free_port, stop_process  # noqa: E402
 from tests.dashboard.dashlib import chromium_profile, ms, wait_for  # noqa: E402
 
 ZENOH_ROLES = 4  # plant, controller, dashboard, recorder: the port plan's size
@@ -206,17 +206,10 @@ def messages_shown(text: str) -> int:
 
 @pytest.mark.slow
 def test_browser_shows_replay_and_drives_the_recorder():
-    from tests.dashboard.browser_env import require_browser
+    from tests.dashboard.browser_env import run_browser_scenario
 
-    require_browser()
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = (f"ip link set lo up && exec {sys.executable} tests/dashboard/test_record_replay_browser.py "
-               f"--out {tmp}")
-        out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], cwd=ROOT, capture_output=True, text=True,
-                             timeout=scaled(420))
-        assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-        res = json.loads(out.stdout.strip().splitlines()[-1])
-        assert res["errors"] == [], res
+        res = run_browser_scenario("tests/dashboard/test_record_replay_browser.py", "--out", tmp, timeout_s=420)
         assert res["replay_marker"].startswith("REPLAY — " + res["recording"])
         assert res["overlay"].startswith("REPLAY — " + res["recording"]) and 0 <= res["overlay_top_px"] < 50
         assert "no recorder" in res["no_recorder_text"]
