@@ -654,6 +654,7 @@ class Dashboard:
         """Live: the rolling window, every frame. Paused: nothing new, except when the slider or the view
         changed (then the history's window at the slider). Whole run: the history, decimated."""
         paused, whole = bool(self.plot_pause.value), bool(self.plot_whole.value)
+        now_s = time.monotonic()
         points = self.window_s * 100 / self.plot_stride
         if paused or whole:
             if paused and not self._plot_dirty:
@@ -676,10 +677,10 @@ class Dashboard:
             # push every later one past the mark (live plots at half of plot_hz when push_hz equals it). The first
             # frame after a pause always draws: a run that ended meanwhile brings no new sample, and the view
             # would stay paused.
-            if self._plot_info_mode == "live" and (time.monotonic() + 0.5 / self.push_hz < self._plot_next_s
+            if self._plot_info_mode == "live" and (now_s + 0.5 / self.push_hz < self._plot_next_s
                                                    or newest == self._plot_last_t):
                 return
-            self._plot_next_s = time.monotonic() + 1.0 / self.plot_hz
+            self._plot_next_s = now_s + 1.0 / self.plot_hz
             self._plot_last_t = newest
             t, data = self.model.window(self.plot_stride)
             mode = "live"
@@ -687,7 +688,6 @@ class Dashboard:
             return
         # The view's line: at once when the mode changes, then about once a second while live. (It went by the
         # frame count once, and a plot updating only on odd frames never said "live" again after a pause.)
-        now_s = time.monotonic()
         if mode != "live" or mode != self._plot_info_mode or now_s >= self._plot_info_next_s:
             self._plot_info_mode, self._plot_info_next_s = mode, now_s + PLOT_INFO_S
             info = self._plot_info_html(mode, float(t[0]), float(t[-1]), len(t))
