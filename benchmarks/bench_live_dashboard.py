@@ -7,7 +7,10 @@ starts the default run, and measures over `--seconds`:
 - the dashboard process's CPU as % of one core (psutil), first for 5 s with no browser connected
   (the reference, same run), then with the browser attached and the car driving;
 - the telemetry lag (publish timestamp to dashboard receive, p50/p95) the dashboard itself computes and
-  shows in its status panel, read from the page.
+  shows in its status panel, read from the page;
+- where the page's main thread goes (a Chrome trace of `--trace-seconds` after the window): its busy share, the
+  share spent waiting for the WebGL canvas's read-back (`GLES2::ReadPixels`: with software compositing the page
+  copies each 3D frame to the CPU and waits for SwiftShader to finish drawing it), and the 3D frame rate.
 Targets (issue 6): lag p95 < 50 ms, dashboard CPU < 30 % of one core while streaming.
 
     .venv/bin/python benchmarks/bench_live_dashboard.py [--seconds 10]    (as root: unshare -n)
@@ -41,7 +44,37 @@ def cpu_percent(proc, seconds: float) -> float:
     return 100.0 * (sum(proc.cpu_times()[:2]) - t0) / seconds
 
 
-def inside(seconds: float) -> dict:
+def main_thread(cdp, seconds: float) -> dict:
+    """A Chrome trace of the page for ``seconds``: the renderer main thread's busy time, its time in the WebGL
+    read-back, and the frames it drew, each per second."""
+    events: list[dict] = []
+    done = threading.Event()
+    cdp.on("Tracing.dataCollected", lambda msg: events.extend(msg["value"]))
+    cdp.on("Tracing.tracingComplete", lambda _msg: done.set())
+    cdp.send("Tracing.start", {"categories": "devtools.timeline,toplevel,gpu", "transferMode": "ReportEvents"})
+    time.sleep(seconds)
+    cdp.send("Tracing.end")
+    if not done.wait(30):
+        return {}
+    mains = {(e["pid"], e["tid"]) for e in events
+             if e.get("ph") == "M" and e.get("name") == "thread_name" and e["args"].get("name") == "CrRendererMain"}
+    busy = readback = 0.0
+    frames = 0
+    for e in events:
+        if (e.get("pid"), e.get("tid")) not in mains or e.get("ph") != "X":
+            continue
+        name = e.get("name")
+        if name == "ThreadControllerImpl::RunTask":
+            busy += e.get("dur", 0) / 1e3
+        elif name == "GLES2::ReadPixels":
+            readback += e.get("dur", 0) / 1e3
+        elif name == "ProxyMain::BeginMainFrame":
+            frames += 1
+    return {"main_busy_ms_per_s": round(busy / seconds), "main_readback_ms_per_s": round(readback / seconds),
+            "main_frames_per_s": round(frames / seconds, 1)}
+
+
+def inside(seconds: float, trace_s: float) -> dict:
     import psutil
     from playwright.sync_api import sync_playwright
 
@@ -79,6 +112,7 @@ def inside(seconds: float) -> dict:
             streaming = cpu_percent(dash, seconds)
             text = page.inner_text("body")
             page_lags = sorted(page.evaluate("window.__lags"))
+            main = main_thread(browser.new_cdp_session(page), trace_s) if trace_s > 0 else {}
             browser.close()
         match = re.search(r"telemetry lag p50 ([\d.]+) ms, p95 ([\d.]+) ms", text)
         push = re.search(r"push ([\d.]+) Hz", text)
@@ -89,7 +123,7 @@ def inside(seconds: float) -> dict:
                 "lag_p50_ms": float(match.group(1)) if match else None,
                 "lag_p95_ms": float(match.group(2)) if match else None,
                 "page_lag_p50_ms": pct(0.5), "page_lag_p95_ms": pct(0.95), "page_samples": len(page_lags),
-                "push_hz": float(push.group(1)) if push else None}
+                "push_hz": float(push.group(1)) if push else None, **main}
     finally:
         up.send_signal(signal.SIGINT)
         try:
@@ -101,12 +135,17 @@ def inside(seconds: float) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="measurement window with the browser (default 10)")
+    ap.add_argument("--trace-seconds", type=float, default=5.0,
+                    help="Chrome trace of the page's main thread after the window; 0 leaves it out (default 5)")
     ap.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.seconds <= 0 or args.trace_seconds < 0:
+        ap.error("--seconds must be > 0 and --trace-seconds >= 0")
     if args.inside:
-        print(json.dumps(inside(args.seconds)), flush=True)
+        print(json.dumps(inside(args.seconds, args.trace_seconds)), flush=True)
         return 0
-    cmd = f"ip link set lo up && exec {sys.executable} {__file__} --inside --seconds {args.seconds}"
+    cmd = (f"ip link set lo up && exec {sys.executable} {__file__} --inside --seconds {args.seconds} "
+           f"--trace-seconds {args.trace_seconds}")
     out = subprocess.run(["unshare", "-n", "sh", "-c", cmd], capture_output=True, text=True, timeout=300)
     if out.returncode != 0:
         print(out.stdout[-2000:], out.stderr[-3000:], file=sys.stderr)
@@ -121,6 +160,9 @@ def main() -> int:
     verdict = "" if p95 is None else ("met" if p95 <= 100 else "NOT met")
     print(f"page-side lag (publish -> the page's DOM):      p50 {res['page_lag_p50_ms']} ms, p95 {p95} ms over "
           f"{res['page_samples']} updates (target p95 <= 100 ms: {verdict}); push rate {res['push_hz']} Hz")
+    if "main_busy_ms_per_s" in res:
+        print(f"the page's main thread: busy {res['main_busy_ms_per_s']} ms/s, of which waiting for the WebGL "
+              f"read-back {res['main_readback_ms_per_s']} ms/s; {res['main_frames_per_s']} frames/s")
     return 0
 
 
