@@ -44,9 +44,10 @@ def cpu_percent(proc, seconds: float) -> float:
     return 100.0 * (sum(proc.cpu_times()[:2]) - t0) / seconds
 
 
-def main_thread(cdp, seconds: float) -> dict:
+def main_thread(page, seconds: float) -> dict:
     """A Chrome trace of the page for ``seconds``: the renderer main thread's busy time, its time in the WebGL
-    read-back, and the frames it drew, each per second."""
+    read-back, and the 3D frames it read back, each per second."""
+    cdp = page.context.new_cdp_session(page)
     events: list[dict] = []
     done = threading.Event()
     cdp.on("Tracing.dataCollected", lambda msg: events.extend(msg["value"]))
@@ -54,8 +55,11 @@ def main_thread(cdp, seconds: float) -> dict:
     cdp.send("Tracing.start", {"categories": "devtools.timeline,toplevel,gpu", "transferMode": "ReportEvents"})
     time.sleep(seconds)
     cdp.send("Tracing.end")
-    if not done.wait(30):
-        return {}
+    deadline = time.monotonic() + 30
+    while not done.is_set():  # Playwright delivers the trace's events while it waits on the page, not on an Event
+        if time.monotonic() > deadline:
+            return {}
+        page.wait_for_timeout(100)
     mains = {(e["pid"], e["tid"]) for e in events
              if e.get("ph") == "M" and e.get("name") == "thread_name" and e["args"].get("name") == "CrRendererMain"}
     busy = readback = 0.0
@@ -66,9 +70,8 @@ def main_thread(cdp, seconds: float) -> dict:
         name = e.get("name")
         if name == "ThreadControllerImpl::RunTask":
             busy += e.get("dur", 0) / 1e3
-        elif name == "GLES2::ReadPixels":
+        elif name == "GLES2::ReadPixels":  # one per 3D frame the page composites
             readback += e.get("dur", 0) / 1e3
-        elif name == "ProxyMain::BeginMainFrame":
             frames += 1
     return {"main_busy_ms_per_s": round(busy / seconds), "main_readback_ms_per_s": round(readback / seconds),
             "main_frames_per_s": round(frames / seconds, 1)}
@@ -112,7 +115,7 @@ def inside(seconds: float, trace_s: float) -> dict:
             streaming = cpu_percent(dash, seconds)
             text = page.inner_text("body")
             page_lags = sorted(page.evaluate("window.__lags"))
-            main = main_thread(browser.new_cdp_session(page), trace_s) if trace_s > 0 else {}
+            main = main_thread(page, trace_s) if trace_s > 0 else {}
             browser.close()
         match = re.search(r"telemetry lag p50 ([\d.]+) ms, p95 ([\d.]+) ms", text)
         push = re.search(r"push ([\d.]+) Hz", text)
@@ -162,7 +165,7 @@ def main() -> int:
           f"{res['page_samples']} updates (target p95 <= 100 ms: {verdict}); push rate {res['push_hz']} Hz")
     if "main_busy_ms_per_s" in res:
         print(f"the page's main thread: busy {res['main_busy_ms_per_s']} ms/s, of which waiting for the WebGL "
-              f"read-back {res['main_readback_ms_per_s']} ms/s; {res['main_frames_per_s']} frames/s")
+              f"read-back {res['main_readback_ms_per_s']} ms/s ({res['main_frames_per_s']} 3D frames/s)")
     return 0
 
 
