@@ -166,6 +166,8 @@ def main() -> int:
     if "main_busy_ms_per_s" in res:
         print(f"the page's main thread: busy {res['main_busy_ms_per_s']} ms/s, of which waiting for the WebGL "
               f"read-back {res['main_readback_ms_per_s']} ms/s ({res['main_frames_per_s']} 3D frames/s)")
+    elif args.trace_seconds > 0:
+        print("the page's trace did not finish within 30 s: no main-thread figures")
     return 0
 
 
