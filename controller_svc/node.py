@@ -20,9 +20,10 @@ import operator
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from controller_svc.core.controller import Controller
-from controller_svc.core.types import ControllerCommands, ControllerInputs, ControllerTelemetry, FaultFlags
+from controller_svc.core.types import ControllerCommands, ControllerInputs, ControllerTelemetry, FaultFlags, Quad
 from controller_svc.params.store import CommitResult, ParameterStore
 from hil.core.codec import Codec, RxMonitor, RxStatus
 from hil.core.signals import STEER_ACTUAL, STEER_CMD, TORQUE_ACTUAL, TORQUE_CMD, WHEEL_SPEED
@@ -62,6 +63,15 @@ _NEUTRAL = {
     "STEER_FB": dict.fromkeys(STEER_ACTUAL, 0.0),
     "TORQUE_FB": dict.fromkeys(TORQUE_ACTUAL, 0.0),
 }
+
+
+class CycleRequest(NamedTuple):
+    """A cycle the receive side decided to run: on these inputs, valid or not, with these input flags."""
+
+    cycle: int
+    valid: bool
+    flags: FaultFlags
+    inputs: ControllerInputs
 
 
 @dataclass(frozen=True, slots=True)
@@ -148,6 +158,20 @@ class ControllerNode:
                        (counter - base) % 65536 - 65536)
 
     def on_frame(self, frame_id: int, data: bytes, t_ns: int) -> list[tuple[int, bytes]] | None:
+        request = self.intake_frame(frame_id, data, t_ns)
+        return None if request is None else self.answer_frames(*answer_of(self.compute(request)))
+
+    def on_deadline(self, t_ns: int) -> list[tuple[int, bytes]]:
+        """No plant cycle arrived in time: run a degraded cycle on held values, flagged INPUT_TIMEOUT."""
+        return self.answer_frames(*answer_of(self.compute(self.intake_deadline(t_ns))))
+
+    # The three halves of a cycle, which `on_frame` and `on_deadline` chain: the receive side decides that a
+    # cycle runs and on what (`intake_*`), the controller computes it (`compute`), the transmit side encodes
+    # the answer (`answer_frames`). Only `compute` touches the controller and the parameter store, and what
+    # passes between the halves is plain data, so the regression replay can run `compute` in a second process.
+
+    def intake_frame(self, frame_id: int, data: bytes, t_ns: int) -> CycleRequest | None:
+        """Feed one received frame; the cycle to run when it was the cycle's PLANT_STATUS, else None."""
         result = self.rx.feed(frame_id, data, t_ns)
         if result.status is RxStatus.UNKNOWN_ID:
             return None
@@ -166,10 +190,10 @@ class ControllerNode:
             flags |= FaultFlags.INPUT_TIMEOUT
         self._fresh.clear()
         self._bad = False
-        return self._run(cycle, valid=complete and not flags, flags=flags)
+        return self._request(cycle, valid=complete and not flags, flags=flags)
 
-    def on_deadline(self, t_ns: int) -> list[tuple[int, bytes]]:
-        """No plant cycle arrived in time: run a degraded cycle on held values, flagged INPUT_TIMEOUT.
+    def intake_deadline(self, t_ns: int) -> CycleRequest:
+        """The cycle to run when no plant cycle arrived in time: on held values, flagged INPUT_TIMEOUT.
 
         Polling the monitor at `t_ns` lets inputs silent for 10 periods time out, so the first frames after
         the stream returns resynchronise their alive counters instead of counting as jumps."""
@@ -178,9 +202,16 @@ class ControllerNode:
         flags = FaultFlags.INPUT_TIMEOUT | (FaultFlags.INPUT_E2E_INVALID if self._bad else FaultFlags.NONE)
         self._fresh.clear()
         self._bad = False
-        return self._run(cycle, valid=False, flags=flags)
+        return self._request(cycle, valid=False, flags=flags)
 
-    def _run(self, cycle: int, *, valid: bool, flags: FaultFlags) -> list[tuple[int, bytes]]:
+    def _request(self, cycle: int, *, valid: bool, flags: FaultFlags) -> CycleRequest:
+        held = {name: self.rx.values(name) or _NEUTRAL[name] for name in PLANT_MESSAGES[:-1]}
+        self._cycle = cycle
+        return CycleRequest(cycle, valid, flags, inputs_from_messages(held))
+
+    def compute(self, request: CycleRequest) -> CycleRecord:
+        """Run one cycle: a pending strategy switch, the staged calibration, then the controller's step."""
+        cycle, valid, flags, inputs = request
         if self._pending_strategy is not None:
             self.controller.set_strategy(self._pending_strategy)
             self._pending_strategy = None
@@ -192,8 +223,6 @@ class ControllerNode:
                 flags |= FaultFlags.PARAM_COMMIT_REFUSED
             if self.on_commit is not None:
                 self.on_commit(commit, cycle)
-        held = {name: self.rx.values(name) or _NEUTRAL[name] for name in PLANT_MESSAGES[:-1]}
-        inputs = inputs_from_messages(held)
         t0 = self.perf_ns()
         commands, telemetry = self.controller.step(inputs, cycle * CYCLE_NS, valid)
         compute_us = (self.perf_ns() - t0) / 1000.0
@@ -201,24 +230,24 @@ class ControllerNode:
         if self.compute_budget_us is not None and compute_us > self.compute_budget_us:
             flags |= FaultFlags.DEADLINE_OVERRUN
             self.overruns += 1
-        self._cycle = cycle
         self.cycles += 1
         self.degraded_cycles += telemetry.mode.name == "DEGRADED"
         self.held_cycles += bool(telemetry.fault_flags & FaultFlags.INPUTS_HELD)
-        version = self.param_version
-        self.last = CycleRecord(cycle, valid, commands, telemetry, flags, compute_us, version, inputs)
-        return self._frames(cycle, commands, telemetry, flags, compute_us, version)
+        self.last = CycleRecord(cycle, valid, commands, telemetry, flags, compute_us, self.param_version, inputs)
+        return self.last
 
-    def _frames(self, cycle, commands, telemetry, flags, compute_us, version) -> list[tuple[int, bytes]]:
+    def answer_frames(self, cycle: int, steer_rad: Quad, torque_nm: Quad, eta: tuple[float, float, float],
+                      strategy: int, mode: int, flags: int, compute_us: float, version: int
+                      ) -> list[tuple[int, bytes]]:
+        """The cycle's four answer frames, CTRL_STATUS last (``answer_of`` gives the arguments of a record)."""
         deg = _DEG
         messages = {
-            "STEER_CMD": {k: v * deg for k, v in zip(STEER_CMD, commands.steer_rad, strict=True)},
-            "TORQUE_CMD": dict(zip(TORQUE_CMD, commands.torque_nm, strict=True)),
-            "CTRL_COORD": {"Eta4WD": telemetry.eta_4wd, "EtaFWS": telemetry.eta_fws, "EtaRWS": telemetry.eta_rws,
+            "STEER_CMD": {k: v * deg for k, v in zip(STEER_CMD, steer_rad, strict=True)},
+            "TORQUE_CMD": dict(zip(TORQUE_CMD, torque_nm, strict=True)),
+            "CTRL_COORD": {"Eta4WD": eta[0], "EtaFWS": eta[1], "EtaRWS": eta[2],
                            "ComputeTime": float(min(round(compute_us), 4095))},
-            "CTRL_STATUS": {"Strategy": float(int(telemetry.strategy)), "CtrlMode": float(int(telemetry.mode)),
-                            "FaultFlags": float(int(flags) & 0xFF), "ParamVersion": float(version),
-                            "CycleEcho": float(cycle % 65536)},
+            "CTRL_STATUS": {"Strategy": float(strategy), "CtrlMode": float(mode), "FaultFlags": float(flags & 0xFF),
+                            "ParamVersion": float(version), "CycleEcho": float(cycle % 65536)},
         }
         frames = []
         for name in self._order:
@@ -226,3 +255,11 @@ class ControllerNode:
             frame_id, data, _ = self.codec.encode_saturated(name, messages[name])
             frames.append((frame_id, data))
         return frames
+
+
+def answer_of(record: CycleRecord) -> tuple:
+    """What the transmit side encodes of a cycle (`ControllerNode.answer_frames`' arguments), as plain data."""
+    tel = record.telemetry
+    return (record.cycle, record.commands.steer_rad, record.commands.torque_nm,
+            (tel.eta_4wd, tel.eta_fws, tel.eta_rws), int(tel.strategy), int(tel.mode), int(record.flags),
+            record.compute_us, record.param_version)

@@ -34,17 +34,21 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import multiprocessing
+import operator
+import os
 import sys
+import traceback
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import msgspec
 import numpy as np
 
 from controller_svc.core.controller import Controller
-from controller_svc.core.types import FaultFlags
-from controller_svc.node import PLANT_MESSAGES, ControllerNode
+from controller_svc.core.types import ControllerInputs, FaultFlags
+from controller_svc.node import PLANT_MESSAGES, ControllerNode, CycleRequest, answer_of
 from controller_svc.params.store import ParameterError, ParameterStore
 from hil.contract import load_codec
 from hil.core.types import PlantFlags, PlantMode, Strategy
@@ -298,9 +302,154 @@ def _label_deadlines(answers: list[_Answer], statuses: list[tuple[int, int]]) ->
     return labels[::-1]
 
 
+class _ControllerHere:
+    """The controller half of the replayed node in this process (``ControllerNode.compute``)."""
+
+    def __init__(self, node: ControllerNode, store: ParameterStore) -> None:
+        self.node, self.store = node, store
+        self._answers: list[tuple] = []
+
+    def stage(self, name: str, value, op: str) -> None:
+        self.store.stage(name, value, source="replay", op=op)
+
+    def request_strategy(self, name: str) -> None:
+        self.node.request_strategy(name)
+
+    def run(self, request: CycleRequest) -> None:
+        self._answers.append(answer_of(self.node.compute(request)))
+
+    def ready(self) -> list[tuple]:
+        out, self._answers = self._answers, []
+        return out
+
+    def finish(self) -> list[tuple]:
+        return self.ready()
+
+    def close(self) -> None:
+        pass
+
+
+_INPUT_FIELDS = tuple(f.name for f in fields(ControllerInputs))
+_input_values = operator.attrgetter(*_INPUT_FIELDS)
+_STAGE, _STRATEGY, _CYCLE = 0, 1, 2
+
+
+def _controller_worker(conn, node: ControllerNode, store: ParameterStore) -> None:
+    """The forked process: runs the ops of each batch in order and sends back the batch's answers."""
+    try:
+        while (ops := conn.recv()) is not None:
+            answers = []
+            try:
+                for op in ops:
+                    if op[0] == _CYCLE:
+                        inputs = ControllerInputs(**dict(zip(_INPUT_FIELDS, op[4], strict=True)))
+                        answers.append(answer_of(node.compute(CycleRequest(op[1], op[2], FaultFlags(op[3]), inputs))))
+                    elif op[0] == _STAGE:
+                        store.stage(op[1], op[2], source="replay", op=op[3])
+                    else:
+                        node.request_strategy(op[1])
+            except Exception as exc:  # handed to the parent, which raises it
+                try:
+                    conn.send(("error", exc))
+                except Exception:  # an exception that does not pickle
+                    conn.send(("error", RuntimeError(traceback.format_exc())))
+                return
+            conn.send(("ok", answers))
+    finally:
+        conn.close()
+
+
+class _ControllerForked:
+    """The controller half of the replayed node in a forked process, so that the controller's steps (about
+    half of the work) run beside this process's decoding, encoding and comparing, on a second core.
+
+    The receive side's cycle requests, the calibration changes and the strategy switches go to the worker in
+    batches, in stream order; the worker answers each batch with its cycles' ``answer_of`` tuples, in order.
+    The worker computes on a copy of the node made at the fork, fed exactly what ``_ControllerHere`` is fed,
+    so the answers are the same bits (tests/recording/test_golden_replay.py compares the two). Changes and
+    switches are checked here first (``ParameterStore.stage``, ``request_strategy``), so a bad one raises at
+    the same point as in this process. At most ``WINDOW`` batches are in flight, so neither side can block
+    the other on a full pipe."""
+
+    BATCH = 32    # cycles per batch
+    WINDOW = 8    # batches sent and not yet answered
+
+    def __init__(self, node: ControllerNode, store: ParameterStore) -> None:
+        self.node, self.store = node, store
+        ctx = multiprocessing.get_context("fork")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_controller_worker, args=(child, node, store), name="replay-controller",
+                                 daemon=True)
+        self._proc.start()
+        child.close()
+        self._ops: list[tuple] = []
+        self._cycles = 0
+        self._in_flight = 0
+        self._answers: list[tuple] = []
+
+    def stage(self, name: str, value, op: str) -> None:
+        self.store.stage(name, value, source="replay", op=op)  # validates now; this copy is never committed
+        self._ops.append((_STAGE, name, value, op))
+
+    def request_strategy(self, name: str) -> None:
+        self.node.request_strategy(name)  # validates now
+        self._ops.append((_STRATEGY, name))
+
+    def run(self, request: CycleRequest) -> None:
+        self._ops.append((_CYCLE, request.cycle, request.valid, int(request.flags), _input_values(request.inputs)))
+        self._cycles += 1
+        if self._cycles >= self.BATCH:
+            self._send()
+
+    def _send(self) -> None:
+        while self._in_flight >= self.WINDOW:
+            self._receive()
+        self._conn.send(self._ops)
+        self._in_flight += 1
+        self._ops, self._cycles = [], 0
+
+    def _receive(self) -> None:
+        try:
+            kind, value = self._conn.recv()
+        except (EOFError, OSError):
+            raise ReplayError(f"the replay's controller process ended (exit code {self._proc.exitcode})") from None
+        self._in_flight -= 1
+        if kind == "error":
+            raise value
+        self._answers.extend(value)
+
+    def ready(self) -> list[tuple]:
+        while self._in_flight and self._conn.poll():
+            self._receive()
+        out, self._answers = self._answers, []
+        return out
+
+    def finish(self) -> list[tuple]:
+        if self._ops:
+            self._send()
+        while self._in_flight:
+            self._receive()
+        self._conn.send(None)
+        self._proc.join(5.0)
+        out, self._answers = self._answers, []
+        return out
+
+    def close(self) -> None:
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(5.0)
+        self._conn.close()
+
+
+PARALLEL_MIN_CYCLES = 300  # below this, starting the worker costs more than it saves
+
+
 def replay_controller(session: Session, *, file: str = "", strategy: str | None = None,
-                      overrides: dict[str, float | int] | None = None, params_file: str | None = None
-                      ) -> ControllerReplayReport:
+                      overrides: dict[str, float | int] | None = None, params_file: str | None = None,
+                      parallel: bool | None = None) -> ControllerReplayReport:
+    """``parallel``: run the controller's steps in a forked process (None: when there are two cores, fork is
+    available and the recording has at least ``PARALLEL_MIN_CYCLES`` plant cycles). The report is the same
+    either way."""
     codec = load_codec()
     answers, statuses = _scan_answers(session.frames, codec)
     recorded_strategy = _strategy_of(answers)
@@ -319,6 +468,19 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
         raise ReplayError(f"the parameter set is refused: {result.error}")
     node = ControllerNode(Controller(store.snapshot(), strategy or recorded_strategy), codec, store,
                           perf_ns=lambda: 0)
+    if parallel is None:
+        parallel = ((os.cpu_count() or 1) >= 2 and "fork" in multiprocessing.get_all_start_methods()
+                    and len(statuses) >= PARALLEL_MIN_CYCLES)
+    ctrl = _ControllerForked(node, store) if parallel else _ControllerHere(node, store)
+    try:
+        return _replay_through(session, file, strategy, overrides, codec, node, ctrl, answers, statuses,
+                               recorded_strategy)
+    finally:
+        ctrl.close()
+
+
+def _replay_through(session, file, strategy, overrides, codec, node, ctrl, answers, statuses, recorded_strategy
+                    ) -> ControllerReplayReport:
     plant_ids = {codec.spec(n).frame_id for n in PLANT_MESSAGES}
     status_id = codec.spec("PLANT_STATUS").frame_id
     ctrl_ids = {codec.spec(n).frame_id: n for n in CONTROLLER_MESSAGES}
@@ -328,16 +490,20 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
     replayed: list[list[tuple[int, bytes]]] = []
     recorded: list[dict[int, bytes]] = []
     burst: dict[int, bytes] = {}
+    cycles = 0  # cycles run (the replayed answers, some of them still in the worker)
     deadline_cycles = 0
     applied = 0
     is_deadline = _label_deadlines(answers, statuses)
     deadline_at = {a.index: i for i, a in enumerate(answers) if is_deadline[i]}
+    requested = node.controller.strategy_id
 
     def follow_strategy(answer: int) -> None:
         # A switch of the live controller shows in the CTRL_STATUS of its first cycle: switch before that cycle.
+        nonlocal requested
         if strategy is None and answer < len(answers) and answers[answer].strategy is not None \
-                and answers[answer].strategy != node.controller.strategy_id:
-            node.request_strategy(answers[answer].strategy.name.lower())
+                and answers[answer].strategy != requested:
+            requested = answers[answer].strategy
+            ctrl.request_strategy(requested.name.lower())
 
     def stage_changes_for(cycle: int | None) -> None:
         nonlocal applied
@@ -345,7 +511,7 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
             c = changes.popleft()
             if c["parameter"] in (overrides or {}):
                 continue  # a deliberate override wins over the recorded change
-            store.stage(c["parameter"], c["new"], source="replay", op=c.get("op") or "set")
+            ctrl.stage(c["parameter"], c["new"], c.get("op") or "set")
             applied += 1
 
     plant_status = _IntSignals(codec, "PLANT_STATUS", ("CycleCounter",))
@@ -357,44 +523,61 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
             return None
         return node._unwrap(counter)
 
-    last_trigger_after_last_answer = False
+    comparison = _Comparison(codec, ctrl_ids)
 
-    def deadline(ts: int) -> None:
-        nonlocal deadline_cycles
-        stage_changes_for((node._cycle + 1) if node._cycle is not None else 0)
-        follow_strategy(len(replayed))
-        replayed.append(node.on_deadline(ts))
-        deadline_cycles += 1
+    def compare_ready() -> None:
+        # Pairs are compared as both sides have them; the last replayed answer waits until the end (it may be
+        # one the recording does not hold in full).
+        for k in range(len(comparison.pairs), min(len(recorded), len(replayed) - 1)):
+            comparison.add(recorded[k], replayed[k])
+
+    def run(request) -> None:
+        nonlocal cycles
+        ctrl.run(request)
+        cycles += 1
+        answers_now = ctrl.ready()
+        if answers_now:
+            replayed.extend(node.answer_frames(*answer) for answer in answers_now)
+            compare_ready()
+
+    last_trigger_after_last_answer = False
 
     def due_deadlines() -> None:
         # The live controller's timer fired before it read what comes next on the bus.
-        while len(replayed) < len(answers) and is_deadline[len(replayed)]:
-            deadline(answers[len(replayed)].ts)
+        nonlocal deadline_cycles
+        while cycles < len(answers) and is_deadline[cycles]:
+            stage_changes_for((node._cycle + 1) if node._cycle is not None else 0)
+            follow_strategy(cycles)
+            run(node.intake_deadline(answers[cycles].ts))
+            deadline_cycles += 1
 
     for k, (ts, fid, data) in enumerate(session.frames):
         if fid in plant_ids:
             due_deadlines()
             if fid == status_id:
                 stage_changes_for(upcoming_cycle_from_status(data))
-                follow_strategy(len(replayed))
-            out = node.on_frame(fid, data, ts)
-            if out:
-                replayed.append(out)
+                follow_strategy(cycles)
+            request = node.intake_frame(fid, data, ts)
+            if request is not None:
+                run(request)
                 last_trigger_after_last_answer = True
         elif fid in ctrl_ids:
-            if k in deadline_at and len(replayed) <= deadline_at[k]:
+            if k in deadline_at and cycles <= deadline_at[k]:
                 due_deadlines()
             burst[fid] = data
             last_trigger_after_last_answer = False
             if fid == last_ctrl_id:
                 recorded.append(burst)
                 burst = {}
+    replayed.extend(node.answer_frames(*answer) for answer in ctrl.finish())
     notes = list(session.notes)
     if len(replayed) == len(recorded) + 1 and (burst or last_trigger_after_last_answer):
         replayed.pop()  # the recording stopped before the controller's last answer was complete
         notes.append("the recording ends before the controller's last answer was complete: that cycle is not "
                      "compared")
-    report = _compare(codec, recorded, replayed, ctrl_ids)
+    for k in range(len(comparison.pairs), min(len(recorded), len(replayed))):
+        comparison.add(recorded[k], replayed[k])
+    report = comparison.result()
     if changes:
         notes.append(f"{len(changes)} recorded change(s) after the last replayed cycle were not applied")
     return ControllerReplayReport(
@@ -415,42 +598,48 @@ def _compared_bits(codec, name: str) -> int:
     return mask
 
 
-def _compare(codec, recorded, replayed, ctrl_ids):
-    """Per-signal differences. Frames whose compared bits are equal differ in no signal, so only the others
-    (and CTRL_STATUS, for the echo and the version steps) are decoded."""
-    diffs: dict[tuple[str, str], SignalDiff] = {}
-    for name in CONTROLLER_MESSAGES:
-        for sig in codec.spec(name).signals:
-            if sig.name in NOT_COMPARED:
-                continue
-            tol = 0.0 if sig.name in EXACT else sig.resolution * (1 + 1e-9)
-            diffs[(name, sig.name)] = SignalDiff(name, sig.name, tol)
-    by_message = {name: [d for (m, _), d in diffs.items() if m == name] for name in CONTROLLER_MESSAGES}
-    masks = {fid: _compared_bits(codec, name) for fid, name in ctrl_ids.items()}
-    status_id = codec.spec("CTRL_STATUS").frame_id
-    decode = codec.db.decode_message
-    ctrl_status = _IntSignals(codec, "CTRL_STATUS")
-    pairs: list[tuple[int, int | None, dict, dict]] = []  # (answer, echo, recorded frames, replayed frames)
-    version0: dict[str, int] = {}
-    same_frames = dict.fromkeys(CONTROLLER_MESSAGES, 0)
-    for i, (rec, rep) in enumerate(zip(recorded, replayed, strict=False)):
+class _Comparison:
+    """Per-signal differences, answer by answer (``add``), so the comparing keeps pace with the replay. Frames
+    whose compared bits are equal differ in no signal, so only the others (and CTRL_STATUS, for the echo and
+    the version steps) are decoded."""
+
+    def __init__(self, codec, ctrl_ids: dict[int, str]) -> None:
+        self.codec, self.ctrl_ids = codec, ctrl_ids
+        self.diffs: dict[tuple[str, str], SignalDiff] = {}
+        for name in CONTROLLER_MESSAGES:
+            for sig in codec.spec(name).signals:
+                if sig.name in NOT_COMPARED:
+                    continue
+                tol = 0.0 if sig.name in EXACT else sig.resolution * (1 + 1e-9)
+                self.diffs[(name, sig.name)] = SignalDiff(name, sig.name, tol)
+        self.by_message = {name: [d for (m, _), d in self.diffs.items() if m == name] for name in CONTROLLER_MESSAGES}
+        self.masks = {fid: _compared_bits(codec, name) for fid, name in ctrl_ids.items()}
+        self.status_id = codec.spec("CTRL_STATUS").frame_id
+        self.ctrl_status = _IntSignals(codec, "CTRL_STATUS")
+        self.pairs: list[tuple[int, int | None, dict, dict]] = []  # (answer, echo, recorded, replayed frames)
+        self.version0: dict[str, int] = {}
+        self.same_frames = dict.fromkeys(CONTROLLER_MESSAGES, 0)
+
+    def add(self, rec: dict[int, bytes], rep: list[tuple[int, bytes]]) -> None:
+        i = len(self.pairs)
+        status_id, version0, decode, masks = self.status_id, self.version0, self.codec.db.decode_message, self.masks
         rep_by_id = dict(rep)
         echo = None
         if status_id in rec and status_id in rep_by_id:
-            st_a = ctrl_status(rec[status_id])
-            st_b = ctrl_status(rep_by_id[status_id])
+            st_a = self.ctrl_status(rec[status_id])
+            st_b = self.ctrl_status(rep_by_id[status_id])
             echo = int(st_a["CycleEcho"])
             version0.setdefault("rec", st_a["ParamVersion"])
             version0.setdefault("rep", st_b["ParamVersion"])
             st_a["ParamVersion"] = (st_a["ParamVersion"] - version0["rec"]) % 65536
             st_b["ParamVersion"] = (st_b["ParamVersion"] - version0["rep"]) % 65536
-        pairs.append((i, echo, rec, rep_by_id))
-        for fid, name in ctrl_ids.items():
+        self.pairs.append((i, echo, rec, rep_by_id))
+        for fid, name in self.ctrl_ids.items():
             if fid not in rec or fid not in rep_by_id:
                 continue
             same = (int.from_bytes(rec[fid], "little") ^ int.from_bytes(rep_by_id[fid], "little")) & masks[fid] == 0
             if same and name != "CTRL_STATUS":
-                same_frames[name] += 1  # every signal compared, none differs: counted once per frame
+                self.same_frames[name] += 1  # every signal compared, none differs: counted once per frame
                 continue
             if fid == status_id:
                 a, b = st_a, st_b
@@ -460,7 +649,7 @@ def _compare(codec, recorded, replayed, ctrl_ids):
             else:
                 a = decode(fid, rec[fid], decode_choices=False)
                 b = decode(fid, rep_by_id[fid], decode_choices=False)
-            for d in by_message[name]:
+            for d in self.by_message[name]:
                 delta = abs(float(b[d.signal]) - float(a[d.signal]))
                 d.compared += 1
                 d.max_abs = max(d.max_abs, delta)
@@ -468,20 +657,23 @@ def _compare(codec, recorded, replayed, ctrl_ids):
                 if delta > d.tolerance and d.first_diff_answer is None:
                     d.first_diff_answer = i
                     d.first_diff_cycle = echo
-    for name, count in same_frames.items():
-        for d in by_message[name]:
-            d.compared += count
-    failed = [d for d in diffs.values() if d.failed]
-    series: dict[str, tuple[list, list]] = {}
-    for d in failed:  # the plots: every value of the signals that differ
-        fid = codec.spec(d.message).frame_id
-        rec_v, rep_v = [], []
-        for _, _, rec, rep in pairs:
-            if fid in rec and fid in rep:
-                rec_v.append(float(decode(fid, rec[fid], decode_choices=False)[d.signal]))
-                rep_v.append(float(decode(fid, rep[fid], decode_choices=False)[d.signal]))
-        series[f"{d.message}.{d.signal}"] = (rec_v, rep_v)
-    return list(diffs.values()), series
+
+    def result(self) -> tuple[list[SignalDiff], dict[str, tuple[list, list]]]:
+        for name, count in self.same_frames.items():
+            for d in self.by_message[name]:
+                d.compared += count
+        self.same_frames = dict.fromkeys(CONTROLLER_MESSAGES, 0)
+        decode = self.codec.db.decode_message
+        series: dict[str, tuple[list, list]] = {}
+        for d in (d for d in self.diffs.values() if d.failed):  # the plots: every value of the signals that differ
+            fid = self.codec.spec(d.message).frame_id
+            rec_v, rep_v = [], []
+            for _, _, rec, rep in self.pairs:
+                if fid in rec and fid in rep:
+                    rec_v.append(float(decode(fid, rec[fid], decode_choices=False)[d.signal]))
+                    rep_v.append(float(decode(fid, rep[fid], decode_choices=False)[d.signal]))
+            series[f"{d.message}.{d.signal}"] = (rec_v, rep_v)
+        return list(self.diffs.values()), series
 
 
 def print_controller_report(rep: ControllerReplayReport, out=None) -> None:
@@ -743,7 +935,7 @@ def run(args) -> int:
                 (report_dir / "resimulation.json").write_text(json.dumps(rep.as_dict(), indent=1) + "\n")
             return 0 if rep.identical else 1
         rep = replay_controller(session, file=args.file, strategy=args.strategy, overrides=overrides,
-                                params_file=args.params_file)
+                                params_file=args.params_file, parallel=False if args.serial else None)
         print_controller_report(rep)
         if report_dir is not None:
             (report_dir / "replay_controller.json").write_text(json.dumps(rep.as_dict(), indent=1) + "\n")

@@ -49,6 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="resimulate: which recorded run (default the first)")
     parser.add_argument("--report", metavar="DIR", type=argtypes.output_dir,
                         help="controller/resimulate: write the report (JSON, PNG) here")
+    parser.add_argument("--serial", action="store_true",
+                        help="controller: run the controller in this process (default: in a second process beside "
+                             "the decoding and comparing, on recordings of 3 s and more, when there are two cores)")
     parser.add_argument("--zenoh-config", metavar="JSON5", help="dashboard: Zenoh config (default: loopback plan)")
     add_bus_arguments(parser)
 

@@ -107,3 +107,80 @@ def test_a_file_that_is_not_a_recording_is_refused_cleanly(tmp_path, capsys):
     assert main(["replay", str(bogus), "--to", "controller"]) == 2
     assert "not an MCAP file" in capsys.readouterr().err
     assert main(["replay", str(tmp_path / "missing.mcap"), "--to", "controller"]) == 2
+
+
+def _same_report(a: R.ControllerReplayReport, b: R.ControllerReplayReport) -> None:
+    assert a.as_dict() == b.as_dict()
+    assert a.series == b.series
+
+
+@pytest.mark.parametrize("edit", ["none", "override", "late change"])
+def test_the_controller_in_a_second_process_gives_the_same_report(edit):
+    """The forked controller half (the default on long recordings) and the in-process one are fed the same
+    requests, changes and switches: every per-signal figure and every plotted value agrees, passing or not."""
+    session = R.load_session(GOLDEN)
+    kwargs: dict = {}
+    if edit == "override":
+        kwargs["overrides"] = {"smc.switching_gain_epsilon_1ps": 0.9}
+    elif edit == "late change":
+        session = dataclasses.replace(session, changes=[{**session.changes[0], "cycle": CHANGES[0].cycle + 1}])
+    here = R.replay_controller(session, parallel=False, **kwargs)
+    forked = R.replay_controller(session, parallel=True, **kwargs)
+    _same_report(here, forked)
+    assert here.passed == (edit == "none")
+    assert forked.answers_replayed == CYCLES and forked.changes_applied == 1
+
+
+def test_a_strategy_switch_in_the_recording_is_followed_by_both(monkeypatch):
+    """A recording whose answers switch strategy half-way: both halves switch before the same cycle."""
+    session = R.load_session(GOLDEN)
+    codec = R.load_codec()
+    status_id = codec.spec("CTRL_STATUS").frame_id
+    frames, seen = [], 0
+    for ts, fid, data in session.frames:
+        if fid == status_id:
+            seen += 1
+            if seen > CYCLES // 2:  # from here on the answers say "dyn"
+                values = codec.db.decode_message(fid, data, decode_choices=False)
+                values["Strategy"] = 2
+                data = codec.db.encode_message(fid, values, strict=False)
+        frames.append((ts, fid, bytes(data)))
+    switched = dataclasses.replace(session, frames=frames)
+    here = R.replay_controller(switched, parallel=False)
+    forked = R.replay_controller(switched, parallel=True)
+    _same_report(here, forked)
+    status = next(s for s in here.signals if s.signal == "Strategy")
+    assert status.failed is False  # the replay followed the switch: every answer's strategy agrees
+    torque = [s for s in here.signals if s.signal.startswith("TrqCmd")]
+    assert any(s.failed for s in torque)  # the recorded commands were proposed's: dyn's differ
+    forced = R.replay_controller(switched, strategy="proposed", parallel=True)
+    status = next(s for s in forced.signals if s.signal == "Strategy")
+    assert status.failed and status.first_diff_answer == CYCLES // 2
+
+
+def test_a_failure_in_the_controller_process_is_raised_here():
+    from controller_svc.node import ControllerNode
+
+    session = R.load_session(GOLDEN)
+    compute = ControllerNode.compute
+
+    def boom(self, request):
+        if request.cycle == 50:
+            raise ValueError("the step failed at cycle 50")
+        return compute(self, request)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(ControllerNode, "compute", boom)
+        with pytest.raises(ValueError, match="failed at cycle 50"):
+            R.replay_controller(session, parallel=True)
+
+    def dies(self, request):
+        if request.cycle == 50:
+            import os
+            os._exit(3)
+        return compute(self, request)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(ControllerNode, "compute", dies)
+        with pytest.raises(R.ReplayError, match="exit code 3"):
+            R.replay_controller(session, parallel=True)
