@@ -4,8 +4,10 @@ measured in the same run.
 Prints:
 * per strategy, ``Controller.step`` p50/p99/max in µs on a synthetic 25 m/s sine steer (warm-up dropped);
 * the replay speed of ``hil replay FILE --to controller`` (``load_session`` + ``replay_controller``: decode,
-  step, encode, compare) in × real time, best of 3, wall clock and this thread's CPU time, against the
-  target of 50× (≤ 200 µs a 10 ms cycle, all in). FILE is a recording given on the command line, or else an
+  step, encode, compare) in × real time, best of 5, wall clock and CPU (this process and the worker), for the
+  default path (the controller half in a forked process, beside the decoding, encoding and comparing) and for
+  ``--serial``, alternated run by run, against the target of 50× (≤ 200 µs a 10 ms cycle, all in, wall clock).
+  FILE is a recording given on the command line, or else an
   ISO 3888-2 run (mu 0.3, proposed, ~8.9 s) recorded in process into a temporary directory first;
 * ratios against fixed reference workloads timed in the same run, so runs on different (or busy) machines
   compare: a bare OSQP solve of the same 4-variable allocation problem, and a 2-DOF bicycle Euler step in
@@ -32,6 +34,7 @@ from __future__ import annotations
 import argparse
 import gc
 import math
+import resource
 import tempfile
 import time
 from functools import partial
@@ -113,22 +116,28 @@ def _record_default(directory: str) -> Path:
     return path
 
 
-def _replay_speed(path: Path, repeats: int = 3) -> tuple[int, float, float, float, bool]:
-    """(answers, recording seconds, best wall s, best thread-CPU s, passed) of load + replay through the
-    controller, as `hil replay FILE --to controller` does after its imports."""
+def _replay_speed(path: Path, repeats: int = 5) -> tuple[int, dict[str, dict[str, float]], bool]:
+    """(answers, per path its best wall s and best CPU s, passed) of load + replay through the controller, as
+    `hil replay FILE --to controller` does after its imports: the default path (the controller half in a
+    forked process) and the ``--serial`` one (all in this process), alternated run by run so both see the same
+    machine. CPU is this process's plus the finished worker's (``RUSAGE_CHILDREN``)."""
     from evaluation import replay as R
 
-    best_wall = best_cpu = math.inf
+    best = {"forked": {"wall": math.inf, "cpu": math.inf}, "serial": {"wall": math.inf, "cpu": math.inf}}
     rep = None
     for _ in range(repeats):
-        gc.collect()
-        w0, c0 = time.perf_counter(), time.thread_time()
-        session = R.load_session(path)
-        rep = R.replay_controller(session, file=str(path))
-        best_wall = min(best_wall, time.perf_counter() - w0)
-        best_cpu = min(best_cpu, time.thread_time() - c0)
+        for name, parallel in (("forked", True), ("serial", False)):
+            gc.collect()
+            w0, c0, k0 = time.perf_counter(), time.process_time(), resource.getrusage(resource.RUSAGE_CHILDREN)
+            session = R.load_session(path)
+            rep = R.replay_controller(session, file=str(path), parallel=parallel)
+            wall = time.perf_counter() - w0
+            k1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu = time.process_time() - c0 + (k1.ru_utime - k0.ru_utime) + (k1.ru_stime - k0.ru_stime)
+            best[name]["wall"] = min(best[name]["wall"], wall)
+            best[name]["cpu"] = min(best[name]["cpu"], cpu)
     assert rep is not None
-    return rep.answers_replayed, rep.answers_replayed * CYCLE_S, best_wall, best_cpu, rep.passed
+    return rep.answers_replayed, best, rep.passed
 
 
 # The DAQ list of tests/xcp/test_pyxcp_daq.py: 12 controller signals, one 4-byte signal per ODT plus an empty
@@ -328,17 +337,21 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(args.recording) if args.recording else _record_default(tmp)
-        cycles, rec_s, wall, cpu, passed = _replay_speed(path)
+        cycles, best, passed = _replay_speed(path)
+    rec_s = cycles * CYCLE_S
     print(f"\nreplay --to controller: {path.name}, {cycles} cycles ({rec_s:.2f} s recorded), "
-          f"{'PASS' if passed else 'FAIL'}")
-    for label, secs in (("wall clock", wall), ("thread CPU", cpu)):
-        per_cycle_us = secs / cycles * 1e6
-        speed = rec_s / secs
-        verdict = "met" if speed >= REPLAY_TARGET_X else "NOT met"
-        print(f"  {label:10s}: {speed:6.1f}x real time, {per_cycle_us:6.1f} us/cycle all in "
-              f"({per_cycle_us / ref_bike:6.0f} bicycle steps); target >= {REPLAY_TARGET_X:.0f}x "
-              f"(<= {CYCLE_S / REPLAY_TARGET_X * 1e6:.0f} us/cycle): {verdict}")
-
+          f"{'PASS' if passed else 'FAIL'}; best of 5 each, the two paths alternated")
+    for name, label in (("forked", "default (controller in a 2nd process)"), ("serial", "--serial (one process)")):
+        for what in ("wall", "cpu"):
+            secs = best[name][what]
+            per_cycle_us = secs / cycles * 1e6
+            speed = rec_s / secs
+            target = f"; target >= {REPLAY_TARGET_X:.0f}x (<= {CYCLE_S / REPLAY_TARGET_X * 1e6:.0f} us/cycle): " + (
+                "met" if speed >= REPLAY_TARGET_X else "NOT met") if what == "wall" else ""
+            print(f"  {label:38s} {'wall clock' if what == 'wall' else 'CPU, all':10s}: {speed:6.1f}x real time, "
+                  f"{per_cycle_us:6.1f} us/cycle ({per_cycle_us / ref_bike:4.0f} bicycle steps){target}")
+    print(f"  default / --serial, wall clock: x{best['forked']['wall'] / best['serial']['wall']:.3f}; "
+          f"CPU: x{best['forked']['cpu'] / best['serial']['cpu']:.3f} (the worker's pickling and the fork)")
 
 if __name__ == "__main__":
     main()

@@ -19,7 +19,6 @@ import math
 import operator
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import NamedTuple
 
 from controller_svc.core.controller import Controller
@@ -27,7 +26,7 @@ from controller_svc.core.types import ControllerCommands, ControllerInputs, Cont
 from controller_svc.params.store import CommitResult, ParameterStore
 from hil.core.codec import Codec, RxMonitor, RxStatus
 from hil.core.signals import STEER_ACTUAL, STEER_CMD, TORQUE_ACTUAL, TORQUE_CMD, WHEEL_SPEED
-from hil.core.types import SteerModeRequest
+from hil.core.types import CtrlMode, SteerModeRequest
 
 PLANT_MESSAGES = ("VEH_MOTION_1", "VEH_MOTION_2", "DRIVER_INPUT", "WHEEL_SPEEDS", "STEER_FB", "TORQUE_FB",
                   "PLANT_STATUS")
@@ -36,6 +35,7 @@ COMPUTE_BUDGET_US = 5000.0  # real time: half the cycle; a step taking longer is
 _RAD = math.pi / 180.0
 _DEG = 180.0 / math.pi
 _MODES = SteerModeRequest._value2member_map_
+_HELD = int(FaultFlags.INPUTS_HELD)
 
 
 def inputs_from_messages(values: dict[str, dict[str, float]]) -> ControllerInputs:
@@ -74,8 +74,9 @@ class CycleRequest(NamedTuple):
     inputs: ControllerInputs
 
 
-@dataclass(frozen=True, slots=True)
-class CycleRecord:
+class CycleRecord(NamedTuple):
+    """What one cycle did (a NamedTuple: made every cycle, it costs a fifth of a frozen dataclass)."""
+
     cycle: int
     inputs_valid: bool
     commands: ControllerCommands
@@ -226,13 +227,13 @@ class ControllerNode:
         t0 = self.perf_ns()
         commands, telemetry = self.controller.step(inputs, cycle * CYCLE_NS, valid)
         compute_us = (self.perf_ns() - t0) / 1000.0
-        flags |= telemetry.fault_flags
+        flags = (flags | telemetry.fault_flags) if flags else telemetry.fault_flags  # IntFlag's | costs ~1 us
         if self.compute_budget_us is not None and compute_us > self.compute_budget_us:
             flags |= FaultFlags.DEADLINE_OVERRUN
             self.overruns += 1
         self.cycles += 1
-        self.degraded_cycles += telemetry.mode.name == "DEGRADED"
-        self.held_cycles += bool(telemetry.fault_flags & FaultFlags.INPUTS_HELD)
+        self.degraded_cycles += telemetry.mode is CtrlMode.DEGRADED
+        self.held_cycles += bool(int(telemetry.fault_flags) & _HELD)  # on ints: IntFlag's operators cost more
         self.last = CycleRecord(cycle, valid, commands, telemetry, flags, compute_us, self.param_version, inputs)
         return self.last
 

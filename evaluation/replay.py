@@ -31,7 +31,7 @@ changed reproduces its metrics exactly.
 
 from __future__ import annotations
 
-import contextlib
+import gc
 import json
 import math
 import multiprocessing
@@ -42,6 +42,7 @@ import traceback
 from collections import deque
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import NamedTuple
 
 import msgspec
 import numpy as np
@@ -227,13 +228,15 @@ class ControllerReplayReport:
                 "overrides": self.overrides, "notes": self.notes, "signals": [s.as_dict() for s in self.signals]}
 
 
-@dataclass(frozen=True, slots=True)
-class _Answer:
+class _Answer(NamedTuple):
     index: int        # stream position of its first frame
     ts: int           # bus time of its first frame
     echo: int | None  # CTRL_STATUS.CycleEcho (None if the burst has no readable status)
     timed_out: bool   # INPUT_TIMEOUT set
     strategy: Strategy | None
+
+
+_STRATEGY_OF = Strategy._value2member_map_
 
 
 def _scan_answers(frames, codec) -> tuple[list[_Answer], list[tuple[int, int]]]:
@@ -242,21 +245,28 @@ def _scan_answers(frames, codec) -> tuple[list[_Answer], list[tuple[int, int]]]:
     last_id = codec.spec("CTRL_STATUS").frame_id
     plant_status = _IntSignals(codec, "PLANT_STATUS", ("CycleCounter",))
     ctrl_status = _IntSignals(codec, "CTRL_STATUS", ("CycleEcho", "FaultFlags", "Strategy"))
+    timeout_bit = int(FaultFlags.INPUT_TIMEOUT)
     answers: list[_Answer] = []
     statuses: list[tuple[int, int]] = []
     first: tuple[int, int] | None = None
     for k, (ts, fid, data) in enumerate(frames):
         if fid == status_id:
-            with contextlib.suppress(KeyError, ValueError):
-                statuses.append((k, int(plant_status(data)["CycleCounter"])))
+            try:
+                counter = int(plant_status(data)["CycleCounter"])
+            except (KeyError, ValueError):  # (a with-statement costs more than the scan's other work here)
+                continue
+            statuses.append((k, counter))
         elif fid in answer_ids:
-            first = first or (k, ts)
+            if first is None:
+                first = (k, ts)
             if fid == last_id:
                 try:
                     d = ctrl_status(data)
+                    strategy = _STRATEGY_OF.get(int(d["Strategy"]))
+                    if strategy is None:
+                        raise ValueError(f"{d['Strategy']} is not a Strategy")
                     answers.append(_Answer(first[0], first[1], int(d["CycleEcho"]),
-                                           bool(int(d["FaultFlags"]) & int(FaultFlags.INPUT_TIMEOUT)),
-                                           Strategy(int(d["Strategy"]))))
+                                           bool(int(d["FaultFlags"]) & timeout_bit), strategy))
                 except (KeyError, ValueError):
                     answers.append(_Answer(first[0], first[1], None, False, None))
                 first = None
@@ -276,6 +286,8 @@ def _label_deadlines(answers: list[_Answer], statuses: list[tuple[int, int]]) ->
     flagged INPUT_TIMEOUT. After a stall the two can interleave in several ways (the timer fires once or twice
     before the controller reads cycles that were already waiting), so this keeps every labelling consistent
     with the recording so far, answer by answer, preferring plant cycles, and returns one that explains all."""
+    if not any(a.timed_out for a in answers):
+        return [False] * len(answers)  # only an answer flagged INPUT_TIMEOUT can be a deadline cycle
     # state: (statuses consumed, echo of the last answer) -> (previous state, deadline?) for the back-trace
     frontier: dict[tuple[int, int | None], None] = {(0, None): None}
     trace: list[dict[tuple[int, int | None], tuple[tuple[int, int | None], bool]]] = []
@@ -331,18 +343,24 @@ class _ControllerHere:
 
 _INPUT_FIELDS = tuple(f.name for f in fields(ControllerInputs))
 _input_values = operator.attrgetter(*_INPUT_FIELDS)
+_new, _set = object.__new__, object.__setattr__
 _STAGE, _STRATEGY, _CYCLE = 0, 1, 2
 
 
 def _controller_worker(conn, node: ControllerNode, store: ParameterStore) -> None:
     """The forked process: runs the ops of each batch in order and sends back the batch's answers."""
+    # What the fork inherited stays out of the collector's walks: a full collection would touch (and so copy)
+    # every page of the parent's heap.
+    gc.freeze()
     try:
         while (ops := conn.recv()) is not None:
             answers = []
             try:
                 for op in ops:
                     if op[0] == _CYCLE:
-                        inputs = ControllerInputs(**dict(zip(_INPUT_FIELDS, op[4], strict=True)))
+                        inputs = _new(ControllerInputs)  # the fields as they were, without __init__'s keywords
+                        for name, value in zip(_INPUT_FIELDS, op[4]):  # noqa: B905 (one tuple of each)
+                            _set(inputs, name, value)
                         answers.append(answer_of(node.compute(CycleRequest(op[1], op[2], FaultFlags(op[3]), inputs))))
                     elif op[0] == _STAGE:
                         store.stage(op[1], op[2], source="replay", op=op[3])
@@ -371,8 +389,9 @@ class _ControllerForked:
     the same point as in this process. At most ``WINDOW`` batches are in flight, so neither side can block
     the other on a full pipe."""
 
-    BATCH = 32    # cycles per batch
-    WINDOW = 8    # batches sent and not yet answered
+    FIRST_BATCH = 4  # cycles in the first batch: the worker starts as soon as it can
+    BATCH = 32       # cycles in each later batch
+    WINDOW = 8       # batches sent and not yet answered
 
     def __init__(self, node: ControllerNode, store: ParameterStore) -> None:
         self.node, self.store = node, store
@@ -384,6 +403,7 @@ class _ControllerForked:
         child.close()
         self._ops: list[tuple] = []
         self._cycles = 0
+        self._batch = self.FIRST_BATCH
         self._in_flight = 0
         self._answers: list[tuple] = []
 
@@ -398,8 +418,9 @@ class _ControllerForked:
     def run(self, request: CycleRequest) -> None:
         self._ops.append((_CYCLE, request.cycle, request.valid, int(request.flags), _input_values(request.inputs)))
         self._cycles += 1
-        if self._cycles >= self.BATCH:
+        if self._cycles >= self._batch:
             self._send()
+            self._batch = self.BATCH
 
     def _send(self) -> None:
         while self._in_flight >= self.WINDOW:

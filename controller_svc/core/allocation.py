@@ -78,7 +78,8 @@ def slip_weight(ap: AllocationParams, slip: float) -> float:
         mid = ap.ws_mid_slope * s + ap.ws_mid_offset
         blend = 0.5 * (1.0 - math.tanh((s - ap.ws_break_low) / ap.ws_blend_width))
         w = blend * low + (1.0 - blend) * mid
-    return max(w, ap.ws_min)
+    floor = ap.ws_min
+    return floor if floor > w else w  # max(w, floor): the same comparison, without the call
 
 
 def yaw_lever_arms(vp: VehicleParams, steer_rad: Quad) -> Quad:
@@ -104,7 +105,11 @@ def force_bound(
         # motor_torque_limit inlined (it runs four times a cycle); same expressions, same rounding.
         aw = abs(w)
         t_max = peak_t if aw <= base else peak_p / aw
-        out.append(min(min(t_max, torque_limit_nm) / r, mu * max(f, 0.0)))
+        # min(min(t_max, limit) / r, mu * max(f, 0.0)) with the builtins' comparisons spelled out (min(a, b)
+        # is b if b < a else a; max(a, b) is b if b > a else a), so NaN and signed zeros come out the same.
+        motor = (torque_limit_nm if torque_limit_nm < t_max else t_max) / r
+        grip = mu * (0.0 if f < 0.0 else f)
+        out.append(grip if grip < motor else motor)
     return out
 
 
@@ -116,8 +121,11 @@ def equal_split_torques(vp: VehicleParams, mp: MotorParams, torque_limit_nm: flo
     out = []
     for w in wheel_speed:
         aw = abs(w) if math.isfinite(w) else 0.0  # motor_torque_limit inlined, as in force_bound
-        lim = min(peak_t if aw <= base else peak_p / aw, torque_limit_nm)
-        out.append(min(max(t, -lim), lim))
+        motor = peak_t if aw <= base else peak_p / aw
+        lim = torque_limit_nm if torque_limit_nm < motor else motor  # min(motor, limit), as force_bound spells it
+        neg = -lim
+        low = neg if neg > t else t
+        out.append(lim if lim < low else low)  # min(max(t, -lim), lim)
     return (out[0], out[1], out[2], out[3])
 
 
@@ -171,13 +179,15 @@ class TorqueAllocator:
             h[k, k] += slip_weight(ap, s)
         hi_n = force_bound(vp, mp, torque_limit_nm, wheel_speed, fz, mu)
         lo_n = [-u for u in hi_n]
-        boxes = np.array([v * 1e-3 for v in lo_n] + [v * 1e-3 for v in hi_n])  # one array, two views (kN)
+        box_list = [v * 1e-3 for v in lo_n] + [v * 1e-3 for v in hi_n]
+        boxes = np.array(box_list)  # one array, two views (kN)
         lo, hi = boxes[:4], boxes[4:]
         # One sum is non-finite iff some entry is (or the sum overflows, which is as well refused: no real
-        # allocation has kN values near 1e300). Nothing non-finite reaches the solver.
-        if math.isfinite(float(h.sum()) + float(g.sum()) + float(boxes.sum())):
+        # allocation has kN values near 1e300). Nothing non-finite reaches the solver. The sums are Python's
+        # over the values (a decision only: no value changes), cheaper than three numpy reductions.
+        if math.isfinite(sum(h.ravel().tolist()) + sum(g.tolist()) + sum(box_list)):
             status, iters, x = self._solve_qp(h, g, lo, hi)
-            fallback = status != STATUS_OPTIMAL or x is None or not math.isfinite(float(x.sum()))
+            fallback = status != STATUS_OPTIMAL or x is None or not math.isfinite(sum(x.tolist()))
         else:
             status, iters, x, fallback = STATUS_NONFINITE, 0, None, True
         if fallback:

@@ -57,6 +57,7 @@ _TEL_FIELDS = frozenset(_TEL_DEFAULTS)
 # Every field in declaration order (the four set per cycle first hold None): a copy filled in place keeps
 # that order, so its values() are what ``telemetry_from_values`` takes.
 _TEL_TEMPLATE: dict[str, object] = {name: _TEL_DEFAULTS.get(name) for name in TELEMETRY_FIELDS}
+_TEL_SIZE = len(_TEL_TEMPLATE)
 _REAL = (int, float)
 _NORMAL = CtrlMode.NORMAL
 
@@ -162,9 +163,9 @@ class Controller:
             ctx = self._context(inputs, i_w, dt)
             res = self._strategy.compute(ctx)
             steer, torque = res.steer_rad, res.torque_nm
-            if res.telemetry.keys() <= _TEL_FIELDS:
-                tel.update(res.telemetry)
-            else:
+            tel.update(res.telemetry)
+            if len(tel) != _TEL_SIZE:  # a key that is no field (the four set below are overwritten anyway)
+                tel = _TEL_TEMPLATE.copy()
                 for k, v in res.telemetry.items():
                     if k in _TEL_FIELDS:
                         tel[k] = v
@@ -239,8 +240,19 @@ class Controller:
                   ) -> tuple[Quad, Quad, bool, bool]:
         lim = self.params.limits
         front, rear, t_lim = lim.front_steer_limit_rad, lim.rear_steer_limit_rad, lim.torque_limit_nm
-        steer_lims = (front, front, rear, rear)
         t_neg = -t_lim
+        if type(steer) is tuple and type(torque) is tuple and len(steer) == 4 and len(torque) == 4:
+            # The usual cycle: eight floats within their limits (NaN and infinities fail the comparisons), which
+            # the loop below would return as they are, flagging nothing.
+            s0, s1, s2, s3 = steer
+            t0, t1, t2, t3 = torque
+            if (type(s0) is float and type(s1) is float and type(s2) is float and type(s3) is float
+                    and type(t0) is float and type(t1) is float and type(t2) is float and type(t3) is float
+                    and -front <= s0 <= front and -front <= s1 <= front and -rear <= s2 <= rear
+                    and -rear <= s3 <= rear and t_neg <= t0 <= t_lim and t_neg <= t1 <= t_lim
+                    and t_neg <= t2 <= t_lim and t_neg <= t3 <= t_lim):
+                return steer, torque, False, False
+        steer_lims = (front, front, rear, rear)
         replaced = clipped = False
         s_out, t_out = [], []
         for k in range(4):

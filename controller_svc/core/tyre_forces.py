@@ -53,7 +53,8 @@ def vertical_loads(vp: VehicleParams, a_x: float, a_y: float) -> tuple[float, fl
     fr = k * (0.5 * g * b - 0.5 * a_x * h + (b / lw) * a_y * h)
     rl = k * (0.5 * g * a + 0.5 * a_x * h - (a / lw) * a_y * h)
     rr = k * (0.5 * g * a + 0.5 * a_x * h + (a / lw) * a_y * h)
-    return (max(fl, 0.0), max(fr, 0.0), max(rl, 0.0), max(rr, 0.0))
+    # max(x, 0.0) as the builtin compares (0.0 if 0.0 > x else x: NaN and -0.0 pass through the same)
+    return (0.0 if fl < 0.0 else fl, 0.0 if fr < 0.0 else fr, 0.0 if rl < 0.0 else rl, 0.0 if rr < 0.0 else rr)
 
 
 def lateral_forces(
@@ -74,7 +75,14 @@ def slip_ratios(
     out = []
     for w in wheel_speed_radps:
         vw = w * radius_m
-        den = max(abs(vw), av, v_min)
+        # max(|vw|, av, v_min) and min(max(s, -1), 1) with the builtins' comparisons spelled out
+        den = abs(vw)
+        if av > den:
+            den = av
+        if v_min > den:
+            den = v_min
         s = (vw - v_x) / den
-        out.append(min(max(s, -1.0), 1.0))
+        if s < -1.0:
+            s = -1.0
+        out.append(1.0 if s > 1.0 else s)
     return (out[0], out[1], out[2], out[3])

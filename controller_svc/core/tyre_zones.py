@@ -46,8 +46,9 @@ def _bisect(fn, lo: float, hi: float, iters: int = 80) -> float:
 
 def peak_load_n(tp: TyreModelParams, fz_n: float) -> float:
     """D_y of eq. (47), floored at 0 (F_z converted to kN)."""
-    fz_kn = max(fz_n, 0.0) * 1e-3
-    return max(tp.mf_a0_n_per_kn2 * fz_kn * fz_kn + tp.mf_a1_n_per_kn * fz_kn, 0.0)
+    fz_kn = (0.0 if fz_n < 0.0 else fz_n) * 1e-3  # max(fz_n, 0.0), the builtin's comparison spelled out
+    d = tp.mf_a0_n_per_kn2 * fz_kn * fz_kn + tp.mf_a1_n_per_kn * fz_kn
+    return 0.0 if d < 0.0 else d
 
 
 def lateral_force(tp: TyreModelParams, alpha: float, slip: float, fz_n: float, mu: float) -> float:

@@ -156,6 +156,7 @@ class ParameterStore:
         self._sources: dict[str, tuple[str, str]] = {}  # (source, op) of each pending write: the calibration log
         self._snapshot = p
         self._version = 0
+        self._idle: CommitResult | None = None
 
     # --- introspection -------------------------------------------------------------------------
     @staticmethod
@@ -257,8 +258,11 @@ class ParameterStore:
     def commit(self) -> CommitResult:
         """Apply every staged write together, or none of them. Called at a cycle boundary."""
         with self._lock:
-            if not self._staged:
-                return CommitResult(applied=False, version=self._version, changed=())
+            if not self._staged:  # every cycle but a calibration's: one shared result per version
+                idle = self._idle
+                if idle is None or idle.version != self._version:
+                    idle = self._idle = CommitResult(applied=False, version=self._version, changed=())
+                return idle
             staged, self._staged = self._staged, {}
             sources, self._sources = self._sources, {}
             candidate = dict(self._working)

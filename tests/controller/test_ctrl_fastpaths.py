@@ -7,6 +7,7 @@ stands for, on random data, with exact (bitwise) equality."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from controller_svc.core.allocation import TorqueAllocator
 from controller_svc.core.config import AllocationParams, MotorParams, TyreModelParams, VehicleParams
 from controller_svc.core.controller import Controller
 from controller_svc.core.types import TELEMETRY_FIELDS, ControllerInputs, ControllerTelemetry, telemetry_from_values
+from controller_svc.core.tyre_forces import GRAVITY_MPS2
 from controller_svc.core.tyre_zones import TyreZones, slip_angle_terms
 from controller_svc.core.vehicle_model import ModelTerms, input_matrix, rear_steady_state_ratio, system_matrix
 from hil.core.types import CtrlMode, SteerModeRequest, Strategy
@@ -164,3 +166,117 @@ def test_int_signals_read_what_cantools_decodes():
                                                                         decode_choices=False)
         with pytest.raises(Exception, match="size"):
             read(bytes(spec.length - 1))
+
+
+# The clamps as first written, with the builtins (the hot path spells their comparisons out): the reference.
+def _force_bound_plain(vp, mp, limit, wheel_speed, fz, mu):
+    out = []
+    for w, f in zip(wheel_speed, fz, strict=True):
+        aw = abs(w)
+        t_max = mp.peak_torque_nm if aw <= mp.base_speed_radps else mp.peak_power_w / aw
+        out.append(min(min(t_max, limit) / vp.tyre_radius_m, mu * max(f, 0.0)))
+    return out
+
+
+def _equal_split_plain(vp, mp, limit, a_x_req, wheel_speed):
+    t = vp.mass_kg * a_x_req * vp.tyre_radius_m / 4.0
+    out = []
+    for w in wheel_speed:
+        aw = abs(w) if math.isfinite(w) else 0.0
+        lim = min(mp.peak_torque_nm if aw <= mp.base_speed_radps else mp.peak_power_w / aw, limit)
+        out.append(min(max(t, -lim), lim))
+    return tuple(out)
+
+
+def _slip_ratios_plain(ws, v_x, radius, v_min):
+    out = []
+    for w in ws:
+        vw = w * radius
+        out.append(min(max((vw - v_x) / max(abs(vw), abs(v_x), v_min), -1.0), 1.0))
+    return tuple(out)
+
+
+def _vertical_loads_plain(vp, a_x, a_y):
+    m, a, b, h, lw = vp.mass_kg, vp.cog_to_front_axle_m, vp.cog_to_rear_axle_m, vp.cog_height_m, vp.track_width_m
+    k, g = m / (a + b), GRAVITY_MPS2
+    return tuple(max(v, 0.0) for v in (
+        k * (0.5 * g * b - 0.5 * a_x * h - (b / lw) * a_y * h), k * (0.5 * g * b - 0.5 * a_x * h + (b / lw) * a_y * h),
+        k * (0.5 * g * a + 0.5 * a_x * h - (a / lw) * a_y * h), k * (0.5 * g * a + 0.5 * a_x * h + (a / lw) * a_y * h)))
+
+
+def _peak_load_plain(tp, fz_n):
+    fz_kn = max(fz_n, 0.0) * 1e-3
+    return max(tp.mf_a0_n_per_kn2 * fz_kn * fz_kn + tp.mf_a1_n_per_kn * fz_kn, 0.0)
+
+
+def _slip_weight_plain(ap, slip):
+    s = abs(slip)
+    if s > ap.ws_break_high:
+        w = ap.ws_high_slope * s + ap.ws_high_offset
+    else:
+        blend = 0.5 * (1.0 - math.tanh((s - ap.ws_break_low) / ap.ws_blend_width))
+        w = blend * (ap.ws_low_slope * s + ap.ws_low_offset) + (1.0 - blend) * (ap.ws_mid_slope * s + ap.ws_mid_offset)
+    return max(w, ap.ws_min)
+
+
+_ANY = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, -0.0, 1.0, -1.0]),
+                 st.floats(-1e4, 1e4))
+_QUAD = st.tuples(_ANY, _ANY, _ANY, _ANY)
+
+
+@settings(max_examples=400, deadline=None)
+@given(ws=_QUAD, fz=_QUAD, v=_ANY, a=_ANY, mu=_ANY, limit=st.floats(0.0, 5000.0), v_min=st.floats(0.01, 5.0))
+def test_the_spelled_out_clamps_give_the_builtins_bits(ws, fz, v, a, mu, limit, v_min):
+    """min/max written as the comparisons the builtins make: the same bits, NaN, infinities and -0.0 included."""
+    from controller_svc.core.allocation import equal_split_torques, force_bound, slip_weight
+    from controller_svc.core.tyre_forces import slip_ratios, vertical_loads
+    from controller_svc.core.tyre_zones import peak_load_n
+
+    vp, mp, tp, ap = VehicleParams(), MotorParams(), TyreModelParams(), AllocationParams()
+
+    def same(got, want):
+        assert list(map(_bits, got)) == list(map(_bits, want))
+
+    same(force_bound(vp, mp, limit, ws, fz, mu), _force_bound_plain(vp, mp, limit, ws, fz, mu))
+    same(equal_split_torques(vp, mp, limit, a, ws), _equal_split_plain(vp, mp, limit, a, ws))
+    same(slip_ratios(ws, v, vp.tyre_radius_m, v_min), _slip_ratios_plain(ws, v, vp.tyre_radius_m, v_min))
+    same(vertical_loads(vp, a, v), _vertical_loads_plain(vp, a, v))
+    same([peak_load_n(tp, f) for f in fz], [_peak_load_plain(tp, f) for f in fz])
+    same([slip_weight(ap, s) for s in ws], [_slip_weight_plain(ap, s) for s in ws])
+
+
+@settings(max_examples=300, deadline=None)
+@given(steer=_QUAD, torque=_QUAD)
+def test_the_sanitiser_fast_path_returns_what_the_loop_does(steer, torque):
+    """In-limit floats take the fast path: it returns exactly what the per-wheel loop returns, flags included."""
+    c = Controller()
+    safe_s, safe_t = (0.01, 0.01, 0.0, 0.0), (1.0, 1.0, 1.0, 1.0)
+    got = c._sanitise(steer, torque, safe_s, safe_t)
+    # the loop alone: a list is not a tuple, so it skips the fast path
+    want = c._sanitise(list(steer), list(torque), safe_s, safe_t)
+    assert list(map(_bits, got[0])) == list(map(_bits, want[0]))
+    assert list(map(_bits, got[1])) == list(map(_bits, want[1]))
+    assert got[2:] == want[2:]
+
+
+def test_telemetry_keys_that_are_no_field_are_dropped_and_the_rest_kept():
+    """A strategy's telemetry with a key that is no telemetry field (and one the controller sets itself) gives
+    the same record as without them."""
+    from controller_svc.core import strategies
+
+    inputs = ControllerInputs(v_x_mps=20.0, a_x_mps2=0.0, a_y_mps2=2.0, yaw_rate_radps=0.1, beta_rad=0.0,
+                              delta_sw_rad=0.3, delta_sw_rate_radps=0.0, a_x_req_mps2=0.5,
+                              steer_mode_req=SteerModeRequest.AUTO, wheel_speed_radps=(60.0,) * 4, mu_est=0.85,
+                              steer_actual_rad=(0.02, 0.02, 0.0, 0.0), torque_actual_nm=(10.0,) * 4)
+    plain, noisy = Controller(), Controller()
+    compute = noisy._strategy.compute
+
+    def with_extra(ctx):
+        res = compute(ctx)
+        return dataclasses.replace(res, telemetry={**res.telemetry, "not_a_field": 1.0, "mode": "bogus"})
+
+    noisy._strategy.compute = with_extra
+    assert isinstance(noisy._strategy, strategies.ProposedStrategy)
+    for k in range(3):
+        a, b = plain.step(inputs, k * 10_000_000), noisy.step(inputs, k * 10_000_000)
+        assert a == b and b[1].mode is CtrlMode.NORMAL
