@@ -35,12 +35,11 @@ import gc
 import json
 import math
 import multiprocessing
-import operator
 import os
 import sys
 import traceback
 from collections import deque
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
@@ -48,7 +47,7 @@ import msgspec
 import numpy as np
 
 from controller_svc.core.controller import Controller
-from controller_svc.core.types import ControllerInputs, FaultFlags
+from controller_svc.core.types import FaultFlags
 from controller_svc.node import PLANT_MESSAGES, ControllerNode, CycleRequest, answer_of
 from controller_svc.params.store import ParameterError, ParameterStore
 from hil.contract import load_codec
@@ -341,9 +340,6 @@ class _ControllerHere:
         pass
 
 
-_INPUT_FIELDS = tuple(f.name for f in fields(ControllerInputs))
-_input_values = operator.attrgetter(*_INPUT_FIELDS)
-_new, _set = object.__new__, object.__setattr__
 _STAGE, _STRATEGY, _CYCLE = 0, 1, 2
 
 
@@ -358,10 +354,7 @@ def _controller_worker(conn, node: ControllerNode, store: ParameterStore) -> Non
             try:
                 for op in ops:
                     if op[0] == _CYCLE:
-                        inputs = _new(ControllerInputs)  # the fields as they were, without __init__'s keywords
-                        for name, value in zip(_INPUT_FIELDS, op[4]):  # noqa: B905 (one tuple of each)
-                            _set(inputs, name, value)
-                        answers.append(answer_of(node.compute(CycleRequest(op[1], op[2], FaultFlags(op[3]), inputs))))
+                        answers.append(answer_of(node.compute(CycleRequest(op[1], op[2], FaultFlags(op[3]), op[4]))))
                     elif op[0] == _STAGE:
                         store.stage(op[1], op[2], source="replay", op=op[3])
                     else:
@@ -416,7 +409,7 @@ class _ControllerForked:
         self._ops.append((_STRATEGY, name))
 
     def run(self, request: CycleRequest) -> None:
-        self._ops.append((_CYCLE, request.cycle, request.valid, int(request.flags), _input_values(request.inputs)))
+        self._ops.append((_CYCLE, request.cycle, request.valid, int(request.flags), request.inputs))
         self._cycles += 1
         if self._cycles >= self._batch:
             self._send()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import IntFlag
+from typing import NamedTuple
 
 from hil.core.types import CtrlMode, SteerModeRequest, Strategy
 
@@ -30,9 +31,9 @@ class FaultFlags(IntFlag):
     SOLVER_FALLBACK = 1 << 2  # alias of bit 2 (the DBC's name stays "allocation fallback")
 
 
-@dataclass(frozen=True, kw_only=True, slots=True)
-class ControllerInputs:
-    """One cycle of decoded plant signals and driver requests."""
+class ControllerInputs(NamedTuple):
+    """One cycle of decoded plant signals and driver requests (a NamedTuple: one is made every cycle, and the
+    regression replay sends each to its controller process, where a tuple costs a fraction of a dataclass)."""
 
     v_x_mps: float
     a_x_mps2: float
