@@ -459,9 +459,14 @@ def bench_speed(path: Path, out_dir: Path, live: Path | None) -> None:
              for fmt in ("candump", "csv")]
     steps.append(("replay --to controller", _replay_args(path), "evaluation.replay"))
     for name, build, module in steps:
-        t, note = _timed_cli(build, module)
-        if t is not None:
-            rows.append((name, t))
+        times, note = [], ""
+        for _ in range(3):  # best of 3, as the rows above
+            t, note = _timed_cli(build, module)
+            if t is None:
+                break
+            times.append(t)
+        if times and t is not None:
+            rows.append((name, min(times)))
         else:
             notes.append(f"{name}: {note}")
     for name, t in rows:

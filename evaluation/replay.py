@@ -272,6 +272,22 @@ def _scan_answers(frames, codec) -> tuple[list[_Answer], list[tuple[int, int]]]:
     return answers, statuses
 
 
+def _first_strategy(frames, codec) -> str:
+    """``_strategy_of(_scan_answers(frames, codec)[0])``, reading up to the first CTRL_STATUS only."""
+    last_id = codec.spec("CTRL_STATUS").frame_id
+    ctrl_status = _IntSignals(codec, "CTRL_STATUS", ("CycleEcho", "FaultFlags", "Strategy"))
+    for _, fid, data in frames:
+        if fid == last_id:
+            try:
+                d = ctrl_status(data)
+                int(d["CycleEcho"]), int(d["FaultFlags"])  # as _scan_answers reads an answer: these must be ints too
+                strategy = _STRATEGY_OF.get(int(d["Strategy"]))
+            except (KeyError, ValueError):
+                strategy = None
+            return strategy.name.lower() if strategy is not None else "proposed"
+    return "proposed"
+
+
 def _strategy_of(answers: list[_Answer]) -> str:
     """The strategy of the first recorded answer ("proposed" if there is none or it is unreadable)."""
     return answers[0].strategy.name.lower() if answers and answers[0].strategy is not None else "proposed"
@@ -456,6 +472,7 @@ class _ControllerForked:
 
 
 PARALLEL_MIN_CYCLES = 300  # below this, starting the worker costs more than it saves
+FRAMES_PER_CYCLE = len(PLANT_MESSAGES) + len(CONTROLLER_MESSAGES)
 
 
 def replay_controller(session: Session, *, file: str = "", strategy: str | None = None,
@@ -465,8 +482,7 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
     available and the recording has at least ``PARALLEL_MIN_CYCLES`` plant cycles). The report is the same
     either way."""
     codec = load_codec()
-    answers, statuses = _scan_answers(session.frames, codec)
-    recorded_strategy = _strategy_of(answers)
+    recorded_strategy = _first_strategy(session.frames, codec)
     store = ParameterStore()
     if session.initial_working is not None:
         known = {s.name for s in store.specs()}
@@ -484,9 +500,11 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
                           perf_ns=lambda: 0)
     if parallel is None:
         parallel = ((os.cpu_count() or 1) >= 2 and "fork" in multiprocessing.get_all_start_methods()
-                    and len(statuses) >= PARALLEL_MIN_CYCLES)
+                    and len(session.frames) >= PARALLEL_MIN_CYCLES * FRAMES_PER_CYCLE)
+    # The worker starts (fork) while this process scans the recorded answers.
     ctrl = _ControllerForked(node, store) if parallel else _ControllerHere(node, store)
     try:
+        answers, statuses = _scan_answers(session.frames, codec)
         return _replay_through(session, file, strategy, overrides, codec, node, ctrl, answers, statuses,
                                recorded_strategy)
     finally:

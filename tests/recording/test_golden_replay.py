@@ -184,3 +184,19 @@ def test_a_failure_in_the_controller_process_is_raised_here():
         mp.setattr(ControllerNode, "compute", dies)
         with pytest.raises(R.ReplayError, match="exit code 3"):
             R.replay_controller(session, parallel=True)
+
+
+def test_the_first_answers_strategy_is_what_the_scan_says():
+    session = R.load_session(GOLDEN)
+    codec = R.load_codec()
+    assert R._first_strategy(session.frames, codec) == R._strategy_of(R._scan_answers(session.frames, codec)[0]) \
+        == "proposed"
+    status_id = codec.spec("CTRL_STATUS").frame_id
+    for value, want in ((2, "dyn"), (3, "mpc"), (0, "passive")):
+        frames = list(session.frames)
+        k = next(i for i, f in enumerate(frames) if f[1] == status_id)
+        values = codec.db.decode_message(status_id, frames[k][2], decode_choices=False)
+        frames[k] = (frames[k][0], status_id, bytes(codec.db.encode_message(status_id, {**values, "Strategy": value},
+                                                                            strict=False)))
+        assert R._first_strategy(frames, codec) == R._strategy_of(R._scan_answers(frames, codec)[0]) == want
+    assert R._first_strategy([], codec) == R._strategy_of([]) == "proposed"
