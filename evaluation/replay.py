@@ -17,6 +17,11 @@ with these tolerances:
 * ComputeTime, the DEADLINE_OVERRUN fault bit (a step over its wall-clock budget) and the E2E counter and CRC
   are not compared (timing, and the transmitter's own state).
 
+On a recording of 3 s and more, with two cores, the controller's half of the node (`ControllerNode.compute`:
+the calibration commits, the strategy switches and the steps, about half of the work) runs in a forked
+process, fed in batches, while this process decodes the recorded frames, encodes the answers and compares them
+(`--serial` keeps it all here). Both halves see exactly what one process would, so the report is the same bits.
+
 The replay is exact when the recording holds the controller's start (`hil up --record`, or `hil record`
 started before the controller); a recording that starts mid-session begins with a controller whose state
 was not recorded, which the report shows as differences over the first cycles.
@@ -37,6 +42,7 @@ import math
 import multiprocessing
 import os
 import sys
+import threading
 import traceback
 from collections import deque
 from dataclasses import asdict, dataclass, field
@@ -434,14 +440,23 @@ class _ControllerForked:
     def _send(self) -> None:
         while self._in_flight >= self.WINDOW:
             self._receive()
-        self._conn.send(self._ops)
+        try:
+            self._conn.send(self._ops)
+        except OSError:
+            self._stopped()
         self._in_flight += 1
         self._ops, self._cycles = [], 0
+
+    def _stopped(self) -> None:
+        """The worker is gone: what it sent last says why (the error it raised; else it died)."""
+        while True:
+            self._receive()  # raises the worker's error, or ReplayError at the end of its messages
 
     def _receive(self) -> None:
         try:
             kind, value = self._conn.recv()
         except (EOFError, OSError):
+            self._proc.join(5.0)  # its exit code, once it is reaped
             raise ReplayError(f"the replay's controller process ended (exit code {self._proc.exitcode})") from None
         self._in_flight -= 1
         if kind == "error":
@@ -459,7 +474,10 @@ class _ControllerForked:
             self._send()
         while self._in_flight:
             self._receive()
-        self._conn.send(None)
+        try:
+            self._conn.send(None)
+        except OSError:
+            self._stopped()
         self._proc.join(5.0)
         out, self._answers = self._answers, []
         return out
@@ -499,7 +517,9 @@ def replay_controller(session: Session, *, file: str = "", strategy: str | None 
     node = ControllerNode(Controller(store.snapshot(), strategy or recorded_strategy), codec, store,
                           perf_ns=lambda: 0)
     if parallel is None:
+        # Forked only from a process with no other thread: a fork copies the locks other threads may hold.
         parallel = ((os.cpu_count() or 1) >= 2 and "fork" in multiprocessing.get_all_start_methods()
+                    and threading.active_count() == 1
                     and len(session.frames) >= PARALLEL_MIN_CYCLES * FRAMES_PER_CYCLE)
     # The worker starts (fork) while this process scans the recorded answers.
     ctrl = _ControllerForked(node, store) if parallel else _ControllerHere(node, store)

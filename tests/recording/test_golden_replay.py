@@ -200,3 +200,29 @@ def test_the_first_answers_strategy_is_what_the_scan_says():
                                                                             strict=False)))
         assert R._first_strategy(frames, codec) == R._strategy_of(R._scan_answers(frames, codec)[0]) == want
     assert R._first_strategy([], codec) == R._strategy_of([]) == "proposed"
+
+
+def test_the_default_forks_for_long_recordings_in_a_process_without_threads(tmp_path, monkeypatch):
+    from evaluation.runner import RunConfig
+    from evaluation.session_sim import record_in_process
+
+    path, _ = record_in_process(RunConfig(manoeuvre="hdlc", speed_kmh=40), tmp_path,
+                                max_cycles=R.PARALLEL_MIN_CYCLES + 20)
+    long, short = R.load_session(path), R.load_session(GOLDEN)
+    forks = []
+    fork = R._ControllerForked.__init__
+
+    def counted(self, *args):
+        forks.append(1)
+        fork(self, *args)
+
+    monkeypatch.setattr(R._ControllerForked, "__init__", counted)
+    monkeypatch.setattr(R.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(R.threading, "active_count", lambda: 1)
+    assert R.replay_controller(long).passed and len(forks) == 1
+    assert R.replay_controller(short).passed and len(forks) == 1  # 200 cycles: not worth a fork
+    monkeypatch.setattr(R.threading, "active_count", lambda: 3)
+    assert R.replay_controller(long).passed and len(forks) == 1  # other threads: no fork
+    monkeypatch.setattr(R.threading, "active_count", lambda: 1)
+    monkeypatch.setattr(R.os, "cpu_count", lambda: 1)
+    assert R.replay_controller(long).passed and len(forks) == 1  # one core: no fork
