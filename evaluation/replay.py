@@ -36,11 +36,13 @@ changed reproduces its metrics exactly.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import json
 import math
 import multiprocessing
 import os
+import signal
 import sys
 import threading
 import traceback
@@ -365,13 +367,32 @@ class _ControllerHere:
 _STAGE, _STRATEGY, _CYCLE = 0, 1, 2
 
 
-def _controller_worker(conn, node: ControllerNode, store: ParameterStore) -> None:
+def _next_batch(conn) -> list | None:
+    try:
+        return conn.recv()
+    except (EOFError, OSError):  # the parent is gone: nothing more will come
+        return None
+
+
+def _send_error(conn, exc: Exception) -> None:
+    try:
+        conn.send(("error", exc))
+    except OSError:  # the parent is gone
+        pass
+    except Exception:  # an exception that does not pickle (nothing was written)
+        with contextlib.suppress(OSError):
+            conn.send(("error", RuntimeError(traceback.format_exc())))
+
+
+def _controller_worker(conn, parent_end, node: ControllerNode, store: ParameterStore) -> None:
     """The forked process: runs the ops of each batch in order and sends back the batch's answers."""
+    parent_end.close()  # the fork's copy of the parent's end: with it open, the parent's death is no EOF here
     # What the fork inherited stays out of the collector's walks: a full collection would touch (and so copy)
     # every page of the parent's heap.
     gc.freeze()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it ends this process
     try:
-        while (ops := conn.recv()) is not None:
+        while (ops := _next_batch(conn)) is not None:
             answers = []
             try:
                 for op in ops:
@@ -382,12 +403,12 @@ def _controller_worker(conn, node: ControllerNode, store: ParameterStore) -> Non
                     else:
                         node.request_strategy(op[1])
             except Exception as exc:  # handed to the parent, which raises it
-                try:
-                    conn.send(("error", exc))
-                except Exception:  # an exception that does not pickle
-                    conn.send(("error", RuntimeError(traceback.format_exc())))
+                _send_error(conn, exc)
                 return
-            conn.send(("ok", answers))
+            try:
+                conn.send(("ok", answers))
+            except OSError:  # the parent is gone
+                return
     finally:
         conn.close()
 
@@ -412,8 +433,8 @@ class _ControllerForked:
         self.node, self.store = node, store
         ctx = multiprocessing.get_context("fork")
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_controller_worker, args=(child, node, store), name="replay-controller",
-                                 daemon=True)
+        self._proc = ctx.Process(target=_controller_worker, args=(child, self._conn, node, store),
+                                 name="replay-controller", daemon=True)
         self._proc.start()
         child.close()
         self._ops: list[tuple] = []

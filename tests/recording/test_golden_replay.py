@@ -226,3 +226,55 @@ def test_the_default_forks_for_long_recordings_in_a_process_without_threads(tmp_
     monkeypatch.setattr(R.threading, "active_count", lambda: 1)
     monkeypatch.setattr(R.os, "cpu_count", lambda: 1)
     assert R.replay_controller(long).passed and len(forks) == 1  # one core: no fork
+
+
+def test_a_killed_replay_leaves_no_controller_process_behind(tmp_path):
+    """SIGKILL the replaying process while its worker computes: the worker sees the pipe close and exits
+    (quietly: it is the parent's to report)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "slow_replay.py"
+    script.write_text(f"""
+import os, sys, time
+from controller_svc.node import ControllerNode
+from evaluation import replay as R
+compute = ControllerNode.compute
+def slow(self, request):
+    time.sleep(0.01)
+    return compute(self, request)
+ControllerNode.compute = slow
+session = R.load_session({str(GOLDEN)!r})
+ctrl_init = R._ControllerForked.__init__
+def announce(self, *a):
+    ctrl_init(self, *a)
+    print(self._proc.pid, flush=True)
+R._ControllerForked.__init__ = announce
+R.replay_controller(session, parallel=True)
+""")
+    proc = subprocess.Popen([sys.executable, str(script)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        worker = int(proc.stdout.readline())  # the handshake: the worker is running
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                with open(f"/proc/{worker}/stat") as fh:
+                    if fh.read().split(")")[-1].split()[0] == "Z":
+                        break  # exited, waiting for init to reap it
+            except FileNotFoundError:
+                break
+            time.sleep(0.05)
+        else:
+            os.kill(worker, signal.SIGKILL)
+            raise AssertionError("the replay's controller process outlived its parent")
+        assert "Traceback" not in proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
