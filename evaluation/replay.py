@@ -244,6 +244,19 @@ class _Answer(NamedTuple):
 
 
 _STRATEGY_OF = Strategy._value2member_map_
+_TIMEOUT_BIT = int(FaultFlags.INPUT_TIMEOUT)
+
+
+def _read_status(ctrl_status: _IntSignals, data: bytes) -> tuple[int, bool, Strategy] | None:
+    """A recorded CTRL_STATUS as the scan reads it: (echo, INPUT_TIMEOUT set, strategy), None if unreadable."""
+    try:
+        d = ctrl_status(data)
+        strategy = _STRATEGY_OF.get(int(d["Strategy"]))
+        if strategy is None:
+            return None
+        return int(d["CycleEcho"]), bool(int(d["FaultFlags"]) & _TIMEOUT_BIT), strategy
+    except (KeyError, ValueError):
+        return None
 
 
 def _scan_answers(frames, codec) -> tuple[list[_Answer], list[tuple[int, int]]]:
@@ -252,7 +265,6 @@ def _scan_answers(frames, codec) -> tuple[list[_Answer], list[tuple[int, int]]]:
     last_id = codec.spec("CTRL_STATUS").frame_id
     plant_status = _IntSignals(codec, "PLANT_STATUS", ("CycleCounter",))
     ctrl_status = _IntSignals(codec, "CTRL_STATUS", ("CycleEcho", "FaultFlags", "Strategy"))
-    timeout_bit = int(FaultFlags.INPUT_TIMEOUT)
     answers: list[_Answer] = []
     statuses: list[tuple[int, int]] = []
     first: tuple[int, int] | None = None
@@ -267,15 +279,9 @@ def _scan_answers(frames, codec) -> tuple[list[_Answer], list[tuple[int, int]]]:
             if first is None:
                 first = (k, ts)
             if fid == last_id:
-                try:
-                    d = ctrl_status(data)
-                    strategy = _STRATEGY_OF.get(int(d["Strategy"]))
-                    if strategy is None:
-                        raise ValueError(f"{d['Strategy']} is not a Strategy")
-                    answers.append(_Answer(first[0], first[1], int(d["CycleEcho"]),
-                                           bool(int(d["FaultFlags"]) & timeout_bit), strategy))
-                except (KeyError, ValueError):
-                    answers.append(_Answer(first[0], first[1], None, False, None))
+                status = _read_status(ctrl_status, data)
+                answers.append(_Answer(first[0], first[1], *status) if status is not None
+                               else _Answer(first[0], first[1], None, False, None))
                 first = None
     return answers, statuses
 
@@ -286,13 +292,8 @@ def _first_strategy(frames, codec) -> str:
     ctrl_status = _IntSignals(codec, "CTRL_STATUS", ("CycleEcho", "FaultFlags", "Strategy"))
     for _, fid, data in frames:
         if fid == last_id:
-            try:
-                d = ctrl_status(data)
-                int(d["CycleEcho"]), int(d["FaultFlags"])  # as _scan_answers reads an answer: these must be ints too
-                strategy = _STRATEGY_OF.get(int(d["Strategy"]))
-            except (KeyError, ValueError):
-                strategy = None
-            return strategy.name.lower() if strategy is not None else "proposed"
+            status = _read_status(ctrl_status, data)
+            return status[2].name.lower() if status is not None else "proposed"
     return "proposed"
 
 
@@ -598,10 +599,8 @@ def _replay_through(session, file, strategy, overrides, codec, node, ctrl, answe
 
     comparison = _Comparison(codec, ctrl_ids)
 
-    def compare_ready() -> None:
-        # Pairs are compared as both sides have them; the last replayed answer waits until the end (it may be
-        # one the recording does not hold in full).
-        for k in range(len(comparison.pairs), min(len(recorded), len(replayed) - 1)):
+    def compare_up_to(n: int) -> None:
+        for k in range(len(comparison.pairs), n):
             comparison.add(recorded[k], replayed[k])
 
     def run(request) -> None:
@@ -611,7 +610,9 @@ def _replay_through(session, file, strategy, overrides, codec, node, ctrl, answe
         answers_now = ctrl.ready()
         if answers_now:
             replayed.extend(node.answer_frames(*answer) for answer in answers_now)
-            compare_ready()
+            # Pairs are compared as both sides have them; the last replayed answer waits until the end (it may
+            # be one the recording does not hold in full).
+            compare_up_to(min(len(recorded), len(replayed) - 1))
 
     last_trigger_after_last_answer = False
 
@@ -648,8 +649,7 @@ def _replay_through(session, file, strategy, overrides, codec, node, ctrl, answe
         replayed.pop()  # the recording stopped before the controller's last answer was complete
         notes.append("the recording ends before the controller's last answer was complete: that cycle is not "
                      "compared")
-    for k in range(len(comparison.pairs), min(len(recorded), len(replayed))):
-        comparison.add(recorded[k], replayed[k])
+    compare_up_to(min(len(recorded), len(replayed)))
     report = comparison.result()
     if changes:
         notes.append(f"{len(changes)} recorded change(s) after the last replayed cycle were not applied")

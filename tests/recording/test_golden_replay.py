@@ -131,20 +131,26 @@ def test_the_controller_in_a_second_process_gives_the_same_report(edit):
     assert forked.answers_replayed == CYCLES and forked.changes_applied == 1
 
 
-def test_a_strategy_switch_in_the_recording_is_followed_by_both(monkeypatch):
+def _with_strategy(codec, frame: tuple[int, int, bytes], value: int) -> tuple[int, int, bytes]:
+    """A recorded CTRL_STATUS frame saying another strategy (its CRC is left stale: the replay reads the
+    recorded answers' signals, not their E2E)."""
+    ts, fid, data = frame
+    values = codec.db.decode_message(fid, data, decode_choices=False)
+    return ts, fid, bytes(codec.db.encode_message(fid, {**values, "Strategy": value}, strict=False))
+
+
+def test_a_strategy_switch_in_the_recording_is_followed_by_both():
     """A recording whose answers switch strategy half-way: both halves switch before the same cycle."""
     session = R.load_session(GOLDEN)
     codec = R.load_codec()
     status_id = codec.spec("CTRL_STATUS").frame_id
     frames, seen = [], 0
-    for ts, fid, data in session.frames:
-        if fid == status_id:
+    for frame in session.frames:
+        if frame[1] == status_id:
             seen += 1
             if seen > CYCLES // 2:  # from here on the answers say "dyn"
-                values = codec.db.decode_message(fid, data, decode_choices=False)
-                values["Strategy"] = 2
-                data = codec.db.encode_message(fid, values, strict=False)
-        frames.append((ts, fid, bytes(data)))
+                frame = _with_strategy(codec, frame, 2)
+        frames.append(frame)
     switched = dataclasses.replace(session, frames=frames)
     here = R.replay_controller(switched, parallel=False)
     forked = R.replay_controller(switched, parallel=True)
@@ -195,9 +201,7 @@ def test_the_first_answers_strategy_is_what_the_scan_says():
     for value, want in ((2, "dyn"), (3, "mpc"), (0, "passive")):
         frames = list(session.frames)
         k = next(i for i, f in enumerate(frames) if f[1] == status_id)
-        values = codec.db.decode_message(status_id, frames[k][2], decode_choices=False)
-        frames[k] = (frames[k][0], status_id, bytes(codec.db.encode_message(status_id, {**values, "Strategy": value},
-                                                                            strict=False)))
+        frames[k] = _with_strategy(codec, frames[k], value)
         assert R._first_strategy(frames, codec) == R._strategy_of(R._scan_answers(frames, codec)[0]) == want
     assert R._first_strategy([], codec) == R._strategy_of([]) == "proposed"
 
