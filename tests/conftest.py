@@ -2,6 +2,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -13,6 +14,14 @@ from hil.supervise import free_port
 from tests.qemu_guest import guest_dir, qemu_session_guest, vcan_guest  # noqa: F401  (the session's QEMU guest)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# Under pytest-xdist (`-n 2`) each worker gets its own runtime directory, so the local buses and private files
+# of tests running at the same time on two workers never share a socket name.
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER")
+if _WORKER:
+    _runtime = os.path.join(tempfile.gettempdir(), f"hil-{os.getuid()}-{_WORKER}")
+    os.makedirs(_runtime, mode=0o700, exist_ok=True)
+    os.environ["XDG_RUNTIME_DIR"] = _runtime
 
 # The suite under load: `--cpu-hogs N` (or HIL_TEST_CPU_HOGS=N) runs N CPU-bound processes beside
 # the whole session, so `./dev test --cpu-hogs 2` is the busy-machine run. HIL_TEST_TIMEOUT_SCALE stretches
@@ -59,8 +68,19 @@ def pytest_configure(config):
     TIMEOUT_SCALE = _timeout_scale(hogs)
     # Subprocess-started test helpers read the same scale.
     os.environ["HIL_TEST_TIMEOUT_SCALE"] = repr(TIMEOUT_SCALE)
-    config._hil_hogs = [subprocess.Popen([sys.executable, "-c", _HOG], stdin=subprocess.DEVNULL)
-                        for _ in range(hogs)]
+    # The hogs run once, beside the whole session: in the xdist controller, not in each worker.
+    config._hil_hogs = [] if _WORKER else [subprocess.Popen([sys.executable, "-c", _HOG], stdin=subprocess.DEVNULL)
+                                           for _ in range(hogs)]
+
+
+def pytest_collection_modifyitems(config, items):
+    # `--dist loadgroup`: a file's tests stay on one worker (module fixtures: one browser, one stack) and every
+    # QEMU test runs on the worker that booted the session's guest.
+    for item in items:
+        # The browser files run one after another too: two Chromiums at once on two cores starve both pages.
+        group = ("qemu" if item.get_closest_marker("qemu") else
+                 "browser" if item.get_closest_marker("browser") else item.nodeid.split("::")[0])
+        item.add_marker(pytest.mark.xdist_group(group))
 
 
 def pytest_report_header(config):

@@ -75,6 +75,10 @@ SEED = int(os.environ["HIL_BUS_FUZZ_SEED"]) if os.environ.get("HIL_BUS_FUZZ_SEED
 RECOVERY_CYCLES = 20     # CTRL_STATUS / PLANT_STATUS frames after the marker by which the loop is NORMAL again
 STEADY_CYCLES = 100      # ... and stays NORMAL / RUNNING for this many more
 STARTUP_S = 60.0         # guards against a hang only (handshakes decide)
+# What is checked here is the answer to malformed frames, not punctuality: a VM stall of up to ~100 ms on a busy
+# machine made a late frame degrade the loop in its steady window. The deadlines get that much slack (the timing
+# suites measure lateness); a rejected frame still degrades the controller at once.
+TIMING_SLACK = {"controller": ["--deadline-ms", "120"], "plant": ["--command-timeout", "12"]}
 # The plant's manoeuvre must outlast start-up, fuzz and recovery: a slalom at 5 km/h runs ~220 s.
 PLANT_ARGV = ["--manoeuvre", "slalom", "--speed", "5", "--no-noise"]
 LEFT = re.compile(r"(client\d+) left after (\d+) frames in, (\d+) dropped for it")
@@ -244,13 +248,14 @@ def test_random_frames_on_every_id_and_dlc_leave_the_pair_running_and_every_reje
             assert time.monotonic() < deadline, "the broker did not come up"
             time.sleep(0.02)
         controller = spawn("controller", [sys.executable, "-m", "controller_svc", "--bus", "local", "--channel",
-                                          channel, "--no-autostart-hub", "--out", str(ctrl_out)],
+                                          channel, "--no-autostart-hub", "--out", str(ctrl_out),
+                                          *TIMING_SLACK["controller"]],
                            stdout=subprocess.PIPE)
         ctrl_lines = LineReader(controller)
         ctrl_lines.wait_for(lambda line: line == "READY", STARTUP_S)
         listener = StatusListener(channel, MARKER_ID, MARKER)
         plant = spawn("plant", [sys.executable, "-m", "plant_svc", *PLANT_ARGV, "--bus", "local", "--channel",
-                                channel, "--out", str(plant_out)], stdout=subprocess.PIPE)
+                                channel, "--out", str(plant_out), *TIMING_SLACK["plant"]], stdout=subprocess.PIPE)
         LineReader(plant)   # its summary line, read so the pipe never fills
         listener.wait_for(_tail_normal(20), "the loop in NORMAL before the fuzz", STARTUP_S)
 
