@@ -225,6 +225,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="plant waits for each answer instead of pacing at 10 ms (for slow guests)")
     parser.add_argument("--idle-timeout", type=argtypes.seconds, default=10.0, metavar="S",
                         help="controller gives up after this many seconds without a frame (default 10)")
+    parser.add_argument("--reply-timeout", type=argtypes.seconds, default=2.0, metavar="S",
+                        help="plant: give up when an answer (lockstep) or the last answers take longer (default 2)")
     parser.add_argument("--json", metavar="PATH", type=argtypes.output_path, help="also write the summary to PATH")
     add_bus_arguments(parser)
 
@@ -241,7 +243,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     with handle:
         if args.role == "plant":
-            report = run_plant(handle.bus, codec, cycles=args.cycles, lockstep=args.lockstep)
+            report = run_plant(handle.bus, codec, cycles=args.cycles, lockstep=args.lockstep,
+                               reply_timeout_s=args.reply_timeout)
         else:
             report = run_controller(handle.bus, codec, cycles=args.cycles, idle_timeout_s=args.idle_timeout,
                                     ready=lambda: print("READY", flush=True))

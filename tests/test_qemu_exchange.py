@@ -36,6 +36,7 @@ until grep -q READY $out/ctrl.out 2>/dev/null; do
   i=$((i+1)); [ $i -lt 1200 ] || {{ echo "controller never ready"; exit 9; }}; sleep 0.1
 done
 {py} -m hil.exchange --role plant --bus socketcan --channel "$HIL_VCAN" --cycles {CYCLES} --lockstep \
+    --reply-timeout {scaled(30):g} \
     > $out/plant.out || true
 wait $cpid || true
 echo "PLANT_REPORT $(tail -n 1 $out/plant.out)"
