@@ -3,7 +3,7 @@ option is refused at once with exit code 2 and a message naming it, before any p
 computed.
 
 `number(...)` makes a type for a bounded int or float (NaN and infinities are never numbers here);
-`port`, `seconds`, `kmh`, `percent` are the common ones; `choice_list(...)` takes a comma-separated list of
+`port`, `seconds`, `kmh`, `percent`, `bitrate` are the common ones; `choice_list(...)` takes a comma-separated list of
 choices; `output_path` and `output_dir` check at parse time that the path can be written (by trying, since root
 passes every permission check), `channel_name` keeps bus channel names from walking the file system;
 `scheduler_address` checks a Dask scheduler's tcp://HOST:PORT.
@@ -55,6 +55,10 @@ seconds = number(float, lo=0, hi=86_400 * 7, lo_open=True, unit="s", what="a num
 kmh = number(float, lo=0, hi=250, lo_open=True, unit="km/h", what="a speed in km/h")
 percent = number(float, lo=0, hi=100, lo_open=True, unit="%", what="a percentage")
 count = number(int, lo=1, hi=10**9, what="a whole number")
+MAX_BITRATE_BPS = 1_000_000   # classic CAN's fastest
+# A CAN bus's bit rate; 0 is the local bus's instant relay. Every refusal names the range.
+bitrate = number(int, lo=0, hi=MAX_BITRATE_BPS, unit="bit/s",
+                 what=f"a whole number of bit/s in [0, {MAX_BITRATE_BPS}]")
 
 
 def choice_list(choices: tuple[str, ...], *, what: str, refused: dict[str, str] | None = None) -> ArgType:

@@ -2,12 +2,22 @@
 
 The fast path for lockstep runs on one machine without kernel CAN. python-can-remote (the `hub` backend)
 costs two websocket hops per frame and a thread hand-off per client in its server, which is more than the
-loop itself in lockstep. Here a frame is one 16-byte `struct can_frame` record, exactly as SocketCAN's raw
-sockets carry it; a client's send is one `send()` call and a receive drains every record the socket holds.
+loop itself in lockstep. Here a frame is one `struct can_frame` record, as SocketCAN's raw sockets carry it;
+a client's send is one `send()` call and a receive drains every record the socket holds (hil.localwire has
+the protocol).
 
-Bus semantics follow a CAN bus: every frame reaches every other client in the order the broker read it and
-is not echoed to its sender. A reader that falls more than `max_backlog_frames` behind loses the frames
-that do not fit, counted per client, as a SocketCAN receive queue drops on overflow.
+Bus semantics follow a CAN bus: every frame reaches every other node and is not echoed to its sender (unless
+`receive_own_messages`). The broker either relays each frame at once in the order it read them (bit rate
+0), or runs a bit-timed classic CAN bus (hil.core.canbus): each client is a node with a transmit queue of
+`tx_queue_frames`, frames win arbitration lowest ID first, take their wire time, and arrive stamped with the
+broker's time of their end of frame; error frames tell each node of bus errors and of its own fault
+confinement state. A reader that falls more than `max_backlog_frames` behind loses the frames that do not fit,
+counted per client, as a SocketCAN receive queue drops on overflow.
+
+This client, like a SocketCAN socket: `send` raises `can.CanOperationError` with `error_code` ENOBUFS when its
+node's transmit queue is full (counted in `enobufs`; the frames in flight are those the broker has not yet
+confirmed); error frames are delivered as `is_error_frame` messages unless `ignore_rx_error_frames`, and kept
+track of in `error_state`, `tec` and `rec`.
 
 The socket is a file (mode 0600 in a 0700 directory), so nothing listens on any network interface. A bare
 channel name maps to `$XDG_RUNTIME_DIR/hil/can-<name>.sock` (or `/tmp/hil-<uid>/`); a channel containing a
@@ -16,75 +26,51 @@ slash is the socket path itself. Clients are python-can buses, also as `can.Bus(
 
 from __future__ import annotations
 
-import argparse
+import collections
 import contextlib
 import errno
 import logging
 import os
 import select
-import selectors
-import signal
 import socket
-import struct
 import sys
+import threading
 import time
-from pathlib import Path
 
 import can
 
-from hil import argtypes
-from hil.proc import lifeline_closed
+from hil import canerror, localbroker, localwire
+from hil.localbroker import DEFAULT_MAX_BACKLOG_FRAMES, Broker, add_arguments, run  # noqa: F401 (the broker's CLI)
+from hil.localwire import (  # noqa: F401 (the protocol, as this module always offered it)
+    CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_FLAG, CAN_RTR_FLAG, F_CONFIRM, F_DROPPED, F_JOINED, FRAME, FRAME_SIZE,
+    GREETING, HELLO, MAGIC, RECORD, RECORD_SIZE, VERSION, pack, socket_dir, socket_path)
 
 log = logging.getLogger("hil.localbus")
 
-FRAME = struct.Struct("=IB3x8s")   # struct can_frame: can_id | flags, len, __pad, __res0, len8_dlc, data[8]
-FRAME_SIZE = FRAME.size
-CAN_EFF_FLAG = 0x8000_0000
-CAN_RTR_FLAG = 0x4000_0000
-CAN_ERR_FLAG = 0x2000_0000
-CAN_EFF_MASK = 0x1FFF_FFFF
-DEFAULT_MAX_BACKLOG_FRAMES = 65536
-# The broker's first record to a client: once the client has read it, the broker relays to that client, so a
-# frame sent after a bus constructor returns reaches it (no window between connect and accept).
-HELLO = b"hil-localbus/1\0\0"
-_READ_SIZE = 64 * FRAME_SIZE
+_READ_SIZE = 64 * RECORD_SIZE
 DEFAULT_RECONNECT_S = 10.0   # how long a client waits for a restarted broker before a receive raises
 RECONNECT_POLL_S = 0.005
+MAX_PENDING_FRAMES = DEFAULT_MAX_BACKLOG_FRAMES   # received frames held for a receive that has not come
 
 
-def socket_dir() -> Path:
-    runtime = os.environ.get("XDG_RUNTIME_DIR")
-    return Path(runtime) / "hil" if runtime else Path(f"/tmp/hil-{os.getuid()}")
+class LocalMessage(can.Message):
+    """A received frame with the broker's time of its end on the wire, exactly (CLOCK_MONOTONIC ns)."""
+
+    __slots__ = ("wire_ns",)
 
 
-def socket_path(channel: str) -> Path:
-    if "/" in channel:
-        return Path(channel)
-    if not channel or not all(c.isalnum() or c in "-_." for c in channel):
-        raise ValueError(f"local bus channel {channel!r} must be a name of letters, digits, '-', '_', '.' "
-                         "or a socket path")
-    return socket_dir() / f"can-{channel}.sock"
-
-
-def pack(msg: can.Message) -> bytes:
-    if msg.is_fd:
-        raise can.CanOperationError("the local bus carries classic CAN frames only, not CAN FD")
-    if len(msg.data) > 8 and not msg.is_remote_frame:
-        raise can.CanOperationError(f"a classic CAN frame holds at most 8 data bytes, not {len(msg.data)}")
-    can_id = msg.arbitration_id & CAN_EFF_MASK
-    if msg.is_extended_id:
-        can_id |= CAN_EFF_FLAG
-    elif msg.arbitration_id > 0x7FF:
-        raise can.CanOperationError(f"standard ID 0x{msg.arbitration_id:X} exceeds 11 bits")
-    if msg.is_remote_frame:
-        can_id |= CAN_RTR_FLAG
-    if msg.is_error_frame:
-        can_id |= CAN_ERR_FLAG
-    dlc = msg.dlc if msg.is_remote_frame else len(msg.data)
-    return FRAME.pack(can_id, dlc, bytes(msg.data))
+def default_node_name() -> str:
+    """The program's name (a package's, for `python -m PKG`), as a node name."""
+    argv0 = sys.argv[0] if sys.argv else ""
+    base = os.path.basename(argv0)
+    if base == "__main__.py":
+        base = os.path.basename(os.path.dirname(argv0))
+    name = "".join(c for c in base.removesuffix(".py") if c.isalnum() or c in "_.")[: localwire.MAX_NAME]
+    return name or "client"
 
 
 def unpack(record: bytes | memoryview, timestamp: float, channel: str) -> can.Message | None:
+    """One 16-byte `struct can_frame` as a message (None when its length is no classic CAN length)."""
     can_id, dlc, data = FRAME.unpack(record)
     if dlc > 8:
         return None
@@ -108,11 +94,30 @@ def broker_reachable(channel: str) -> bool:
     return True
 
 
+class TxQueueFull(can.CanOperationError):
+    """ENOBUFS: the node's transmit queue is full; `refused` frames of the send were not sent."""
+
+    def __init__(self, message: str, refused: int):
+        super().__init__(message, errno.ENOBUFS)
+        self.refused = refused
+
+
+def _recv_exact(sock: socket.socket, n: int) -> bytes:
+    out = b""
+    while len(out) < n:
+        chunk = sock.recv(n - len(out))
+        if not chunk:
+            break
+        out += chunk
+    return out
+
+
 class LocalBus(can.BusABC):
-    """A python-can bus on the local broker's socket."""
+    """A python-can bus on the local broker's socket: one node of its bus."""
 
     def __init__(self, channel: str = "vcan0", receive_spin_s: float = 0.0, *,
-                 reconnect_s: float = DEFAULT_RECONNECT_S, **kwargs):
+                 reconnect_s: float = DEFAULT_RECONNECT_S, node_name: str | None = None, bitrate: int | None = None,
+                 receive_own_messages: bool = False, ignore_rx_error_frames: bool = False, **kwargs):
         """`receive_spin_s`: poll this long before blocking in a receive. In lockstep the peers answer within a
         fraction of a millisecond, and on a VM a process that blocks lets its virtual CPU halt, which costs
         more per wake-up than the answer takes; polling keeps it awake. Costs a core while it waits.
@@ -120,58 +125,119 @@ class LocalBus(can.BusABC):
         `reconnect_s`: when the broker goes away (restarted, killed), keep trying to reconnect every
         `RECONNECT_POLL_S` for this long before a receive raises. Meanwhile receives return nothing and sends are
         dropped, counted in `frames_dropped_offline`, as a CAN controller off the bus loses them. 0 raises at
-        once. The first connection must succeed here, at once."""
+        once. The first connection must succeed here, at once.
+
+        `node_name`: the node's name on the bus (default: the program's); the broker makes it unique.
+        `bitrate`: the bit rate this bus must have (bit/s, 0 for an instant bus); a broker that runs another
+        refuses the connection. None joins whatever the broker runs."""
         if not 0.0 <= receive_spin_s <= 0.1:
             raise ValueError(f"receive_spin_s {receive_spin_s} not in [0, 0.1] s")
         if not 0.0 <= reconnect_s <= 86_400:
             raise ValueError(f"reconnect_s {reconnect_s} not in [0, 86400] s")
+        if bitrate is not None and not 0 <= int(bitrate) <= localwire.MAX_BITRATE_BPS:
+            raise ValueError(f"bitrate {bitrate} not in [0, {localwire.MAX_BITRATE_BPS}] bit/s")
         self.channel = channel
         self._spin_s = float(receive_spin_s)
         self._path = socket_path(channel)
         self._reconnect_s = float(reconnect_s)
+        self._want_bitrate = None if bitrate is None else int(bitrate)
+        self._want_name = localwire.check_node_name(node_name or default_node_name())
+        self.receive_own_messages = bool(receive_own_messages)
+        self.ignore_rx_error_frames = bool(ignore_rx_error_frames)
         self._down_since: float | None = None
         self._next_try = 0.0
+        self._last_error = ""
         self.reconnects = 0
         self.frames_dropped_offline = 0
+        self.invalid_records = 0
+        self.enobufs = 0               # frames refused because the transmit queue was full (ENOBUFS)
+        self.tx_dropped = 0            # frames the broker confirmed as never sent (F_DROPPED)
+        self.error_frames = 0          # error frames received
+        self.rx_overflow = 0           # received frames lost because nobody received for MAX_PENDING_FRAMES
+        self._tracked = 0              # frames written that the broker will confirm ...
+        self._settled = 0              # ... and those it has confirmed or dropped (in flight: the difference)
+        self._status = canerror.NodeErrorState()
+        self._buf = bytearray()
+        self._rxq: collections.deque[can.Message] = collections.deque()
+        self._rx_lock = threading.Lock()
+        self._sock: socket.socket | None = None
         try:
             self._sock = self._connect()
         except OSError as exc:
             raise can.CanInitializationError(
-                f"no local bus broker at {self._path} ({exc.strerror}); start one with "
+                f"no local bus broker at {self._path} ({exc.strerror or exc}); start one with "
                 f"`hil bus up --bus local --channel {channel}`") from exc
-        self._buf = bytearray()
-        self.invalid_records = 0
         self.channel_info = f"hil local bus {self._path}"
         super().__init__(channel, **kwargs)
 
+    # ------------------------------------------------------------------------------------- connection
     def _connect(self, hello_timeout_s: float = 5.0) -> socket.socket:
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
             sock.connect(str(self._path))
-            self._expect_hello(sock, hello_timeout_s)
+            sock.settimeout(hello_timeout_s)
+            self._handshake(sock)
         except BaseException:
             sock.close()
             raise
         sock.setblocking(False)
+        self._tracked = self._settled = 0
+        self._status = canerror.NodeErrorState()
+        self._epoch_offset_ns = time.time_ns() - time.monotonic_ns()
         return sock
 
-    def _expect_hello(self, sock: socket.socket, timeout_s: float = 5.0) -> None:
-        sock.settimeout(timeout_s)
-        hello = b""
+    def _handshake(self, sock: socket.socket) -> None:
         try:
-            while len(hello) < len(HELLO):
-                chunk = sock.recv(len(HELLO) - len(hello))
-                if not chunk:
-                    break
-                hello += chunk
+            hello = _recv_exact(sock, GREETING.size)
         except OSError as exc:
             raise can.CanInitializationError(f"the local bus broker at {self._path} did not greet: {exc}") from exc
-        if hello != HELLO:
+        if hello.startswith(b"hil-localbus/"):
+            raise can.CanInitializationError(f"{self._path} is an older local bus broker ({hello.rstrip(bytes(1))!r}); "
+                                             f"this client speaks protocol {VERSION}: restart the broker")
+        if len(hello) < GREETING.size or hello[:8] != MAGIC:
             raise can.CanInitializationError(f"{self._path} is not a local bus broker (greeting {hello!r})")
+        _, version, tx_queue, bitrate = GREETING.unpack(hello)
+        if version != VERSION:
+            raise can.CanInitializationError(f"the local bus broker at {self._path} speaks protocol {version}, this "
+                                             f"client {VERSION}: restart the broker")
+        if self._want_bitrate is not None and bitrate != self._want_bitrate:
+            raise can.CanInitializationError(
+                f"the local bus at {self._path} runs at {bitrate} bit/s, not {self._want_bitrate} bit/s as asked "
+                f"(--bitrate): join it with --bitrate {bitrate}, or give this one a bus of its own (--channel)")
+        self.bitrate, self.tx_queue_frames = bitrate, tx_queue
+        sock.sendall(localwire.join_record(self._want_name, own=self.receive_own_messages))
+        try:
+            head = _recv_exact(sock, RECORD_SIZE)
+            if len(head) < RECORD_SIZE or RECORD.unpack(head)[4] != F_JOINED:
+                raise can.CanInitializationError(f"the local bus broker at {self._path} did not let {self._want_name!r}"
+                                                 f" join (answer {head[:RECORD_SIZE]!r})")
+            index, n = int.from_bytes(head[5:7], "little"), head[7]
+            self.node_name = _recv_exact(sock, len(localwire.padded(bytes(n), RECORD_SIZE)))[:n].decode()
+            self.node_index = index
+        except OSError as exc:
+            raise can.CanInitializationError(f"the local bus broker at {self._path} did not answer the join: "
+                                             f"{exc}") from exc
 
     @property
     def connected(self) -> bool:
         return self._sock is not None
+
+    @property
+    def inflight(self) -> int:
+        """Frames sent that have not yet left the bus (nor been dropped), as far as the broker has said."""
+        return self._tracked - self._settled
+
+    @property
+    def error_state(self) -> canerror.ErrorState:
+        return self._status.state
+
+    @property
+    def tec(self) -> int:
+        return self._status.tec
+
+    @property
+    def rec(self) -> int:
+        return self._status.rec
 
     def _lost(self, why: str) -> None:
         """The broker went away: raise at once (reconnect_s 0), or close and reconnect later."""
@@ -193,13 +259,16 @@ class LocalBus(can.BusABC):
         now = time.monotonic()
         if now - self._down_since > self._reconnect_s:
             raise can.CanOperationError(f"the local bus broker at {self._path} has been gone for "
-                                        f"{now - self._down_since:.0f} s")
+                                        f"{now - self._down_since:.0f} s{self._last_error}")
         if now < self._next_try:
             return False
         self._next_try = now + RECONNECT_POLL_S
         try:
             sock = self._connect(hello_timeout_s=0.5)
-        except (OSError, can.CanInitializationError):
+        except can.CanInitializationError as exc:
+            self._last_error = f" (last try: {exc})"
+            return False
+        except OSError:
             return False
         self._sock = sock
         self.reconnects += 1
@@ -219,6 +288,7 @@ class LocalBus(can.BusABC):
     def fileno(self) -> int:
         return self._sock.fileno() if self._sock is not None else -1
 
+    # ---------------------------------------------------------------------------------------- receive
     def _fill(self, timeout: float | None) -> None:
         if self._spin_s and (timeout is None or timeout > 0):
             window = self._spin_s if timeout is None else min(self._spin_s, timeout)
@@ -235,19 +305,60 @@ class LocalBus(can.BusABC):
             self._read_some()
 
     def _read_some(self) -> bool:
-        """Append what the socket holds to the buffer; False when it holds nothing."""
-        try:
-            chunk = self._sock.recv(_READ_SIZE)
-        except BlockingIOError:
-            return False
-        except OSError as exc:
-            self._lost(f"local bus {self._path}: {exc.strerror}")
-            return False
-        if not chunk:
-            self._lost(f"the local bus broker at {self._path} closed the connection")
-            return False
-        self._buf += chunk
-        return True
+        """Take in what the socket holds (frames to the queue, confirmations counted); False when it held
+        nothing."""
+        with self._rx_lock:
+            sock = self._sock
+            if sock is None:
+                return False
+            try:
+                chunk = sock.recv(_READ_SIZE)
+            except BlockingIOError:
+                return False
+            except OSError as exc:
+                self._lost(f"local bus {self._path}: {exc.strerror}")
+                return False
+            if not chunk:
+                self._lost(f"the local bus broker at {self._path} closed the connection")
+                return False
+            buf = self._buf
+            buf += chunk
+            whole = len(buf) - len(buf) % RECORD_SIZE
+            if whole:
+                self._take(buf, whole)
+                del buf[:whole]
+            return True
+
+    def _take(self, buf: bytearray, whole: int) -> None:
+        rxq, channel, offset_ns = self._rxq, self.channel, self._epoch_offset_ns
+        for off in range(0, whole, RECORD_SIZE):
+            can_id, dlc, data, wire_ns, flags = RECORD.unpack_from(buf, off)
+            if dlc > 8:
+                self.invalid_records += 1
+                continue
+            remote = bool(can_id & CAN_RTR_FLAG)
+            own = bool(flags & (F_CONFIRM | F_DROPPED))
+            if own:
+                self._settled += 1
+                if flags & F_DROPPED:
+                    self.tx_dropped += 1
+                    continue
+                if not self.receive_own_messages:
+                    continue
+            elif can_id & CAN_ERR_FLAG:
+                self.error_frames += 1
+                self._status = canerror.apply(self._status, can_id & CAN_EFF_MASK, data)
+                if self.ignore_rx_error_frames:
+                    continue
+            if len(rxq) >= MAX_PENDING_FRAMES:
+                self.rx_overflow += 1
+                continue
+            msg = LocalMessage(timestamp=(wire_ns + offset_ns) / 1e9, arbitration_id=can_id & CAN_EFF_MASK,
+                               is_extended_id=bool(can_id & CAN_EFF_FLAG), is_remote_frame=remote,
+                               is_error_frame=bool(can_id & CAN_ERR_FLAG), dlc=dlc,
+                               data=None if remote else data[:dlc], channel=channel, is_rx=not own)
+            msg.wire_ns = wire_ns
+            rxq.append(msg)
 
     def _wait(self, event: int, timeout: float | None) -> bool:
         # select(), not epoll or poll: those round a timeout up to whole milliseconds, and python-can's recv()
@@ -262,36 +373,56 @@ class LocalBus(can.BusABC):
             return bool(poller.poll(None if timeout is None else max(timeout, 0.0) * 1e3))
 
     def _recv_internal(self, timeout: float | None):
+        if self._rxq:
+            return self._rxq.popleft(), False
         if self._sock is None:
             self._wait_reconnect(timeout)
             return None, False   # python-can's recv() calls again for what is left of its timeout
-        if len(self._buf) < FRAME_SIZE:
-            self._fill(timeout)
-            # The first select may return a partial record; wait a little for the rest.
-            while 0 < len(self._buf) < FRAME_SIZE and self._sock is not None:
-                self._fill(0.01)
-            if len(self._buf) < FRAME_SIZE:
-                return None, False
-        record = bytes(self._buf[:FRAME_SIZE])
-        del self._buf[:FRAME_SIZE]
-        msg = unpack(record, time.time(), self.channel)
-        if msg is None:
-            self.invalid_records += 1
-            return None, False
-        return msg, False
+        self._fill(timeout)
+        # The first select may return a partial record; wait a little for the rest.
+        while not self._rxq and self._buf and self._sock is not None:
+            self._fill(0.01)
+        if self._rxq:
+            return self._rxq.popleft(), False
+        return None, False
 
+    # ------------------------------------------------------------------------------------------- send
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._write(pack(msg), timeout)
+        self._send_records([pack(msg)], timeout)
 
     def send_burst(self, msgs: list[can.Message], timeout: float | None = None) -> None:
         """Send frames back to back in one write, as a controller queues a cycle's frames in its TX mailboxes;
-        the broker relays them together, so the receiver wakes once per burst instead of once per frame."""
-        self._write(b"".join(pack(m) for m in msgs), timeout)
+        the broker relays them together, so the receiver wakes once per burst instead of once per frame. On a
+        timed bus the frames that fit the transmit queue go; for the others TxQueueFull (ENOBUFS) says how many."""
+        self._send_records([pack(m) for m in msgs], timeout)
+
+    def _room(self, want: int) -> int:
+        """How many of `want` frames the transmit queue takes now (all on an instant bus)."""
+        limit = self.tx_queue_frames
+        if not limit:
+            return want
+        if self._tracked - self._settled + want > limit:
+            if self._rx_lock.acquire(blocking=False):   # a receive on another thread reads them otherwise
+                self._rx_lock.release()
+                self._read_some()
+        return max(0, min(want, limit - (self._tracked - self._settled)))
+
+    def _send_records(self, records: list[bytes], timeout: float | None) -> None:
+        if not self._ensure():
+            self.frames_dropped_offline += len(records)
+            return
+        room = self._room(len(records))
+        refused = len(records) - room
+        if room:
+            if self.tx_queue_frames or self.receive_own_messages:
+                self._tracked += room
+            self._write(b"".join(records[:room]) if room > 1 else records[0], timeout)
+        if refused:
+            self.enobufs += refused
+            raise TxQueueFull(f"local bus {self.node_name}: transmit queue full ({self.tx_queue_frames} frames in "
+                              f"flight), {refused} of {len(records)} frame(s) not sent", refused)
 
     def _write(self, record: bytes, timeout: float | None) -> None:
-        if not self._ensure():
-            self.frames_dropped_offline += len(record) // FRAME_SIZE
-            return
         deadline = None if timeout is None else time.monotonic() + timeout
         view = memoryview(record)
         while view:
@@ -317,231 +448,9 @@ class LocalBus(can.BusABC):
             self._sock.close()
 
 
-class _Client:
-    __slots__ = ("dropped", "frames_in", "name", "out", "pending", "sock")
-
-    def __init__(self, sock: socket.socket, name: str):
-        self.sock = sock
-        self.name = name
-        self.pending = b""      # a partial record read from this client
-        self.out = bytearray()  # records waiting for this client's socket to drain
-        self.dropped = 0
-        self.frames_in = 0
-
-
-class Broker:
-    """The relay: one thread, one selector, records forwarded whole and in arrival order."""
-
-    def __init__(self, channel: str, *, max_backlog_frames: int = DEFAULT_MAX_BACKLOG_FRAMES):
-        self.path = socket_path(channel)
-        self.max_backlog = max_backlog_frames * FRAME_SIZE
-        self.frames_relayed = 0
-        self.dropped = 0
-        self._clients: dict[int, _Client] = {}
-        self._sel = selectors.DefaultSelector()
-        self._running = True   # from the start: a stop() that comes before serve_forever() must hold
-        self._next_name = 0
-        self._lifeline: int | None = None
-        self._listener = self._listen()
-        self._sel.register(self._listener, selectors.EVENT_READ, None)
-
-    def _listen(self) -> socket.socket:
-        self.path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
-        if broker_reachable(str(self.path)):
-            raise OSError(errno.EADDRINUSE, f"a local bus broker already answers at {self.path}")
-        self.path.unlink(missing_ok=True)   # a stale socket file from a broker that died
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        old = os.umask(0o177)
-        try:
-            sock.bind(str(self.path))
-        finally:
-            os.umask(old)
-        sock.listen(16)
-        sock.setblocking(False)
-        return sock
-
-    def _accept(self) -> None:
-        sock, _ = self._listener.accept()
-        sock.setblocking(False)
-        try:
-            sock.send(HELLO)   # a fresh socket's buffer always has room for 16 bytes
-        except OSError:
-            sock.close()
-            return
-        self._next_name += 1
-        client = _Client(sock, f"client{self._next_name}")
-        self._clients[sock.fileno()] = client
-        self._sel.register(sock, selectors.EVENT_READ, client)
-        log.info("%s connected (%d clients)", client.name, len(self._clients))
-
-    def _drop(self, client: _Client) -> None:
-        self._sel.unregister(client.sock)
-        del self._clients[client.sock.fileno()]
-        client.sock.close()
-        log.info("%s left after %d frames in, %d dropped for it", client.name, client.frames_in, client.dropped)
-
-    def _read(self, client: _Client) -> None:
-        try:
-            chunk = client.sock.recv(_READ_SIZE)
-        except BlockingIOError:
-            return
-        except OSError:
-            chunk = b""
-        if not chunk:
-            self._drop(client)
-            return
-        data = client.pending + chunk if client.pending else chunk
-        whole = len(data) - len(data) % FRAME_SIZE
-        client.pending = data[whole:]
-        if not whole:
-            return
-        records = data[:whole]
-        n = whole // FRAME_SIZE
-        client.frames_in += n
-        self.frames_relayed += n
-        for other in list(self._clients.values()):
-            if other is not client:
-                self._deliver(other, records)
-
-    def _deliver(self, client: _Client, records: bytes) -> None:
-        if not client.out:
-            try:
-                sent = client.sock.send(records)
-            except BlockingIOError:
-                sent = 0
-            except OSError:
-                self._drop(client)
-                return
-            records = records[sent:]
-            if not records:
-                return
-            # A record split by a short write must be finished before anything else goes out.
-        room = self.max_backlog - len(client.out)
-        if len(records) > room:
-            keep = max(room - room % FRAME_SIZE, 0) + len(records) % FRAME_SIZE
-            lost = (len(records) - keep) // FRAME_SIZE
-            client.dropped += lost
-            self.dropped += lost
-            records = records[:keep] if keep else b""
-        if records:
-            was_empty = not client.out
-            client.out += records
-            if was_empty:
-                self._sel.modify(client.sock, selectors.EVENT_READ | selectors.EVENT_WRITE, client)
-
-    def _write(self, client: _Client) -> None:
-        try:
-            sent = client.sock.send(client.out)
-        except BlockingIOError:
-            return
-        except OSError:
-            self._drop(client)
-            return
-        del client.out[:sent]
-        if not client.out:
-            self._sel.modify(client.sock, selectors.EVENT_READ, client)
-
-    def watch_lifeline(self, fd: int) -> None:
-        """Stop when `fd` (the starter's pipe) reaches end of file: the process that started us is gone.
-        The lifeline of hil.proc, watched in this loop's selector rather than by a thread of its own."""
-        os.set_blocking(fd, False)
-        self._lifeline = fd
-        self._sel.register(fd, selectors.EVENT_READ, "lifeline")
-
-    def _check_lifeline(self) -> None:
-        if lifeline_closed(self._lifeline):
-            log.info("the starting process is gone; stopping")
-            self.stop()
-
-    def serve_forever(self, ready=None) -> None:
-        if ready is not None:
-            ready()
-        try:
-            while self._running:
-                for key, events in self._sel.select(0.2):
-                    client = key.data
-                    if client is None:
-                        self._accept()
-                        continue
-                    if client == "lifeline":
-                        self._check_lifeline()
-                        continue
-                    if events & selectors.EVENT_WRITE and client.sock.fileno() in self._clients:
-                        self._write(client)
-                    if events & selectors.EVENT_READ and client.sock.fileno() in self._clients:
-                        self._read(client)
-        finally:
-            self.close()
-
-    def stop(self) -> None:
-        self._running = False
-
-    def close(self) -> None:
-        for client in list(self._clients.values()):
-            self._drop(client)
-        if self._lifeline is not None:
-            self._sel.unregister(self._lifeline)
-            self._lifeline = None
-        self._sel.unregister(self._listener)
-        self._listener.close()
-        self._sel.close()
-        self.path.unlink(missing_ok=True)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--channel", default="vcan0", type=argtypes.channel_name,
-                        help="local bus: name (socket in $XDG_RUNTIME_DIR/hil or /tmp/hil-UID) or a socket path "
-                             "(default vcan0)")
-    parser.add_argument("--max-backlog", type=argtypes.count, default=DEFAULT_MAX_BACKLOG_FRAMES, metavar="FRAMES",
-                        help=f"local bus: frames held for a slow reader before its frames drop "
-                             f"(default {DEFAULT_MAX_BACKLOG_FRAMES})")
-    parser.add_argument("--stdin-lifeline", action="store_true",
-                        help="exit when standard input closes (set by a process that starts the broker for itself)")
-
-
-def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    from hil.timing import realtime_setup  # why: numpy (~0.1 s) for the broker only; every bus client imports us
-
-    # The broker relays every frame of the loop: at the services' SCHED_FIFO priority where permitted (set up
-    # before the socket exists: a broker that answers must also be ready to stop cleanly).
-    setup = realtime_setup(freeze_gc=False)
-    for notice in setup.notices:
-        log.warning("%s", notice)
-    # The handlers come before the socket: a SIGTERM right after it answers must still clean it up.
-    stopping: list = []
-    brokers: list[Broker] = []
-
-    def on_signal(*_):
-        stopping.append(True)
-        for b in brokers:
-            b.stop()
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, on_signal)
-    try:
-        broker = Broker(args.channel, max_backlog_frames=args.max_backlog)
-    except ValueError as exc:
-        print(f"hil bus up: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(f"hil bus up: {exc.strerror or exc}", file=sys.stderr)
-        return 1
-    brokers.append(broker)
-    if stopping:
-        broker.stop()
-    if getattr(args, "stdin_lifeline", False):
-        broker.watch_lifeline(sys.stdin.fileno())
-    log.info("local CAN bus at %s", broker.path)
-    broker.serve_forever()
-    log.info("relayed %d frames, dropped %d", broker.frames_relayed, broker.dropped)
-    return 0
-
-
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m hil.localbus", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    """`python -m hil.localbus`: the broker (hil.localbroker), under the name every process started it by."""
+    return localbroker.main(argv)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,315 @@
+"""The local bus broker's control socket: JSON lines in, one JSON line out per request (hil.busctl is the
+client; the ops and their arguments are listed there).
+
+It runs in the broker's own loop (hil.localbroker registers the sockets in its selector), so a request sees
+the bus between two of its events and a fault starts at the broker's clock when it is read. Every argument
+is checked, and every node and message named is looked up, before anything changes: a refused request
+changes nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import selectors
+import socket
+import time
+from collections import deque
+
+from hil import canerror
+
+MAX_LINE = 65536
+SAMPLE_NS = 10_000_000          # the busy-time samples behind a window's load
+MAX_WINDOW_MS = 60_000
+_WINDOW_SAMPLES = MAX_WINDOW_MS * 1_000_000 // SAMPLE_NS + 2
+
+
+class Refused(ValueError):
+    """A request refused with a message for its sender."""
+
+
+class _Conn:
+    __slots__ = ("inbuf", "out", "sock")
+
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self.inbuf = b""
+        self.out = bytearray()
+
+
+def _ms(req: dict, key: str, default: float | None, *, lo: float = 0.0, hi: float = 86_400_000.0) -> float | None:
+    value = req.get(key, default)
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) \
+            or not lo <= value <= hi:
+        raise Refused(f"{key} must be a number of milliseconds in [{lo:g}, {hi:g}], not {value!r}")
+    return float(value)
+
+
+def _check_keys(req: dict, allowed: set[str]) -> None:
+    unknown = sorted(set(req) - allowed - {"op", "kind"})
+    if unknown:
+        raise Refused(f"unknown argument(s) {', '.join(unknown)}; this request takes {', '.join(sorted(allowed))}")
+
+
+class ControlServer:
+    """Requests on `listener` about `broker` (a hil.localbroker.Broker)."""
+
+    def __init__(self, broker, listener: socket.socket):
+        self.broker = broker
+        self.listener = listener
+        self._conns: list[_Conn] = []
+        self._samples: deque[tuple[int, int]] = deque(maxlen=_WINDOW_SAMPLES)
+        self._codec = None
+
+    # ----------------------------------------------------------------------------------- sockets
+    def accept(self, sel: selectors.BaseSelector) -> None:
+        try:
+            sock, _ = self.listener.accept()
+        except OSError:
+            return
+        sock.setblocking(False)
+        conn = _Conn(sock)
+        self._conns.append(conn)
+        sel.register(sock, selectors.EVENT_READ, conn)
+
+    def _close_conn(self, conn: _Conn, sel: selectors.BaseSelector) -> None:
+        sel.unregister(conn.sock)
+        conn.sock.close()
+        self._conns.remove(conn)
+
+    def serve(self, conn: _Conn, events: int, sel: selectors.BaseSelector) -> None:
+        if events & selectors.EVENT_READ:
+            try:
+                chunk = conn.sock.recv(MAX_LINE)
+            except BlockingIOError:
+                chunk = None
+            except OSError:
+                chunk = b""
+            if chunk == b"":
+                self._close_conn(conn, sel)
+                return
+            if chunk:
+                conn.inbuf += chunk
+                while b"\n" in conn.inbuf:
+                    line, _, conn.inbuf = conn.inbuf.partition(b"\n")
+                    conn.out += json.dumps(self.handle_line(line)).encode() + b"\n"
+                if len(conn.inbuf) > MAX_LINE:
+                    conn.out += json.dumps({"ok": False, "error": f"request over {MAX_LINE} bytes"}).encode() + b"\n"
+                    conn.inbuf = b""
+        if conn.out:
+            try:
+                sent = conn.sock.send(conn.out)
+            except BlockingIOError:
+                sent = 0
+            except OSError:
+                self._close_conn(conn, sel)
+                return
+            del conn.out[:sent]
+        sel.modify(conn.sock, selectors.EVENT_READ | (selectors.EVENT_WRITE if conn.out else 0), conn)
+
+    def close(self, sel: selectors.BaseSelector) -> None:
+        for conn in list(self._conns):
+            self._close_conn(conn, sel)
+        sel.unregister(self.listener)
+        self.listener.close()
+
+    # ----------------------------------------------------------------------------------- requests
+    def handle_line(self, line: bytes) -> dict:
+        try:
+            req = json.loads(line)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            return {"ok": False, "error": f"not a JSON request: {exc}"}
+        if not isinstance(req, dict) or not isinstance(req.get("op"), str):
+            return {"ok": False, "error": 'a request is a JSON object with an "op"'}
+        return self.handle(req)
+
+    def handle(self, req: dict) -> dict:
+        ops = {"info": self.op_info, "nodes": self.op_nodes, "stats": self.op_stats, "fault": self.op_fault,
+               "restart": self.op_restart}
+        op = ops.get(req["op"])
+        if op is None:
+            return {"ok": False, "error": f"unknown op {req['op']!r}; choose from {', '.join(ops)}"}
+        try:
+            return {"ok": True, **op(req)}
+        except Refused as exc:
+            return {"ok": False, "error": str(exc)}
+
+    def _timed(self, what: str):
+        bus = self.broker.bus
+        if bus is None:
+            raise Refused(f"{what}: this local bus is instant (bit rate 0) and has no wire; start it with "
+                          "--bitrate N (e.g. 500000)")
+        return bus
+
+    def op_info(self, req: dict) -> dict:
+        _check_keys(req, set())
+        b = self.broker
+        return {"bitrate_bps": b.bitrate_bps, "tx_queue_frames": b.tx_queue_frames if b.bus is not None else 0,
+                "restart_ms": b.restart_ms, "t_ns": time.monotonic_ns(), "clients": len(b.clients),
+                "frames_relayed": b.frames_relayed, "records_dropped": b.dropped, "invalid_records": b.invalid}
+
+    def op_nodes(self, req: dict) -> dict:
+        _check_keys(req, set())
+        b = self.broker
+        out = []
+        for c in b.clients:
+            row = {"name": c.name, "joined": c.joined, "frames_in": c.frames_in, "records_dropped": c.dropped,
+                   "enobufs": c.enobufs, "state": canerror.ErrorState.ACTIVE.value, "tec": 0, "rec": 0, "queued": 0}
+            if c.node is not None:
+                row.update(self._node_row(c.node))
+            out.append(row)
+        known = {c.node for c in b.clients}
+        for node, name in b.node_names.items():
+            if node not in known:   # babblers: nodes of the model with no client
+                out.append({"name": name, "joined": False, **self._node_row(node)})
+        return {"nodes": out}
+
+    def _node_row(self, node: int) -> dict:
+        st = self.broker.bus.node(node)
+        return {"node": node, "state": _state_name(st.state), "tec": st.tec, "rec": st.rec, "queued": st.queued}
+
+    def _node(self, name) -> int:
+        names = {v: k for k, v in self.broker.node_names.items()}
+        if not isinstance(name, str) or name not in names:
+            known = ", ".join(sorted(names)) or "none"
+            raise Refused(f"unknown node {name!r}; the bus's nodes: {known}")
+        return names[name]
+
+    def _can_id(self, value) -> int:
+        """A message ID: a number, "0x..." or a DBC message name."""
+        if isinstance(value, bool):
+            raise Refused(f"{value!r} is not a CAN ID")
+        if isinstance(value, int):
+            can_id = value
+        elif isinstance(value, str) and value.strip().lower().startswith("0x"):
+            try:
+                can_id = int(value, 16)
+            except ValueError:
+                raise Refused(f"{value!r} is not a CAN ID") from None
+        elif isinstance(value, str) and value.strip().isdigit():
+            can_id = int(value)
+        elif isinstance(value, str):
+            if self._codec is None:
+                from hil.contract import load_codec  # why: cantools (~0.3 s) only when a request names a message
+
+                self._codec = load_codec()
+            try:
+                can_id = self._codec.spec(value).frame_id
+            except KeyError:
+                raise Refused(f"unknown message {value!r}: not in the DBC (or give an ID such as 0x123)") from None
+        else:
+            raise Refused(f"{value!r} is not a CAN ID")
+        if not 0 <= can_id <= 0x7FF:
+            raise Refused(f"CAN ID 0x{can_id:X} is not an 11-bit ID (0..0x7FF)")
+        return can_id
+
+    def op_stats(self, req: dict) -> dict:
+        _check_keys(req, {"window_ms"})
+        bus = self._timed("stats")
+        window_ms = _ms(req, "window_ms", 1000.0, lo=1.0, hi=float(MAX_WINDOW_MS))
+        now = time.monotonic_ns()
+        st = bus.stats()
+        busy_ns = st.busy_ns
+        window_ns = min(int(window_ms * 1e6), now - self.broker.started_ns) or 1
+        then = next((s for s in reversed(self._samples) if s[0] <= now - window_ns), None)
+        if then is None:
+            then = (self.broker.started_ns, 0)
+        load = 100.0 * (busy_ns - then[1]) / max(now - then[0], 1)
+        return {"t_ns": now, "bitrate_bps": self.broker.bitrate_bps, "window_ms": (now - then[0]) / 1e6,
+                "load_pct": load, **_stats_json(st)}
+
+    def tick(self, now_ns: int) -> None:
+        """Called by the loop: a sample of the busy time every SAMPLE_NS, for the windowed load."""
+        if self.broker.bus is not None and (not self._samples or now_ns - self._samples[-1][0] >= SAMPLE_NS):
+            self._samples.append((now_ns, self.broker.bus.stats().busy_ns))
+
+    def op_fault(self, req: dict) -> dict:
+        bus = self._timed("fault")
+        kind = req.get("kind")
+        faults = {"corrupt": self._corrupt, "bus_off": self._bus_off, "stuck_dominant": self._stuck,
+                  "babble": self._babble}
+        if kind not in faults:
+            raise Refused(f"unknown fault kind {kind!r}; choose from {', '.join(faults)}")
+        now = time.monotonic_ns()
+        return {"kind": kind, **faults[kind](bus, req, now)}
+
+    def _window(self, req: dict, now: int, *, need_duration: bool) -> tuple[int, int | None]:
+        start_ms = _ms(req, "start_ms", 0.0)
+        duration_ms = _ms(req, "duration_ms", None, lo=0.001)
+        if need_duration and duration_ms is None:
+            raise Refused("duration_ms is needed")
+        start = now + int(start_ms * 1e6)
+        return start, None if duration_ms is None else start + int(duration_ms * 1e6)
+
+    def _corrupt(self, bus, req: dict, now: int) -> dict:
+        _check_keys(req, {"ids", "sender", "rate", "count", "start_ms", "duration_ms"})
+        ids = req.get("ids")
+        if ids is not None and not isinstance(ids, list):
+            ids = [ids]
+        can_ids = None if ids is None else [self._can_id(v) for v in ids]
+        sender = None if req.get("sender") is None else self._node(req["sender"])
+        rate = req.get("rate", 1.0)
+        if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0.0 < rate <= 1.0:
+            raise Refused(f"rate must be a number in (0, 1], not {rate!r}")
+        count = req.get("count")
+        if count is not None and (isinstance(count, bool) or not isinstance(count, int) or count < 1):
+            raise Refused(f"count must be a whole number of frames >= 1, not {count!r}")
+        start, until = self._window(req, now, need_duration=False)
+        bus.corrupt(ids=None if can_ids is None else tuple(can_ids), sender=sender, rate=float(rate), count=count,
+                    start_ns=start, until_ns=until)
+        return {"ids": can_ids, "sender": req.get("sender"), "rate": rate, "count": count, "start_ns": start,
+                "until_ns": until}
+
+    def _bus_off(self, bus, req: dict, now: int) -> dict:
+        _check_keys(req, {"node"})
+        node = self._node(req.get("node"))
+        st = bus.node(node)
+        # Every transmit error costs 8: this many corrupted frames of its own take the node past 255.
+        count = max(1, -(-(canerror.BUS_OFF_LIMIT - st.tec) // 8))
+        bus.corrupt(ids=None, sender=node, rate=1.0, count=count, start_ns=now, until_ns=None)
+        return {"node": req["node"], "count": count,
+                "note": f"the node's next {count} transmissions fail; it goes bus-off as it sends"}
+
+    def _stuck(self, bus, req: dict, now: int) -> dict:
+        _check_keys(req, {"start_ms", "duration_ms"})
+        start, until = self._window(req, now, need_duration=True)
+        bus.stuck_dominant(start, until - start)
+        return {"start_ns": start, "until_ns": until}
+
+    def _babble(self, bus, req: dict, now: int) -> dict:
+        _check_keys(req, {"id", "dlc", "start_ms", "duration_ms"})
+        can_id = self._can_id(req.get("id"))
+        dlc = req.get("dlc", 8)
+        if isinstance(dlc, bool) or not isinstance(dlc, int) or not 0 <= dlc <= 8:
+            raise Refused(f"dlc must be a whole number in [0, 8], not {dlc!r}")
+        start, until = self._window(req, now, need_duration=True)
+        node = bus.babble(can_id, dlc=dlc, start_ns=start, until_ns=until)
+        name = f"babbler-{node}"
+        self.broker.node_names[node] = name
+        return {"node": name, "id": can_id, "dlc": dlc, "start_ns": start, "until_ns": until}
+
+    def op_restart(self, req: dict) -> dict:
+        _check_keys(req, {"node"})
+        bus = self._timed("restart")
+        node = self._node(req.get("node"))
+        state = _state_name(bus.node(node).state)
+        if state != canerror.ErrorState.BUS_OFF.value:
+            raise Refused(f"node {req['node']!r} is {state}, not bus_off: only a bus-off node restarts")
+        bus.restart(node, time.monotonic_ns())
+        return {"node": req["node"]}
+
+
+def _state_name(state) -> str:
+    return str(getattr(state, "value", state)).lower()
+
+
+def _stats_json(st) -> dict:
+    """The model's BusStats as JSON: per-ID tables keyed by "0x..." strings."""
+    out = {}
+    for key, value in vars(st).items() if hasattr(st, "__dict__") else ((k, getattr(st, k)) for k in st.__slots__):
+        if isinstance(value, dict):
+            value = {(f"0x{k:03X}" if isinstance(k, int) else str(k)): v for k, v in value.items()}
+        out[key] = value
+    return out
