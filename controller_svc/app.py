@@ -71,7 +71,7 @@ def run(args) -> int:
     try:
         node = build_node(args, load_codec())
         xcp = xcp_from_args(args, node.codec)
-        handle = open_bus(bus_config_from_args(args))
+        handle = open_bus(bus_config_from_args(args, lockstep=args.lockstep, node_name="controller"))
     except (BusError, ValueError, KeyError) as exc:
         print(f"hil controller run: {exc}", file=sys.stderr)
         return 2
@@ -93,6 +93,7 @@ def run(args) -> int:
         warn_exposed("hil controller run", [f"Zenoh {ep} (user/password authentication with the token)"
                                             for ep in beyond_loopback(cfg)])
         telemetry = ControllerTelemetry(session, node, param_dir=args.param_dir)
+        telemetry.bus = handle.bus
 
     def on_cycle(n):
         if args.out:
@@ -184,7 +185,7 @@ def run_batch(args) -> int:
     try:
         batch = _BatchRun(build_node(args, load_codec()), args.strategy)
         xcp = xcp_from_args(args, batch.codec)
-        handle = open_bus(bus_config_from_args(args))
+        handle = open_bus(bus_config_from_args(args, lockstep=True, node_name="controller"))
     except (BusError, ValueError, KeyError) as exc:
         print(f"hil controller run: {exc}", file=sys.stderr)
         return 2

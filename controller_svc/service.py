@@ -39,6 +39,8 @@ class ControllerRunStats:
     deadline_periods_skipped: int = 0  # periods this process slept through itself (no catch-up answers)
     frames_sent: int = 0
     frames_received: int = 0
+    enobufs: int = 0          # frames the bus's transmit queue refused (ENOBUFS), not sent
+    error_frames: int = 0     # bus error reports received (never decoded)
 
 
 class ControllerService:
@@ -59,13 +61,14 @@ class ControllerService:
 
     def _send(self, frames, rx_ns: int = -1, start_ns: int = -1, deadline: bool = False) -> None:
         end_ns = self.clock.now_ns()
-        send_burst(self.bus, [can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
-                              for frame_id, data in frames])
+        refused = send_burst(self.bus, [can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+                                        for frame_id, data in frames])
         if self.timing is not None:
             rec = self.node.last
             self.timing.add((rec.cycle, rx_ns, start_ns, end_ns, self.clock.now_ns(), int(deadline),
                              int(rec.telemetry.mode), int(rec.flags)))
-        self.stats.frames_sent += len(frames)
+        self.stats.frames_sent += len(frames) - refused
+        self.stats.enobufs += refused
         self.stats.cycles += 1
         if self.xcp is not None:  # XCP: DAQ sampled at the cycle's end, after its frames are out
             self._send_xcp(self.xcp.after_cycle(self.node))
@@ -74,8 +77,10 @@ class ControllerService:
 
     def _send_xcp(self, frames) -> None:
         if frames:
-            send_burst(self.bus, [can.Message(arbitration_id=i, data=d, is_extended_id=False) for i, d in frames])
-            self.stats.frames_sent += len(frames)
+            refused = send_burst(self.bus, [can.Message(arbitration_id=i, data=d, is_extended_id=False)
+                                            for i, d in frames])
+            self.stats.frames_sent += len(frames) - refused
+            self.stats.enobufs += refused
 
     def run(self, *, stop: threading.Event | None = None, idle_timeout_s: float | None = None,
             max_cycles: int | None = None) -> ControllerRunStats:
@@ -96,6 +101,9 @@ class ControllerService:
             xcp = self.xcp
             msg = self.bus.recv(0.0 if xcp is not None and xcp.pending else timeout)
             now = clock.now_ns()
+            if msg is not None and msg.is_error_frame:   # a bus error report: its ID holds error classes
+                self.stats.error_frames += 1
+                msg = None   # as no frame: a due deadline cycle still runs
             if msg is not None and xcp is not None and xcp.accepts(msg.arbitration_id, msg.is_extended_id):
                 last_rx = now       # XCP: queued, answered below once no other frame waits
                 self.stats.frames_received += 1

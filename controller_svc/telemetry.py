@@ -17,7 +17,7 @@ from controller_svc.params.store import CommitResult
 from hil.core.types import Strategy
 from hil.telemetry import payloads as p
 from hil.telemetry import rpc
-from hil.telemetry.health import bus_load_pct, period_stats
+from hil.telemetry.health import bus_load_pct, can_node_fields, period_stats
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.topics import CALIB_LOG, CONTROLLER_STATE, HEALTH, STRATEGY
 
@@ -35,6 +35,7 @@ class ControllerTelemetry:
         self._periods: list[int] = []
         self._last_cycle_ns: int | None = None
         self._rx0 = self._tx0 = 0
+        self.bus = None   # the service's bus: its node's error state goes into the health
 
     def _on_strategy(self, req: p.StrategyRequest) -> p.StrategyReply:
         name = Strategy(req.strategy).name.lower()
@@ -92,7 +93,8 @@ class ControllerTelemetry:
             latency_us=float("nan"), bus_load_pct=bus_load_pct(rx + tx, window_s),
             frames_rx_per_s=rx / window_s, frames_tx_per_s=tx / window_s,
             e2e_errors=sum(v for k, v in totals.items() if k not in ("timeout", "unknown_id")),
-            timeouts=totals["timeout"], telemetry_dropped=self.publisher.stats.dropped))
+            timeouts=totals["timeout"], telemetry_dropped=self.publisher.stats.dropped,
+            **can_node_fields(self.bus, stats)))
         self._window_start_ns, self._periods = now, []
         self._rx0, self._tx0 = stats.frames_received, stats.frames_sent
 

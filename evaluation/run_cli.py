@@ -62,7 +62,8 @@ def run(args) -> int:
         if args.in_process:
             result = run_in_process(config)
         else:
-            result = run_service_pair(config, bus=bus_config_from_args(args), lockstep=not args.realtime)
+            lockstep = not args.realtime
+            result = run_service_pair(config, bus=bus_config_from_args(args, lockstep=lockstep), lockstep=lockstep)
         wall = time.perf_counter() - t0
     except (BusError, ValueError, RuntimeError) as exc:
         print(f"hil run: {exc}", file=sys.stderr)

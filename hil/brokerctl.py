@@ -168,7 +168,10 @@ class ControlServer:
 
     def _node_row(self, node: int) -> dict:
         st = self.broker.bus.node(node)
-        return {"node": node, "state": _state_name(st.state), "tec": st.tec, "rec": st.rec, "queued": st.queued}
+        return {"node": node, "state": level(st), "recovering": st.recovering, "tec": st.tec, "rec": st.rec,
+                "queued": st.queued, "tx_frames": st.tx_frames, "rx_frames": st.rx_frames,
+                "tx_errors": st.tx_errors, "rx_errors": st.rx_errors, "dropped_bus_off": st.dropped_bus_off,
+                "flushed": st.flushed, "bus_offs": st.bus_offs, "restarts": st.restarts, "babbler": st.babbler}
 
     def _node(self, name) -> int:
         names = {v: k for k, v in self.broker.node_names.items()}
@@ -208,22 +211,28 @@ class ControlServer:
     def op_stats(self, req: dict) -> dict:
         _check_keys(req, {"window_ms"})
         bus = self._timed("stats")
-        window_ms = _ms(req, "window_ms", 1000.0, lo=1.0, hi=float(MAX_WINDOW_MS))
-        now = time.monotonic_ns()
+        window_ns = int(_ms(req, "window_ms", 1000.0, lo=1.0, hi=float(MAX_WINDOW_MS)) * 1e6)
         st = bus.stats()
-        busy_ns = st.busy_ns
-        window_ns = min(int(window_ms * 1e6), now - self.broker.started_ns) or 1
-        then = next((s for s in reversed(self._samples) if s[0] <= now - window_ns), None)
-        if then is None:
-            then = (self.broker.started_ns, 0)
-        load = 100.0 * (busy_ns - then[1]) / max(now - then[0], 1)
-        return {"t_ns": now, "bitrate_bps": self.broker.bitrate_bps, "window_ms": (now - then[0]) / 1e6,
-                "load_pct": load, **_stats_json(st)}
+        self._sample(st)
+        # The newest sample at least a window old (or the oldest there is: a bus younger than the window).
+        then = next((s for s in reversed(self._samples) if s[0] <= st.t_ns - window_ns), self._samples[0])
+        span = st.t_ns - then[0]
+        bits, busy = st.bits_sent - then[1], st.busy_ns - then[2]
+        return {"t_ns": st.t_ns, "bitrate_bps": st.bitrate_bps, "bits_sent": st.bits_sent,
+                "frames_sent": st.frames_sent, "busy_ns": st.busy_ns, "error_frames": st.error_frames,
+                "bits_by_id": _by_id(st.bits_by_id), "frames_by_id": _by_id(st.frames_by_id),
+                "window_ns": span, "window_bits": bits,
+                "load_pct": 100.0 * bits * 1e9 / (span * st.bitrate_bps) if span > 0 else 0.0,
+                "busy_pct": 100.0 * busy / span if span > 0 else 0.0}
+
+    def _sample(self, st) -> None:
+        if not self._samples or st.t_ns - self._samples[-1][0] >= SAMPLE_NS:
+            self._samples.append((st.t_ns, st.bits_sent, st.busy_ns))
 
     def tick(self, now_ns: int) -> None:
-        """Called by the loop: a sample of the busy time every SAMPLE_NS, for the windowed load."""
+        """Called by the loop: a sample of the bits sent and the busy time every SAMPLE_NS, for a window's load."""
         if self.broker.bus is not None and (not self._samples or now_ns - self._samples[-1][0] >= SAMPLE_NS):
-            self._samples.append((now_ns, self.broker.bus.stats().busy_ns))
+            self._sample(self.broker.bus.stats())
 
     def op_fault(self, req: dict) -> dict:
         bus = self._timed("fault")
@@ -257,8 +266,8 @@ class ControlServer:
         if count is not None and (isinstance(count, bool) or not isinstance(count, int) or count < 1):
             raise Refused(f"count must be a whole number of frames >= 1, not {count!r}")
         start, until = self._window(req, now, need_duration=False)
-        bus.corrupt(ids=None if can_ids is None else tuple(can_ids), sender=sender, rate=float(rate), count=count,
-                    start_ns=start, until_ns=until)
+        bus.corrupt(ids=None if can_ids is None else frozenset(can_ids), sender=sender, rate=float(rate),
+                    count=count, start_ns=start, until_ns=until)
         return {"ids": can_ids, "sender": req.get("sender"), "rate": rate, "count": count, "start_ns": start,
                 "until_ns": until}
 
@@ -266,8 +275,10 @@ class ControlServer:
         _check_keys(req, {"node"})
         node = self._node(req.get("node"))
         st = bus.node(node)
+        if level(st) == "bus_off":
+            raise Refused(f"node {req['node']!r} is bus-off already")
         # Every transmit error costs 8: this many corrupted frames of its own take the node past 255.
-        count = max(1, -(-(canerror.BUS_OFF_LIMIT - st.tec) // 8))
+        count = (canerror.BUS_OFF_LIMIT - 1 - st.tec) // 8 + 1
         bus.corrupt(ids=None, sender=node, rate=1.0, count=count, start_ns=now, until_ns=None)
         return {"node": req["node"], "count": count,
                 "note": f"the node's next {count} transmissions fail; it goes bus-off as it sends"}
@@ -286,7 +297,7 @@ class ControlServer:
             raise Refused(f"dlc must be a whole number in [0, 8], not {dlc!r}")
         start, until = self._window(req, now, need_duration=True)
         node = bus.babble(can_id, dlc=dlc, start_ns=start, until_ns=until)
-        name = f"babbler-{node}"
+        name = self.broker.unique_name(f"babbler-0x{can_id:03X}")
         self.broker.node_names[node] = name
         return {"node": name, "id": can_id, "dlc": dlc, "start_ns": start, "until_ns": until}
 
@@ -294,22 +305,24 @@ class ControlServer:
         _check_keys(req, {"node"})
         bus = self._timed("restart")
         node = self._node(req.get("node"))
-        state = _state_name(bus.node(node).state)
-        if state != canerror.ErrorState.BUS_OFF.value:
-            raise Refused(f"node {req['node']!r} is {state}, not bus_off: only a bus-off node restarts")
+        st = bus.node(node)
+        if level(st) != "bus_off" or st.recovering:
+            raise Refused(f"node {req['node']!r} is {'recovering' if st.recovering else level(st)}: only a bus-off "
+                          "node restarts")
         bus.restart(node, time.monotonic_ns())
         return {"node": req["node"]}
 
 
-def _state_name(state) -> str:
-    return str(getattr(state, "value", state)).lower()
+def level(st) -> str:
+    """A node's level in the words of hil.canerror.ErrorState: active, warning, passive or bus_off."""
+    state = st.state.value
+    if state == "bus_off":
+        return "bus_off"
+    if state == "error_passive":
+        return "passive"
+    return "warning" if st.warning else "active"
 
 
-def _stats_json(st) -> dict:
-    """The model's BusStats as JSON: per-ID tables keyed by "0x..." strings."""
-    out = {}
-    for key, value in vars(st).items() if hasattr(st, "__dict__") else ((k, getattr(st, k)) for k in st.__slots__):
-        if isinstance(value, dict):
-            value = {(f"0x{k:03X}" if isinstance(k, int) else str(k)): v for k, v in value.items()}
-        out[key] = value
-    return out
+def _by_id(table: dict[int, int]) -> dict[str, int]:
+    """A per-ID table with "0x..." keys (29-bit IDs carry CAN_EFF_FLAG, 0x80000000, as SocketCAN's can_id)."""
+    return {f"0x{k:03X}": v for k, v in sorted(table.items())}

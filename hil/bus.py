@@ -3,7 +3,8 @@
 - `socketcan`: a kernel CAN interface (default `vcan0`);
 - `hub`: the loopback hub (`hil.hub`, python-can-remote), started on demand when nothing answers on its port;
 - `local`: SocketCAN frame records over a Unix-domain socket (`hil.localbus`), started on demand: the
-  fast path for lockstep on one machine;
+  fast path for lockstep on one machine; at a bit rate above 0 a bit-timed classic CAN bus (arbitration, wire
+  time, error confinement), at 0 an instant relay;
 - `virtual`: python-can's in-process bus, for single-process runs and tests;
 - `auto`: socketcan when the interface exists and the kernel has CAN, else the local bus (it holds the cycle;
   the hub's websocket hop does not, see README "Timing").
@@ -11,6 +12,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import socket
 import time
@@ -40,8 +42,17 @@ class BusConfig:
     hub_port: int = DEFAULT_PORT
     autostart_hub: bool = True
     allow_remote_hub: bool = False  # connect to a hub beyond loopback (python-can-remote has no authentication)
-    bitrate_bps: int = 500_000
+    # Local bus: the bit rate asked for (bit/s, 0: the instant relay). None: join a broker at whatever it runs,
+    # and start one at `start_bitrate_bps`. Other backends: the interface's business, not ours.
+    bitrate_bps: int | None = None
+    start_bitrate_bps: int = 0
+    node_name: str | None = None  # local bus: this process's node name (default: the program's)
     receive_spin_us: int = 0      # local bus: poll this long before blocking in a receive (lockstep)
+
+    @property
+    def broker_bitrate_bps(self) -> int:
+        """The bit rate of a local broker started for this configuration."""
+        return self.start_bitrate_bps if self.bitrate_bps is None else self.bitrate_bps
 
     def __post_init__(self):
         if self.backend not in ("auto", *BACKENDS):
@@ -50,6 +61,10 @@ class BusConfig:
             raise ValueError(f"hub_port {self.hub_port} is not a TCP port")
         if not 0 <= self.receive_spin_us <= 100_000:
             raise ValueError(f"receive_spin_us {self.receive_spin_us} not in [0, 100000]")
+        for name in ("bitrate_bps", "start_bitrate_bps"):
+            value = getattr(self, name)
+            if value is not None and not 0 <= value <= argtypes.MAX_BITRATE_BPS:
+                raise ValueError(f"{name} {value} not in [0, {argtypes.MAX_BITRATE_BPS}] bit/s")
 
 
 def kernel_has_can() -> bool:
@@ -116,12 +131,13 @@ class HubProcess(BrokerProcess):
 class LocalBrokerProcess(BrokerProcess):
     """The local bus broker for `channel`, started here."""
 
-    def __init__(self, channel: str, timeout_s: float = 10.0):
+    def __init__(self, channel: str, timeout_s: float = 10.0, *, bitrate_bps: int = 0):
         from hil import localbus  # why: start-up time
 
-        super().__init__(["hil.localbus", "--channel", channel, "--stdin-lifeline"],
+        super().__init__(["hil.localbus", "--channel", channel, "--bitrate", str(bitrate_bps), "--stdin-lifeline"],
                          lambda: localbus.broker_reachable(channel),
                          str(localbus.socket_path(channel)), timeout_s, watches_stdin=True)
+        self.bitrate_bps = bitrate_bps
 
 
 def _open_socketcan(config: BusConfig) -> can.BusABC:
@@ -161,7 +177,8 @@ def _open_local(config: BusConfig) -> can.BusABC:
     from hil import localbus  # why: start-up time
 
     try:
-        return localbus.LocalBus(config.channel, receive_spin_s=config.receive_spin_us * 1e-6)
+        return localbus.LocalBus(config.channel, receive_spin_s=config.receive_spin_us * 1e-6,
+                                 node_name=config.node_name, bitrate=config.bitrate_bps)
     except (ValueError, can.CanError) as exc:
         raise BusError(str(exc)) from exc
 
@@ -223,7 +240,7 @@ def ensure_broker(config: BusConfig) -> BrokerProcess | None:
             localbus.socket_path(config.channel)
         except ValueError as exc:
             raise BusError(str(exc)) from exc
-        return LocalBrokerProcess(config.channel)
+        return LocalBrokerProcess(config.channel, bitrate_bps=config.broker_bitrate_bps)
     return None
 
 
@@ -240,18 +257,40 @@ def open_bus(config: BusConfig | None = None) -> BusHandle:
     return BusHandle(bus, backend, hub)
 
 
-def send_burst(bus: can.BusABC, msgs: list[can.Message]) -> None:
-    """Send a cycle's frames in order: in one write where the bus can (the local bus), else one by one."""
+def _enobufs(exc: BaseException) -> bool:
+    return getattr(exc, "error_code", None) == errno.ENOBUFS
+
+
+def send_burst(bus: can.BusABC, msgs: list[can.Message]) -> int:
+    """Send a cycle's frames in order: in one write where the bus can (the local bus), else one by one.
+    Returns how many the transmit queue refused (ENOBUFS, as SocketCAN's send fails when its queue is full);
+    every other error is raised."""
     burst = getattr(bus, "send_burst", None)
     if burst is not None:
-        burst(msgs)
-    else:
-        for msg in msgs:
+        try:
+            burst(msgs)
+        except Exception as exc:
+            if not _enobufs(exc):
+                raise
+            return getattr(exc, "refused", len(msgs))
+        return 0
+    refused = 0
+    for msg in msgs:
+        try:
             bus.send(msg)
+        except Exception as exc:
+            if not _enobufs(exc):
+                raise
+            refused += 1
+    return refused
 
 
-def add_bus_arguments(parser) -> None:
-    """The bus options every command that touches the bus takes."""
+BITRATE_REALTIME_BPS = 500_000   # a real-time run's local bus, as the contract's CAN bus
+
+
+def add_bus_arguments(parser, *, bitrate: bool = True) -> None:
+    """The bus options every command that touches the bus takes (`bitrate=False` where the command's own
+    --bitrate means something else)."""
     parser.add_argument("--bus", default="auto", choices=["auto", *BACKENDS],
                         help="bus backend (default auto: socketcan if the interface exists, else the local bus)")
     parser.add_argument("--channel", default="vcan0", type=argtypes.channel_name,
@@ -268,6 +307,14 @@ def add_bus_arguments(parser) -> None:
                         metavar="US",
                         help="local bus: poll this long before blocking in a receive, which keeps a lockstep "
                              "peer's CPU awake between answers at the cost of a busy core (default 0)")
+    if bitrate:
+        parser.add_argument("--bitrate", dest="bus_bitrate", type=argtypes.bitrate, metavar="BPS",
+                            help=f"local bus: bit rate in bit/s, {argtypes.bitrate.span}; 0 relays every frame at "
+                                 "once, above 0 the broker runs a bit-timed classic CAN bus (arbitration, wire time, "
+                                 f"error frames). A bus started here runs at {BITRATE_REALTIME_BPS} in real time and "
+                                 "0 in lockstep; without this option a running bus is joined at whatever it runs, "
+                                 "with it a bus at another rate is refused. On socketcan (vcan0, can0) the bit rate "
+                                 "is the interface's business (ip link), and the hub has none")
 
 
 def bus_argv(config: BusConfig, backend: str) -> list[str]:
@@ -275,10 +322,15 @@ def bus_argv(config: BusConfig, backend: str) -> list[str]:
     a broker of its own: the inverse of `bus_config_from_args`."""
     return ["--bus", backend, "--channel", config.channel, "--hub-host", config.hub_host,
             "--hub-port", str(config.hub_port), "--no-autostart-hub", "--receive-spin-us", str(config.receive_spin_us),
-            *(["--hub-remote"] if config.allow_remote_hub else [])]
+            *(["--hub-remote"] if config.allow_remote_hub else []),
+            *(["--bitrate", str(config.bitrate_bps)] if config.bitrate_bps is not None else [])]
 
 
-def bus_config_from_args(args) -> BusConfig:
+def bus_config_from_args(args, *, lockstep: bool | None = None, node_name: str | None = None) -> BusConfig:
+    """The bus of a command's options. `lockstep` says the command's clock (True, False; None for a tool
+    with none): a bus it starts runs at 0 in lockstep and at BITRATE_REALTIME_BPS in real time."""
     return BusConfig(backend=args.bus, channel=args.channel, hub_host=args.hub_host, hub_port=args.hub_port,
                      autostart_hub=not args.no_autostart_hub, receive_spin_us=args.receive_spin_us,
-                     allow_remote_hub=getattr(args, "hub_remote", False))
+                     allow_remote_hub=getattr(args, "hub_remote", False),
+                     bitrate_bps=getattr(args, "bus_bitrate", None),
+                     start_bitrate_bps=0 if lockstep in (True, None) else BITRATE_REALTIME_BPS, node_name=node_name)

@@ -128,22 +128,31 @@ def protocol_error(kind: str, *, transmitter: bool, tec: int, rec: int) -> Error
     return ErrorFrame(classes, bytes(data))
 
 
-def state_change(new: ErrorState, *, tec: int, rec: int, restarted: bool = False) -> ErrorFrame:
-    """A node's change of state: CAN_ERR_BUSOFF, CAN_ERR_RESTARTED (back from bus-off), or CAN_ERR_CRTL with the
-    direction(s) whose counter crossed the limit (TX/RX WARNING or PASSIVE) or CAN_ERR_CRTL_ACTIVE."""
+LEVELS = ("active", "warning", "passive", "bus_off", "restarted")
+
+
+def state_change(level: str, *, tec: int, rec: int) -> ErrorFrame:
+    """A node's change of level (LEVELS): CAN_ERR_BUSOFF; CAN_ERR_RESTARTED (a bus-off controller restarted: it
+    is back on the bus once it has seen 128 x 11 recessive bits, which CAN_ERR_CRTL_ACTIVE then says); or
+    CAN_ERR_CRTL with the direction(s) whose counter is at the limit (TX/RX WARNING or PASSIVE) or
+    CAN_ERR_CRTL_ACTIVE."""
+    if level not in LEVELS:
+        raise ValueError(f"unknown level {level!r}; one of {', '.join(LEVELS)}")
     data = bytearray(CAN_ERR_DLC)
     _counters(data, tec, rec)
-    if new is ErrorState.BUS_OFF:
+    if level == "bus_off":
         return ErrorFrame(CAN_ERR_BUSOFF | CAN_ERR_CNT, bytes(data))
-    if new is ErrorState.PASSIVE:
+    if level == "restarted":
+        return ErrorFrame(CAN_ERR_RESTARTED | CAN_ERR_CNT, bytes(data))
+    if level == "passive":
         data[1] = (CAN_ERR_CRTL_TX_PASSIVE if tec >= PASSIVE_LIMIT else 0) | (
             CAN_ERR_CRTL_RX_PASSIVE if rec >= PASSIVE_LIMIT else 0)
-    elif new is ErrorState.WARNING:
+    elif level == "warning":
         data[1] = (CAN_ERR_CRTL_TX_WARNING if tec >= WARNING_LIMIT else 0) | (
             CAN_ERR_CRTL_RX_WARNING if rec >= WARNING_LIMIT else 0)
     else:
         data[1] = CAN_ERR_CRTL_ACTIVE
-    return ErrorFrame((CAN_ERR_RESTARTED if restarted else 0) | CAN_ERR_CRTL | CAN_ERR_CNT, bytes(data))
+    return ErrorFrame(CAN_ERR_CRTL | CAN_ERR_CNT, bytes(data))
 
 
 @dataclass(frozen=True, slots=True)
@@ -164,12 +173,12 @@ def apply(status: NodeErrorState, classes: int, data: bytes) -> NodeErrorState:
     crtl = data[1] if classes & CAN_ERR_CRTL and len(data) >= 2 else 0
     if classes & CAN_ERR_BUSOFF:
         state = ErrorState.BUS_OFF
-    elif classes & CAN_ERR_RESTARTED or crtl & CAN_ERR_CRTL_ACTIVE:
+    elif crtl & CAN_ERR_CRTL_ACTIVE:
         state = ErrorState.ACTIVE
     elif crtl & (CAN_ERR_CRTL_TX_PASSIVE | CAN_ERR_CRTL_RX_PASSIVE):
         state = ErrorState.PASSIVE
     elif crtl & (CAN_ERR_CRTL_TX_WARNING | CAN_ERR_CRTL_RX_WARNING):
         state = ErrorState.WARNING
     elif classes & CAN_ERR_CNT and state is not ErrorState.BUS_OFF:
-        state = state_of(tec, rec)   # counters that fell back below a limit come without a CRTL class
+        state = state_of(tec, rec)   # a bus error's counters may cross a limit before its CRTL frame comes
     return NodeErrorState(state, tec, rec)

@@ -90,6 +90,8 @@ class CycleChecker:
 
     def feed(self, msg: can.Message, t_ns: int) -> int | None:
         """Returns the cycle number when a whole cycle has been checked."""
+        if msg.is_error_frame:   # a bus error report (its ID holds error classes), no frame of the contract
+            return None
         result = self.monitor.feed(msg.arbitration_id, msg.data, t_ns)
         if result.status is RxStatus.UNKNOWN_ID:
             return None
@@ -235,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     codec = load_codec()
     try:
-        handle = open_bus(bus_config_from_args(args))
+        handle = open_bus(bus_config_from_args(args, lockstep=args.lockstep, node_name=f"exchange-{args.role}"))
     except (BusError, ValueError) as exc:
         print(f"hil exchange: {exc}", file=sys.stderr)
         return 2

@@ -32,15 +32,28 @@ from pathlib import Path
 
 from hil import argtypes, canerror, localwire
 from hil.brokerctl import ControlServer
-from hil.localwire import (CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_FLAG, CAN_RTR_FLAG, CTRL_ID, F_CONFIRM, F_DROPPED,
-                           FRAME, FRAME_SIZE, JOIN_OWN, OP_JOIN, RECORD_SIZE, TAIL)
+from hil.localwire import (
+    CAN_EFF_FLAG,
+    CAN_EFF_MASK,
+    CAN_ERR_FLAG,
+    CAN_RTR_FLAG,
+    CTRL_ID,
+    F_CONFIRM,
+    F_DROPPED,
+    FRAME,
+    FRAME_SIZE,
+    JOIN_OWN,
+    OP_JOIN,
+    RECORD_SIZE,
+    TAIL,
+)
 from hil.proc import lifeline_closed
 
 log = logging.getLogger("hil.localbus")
 
 DEFAULT_MAX_BACKLOG_FRAMES = 65536
-# SocketCAN's CAN devices default to txqueuelen 10; HIL benches raise it. 32 holds a controller's cycle with a
-# full XCP DAQ burst behind it (4 + 13 frames) and the plant's 7 with room to spare.
+# Frames a node queues behind its controller's transmit buffer. SocketCAN's CAN devices default to txqueuelen 10;
+# HIL benches raise it. 32 holds a controller's cycle with a full XCP DAQ burst behind it (4 + 13 frames).
 DEFAULT_TX_QUEUE_FRAMES = 32
 DEFAULT_RESTART_MS = 100     # as `ip link set canX type can restart-ms 100`; 0: only a restart on request
 _READ_SIZE = 64 * FRAME_SIZE
@@ -104,8 +117,8 @@ class Broker:
                  tx_queue_frames: int = DEFAULT_TX_QUEUE_FRAMES, restart_ms: int = DEFAULT_RESTART_MS, seed: int = 0):
         if not 0 <= bitrate_bps <= localwire.MAX_BITRATE_BPS:
             raise ValueError(f"bitrate {bitrate_bps} not in [0, {localwire.MAX_BITRATE_BPS}] bit/s")
-        if not 1 <= tx_queue_frames <= 65535:
-            raise ValueError(f"tx_queue_frames {tx_queue_frames} not in [1, 65535]")
+        if not 0 <= tx_queue_frames <= 65534:
+            raise ValueError(f"tx_queue_frames {tx_queue_frames} not in [0, 65534]")
         self.path = localwire.socket_path(channel)
         self.control_path = localwire.control_path(channel)
         self.bitrate_bps = bitrate_bps
@@ -123,7 +136,7 @@ class Broker:
             self.bus = TimedBus(bitrate_bps, tx_queue_frames=tx_queue_frames, restart_ns=restart_ms * 1_000_000,
                                 seed=seed)
         self.node_names: dict[int, str] = {}      # timed: model node -> name (babblers too)
-        self.node_states: dict[int, canerror.ErrorState] = {}
+        self.node_levels: dict[int, str] = {}     # timed: each node's last level (canerror.LEVELS)
         self._clients: dict[int, _Client] = {}
         self._by_node: dict[int, _Client] = {}
         # select(), not epoll, on a timed bus: epoll's timeout has millisecond resolution, the wire needs tens
@@ -167,7 +180,7 @@ class Broker:
         self._sel.register(sock, selectors.EVENT_READ, client)
         log.debug("%s connected (%d clients)", client.name, len(self._clients))
 
-    def _unique(self, name: str) -> str:
+    def unique_name(self, name: str) -> str:
         taken = {c.name for c in self._clients.values() if c.joined} | set(self.node_names.values())
         if name not in taken:
             return name
@@ -181,7 +194,7 @@ class Broker:
             name = localwire.check_node_name(raw.decode())
         except (UnicodeDecodeError, ValueError):
             name = client.name
-        client.name = self._unique(name)
+        client.name = self.unique_name(name)
         self._add_node(client)
         if client.node is not None:   # a sender that joins after its first frames keeps its node
             self.node_names[client.node] = client.name
@@ -194,7 +207,6 @@ class Broker:
         if self.bus is not None and client.node is None:
             client.node = self.bus.add_node(client.name)
             self.node_names[client.node] = client.name
-            self.node_states[client.node] = canerror.ErrorState.ACTIVE
             self._by_node[client.node] = client
 
     def _drop(self, client: _Client) -> None:
@@ -205,7 +217,7 @@ class Broker:
             self.bus.remove_node(client.node)
             self._by_node.pop(client.node, None)
             self.node_names.pop(client.node, None)
-            self.node_states.pop(client.node, None)
+            self.node_levels.pop(client.node, None)
         log.info("%s left after %d frames in, %d dropped for it", client.name, client.frames_in, client.dropped)
 
     # -------------------------------------------------------------------------------------- reading
@@ -295,8 +307,9 @@ class Broker:
             elif self.bus.submit(client.node, frame, now):
                 client.queued += 1
                 continue
-            else:
-                client.enobufs += 1
+            elif self.bus.node(client.node).state.value != "bus_off":
+                client.enobufs += 1   # a client that counts its frames in flight never gets here
+            # Refused (or bus-off: SocketCAN drops a bus-off node's frames without a word): back F_DROPPED.
             refused.append(frame_record(can_id, min(dlc, 8), data, now, F_DROPPED))
         if refused and client.joined:
             self._deliver(client, b"".join(refused))
@@ -308,50 +321,52 @@ class Broker:
         if not events:
             return
         out: dict[_Client, list[bytes]] = {}
+        flushed = []
         for ev in events:
             client = self._by_node.get(ev.node)
-            if client is None:
+            if client is None:   # a babbler, or a node that has left
                 continue
+            if ev.kind == "state":
+                self.node_levels[ev.node] = ev.error
+                if ev.error == "bus_off":
+                    flushed.append(client)
             record = self._record_of(ev, client)
             if record is not None and client.joined:
                 out.setdefault(client, []).append(record)
+        for client in flushed:
+            self._flushed(client, out)
         for client, records in out.items():
             if client.sock.fileno() in self._clients:
                 self._deliver(client, b"".join(records))
-        self._reconcile()
 
-    def _record_of(self, ev, client: _Client) -> bytes | None:
+    @staticmethod
+    def _record_of(ev, client: _Client) -> bytes | None:
         kind = ev.kind
         if kind == "rx" or kind == "tx_done":
             f = ev.frame
             can_id = f.can_id | (CAN_EFF_FLAG if f.extended else 0) | (CAN_RTR_FLAG if f.remote else 0)
-            if kind == "tx_done":
-                client.queued = max(client.queued - 1, 0)
-                return frame_record(can_id, f.dlc, f.data, ev.t_ns, F_CONFIRM)
-            return frame_record(can_id, f.dlc, f.data, ev.t_ns)
+            if kind == "rx":
+                return frame_record(can_id, f.dlc, f.data, ev.t_ns)
+            client.queued = max(client.queued - 1, 0)
+            return frame_record(can_id, f.dlc, f.data, ev.t_ns, F_CONFIRM)
         if kind == "error":
-            err = canerror.protocol_error(ev.error, transmitter=ev.sender == ev.node, tec=ev.tec, rec=ev.rec)
+            err = canerror.protocol_error(ev.error, transmitter=ev.error == "bit" or ev.sender == ev.node,
+                                          tec=ev.tec, rec=ev.rec)
         elif kind == "state":
-            new = canerror.ErrorState(ev.state.value) if not isinstance(ev.state, canerror.ErrorState) else ev.state
-            old = self.node_states.get(ev.node, canerror.ErrorState.ACTIVE)
-            self.node_states[ev.node] = new
-            err = canerror.state_change(new, tec=ev.tec, rec=ev.rec,
-                                        restarted=old is canerror.ErrorState.BUS_OFF and new is not old)
+            err = canerror.state_change(ev.error, tec=ev.tec, rec=ev.rec)
         else:
             return None
         return frame_record(err.can_id, canerror.CAN_ERR_DLC, err.data, ev.t_ns)
 
-    def _reconcile(self) -> None:
-        """Frames the model dropped from a node's FIFO (at bus-off) come back to their sender F_DROPPED, so its
-        count of frames in flight stays the model's."""
-        now = time.monotonic_ns()
-        for node, client in self._by_node.items():
-            queued = self.bus.node(node).queued
-            if client.queued > queued:
-                lost = client.queued - queued
-                client.queued = queued
-                if client.joined:
-                    self._deliver(client, frame_record(CTRL_ID, 0, bytes(8), now, F_DROPPED) * lost)
+    def _flushed(self, client: _Client, out: dict) -> None:
+        """A node gone bus-off lost its transmit FIFO: those frames come back to their sender F_DROPPED (after
+        the error frames that say why), so its count of frames in flight stays the model's."""
+        lost = client.queued - self.bus.node(client.node).queued
+        if lost > 0:
+            client.queued -= lost
+            if client.joined:
+                out.setdefault(client, []).append(
+                    frame_record(CTRL_ID, 0, bytes(8), time.monotonic_ns(), F_DROPPED) * lost)
 
     # ----------------------------------------------------------------------------------- writing
     def _deliver(self, client: _Client, records: bytes) -> None:
@@ -468,9 +483,10 @@ def add_arguments(parser: argparse.ArgumentParser, *, bitrate_default: int = 0) 
                         help=f"local bus: bit rate in bit/s, {argtypes.bitrate.span}; 0 relays every frame at once "
                              f"(no wire time, arbitration or errors), above 0 a bit-timed classic CAN bus "
                              f"(default {bitrate_default})")
-    parser.add_argument("--tx-queue", type=argtypes.number(int, lo=1, hi=65535), default=DEFAULT_TX_QUEUE_FRAMES,
-                        metavar="FRAMES", help="timed local bus: each node's transmit queue; a send beyond it fails "
-                        f"with ENOBUFS, as on SocketCAN (default {DEFAULT_TX_QUEUE_FRAMES})")
+    parser.add_argument("--tx-queue", type=argtypes.number(int, lo=0, hi=65534), default=DEFAULT_TX_QUEUE_FRAMES,
+                        metavar="FRAMES", help="timed local bus: frames each node queues behind the one in its "
+                        "controller (SocketCAN's txqueuelen, 10 on a real interface); a send beyond fails with "
+                        f"ENOBUFS (default {DEFAULT_TX_QUEUE_FRAMES}: a controller's cycle with a full XCP DAQ burst)")
     parser.add_argument("--restart-ms", type=argtypes.number(int, lo=0, hi=60_000), default=DEFAULT_RESTART_MS,
                         metavar="MS", help="timed local bus: a bus-off node restarts by itself after this long, as "
                         f"SocketCAN's restart-ms; 0 only on request (default {DEFAULT_RESTART_MS})")
@@ -483,10 +499,8 @@ def add_arguments(parser: argparse.ArgumentParser, *, bitrate_default: int = 0) 
 def _fine_timer_slack() -> None:
     """A timed bus wakes for each frame's end: 1 ns timer slack instead of the default 50 us (SCHED_FIFO has
     none anyway)."""
-    try:
+    with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0)
-    except (OSError, AttributeError):
-        pass
 
 
 def run(args: argparse.Namespace) -> int:

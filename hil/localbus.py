@@ -42,8 +42,25 @@ import can
 from hil import canerror, localbroker, localwire
 from hil.localbroker import DEFAULT_MAX_BACKLOG_FRAMES, Broker, add_arguments, run  # noqa: F401 (the broker's CLI)
 from hil.localwire import (  # noqa: F401 (the protocol, as this module always offered it)
-    CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_FLAG, CAN_RTR_FLAG, F_CONFIRM, F_DROPPED, F_JOINED, FRAME, FRAME_SIZE,
-    GREETING, HELLO, MAGIC, RECORD, RECORD_SIZE, VERSION, pack, socket_dir, socket_path)
+    CAN_EFF_FLAG,
+    CAN_EFF_MASK,
+    CAN_ERR_FLAG,
+    CAN_RTR_FLAG,
+    F_CONFIRM,
+    F_DROPPED,
+    F_JOINED,
+    FRAME,
+    FRAME_SIZE,
+    GREETING,
+    HELLO,
+    MAGIC,
+    RECORD,
+    RECORD_SIZE,
+    VERSION,
+    pack,
+    socket_dir,
+    socket_path,
+)
 
 log = logging.getLogger("hil.localbus")
 
@@ -398,13 +415,11 @@ class LocalBus(can.BusABC):
 
     def _room(self, want: int) -> int:
         """How many of `want` frames the transmit queue takes now (all on an instant bus)."""
-        limit = self.tx_queue_frames
-        if not limit:
+        if not self.bitrate:
             return want
+        limit = self.tx_queue_frames + 1   # the queue and the controller's own transmit buffer
         if self._tracked - self._settled + want > limit:
-            if self._rx_lock.acquire(blocking=False):   # a receive on another thread reads them otherwise
-                self._rx_lock.release()
-                self._read_some()
+            self._read_some()   # the confirmations that came since (frames for a receive go to its queue)
         return max(0, min(want, limit - (self._tracked - self._settled)))
 
     def _send_records(self, records: list[bytes], timeout: float | None) -> None:
@@ -414,13 +429,13 @@ class LocalBus(can.BusABC):
         room = self._room(len(records))
         refused = len(records) - room
         if room:
-            if self.tx_queue_frames or self.receive_own_messages:
+            if self.bitrate or self.receive_own_messages:
                 self._tracked += room
             self._write(b"".join(records[:room]) if room > 1 else records[0], timeout)
         if refused:
             self.enobufs += refused
-            raise TxQueueFull(f"local bus {self.node_name}: transmit queue full ({self.tx_queue_frames} frames in "
-                              f"flight), {refused} of {len(records)} frame(s) not sent", refused)
+            raise TxQueueFull(f"local bus {self.node_name}: transmit queue full ({self.inflight} frames in flight), "
+                              f"{refused} of {len(records)} frame(s) not sent", refused)
 
     def _write(self, record: bytes, timeout: float | None) -> None:
         deadline = None if timeout is None else time.monotonic() + timeout

@@ -2,8 +2,9 @@
 write to each other on the bus socket, and where the sockets are.
 
 1. On connect the broker writes one 16-byte GREETING: `b"hil-lbus"`, the version (2), the nodes' transmit
-   queue in frames (0 on an instant bus: no queue) and the bus bit rate in bit/s (0: every frame is relayed at
-   once, without wire time).
+   queue in frames (SocketCAN's txqueuelen: a node holds that many behind the one in its controller, so it may
+   have one more in flight; 0 on an instant bus, which has no queue) and the bus bit rate in bit/s (0: every
+   frame is relayed at once, without wire time).
 2. A client joins the bus as a named node with a JOIN control record (a 16-byte record whose can_id is
    CTRL_ID, which no frame has: an extended remote error frame) followed by the name, padded to 16 bytes. The
    broker answers with a JOINED record (flags F_JOINED) followed by the name it gave the node (unique on the

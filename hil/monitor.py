@@ -33,8 +33,12 @@ class BusView:
         self.rx = RxMonitor(codec)
         self.seen: dict[int, _Seen] = collections.defaultdict(_Seen)
         self.xcp_ids = {s.frame_id for s in codec.specs.values() if not s.protected}
+        self.error_frames = 0
 
     def add(self, msg: can.Message, t_ns: int) -> None:
+        if msg.is_error_frame:   # its ID holds error classes, not a message's ID
+            self.error_frames += 1
+            return
         seen = self.seen[msg.arbitration_id]
         seen.count += 1
         seen.times.append(t_ns)
@@ -71,7 +75,8 @@ class BusView:
                           valid, errors or "-", sigs)
         totals = self.rx.error_totals()
         table.caption = "E2E totals: " + ", ".join(f"{k} {v}" for k, v in totals.items()) + (
-            f"; unknown IDs {self.rx.unknown_id}" if self.rx.unknown_id else "")
+            f"; unknown IDs {self.rx.unknown_id}" if self.rx.unknown_id else "") + (
+            f"; error frames {self.error_frames}" if self.error_frames else "")
         return table
 
 

@@ -151,7 +151,7 @@ def _to_bus(args) -> int:
         return 2
     stop = stop_on_signals()
     try:
-        handle = open_bus(bus_config_from_args(args))
+        handle = open_bus(bus_config_from_args(args, node_name="replay"))
     except (BusError, ValueError) as exc:
         print(f"hil replay: {exc}", file=sys.stderr)
         return 2

@@ -104,7 +104,7 @@ def _contract_traffic(bus, listen_s: float = 0.3) -> str | None:
     deadline = time.monotonic() + listen_s
     while (left := deadline - time.monotonic()) > 0:
         msg = bus.recv(left)
-        if msg is not None and msg.arbitration_id in ids:
+        if msg is not None and not msg.is_error_frame and msg.arbitration_id in ids:
             return ids[msg.arbitration_id]
     return None
 
@@ -116,7 +116,7 @@ def _preflight(args, console) -> tuple | None:
         resolve_token(args)
         if args.expose_hub and not args.expose:
             raise SecurityError("--expose-hub needs --expose ADDR")
-        config = bus_config_from_args(args)
+        config = bus_config_from_args(args, lockstep=False, node_name="up")
         if args.params_file:  # the controller would refuse it after the bus is up: say so now
             from controller_svc.params.store import ParameterError, ParameterStore  # why: only with --params-file
 

@@ -105,7 +105,7 @@ def run(args) -> int:
     try:
         node = build_node(args)
         mute = _mute_window(args.mute)
-        handle = open_bus(bus_config_from_args(args))
+        handle = open_bus(bus_config_from_args(args, lockstep=args.lockstep, node_name="plant"))
     except (BusError, ValueError) as exc:
         print(f"hil plant run: {exc}", file=sys.stderr)
         return 2
@@ -136,7 +136,7 @@ def run_batch(args) -> int:
     order_parser.add_argument("--out")
     order_parser.add_argument("--command-timeout", type=int, default=2)
     try:
-        handle = open_bus(bus_config_from_args(args))
+        handle = open_bus(bus_config_from_args(args, lockstep=True, node_name="plant"))
     except (BusError, ValueError) as exc:
         print(f"hil plant run: {exc}", file=sys.stderr)
         return 2
@@ -203,7 +203,7 @@ def serve(args) -> int:
         node.start(scenario=get_scenario(args.manoeuvre), entry_speed_mps=settings.speed_mps, mu=settings.mu,
                    seed=settings.seed, noise=settings.noise)
         node.stop()
-        handle = open_bus(bus_config_from_args(args))
+        handle = open_bus(bus_config_from_args(args, lockstep=False, node_name="plant"))
     except (BusError, ValueError) as exc:
         print(f"hil plant serve: {exc}", file=sys.stderr)
         return 2
@@ -232,6 +232,7 @@ def serve(args) -> int:
         telemetry.round_trips_ns = service.round_trips_ns
         telemetry.lateness_ns = service.lateness_ns
         telemetry.skipped_periods = lambda: service.rate.stats.skipped if service.rate is not None else 0
+        telemetry.bus = handle.bus
         if args.autostart:
             telemetry.start_run()
         print("READY", flush=True)

@@ -46,6 +46,8 @@ class PlantRunStats:
     max_lateness_us: int = 0
     muted_cycles: int = 0
     errors: list[str] = field(default_factory=list)
+    enobufs: int = 0          # sensor frames the bus's transmit queue refused (ENOBUFS), not sent
+    error_frames: int = 0     # bus error reports received (never decoded)
 
 
 class PlantService:
@@ -76,15 +78,19 @@ class PlantService:
         if self.mute(self.node.cycle):
             self.stats.muted_cycles += 1
             return
-        send_burst(self.bus, [can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
-                              for frame_id, data in frames])
-        self.stats.frames_sent += len(frames)
+        refused = send_burst(self.bus, [can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+                                        for frame_id, data in frames])
+        self.stats.frames_sent += len(frames) - refused
+        self.stats.enobufs += refused
 
     def _receive(self, timeout_s: float, interval_start_ns: int | None) -> bool:
         """Feed one received frame (if any) to the node; returns whether one came."""
         msg = self.bus.recv(max(timeout_s, 0.0))
         if msg is None:
             return False
+        if msg.is_error_frame:   # a bus error report: its ID holds error classes (0x100 is also a contract ID)
+            self.stats.error_frames += 1
+            return True
         self.stats.frames_received += 1
         if interval_start_ns is None:
             step = 0

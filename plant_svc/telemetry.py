@@ -17,7 +17,7 @@ import zenoh
 from hil.core.types import PlantMode
 from hil.telemetry import payloads as p
 from hil.telemetry import rpc
-from hil.telemetry.health import bus_load_pct, period_stats
+from hil.telemetry.health import bus_load_pct, can_node_fields, period_stats
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.run import check_run_request
 from hil.telemetry.topics import HEALTH, PLANT_STATE, RUN, RUN_INFO, STRATEGY
@@ -90,6 +90,7 @@ class PlantTelemetry:
         self.round_trips_ns: list[int] = []  # the service's list, shared (median per health window)
         self.lateness_ns: list[int] = []     # the service's list, shared (percentiles per health window)
         self.skipped_periods = lambda: 0     # the service's rate keeper's count (overruns)
+        self.bus = None                      # the service's bus: its node's error state goes into the health
 
     # ---------------------------------------------------------------------------------- run control
     def _on_run(self, req: p.RunRequest) -> p.RunReply:
@@ -181,7 +182,8 @@ class PlantTelemetry:
             bus_load_pct=bus_load_pct(tx + rx, window_s), frames_rx_per_s=rx / window_s,
             frames_tx_per_s=tx / window_s,
             e2e_errors=sum(v for k, v in totals.items() if k not in ("timeout", "unknown_id")),
-            timeouts=totals["timeout"], telemetry_dropped=self.publisher.stats.dropped))
+            timeouts=totals["timeout"], telemetry_dropped=self.publisher.stats.dropped,
+            **can_node_fields(self.bus, stats)))
         self._window_start_ns, self._periods = now, []
         self._sent0, self._rx0 = stats.frames_sent, stats.frames_received
 

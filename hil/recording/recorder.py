@@ -603,7 +603,7 @@ def run(args) -> int:
         return 2
     stop = stop_on_signals()
     try:
-        handle = open_bus(bus_config_from_args(args))
+        handle = open_bus(bus_config_from_args(args, node_name="recorder"))
     except (BusError, ValueError) as exc:
         print(f"hil record: {exc}", file=sys.stderr)
         return 2

@@ -193,6 +193,14 @@ class Health(_Payload):
     # The window's lateness and latency as counts in the bins of hil.timing.HIST_EDGES_US (empty: not measured).
     lateness_hist: Hist = ()
     latency_hist: Hist = ()
+    # The service's own CAN node, where its bus reports one (the local bus; "" and -1 elsewhere): its fault
+    # confinement state ("active", "warning", "passive", "bus_off"), transmit and receive error counters, and,
+    # cumulative, the frames its transmit queue refused (ENOBUFS, not sent) and the error frames it received.
+    can_state: str = ""
+    can_tec: int = -1
+    can_rec: int = -1
+    can_enobufs: int = 0
+    can_error_frames: int = 0
 
 
 class Severity(IntEnum):
