@@ -228,7 +228,7 @@ class LocalBus(can.BusABC):
             if len(head) < RECORD_SIZE or RECORD.unpack(head)[4] != F_JOINED:
                 raise can.CanInitializationError(f"the local bus broker at {self._path} did not let {self._want_name!r}"
                                                  f" join (answer {head[:RECORD_SIZE]!r})")
-            index, n = int.from_bytes(head[5:7], "little"), head[7]
+            index, n = int.from_bytes(head[8:10], "little"), head[10]   # in the record's data field
             self.node_name = _recv_exact(sock, len(localwire.padded(bytes(n), RECORD_SIZE)))[:n].decode()
             self.node_index = index
         except OSError as exc:

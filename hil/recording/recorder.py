@@ -122,7 +122,7 @@ class FrameChannels:
         frame_id, is_extended, is_error, is_rtr = key
         template = self._raw_templates[key] = F.raw_frame_template(
             frame_id=frame_id, is_extended=is_extended, is_error=is_error, is_rtr=is_rtr,
-            sender="" if is_extended else self._sender.get(frame_id, ""), channel=self.channel_name)
+            sender="" if is_extended or is_error else self._sender.get(frame_id, ""), channel=self.channel_name)
         return template
 
     def write(self, writer: SessionWriter, frame_id: int, data: bytes, ts_ns: int, *, is_extended: bool = False,
@@ -131,7 +131,8 @@ class FrameChannels:
         template = self._raw_templates.get(key) or self._raw_template(key)
         # F.raw_frame_json, byte for byte (see F.raw_frame_template)
         writer.write(F.RAW_CHANNEL, ts_ns, template % (ts_ns, len(data) if dlc is None else dlc, b64encode(data)))
-        channel = None if is_extended else self._channels.get(frame_id)
+        # An error frame's ID holds error classes (hil.canerror), never a message's: /can/raw only.
+        channel = None if is_extended or is_error else self._channels.get(frame_id)
         if channel is None:
             return
         result = self._rx.feed(frame_id, data, ts_ns)
@@ -437,7 +438,9 @@ class Recorder:
         if not self.writer.is_open:
             if kind == _RAW:  # keep the E2E state current between files, so a new file's verdicts are right
                 for msg in item[1]:
-                    self.frames.observe(msg.arbitration_id, bytes(msg.data), item[2], is_extended=msg.is_extended_id)
+                    if not msg.is_error_frame:
+                        self.frames.observe(msg.arbitration_id, bytes(msg.data), item[2],
+                                            is_extended=msg.is_extended_id)
             return
         if kind == _RAW:
             self._guard(lambda: self._write_raws(item[1], item[2]))

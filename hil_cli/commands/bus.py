@@ -13,7 +13,7 @@ def add_subparser(subparsers) -> None:
     # why: start-up time (only this command's parser needs them)
     from hil import argtypes as at  # why: start-up time
     from hil import hub, localbus  # why: start-up time
-    from hil.bus import add_bus_arguments  # why: start-up time
+    from hil.bus import BITRATE_REALTIME_BPS, add_bus_arguments  # why: start-up time
 
     bus = subparsers.add_parser("bus", help=HELP, description="Work with the CAN bus.")
     sub = bus.add_subparsers(dest="bus_command", required=True, metavar="SUBCOMMAND")
@@ -24,7 +24,7 @@ def add_subparser(subparsers) -> None:
                                       "Unix-domain socket, the fast path for lockstep).")
     b_up.add_argument("--bus", default="hub", choices=["hub", "local"], help="which broker (default hub)")
     hub.add_arguments(b_up)
-    localbus.add_arguments(b_up)
+    localbus.add_arguments(b_up, bitrate_default=BITRATE_REALTIME_BPS)
     b_up.set_defaults(func=run_up)
 
     b_mon = sub.add_parser("monitor", help="live table of frames, rates, signals and E2E errors",
@@ -41,8 +41,11 @@ def add_subparser(subparsers) -> None:
     b_load.add_argument("--budget", type=at.percent, default=35.0, metavar="PCT",
                         help="budget in percent (default 35); exit code 3 when the total exceeds it")
     b_load.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    b_load.add_argument("--measure", type=at.seconds, metavar="S", help="also measure the bus for S seconds")
-    add_bus_arguments(b_load)
+    b_load.add_argument("--measure", type=at.seconds, metavar="S",
+                        help="also measure the bus for S seconds: on a timed local bus from the bits its broker sent "
+                             "(stuffing, retransmissions and error frames as they were), elsewhere from the frames "
+                             "seen at worst-case length")
+    add_bus_arguments(b_load, bitrate=False)
     b_load.set_defaults(func=run_load)
 
     b_dump = sub.add_parser("dump", help="print frames in candump -L format",
@@ -66,7 +69,7 @@ def run_monitor(args) -> int:
     from hil.monitor import monitor  # why: start-up time
 
     try:
-        handle = open_bus(bus_config_from_args(args))
+        handle = open_bus(bus_config_from_args(args, node_name="monitor"))
     except (BusError, ValueError) as exc:
         print(f"hil bus monitor: {exc}", file=sys.stderr)
         return 2
@@ -128,50 +131,100 @@ def _measure_load(args, rows, total_worst: float) -> int:
     from hil.core.busload import measured_load_pct  # why: start-up time
 
     try:
-        handle = open_bus(bus_config_from_args(args))
+        handle = open_bus(bus_config_from_args(args, node_name="load"))
     except (BusError, ValueError) as exc:
         print(f"hil bus load: {exc}", file=sys.stderr)
         return 2
     # The contract's cyclic frames, XCP's two IDs (responses and DAQ on 0x7E1, commands on 0x7E0) and the
     # rest, counted apart: each as its share of the bus at worst-case frame length.
     contract_ids = {r.frame_id for r in rows}
+
+    def class_of(fid: int, extended: bool) -> str:
+        return ("other" if extended else "contract" if fid in contract_ids else "xcp_res_daq" if fid == XCP_RES_ID
+                else "xcp_cmd" if fid == XCP_CMD_ID else "other")
+
     classes = {"contract": [], "xcp_res_daq": [], "xcp_cmd": [], "other": []}
+    # A timed local bus counts the bits it sends: those, not worst-case lengths.
+    wire = handle.backend == "local" and bool(getattr(handle.bus, "bitrate", 0))
     with handle:
+        before = _broker_stats(args.channel) if wire else None
         end = time.monotonic() + args.measure
         while (left := end - time.monotonic()) > 0:
             msg = handle.bus.recv(min(left, 0.1))
-            if msg is None:
-                continue
-            fid = msg.arbitration_id
-            key = ("contract" if fid in contract_ids and not msg.is_extended_id else
-                   "xcp_res_daq" if fid == XCP_RES_ID and not msg.is_extended_id else
-                   "xcp_cmd" if fid == XCP_CMD_ID and not msg.is_extended_id else "other")
-            classes[key].append(msg.dlc)
+            if msg is not None and not msg.is_error_frame:
+                classes[class_of(msg.arbitration_id, msg.is_extended_id)].append(msg.dlc)
+        after = _broker_stats(args.channel) if wire else None
+    if wire and (before is None or after is None):
+        print(f"hil bus load: the broker of {args.channel} did not answer for its statistics", file=sys.stderr)
+        return 2
+    if wire:
+        measured = _wire_load(before, after, class_of, total_worst)
+        _print_measured(args, measured, "wire", total_worst)
+        return 0
     lengths = [n for v in classes.values() for n in v]
-    measured = {"duration_s": args.measure, "frames": len(lengths),
+    measured = {"source": "frames", "duration_s": args.measure, "frames": len(lengths),
                 "load_worst_pct": measured_load_pct(lengths, args.measure, args.bitrate),
                 "contract_computed_pct": total_worst,
                 **{k: {"frames": len(v), "load_worst_pct": measured_load_pct(v, args.measure, args.bitrate)}
                    for k, v in classes.items()}}
+    _print_measured(args, measured, "load_worst_pct", total_worst)
+    return 0
+
+
+def _broker_stats(channel: str) -> dict | None:
+    from hil import busctl  # why: start-up time
+
+    try:
+        return busctl.stats(channel)
+    except busctl.BusCtlError:
+        return None
+
+
+def _wire_load(before: dict, after: dict, class_of, total_worst: float) -> dict:
+    """The load between two of the broker's statistics, by class: bits sent over the bits the window holds."""
+    span_ns = after["t_ns"] - before["t_ns"]
+    capacity = after["bitrate_bps"] * span_ns / 1e9 or 1.0
+    out = {k: {"frames": 0, "bits": 0} for k in ("contract", "xcp_res_daq", "xcp_cmd", "other")}
+    for key, bits in after["bits_by_id"].items():
+        can_id = int(key, 16)
+        row = out[class_of(can_id & 0x1FFF_FFFF, bool(can_id & 0x8000_0000))]
+        row["bits"] += bits - before["bits_by_id"].get(key, 0)
+        row["frames"] += after["frames_by_id"][key] - before["frames_by_id"].get(key, 0)
+    for row in out.values():
+        row["load_pct"] = 100.0 * row["bits"] / capacity
+    bits = after["bits_sent"] - before["bits_sent"]
+    return {"source": "wire", "duration_s": span_ns / 1e9, "bitrate_bps": after["bitrate_bps"],
+            "frames": after["frames_sent"] - before["frames_sent"], "bits": bits, "load_pct": 100.0 * bits / capacity,
+            "busy_pct": 100.0 * (after["busy_ns"] - before["busy_ns"]) / (span_ns or 1),
+            "error_frames": after["error_frames"] - before["error_frames"], "contract_computed_pct": total_worst,
+            **out}
+
+
+def _print_measured(args, measured: dict, key: str, total_worst: float) -> None:
+    from controller_svc.xcp import XCP_CMD_ID, XCP_RES_ID  # why: start-up time
+
     if args.json:
         print(json.dumps({"measured": measured}))
+        return
+    if key == "wire":
+        key = "load_pct"
+        print(f"Measured on the wire over {measured['duration_s']:g} s: {measured['frames']} frames, "
+              f"{measured['bits']} bits, load {measured['load_pct']:.2f} % (busy {measured['busy_pct']:.2f} %, "
+              f"{measured['error_frames']} error frames)")
     else:
-        print(f"Measured over {args.measure:g} s: {len(lengths)} frames, worst-case load "
+        print(f"Measured over {args.measure:g} s: {measured['frames']} frames, worst-case load "
               f"{measured['load_worst_pct']:.2f} %")
-        for key, label in (("contract", "contract frames"),
-                           ("xcp_res_daq", f"XCP_RES/DAQ 0x{XCP_RES_ID:03X}"),
-                           ("xcp_cmd", f"XCP_CMD 0x{XCP_CMD_ID:03X}"), ("other", "other frames")):
-            extra = f" (contract computed {total_worst:.2f} %)" if key == "contract" else ""
-            print(f"  {label:18s} {measured[key]['frames']:7d} frames {measured[key]['load_worst_pct']:7.2f} %"
-                  f"{extra}")
-    return 0
+    for cls, label in (("contract", "contract frames"), ("xcp_res_daq", f"XCP_RES/DAQ 0x{XCP_RES_ID:03X}"),
+                       ("xcp_cmd", f"XCP_CMD 0x{XCP_CMD_ID:03X}"), ("other", "other frames")):
+        extra = f" (contract computed {total_worst:.2f} %)" if cls == "contract" else ""
+        print(f"  {label:18s} {measured[cls]['frames']:7d} frames {measured[cls][key]:7.2f} %{extra}")
 
 
 def run_dump(args) -> int:
     from hil.bus import BusError, bus_config_from_args, open_bus  # why: start-up time
 
     try:
-        handle = open_bus(bus_config_from_args(args))
+        handle = open_bus(bus_config_from_args(args, node_name="dump"))
     except (BusError, ValueError) as exc:
         print(f"hil bus dump: {exc}", file=sys.stderr)
         return 2
@@ -206,6 +259,9 @@ def run_dump(args) -> int:
 def format_candump(msg, interface: str) -> str:
     """One frame in candump's -L log format: `(seconds.micros) iface ID#DATA`."""
     ts = msg.timestamp or time.time()
-    ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
+    if msg.is_error_frame:   # as can-utils writes one: the whole can_id, CAN_ERR_FLAG (0x20000000) included
+        ident = f"{0x2000_0000 | msg.arbitration_id:08X}"
+    else:
+        ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
     body = "R" if msg.is_remote_frame else msg.data.hex().upper()
     return f"({ts:.6f}) {interface} {ident}#{body}\n"
