@@ -10,6 +10,7 @@ changes nothing.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import selectors
 import socket
@@ -17,6 +18,8 @@ import time
 from collections import deque
 
 from hil import canerror
+
+log = logging.getLogger("hil.localbus")
 
 MAX_LINE = 65536
 SAMPLE_NS = 10_000_000          # the busy-time samples behind a window's load
@@ -135,6 +138,9 @@ class ControlServer:
             return {"ok": True, **op(req)}
         except Refused as exc:
             return {"ok": False, "error": str(exc)}
+        except Exception as exc:   # a request must never take the bus down
+            log.exception("control request %r failed", req)
+            return {"ok": False, "error": f"the broker could not carry out {req['op']!r}: {exc!r}"}
 
     def _timed(self, what: str):
         bus = self.broker.bus
@@ -198,10 +204,10 @@ class ControlServer:
                 from hil.contract import load_codec  # why: cantools (~0.3 s) only when a request names a message
 
                 self._codec = load_codec()
-            try:
-                can_id = self._codec.spec(value).frame_id
-            except KeyError:
-                raise Refused(f"unknown message {value!r}: not in the DBC (or give an ID such as 0x123)") from None
+            spec = self._codec.specs.get(value)
+            if spec is None:
+                raise Refused(f"unknown message {value!r}: not in the DBC (or give an ID such as 0x123)")
+            can_id = spec.frame_id
         else:
             raise Refused(f"{value!r} is not a CAN ID")
         if not 0 <= can_id <= 0x7FF:

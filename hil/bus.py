@@ -129,12 +129,17 @@ class HubProcess(BrokerProcess):
 
 
 class LocalBrokerProcess(BrokerProcess):
-    """The local bus broker for `channel`, started here."""
+    """The local bus broker for `channel`, started here: instant (bit rate 0) or timed (hil.localbroker's
+    options: each node's transmit queue, the restart delay after bus-off, the faults' seed)."""
 
-    def __init__(self, channel: str, timeout_s: float = 10.0, *, bitrate_bps: int = 0):
+    def __init__(self, channel: str, timeout_s: float = 10.0, *, bitrate_bps: int = 0,
+                 tx_queue_frames: int | None = None, restart_ms: int | None = None, seed: int | None = None):
         from hil import localbus  # why: start-up time
 
-        super().__init__(["hil.localbus", "--channel", channel, "--bitrate", str(bitrate_bps), "--stdin-lifeline"],
+        timed = [f"--{opt}={value}" for opt, value in (("tx-queue", tx_queue_frames), ("restart-ms", restart_ms),
+                                                       ("seed", seed)) if value is not None]
+        super().__init__(["hil.localbus", "--channel", channel, "--bitrate", str(bitrate_bps), *timed,
+                          "--stdin-lifeline"],
                          lambda: localbus.broker_reachable(channel),
                          str(localbus.socket_path(channel)), timeout_s, watches_stdin=True)
         self.bitrate_bps = bitrate_bps
