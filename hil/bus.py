@@ -183,7 +183,7 @@ def _open_local(config: BusConfig) -> can.BusABC:
 
     try:
         return localbus.LocalBus(config.channel, receive_spin_s=config.receive_spin_us * 1e-6,
-                                 node_name=config.node_name, bitrate=config.bitrate_bps)
+                                 node_name=config.node_name, bus_bitrate=config.bitrate_bps)
     except (ValueError, can.CanError) as exc:
         raise BusError(str(exc)) from exc
 

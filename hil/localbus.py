@@ -133,8 +133,9 @@ class LocalBus(can.BusABC):
     """A python-can bus on the local broker's socket: one node of its bus."""
 
     def __init__(self, channel: str = "vcan0", receive_spin_s: float = 0.0, *,
-                 reconnect_s: float = DEFAULT_RECONNECT_S, node_name: str | None = None, bitrate: int | None = None,
-                 receive_own_messages: bool = False, ignore_rx_error_frames: bool = False, **kwargs):
+                 reconnect_s: float = DEFAULT_RECONNECT_S, node_name: str | None = None,
+                 bus_bitrate: int | None = None, receive_own_messages: bool = False,
+                 ignore_rx_error_frames: bool = False, **kwargs):
         """`receive_spin_s`: poll this long before blocking in a receive. In lockstep the peers answer within a
         fraction of a millisecond, and on a VM a process that blocks lets its virtual CPU halt, which costs
         more per wake-up than the answer takes; polling keeps it awake. Costs a core while it waits.
@@ -145,19 +146,20 @@ class LocalBus(can.BusABC):
         once. The first connection must succeed here, at once.
 
         `node_name`: the node's name on the bus (default: the program's); the broker makes it unique.
-        `bitrate`: the bit rate this bus must have (bit/s, 0 for an instant bus); a broker that runs another
-        refuses the connection. None joins whatever the broker runs."""
+        `bus_bitrate`: the bit rate this bus must have (bit/s, 0 for an instant bus); a broker that runs another
+        refuses the connection. None joins whatever the broker runs. python-can's own `bitrate` (which tools such
+        as pyxcp always pass) is the broker's business here, as an interface's is on SocketCAN: ignored."""
         if not 0.0 <= receive_spin_s <= 0.1:
             raise ValueError(f"receive_spin_s {receive_spin_s} not in [0, 0.1] s")
         if not 0.0 <= reconnect_s <= 86_400:
             raise ValueError(f"reconnect_s {reconnect_s} not in [0, 86400] s")
-        if bitrate is not None and not 0 <= int(bitrate) <= localwire.MAX_BITRATE_BPS:
-            raise ValueError(f"bitrate {bitrate} not in [0, {localwire.MAX_BITRATE_BPS}] bit/s")
+        if bus_bitrate is not None and not 0 <= int(bus_bitrate) <= localwire.MAX_BITRATE_BPS:
+            raise ValueError(f"bus_bitrate {bus_bitrate} not in [0, {localwire.MAX_BITRATE_BPS}] bit/s")
         self.channel = channel
         self._spin_s = float(receive_spin_s)
         self._path = socket_path(channel)
         self._reconnect_s = float(reconnect_s)
-        self._want_bitrate = None if bitrate is None else int(bitrate)
+        self._want_bitrate = None if bus_bitrate is None else int(bus_bitrate)
         self._want_name = localwire.check_node_name(node_name or default_node_name())
         self.receive_own_messages = bool(receive_own_messages)
         self.ignore_rx_error_frames = bool(ignore_rx_error_frames)

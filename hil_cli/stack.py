@@ -215,6 +215,9 @@ class _Stack:
                                                                                      else [])
         where = (f"hub ws://{config.hub_host}:{config.hub_port}/" if handle.backend == "hub"
                  else f"{handle.backend} {config.channel}")
+        if handle.backend == "local":
+            rate = getattr(handle.bus, "bitrate", 0)
+            where += f" at {rate} bit/s" if rate else " (instant)"
         self.console.say(f"hil up: bus on {where}{' (started)' if handle.hub or self.hub else ''}")
         recorder = None
         if args.record:

@@ -77,7 +77,7 @@ STEADY_CYCLES = 100      # ... and stays NORMAL / RUNNING for this many more
 STARTUP_S = 60.0         # guards against a hang only (handshakes decide)
 # The plant's manoeuvre must outlast start-up, fuzz and recovery: a slalom at 5 km/h runs ~220 s.
 PLANT_ARGV = ["--manoeuvre", "slalom", "--speed", "5", "--no-noise"]
-LEFT = re.compile(r"(client\d+) left after (\d+) frames in, (\d+) dropped for it")
+LEFT = re.compile(r"([\w.-]+) left after (\d+) frames in, (\d+) dropped for it")
 
 
 class LineReader:

@@ -289,7 +289,7 @@ def test_a_refused_request_changes_nothing(start_broker, buses):
 def test_a_client_asking_another_bit_rate_is_refused_and_told_the_bus_s(start_broker):
     ch = start_broker()
     with pytest.raises(can.CanInitializationError, match=f"runs at {SLOW_BPS} bit/s, not 500000"):
-        localbus.LocalBus(ch, bitrate=500_000)
+        localbus.LocalBus(ch, bus_bitrate=500_000)
     with pytest.raises(BusError, match=f"join it with --bitrate {SLOW_BPS}"):
         open_bus(BusConfig(backend="local", channel=ch, bitrate_bps=0, autostart_hub=False))
     with open_bus(BusConfig(backend="local", channel=ch, autostart_hub=False)) as handle:   # no rate asked
