@@ -86,29 +86,12 @@ def default_node_name() -> str:
     return name or "client"
 
 
-def unpack(record: bytes | memoryview, timestamp: float, channel: str) -> can.Message | None:
-    """One 16-byte `struct can_frame` as a message (None when its length is no classic CAN length)."""
-    can_id, dlc, data = FRAME.unpack(record)
-    if dlc > 8:
-        return None
-    remote = bool(can_id & CAN_RTR_FLAG)
-    return can.Message(timestamp=timestamp, arbitration_id=can_id & CAN_EFF_MASK,
-                       is_extended_id=bool(can_id & CAN_EFF_FLAG), is_remote_frame=remote,
-                       is_error_frame=bool(can_id & CAN_ERR_FLAG), dlc=dlc,
-                       data=None if remote else data[:dlc], channel=channel, is_rx=True)
-
-
 def broker_reachable(channel: str) -> bool:
     try:
         path = socket_path(channel)
     except ValueError:
         return False
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        try:
-            s.connect(str(path))
-        except OSError:
-            return False
-    return True
+    return localbroker.reachable(path)
 
 
 class TxQueueFull(can.CanOperationError):

@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import errno
 import itertools
+import json
+import sys
 import time
 
 import can
 import pytest
 
-from hil import busctl, localbus
+from hil import busctl, localbus, supervise
 from hil.bus import BusConfig, BusError, LocalBrokerProcess, open_bus, send_burst
 from tests.conftest import scaled
 
@@ -308,3 +310,37 @@ def test_a_bad_bitrate_is_refused_with_the_range(command, bad, capsys):
     err = capsys.readouterr().err
     assert exc.value.code == 2 and "Traceback" not in err
     assert "--bitrate" in err and "[0, 1000000]" in err, err
+
+
+def test_bus_load_measures_the_bits_the_broker_sent_and_bus_ctl_asks_it(start_broker, buses):
+    ch = start_broker(500_000)
+    tx = buses(ch, "tx")
+    cmd = supervise.start("load", [sys.executable, "-m", "hil_cli", "bus", "load", "--measure", str(scaled(3)),
+                                   "--json", "--bus", "local", "--channel", ch, "--no-autostart-hub"],
+                          stdout=supervise.LINES, stderr=supervise.STDOUT)
+    try:
+        assert cmd.wait_line("hil bus load: measuring", scaled(30)) is not None, cmd.tail()
+        sent = [(0x100, bytes(range(8))), (0x12F, bytes([0x55] * 8)), (0x7F0, b"\x00\x01"), (0x7E1, bytes(8))]
+        for f in sent:
+            tx.send(msg(*f))
+        assert cmd.wait(scaled(30)) == 0, cmd.tail()
+    finally:
+        cmd.stop()
+    measured = json.loads(next(line for line in cmd.lines if line.startswith('{"measured"')))["measured"]
+    assert measured["source"] == "wire" and measured["frames"] == len(sent)
+    assert measured["bits"] == sum(wire_bits(*f) for f in sent)
+    assert measured["contract"]["bits"] == wire_bits(*sent[0]) + wire_bits(*sent[1])   # STEER_CMD, PLANT_STATUS
+    assert measured["xcp_res_daq"]["bits"] == wire_bits(*sent[3]) and measured["other"]["bits"] == wire_bits(*sent[2])
+    span_bits = measured["duration_s"] * 500_000
+    assert measured["load_pct"] == pytest.approx(100 * measured["bits"] / span_bits)
+    # hil bus ctl: the same requests from the command line; a refusal is exit 2 and changes nothing.
+    ok = supervise.start("ctl", [sys.executable, "-m", "hil_cli", "bus", "ctl", "nodes", "--channel", ch])
+    refused = supervise.start("ctl", [sys.executable, "-m", "hil_cli", "bus", "ctl", "fault", "kind=bus_off",
+                                      "node=nobody", "--channel", ch])
+    try:
+        assert ok.wait(scaled(30)) == 0 and refused.wait(scaled(30)) == 2
+    finally:
+        ok.stop()
+        refused.stop()
+    assert [row["name"] for row in json.loads("\n".join(ok.lines))["nodes"]] == ["tx"]
+    assert "unknown node 'nobody'" in "\n".join(refused.lines)

@@ -1,4 +1,5 @@
-"""`hil bus up | monitor | load | dump`: the CAN bus (hil.hub, hil.localbus, hil.monitor, hil.core.busload)."""
+"""`hil bus up | monitor | load | ctl | dump`: the CAN bus (hil.hub, hil.localbus, hil.busctl, hil.monitor,
+hil.core.busload)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import json
 import sys
 import time
 
-HELP = "the CAN bus: hub, monitor, load, dump"
+HELP = "the CAN bus: hub, monitor, load, dump, the local broker's control socket"
 
 
 def add_subparser(subparsers) -> None:
@@ -47,6 +48,18 @@ def add_subparser(subparsers) -> None:
                              "seen at worst-case length")
     add_bus_arguments(b_load, bitrate=False)
     b_load.set_defaults(func=run_load)
+
+    b_ctl = sub.add_parser("ctl", help="ask a local bus broker: nodes, stats, faults, restarts",
+                           description="Send one request to a local bus broker's control socket and print its JSON "
+                                       "answer (hil.busctl lists the ops). Values are JSON where they parse as JSON, "
+                                       "else text: `hil bus ctl fault kind=corrupt ids='[\"STEER_CMD\"]' count=3`, "
+                                       "`hil bus ctl restart node=plant`, `hil bus ctl stats window_ms=500`. Exit 2 "
+                                       "when the broker refuses (nothing changed).")
+    b_ctl.add_argument("op", choices=["info", "nodes", "stats", "fault", "restart"], help="the request")
+    b_ctl.add_argument("args", nargs="*", metavar="KEY=VALUE", help="its arguments")
+    b_ctl.add_argument("--channel", default="vcan0", type=at.channel_name,
+                       help="local bus name or socket path (default vcan0)")
+    b_ctl.set_defaults(func=run_ctl)
 
     b_dump = sub.add_parser("dump", help="print frames in candump -L format",
                             description="Print received frames in candump's -L log format.")
@@ -148,6 +161,7 @@ def _measure_load(args, rows, total_worst: float) -> int:
     wire = handle.backend == "local" and bool(getattr(handle.bus, "bitrate", 0))
     with handle:
         before = _broker_stats(args.channel) if wire else None
+        print(f"hil bus load: measuring for {args.measure:g} s", file=sys.stderr, flush=True)   # the window opens
         end = time.monotonic() + args.measure
         while (left := end - time.monotonic()) > 0:
             msg = handle.bus.recv(min(left, 0.1))
@@ -218,6 +232,28 @@ def _print_measured(args, measured: dict, key: str, total_worst: float) -> None:
                        ("xcp_cmd", f"XCP_CMD 0x{XCP_CMD_ID:03X}"), ("other", "other frames")):
         extra = f" (contract computed {total_worst:.2f} %)" if cls == "contract" else ""
         print(f"  {label:18s} {measured[cls]['frames']:7d} frames {measured[cls][key]:7.2f} %{extra}")
+
+
+def run_ctl(args) -> int:
+    from hil import busctl  # why: start-up time
+
+    request = {}
+    for item in args.args:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            print(f"hil bus ctl: {item!r} is not KEY=VALUE", file=sys.stderr)
+            return 2
+        try:
+            request[key] = json.loads(value)
+        except json.JSONDecodeError:
+            request[key] = value
+    try:
+        reply = busctl.request(args.channel, args.op, **request)
+    except busctl.BusCtlError as exc:
+        print(f"hil bus ctl: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(reply, indent=1))
+    return 0
 
 
 def run_dump(args) -> int:
