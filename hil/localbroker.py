@@ -482,7 +482,7 @@ def add_arguments(parser: argparse.ArgumentParser, *, bitrate_default: int = 0) 
     parser.add_argument("--bitrate", type=argtypes.bitrate, default=bitrate_default, metavar="BPS",
                         help=f"local bus: bit rate in bit/s, {argtypes.bitrate.span}; 0 relays every frame at once "
                              f"(no wire time, arbitration or errors), above 0 a bit-timed classic CAN bus "
-                             f"(default {bitrate_default})")
+                             f"(default {bitrate_default}). A kernel vcan0/can0 has its own (ip link), not this")
     parser.add_argument("--tx-queue", type=argtypes.number(int, lo=0, hi=65534), default=DEFAULT_TX_QUEUE_FRAMES,
                         metavar="FRAMES", help="timed local bus: frames each node queues behind the one in its "
                         "controller (SocketCAN's txqueuelen, 10 on a real interface); a send beyond fails with "
