@@ -14,8 +14,10 @@ write to each other on the bus socket, and where the sockets are.
 4. Broker to client: 32-byte RECORDs, each a `struct can_frame` followed by the broker's CLOCK_MONOTONIC time
    of the frame's end on the wire in ns (on an instant bus: when the broker relayed it) and flags:
    F_CONFIRM on the client's own frame, echoed when it has left the bus (what SocketCAN's MSG_CONFIRM marks);
-   F_DROPPED on the client's own frame that never will (its transmit queue was full, or the node went
-   bus-off with it queued). Error frames (CAN_ERR_FLAG, hil.canerror) come as ordinary records.
+   F_DROPPED on the client's own frame that never will: refused (its transmit queue was full, the node was
+   bus-off, or it was no frame a classic bus carries), or flushed from the queue when the node went bus-off
+   (those come as CTRL_ID records: only their number is known). Error frames (CAN_ERR_FLAG, hil.canerror)
+   come as ordinary records, each to the node it concerns.
 
 Beside the bus socket `can-<name>.sock` lies the broker's control socket `can-<name>.ctl` (hil.busctl).
 """
