@@ -43,6 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--fake-stack", action="store_true", help="also run the in-process fake plant/controller "
                     "(dashboard.devstack) for demos")
     ap.add_argument("--duration-s", type=float, default=None, help="exit after this long (default: until Ctrl-C)")
+    ap.add_argument("--bus-channel", default="vcan0", metavar="NAME",
+                    help="the local bus whose broker's measured load the Status tab shows, when it runs timed "
+                         "(default vcan0, the bus `hil up` starts; '' for none: the services' worst-case figures)")
     return ap
 
 
@@ -96,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         fake = FakeStack(session, scenario=args.scenario).start()
     server = viser.ViserServer(host=args.host, port=args.port, label="HIL 4WS-4WD", verbose=False)
     dash = Dashboard(server, session, frame_hz=args.frame_hz, window_s=args.window_s, scenario=args.scenario,
-                     token=token).start()
+                     token=token, bus_channel=args.bus_channel or None).start()
     host = f"[{args.host}]" if ":" in args.host else args.host
     if not loopback or args.expose is not None:
         exposed.insert(0, f"dashboard http://{host}:{server.get_port()}/ (viewing open to all; changes need the "

@@ -13,7 +13,8 @@ Threads: Zenoh callbacks only queue bytes (``TelemetrySubscriber``); one render 
 batched updates inside ``server.atomic()``; one calibration thread lists the controller's parameters until it
 answers; a refresh thread per new parameter version reads the values back; calibration, run, recorder and replay
 requests go to one control worker thread (viser's callback returns at once); a page-probe thread times the pages
-once a second and sets ``push_hz``.
+once a second and sets ``push_hz``; with a ``bus_channel``, a bus thread asks that local bus's broker for its
+measured load once a second (hil.busctl; a timed broker answers, an instant one or none leaves it unmeasured).
 """
 
 from __future__ import annotations
@@ -31,7 +32,15 @@ import zenoh
 
 from controller_svc.calibration import CalibrationClient
 from dashboard.auth import DashboardAuth
-from dashboard.model import PAGE_PROBE_S, PAGE_PROBE_TIMEOUT_S, AdaptiveRate, DashboardModel, Finding, PageLag
+from dashboard.model import (
+    PAGE_PROBE_S,
+    PAGE_PROBE_TIMEOUT_S,
+    AdaptiveRate,
+    BusLoad,
+    DashboardModel,
+    Finding,
+    PageLag,
+)
 from dashboard.panels import PanelContext
 from dashboard.panels.calibration import CalibrationPanel
 from dashboard.panels.plots import PLOT_HZ, PlotsPanel
@@ -41,6 +50,7 @@ from dashboard.panels.run import RunPanel
 from dashboard.panels.scene import ScenePanel
 from dashboard.panels.status import StatusPanel
 from dashboard.panels.timing import TimingPanel
+from hil import busctl
 from hil.telemetry.publisher import TelemetrySubscriber
 from hil.telemetry.run import RunClient
 from hil.telemetry.topics import CONTROLLER_STATE, EVENTS, HEALTH, PLANT_STATE, RECORDER_STATUS, REPLAY_STATUS
@@ -48,6 +58,7 @@ from hil.telemetry.topics import CONTROLLER_STATE, EVENTS, HEALTH, PLANT_STATE, 
 log = logging.getLogger(__name__)
 
 SLOW_PERIOD_S = 0.2  # status, trail, replay, recorder, timing: at most 5 Hz whatever the push rate
+BUS_POLL_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -87,8 +98,11 @@ class Dashboard:
         plot_hz: float = PLOT_HZ,
         light_scene: bool = True,
         token: str | None = None,
+        bus_channel: str | None = None,
+        bus_window_s: float = 1.0,
     ) -> None:
-        """``token``: the shared token; with one, only pages that entered it may change anything (dashboard.auth)."""
+        """``token``: the shared token; with one, only pages that entered it may change anything (dashboard.auth).
+        ``bus_channel``: the local bus whose broker's measured load (over ``bus_window_s``) the Status tab shows."""
         self.server = server
         self.auth = DashboardAuth(server, token)
         self.session = session
@@ -98,6 +112,8 @@ class Dashboard:
         self.rate = AdaptiveRate(frame_hz)
         self.page_lag = PageLag()
         self.window_s = window_s
+        self.bus_channel = bus_channel
+        self.bus_window_s = bus_window_s
         self.model = DashboardModel(window_s=window_s)
         self.calib = CalibrationClient(session, timeout_s=calib_timeout_s, source="dashboard")
         self.run_client = RunClient(session)
@@ -272,6 +288,25 @@ class Dashboard:
                 log.exception("page probe failed")
             self._stop.wait(PAGE_PROBE_S)
 
+    # --- the bus's measured load ---------------------------------------------------------------------------
+    def poll_bus(self) -> None:
+        """The broker's figures for ``bus_channel`` into the model (None where no timed broker answers)."""
+        try:
+            st = busctl.stats(self.bus_channel, window_ms=self.bus_window_s * 1000)
+        except busctl.BusCtlError:
+            self.model.ingest_bus(None)
+            return
+        self.model.ingest_bus(BusLoad(self.bus_channel, st["load_pct"], st["busy_pct"], st["window_ns"],
+                                      st["window_bits"], st["bitrate_bps"], st["error_frames"], time.monotonic_ns()))
+
+    def _bus_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.poll_bus()
+            except Exception:
+                log.exception("bus load poll failed")
+            self._stop.wait(BUS_POLL_S)
+
     # --- the control worker and the threads -----------------------------------------------------------------
     def _submit(self, job: Callable[[], None]) -> None:
         """Run ``job`` on the control worker (viser's callback thread returns at once)."""
@@ -296,6 +331,10 @@ class Dashboard:
                              (self._control_loop, "dashboard-control"),
                              (self._probe_loop, "dashboard-page-probe")):
             t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        if self.bus_channel:
+            t = threading.Thread(target=self._bus_loop, name="dashboard-bus", daemon=True)
             t.start()
             self._threads.append(t)
         return self

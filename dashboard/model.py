@@ -27,6 +27,26 @@ DEG = 180.0 / math.pi
 HISTORY_S = 600.0     # the whole-run history the plots can scrub through (100 Hz rows)
 REPLAY_FRESH_S = 1.5    # ReplayStatus comes at 5 Hz: older than this, the replay has stopped
 RECORDER_FRESH_S = 3.0  # RecorderStatus comes at 1 Hz: older than this, no recorder is up
+BUS_FRESH_S = 3.0       # the broker's load is polled at 1 Hz: older than this, no timed broker answers
+BUS_LOAD_WARN_PCT = 70.0
+# A service's CAN node by its Health's can_state: (assess level, words); "" is a bus that keeps no node state.
+CAN_STATES = {"active": ("ok", "error-active"), "warning": ("warn", "error-active, at the warning limit"),
+              "passive": ("warn", "error-passive"), "bus_off": ("error", "bus-off")}
+
+
+@dataclass(frozen=True)
+class BusLoad:
+    """What the broker of a timed local bus measured over its last window (hil.busctl.stats): the bits of the
+    frames it delivered, counted as `canbusload -e` counts them, over the bits the window holds."""
+
+    channel: str
+    load_pct: float
+    busy_pct: float        # the share of the window the bus was not idle (error frames and stuck time too)
+    window_ns: int
+    window_bits: int
+    bitrate_bps: int
+    error_frames: int      # since the broker started
+    receive_ns: int
 
 
 class Ch:
@@ -185,6 +205,7 @@ class DashboardModel:
         self._status_lock = threading.Lock()
         self._replay: tuple[p.ReplayStatus, int] | None = None      # (status, receive_ns)
         self._recorder: tuple[p.RecorderStatus, int] | None = None
+        self._bus: BusLoad | None = None
         self.counters: dict[str, CounterHistory] = {}
         self.plant_rx_ns = 0                       # receive time of the newest plant state
         self.run_outcome: RunOutcome | None = None  # how the last run ended (or that one runs)
@@ -198,6 +219,19 @@ class DashboardModel:
     def ingest_recorder(self, msg: p.RecorderStatus, receive_ns: int) -> None:
         with self._status_lock:
             self._recorder = (msg, receive_ns)
+
+    def ingest_bus(self, load: BusLoad | None) -> None:
+        """The broker's latest figures (None: no timed broker answered)."""
+        with self._status_lock:
+            self._bus = load
+
+    def bus(self, now_ns: int) -> BusLoad | None:
+        """The broker's measured load while it answers (fresh within BUS_FRESH_S), else None."""
+        with self._status_lock:
+            load = self._bus
+        if load is None or now_ns - load.receive_ns > BUS_FRESH_S * 1e9:
+            return None
+        return load
 
     def replay(self, now_ns: int) -> p.ReplayStatus | None:
         """The replay's last status while a replay runs (fresh within REPLAY_FRESH_S), else None."""
@@ -332,8 +366,14 @@ def assess(model: DashboardModel, now_ns: int, *, nominal_period_us: float = 10_
                 n = counters.recent(c.field, now_ns)
                 if c.level is not None and n > 0:
                     out.append(Finding(c.level, f"{service}: {n} {c.label} in the last {RECENT_S:.0f} s"))
-        if math.isfinite(h.bus_load_pct) and h.bus_load_pct > 70.0:
+        if math.isfinite(h.bus_load_pct) and h.bus_load_pct > BUS_LOAD_WARN_PCT:
             out.append(Finding("warn", f"{service}: bus load {h.bus_load_pct:.0f} %"))
+        level, words = CAN_STATES.get(h.can_state, ("ok", ""))
+        if level != "ok":
+            out.append(Finding(level, f"{service}: CAN node {words} (TEC {h.can_tec}, REC {h.can_rec})"))
+    bus = model.bus(now_ns)
+    if bus is not None and bus.load_pct > BUS_LOAD_WARN_PCT:
+        out.append(Finding("warn", f"bus load {bus.load_pct:.0f} % (measured by the broker)"))
     if model.ctrl is not None:
         if model.ctrl.mode is not CtrlMode.NORMAL:
             level = "error" if model.ctrl.mode is CtrlMode.FAULT else "warn"
@@ -387,6 +427,8 @@ COUNTERS: tuple[CounterSpec, ...] = (
     CounterSpec("deadline_cycles", "deadline cycles", True, None),
     CounterSpec("held_cycles", "held-input cycles", True, None),
     CounterSpec("degraded_cycles", "degraded cycles", True, "warn"),
+    CounterSpec("can_error_frames", "CAN error frames", True, "warn"),
+    CounterSpec("can_enobufs", "CAN frames refused (ENOBUFS)", True, "warn"),
 )
 
 

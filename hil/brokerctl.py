@@ -18,6 +18,7 @@ import time
 from collections import deque
 
 from hil import canerror
+from hil.localwire import CAN_EFF_FLAG
 
 log = logging.getLogger("hil.localbus")
 
@@ -25,6 +26,8 @@ MAX_LINE = 65536
 SAMPLE_NS = 10_000_000          # the busy-time samples behind a window's load
 MAX_WINDOW_MS = 60_000
 _WINDOW_SAMPLES = MAX_WINDOW_MS * 1_000_000 // SAMPLE_NS + 2
+FRAME_LOG = 65536               # frames the "frames" op keeps (the newest)
+MAX_FRAMES_ANSWERED = 20000
 
 
 class Refused(ValueError):
@@ -65,6 +68,8 @@ class ControlServer:
         self._conns: list[_Conn] = []
         self._samples: deque[tuple[int, int]] = deque(maxlen=_WINDOW_SAMPLES)
         self._codec = None
+        self._frames: deque[tuple[int, int, int, int, int]] | None = None   # the "frames" op's log, once asked
+        self._frames_from_ns = 0
 
     # ----------------------------------------------------------------------------------- sockets
     def accept(self, sel: selectors.BaseSelector) -> None:
@@ -130,7 +135,7 @@ class ControlServer:
 
     def handle(self, req: dict) -> dict:
         ops = {"info": self.op_info, "nodes": self.op_nodes, "stats": self.op_stats, "fault": self.op_fault,
-               "restart": self.op_restart}
+               "restart": self.op_restart, "frames": self.op_frames}
         op = ops.get(req["op"])
         if op is None:
             return {"ok": False, "error": f"unknown op {req['op']!r}; choose from {', '.join(ops)}"}
@@ -317,6 +322,48 @@ class ControlServer:
                           "node restarts")
         bus.restart(node, time.monotonic_ns())
         return {"node": req["node"]}
+
+
+    def op_frames(self, req: dict) -> dict:
+        """The frames the wire carried since the first "frames" request (which starts the log and answers none):
+        per frame its ID key (CAN_EFF_FLAG for 29-bit IDs), sender, when it was queued, when it started and when
+        its EOF ended (delivery), in the broker's CLOCK_MONOTONIC ns; the newest FRAME_LOG are kept."""
+        _check_keys(req, {"since_ns", "until_ns"})
+        bus = self._timed("frames")
+        if self._frames is None:
+            self._log_frames(bus)
+            return {"logging_since_ns": self._frames_from_ns, "frames": [], "truncated": False}
+        since, until = req.get("since_ns", 0), req.get("until_ns")
+        for key, value in (("since_ns", since), ("until_ns", until)):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+                raise Refused(f"{key} must be a whole number of ns (CLOCK_MONOTONIC), not {value!r}")
+        names = self.broker.node_names
+        rows = [{"id": key, "node": names.get(sender, str(sender)), "queued_ns": queued, "start_ns": start,
+                 "end_ns": end}
+                for end, key, sender, queued, start in self._frames
+                if end >= since and (until is None or start < until)]
+        return {"logging_since_ns": self._frames_from_ns, "frames": rows[:MAX_FRAMES_ANSWERED],
+                "truncated": len(rows) > MAX_FRAMES_ANSWERED}
+
+    def _log_frames(self, bus) -> None:
+        """From now on every frame the model delivers goes into the log: its events pass through here on their
+        way to the broker (the model's advance, wrapped; an "rx" per receiver and a "tx_done" are one frame)."""
+        log = self._frames = deque(maxlen=FRAME_LOG)
+        self._frames_from_ns = time.monotonic_ns()
+        advance = bus.advance
+
+        def logged(now_ns: int):
+            events = advance(now_ns)
+            last = None
+            for ev in events:
+                if ev.kind in ("rx", "tx_done") and (ev.sender, ev.t_start_ns) != last:
+                    last = (ev.sender, ev.t_start_ns)
+                    f = ev.frame
+                    log.append((ev.t_ns, f.can_id | (CAN_EFF_FLAG if f.extended else 0), ev.sender,
+                                ev.t_queued_ns, ev.t_start_ns))
+            return events
+
+        bus.advance = logged
 
 
 def level(st) -> str:

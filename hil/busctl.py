@@ -11,7 +11,9 @@ Ops (`request(channel, op, **args)`; the functions below wrap them):
 - `fault`, kind `corrupt` (ids: IDs or DBC names; sender: a node; rate in (0, 1]; count; start_ms;
   duration_ms), `bus_off` (node: its next transmissions fail until it is off), `stuck_dominant` (start_ms,
   duration_ms), `babble` (id, dlc, start_ms, duration_ms; answers the babbler's node name);
-- `restart` (node): a bus-off node back on the bus.
+- `restart` (node): a bus-off node back on the bus;
+- `frames` (since_ns, until_ns): the frames the wire carried, each with its ID, sender, and when it was queued,
+  started and ended (its wait for the bus is start - queued); the first request starts the log.
 
 A refused request (unknown node or message, a bad argument, a fault on an instant bus) raises BusCtlError with
 the broker's message, and changed nothing.
@@ -82,3 +84,9 @@ def fault(channel: str, kind: str, **args) -> dict:
 
 def restart(channel: str, name: str) -> dict:
     return request(channel, "restart", node=name)
+
+
+def frames(channel: str, since_ns: int | None = None, until_ns: int | None = None) -> dict:
+    """The broker's frame log (the first call starts it): logging_since_ns, frames, truncated."""
+    return request(channel, "frames", **{k: v for k, v in (("since_ns", since_ns), ("until_ns", until_ns))
+                                         if v is not None})

@@ -1,6 +1,8 @@
 """The status banner of fixed height over the tabs (they never move): what is wrong now, where counters count the
-last 10 s (``dashboard.model.RECENT_S``), so a finding clears when its condition does; and the Status tab: per
-service, every counter over the last 10 s and since start, the loop's figures, and the latest events."""
+last 10 s (``dashboard.model.RECENT_S``), so a finding clears when its condition does; and the Status tab: the bus
+load (measured by the broker of a timed local bus where one answers, else the services' worst-case figure from
+their frame counts), per service its CAN node (error-active, error-passive or bus-off, with TEC and REC), every
+counter over the last 10 s and since start, the loop's figures, and the latest events."""
 
 from __future__ import annotations
 
@@ -8,7 +10,7 @@ import html
 from collections.abc import Callable
 from pathlib import PurePath
 
-from dashboard.model import COUNTERS, RECENT_S, PageLag, assess
+from dashboard.model import CAN_STATES, COUNTERS, RECENT_S, PageLag, assess
 from dashboard.panels import COLOURS, REPLAY_COLOUR, PanelContext
 from hil.core.numbers import fmt
 from hil.telemetry import payloads as p
@@ -109,6 +111,35 @@ class StatusPanel:
                 f'<div style="height:{BANNER_LINES * LINE_EM:.2f}em;overflow:hidden">{head}</div>'
                 f'<div style="height:{3 * LINE_EM:.2f}em;overflow:hidden">{info}</div></div>')
 
+    def bus_html(self, now: int) -> str:
+        """The bus's load: the broker's measurement where a timed broker answers, else the highest of the
+        services' own figures (their frames x 135 bits, the worst case: hil.telemetry.health.bus_load_pct)."""
+        bus = self.model.bus(now)
+        if bus is not None:
+            colour = COLOURS["warn"] if bus.load_pct > 70.0 else "inherit"
+            return (f'<div id="hil-bus" data-source="broker" data-load-pct="{bus.load_pct:.3f}" '
+                    f'style="color:{colour}"><b>bus</b> {html.escape(bus.channel)}: load {bus.load_pct:.1f} % over '
+                    f"the last {bus.window_ns / 1e9:.1f} s ({bus.window_bits} bits at {bus.bitrate_bps / 1000:g} "
+                    f"kbit/s, measured by the broker; busy {bus.busy_pct:.1f} %) · error frames {bus.error_frames}"
+                    "</div>")
+        loads = [(h.bus_load_pct, s) for s, (h, _) in self.model.health.items() if h.bus_load_pct == h.bus_load_pct]
+        if not loads:
+            return '<div id="hil-bus" data-source="none"><b>bus</b>: load not measured</div>'
+        pct, service = max(loads)
+        return (f'<div id="hil-bus" data-source="health" data-load-pct="{pct:.3f}"><b>bus</b>: load {pct:.1f} % '
+                f"(worst case from the {html.escape(service)}'s frame count; no timed broker answers)</div>")
+
+    @staticmethod
+    def can_html(h: p.Health) -> str:
+        """A service's CAN node from its Health: state, TEC and REC ("" : its bus keeps no node state)."""
+        if not h.can_state:
+            return '<div class="hil-can" data-can-state="">CAN node: not reported by its bus</div>'
+        level, words = CAN_STATES.get(h.can_state, ("warn", h.can_state))
+        colour = "inherit" if level == "ok" else COLOURS[level]
+        return (f'<div class="hil-can" data-can-state="{html.escape(h.can_state)}" data-tec="{h.can_tec}" '
+                f'data-rec="{h.can_rec}" style="color:{colour}">CAN node: {html.escape(words)} · TEC {h.can_tec} · '
+                f"REC {h.can_rec}</div>")
+
     def health_html(self, now: int) -> str:
         """Per service: the loop's figures of the last 1 s window, then every counter over the last 10 s and
         since start (health counts are cumulative since the service started; the 10 s deltas come from the
@@ -132,13 +163,13 @@ class StatusPanel:
             blocks.append(
                 f'<div class="hil-health" data-service="{html.escape(service)}" style="margin-bottom:0.5em">'
                 f'<b>{html.escape(service)}</b> <span style="color:#555">(last {h.window_s:.0f} s window: '
-                f'{loop})</span>'
+                f'{loop})</span>' + self.can_html(h) +
                 '<table style="width:100%;table-layout:fixed;border-collapse:collapse">'
                 '<colgroup><col style="width:56%"><col style="width:22%"><col style="width:22%"></colgroup>'
                 f'<tr><th style="text-align:left">counter</th><th style="text-align:right">last {RECENT_S:.0f} s</th>'
                 '<th style="text-align:right">since start</th></tr>' + "".join(rows) + "</table></div>")
         return ('<div id="hil-health" style="font-size:0.75em;max-width:100%;overflow-wrap:anywhere">'
-                + "".join(blocks) + "</div>")
+                + self.bus_html(now) + "".join(blocks) + "</div>")
 
 
 __all__ = ["StatusPanel"]

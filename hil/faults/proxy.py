@@ -27,18 +27,27 @@ from dataclasses import dataclass, field
 import can
 
 from hil import argtypes
-from hil.bus import BusConfig, BusError, add_bus_arguments, bus_config_from_args, ensure_broker, open_bus
+from hil.bus import (
+    BusConfig,
+    BusError,
+    add_bus_arguments,
+    bus_config_from_args,
+    ensure_broker,
+    open_bus,
+    resolve_backend,
+)
 from hil.contract import load_codec
 from hil.core.codec import Codec
-from hil.faults.core import KINDS, SPEC_HELP, FaultInjector, FaultSpecError, Frame, parse_fault
+from hil.faults.core import KINDS, SPEC_HELP, WIRE_KINDS, FaultInjector, FaultSpecError, Frame, WireFault, parse_fault
 from hil.faults.core.injector import CYCLE_NS
+from hil.faults.wire import WireFaultError, WireInjector
 from hil.proc import stop_on_signals
 
 
 class CycleClock:
     """Plant-cycle attribution of frames and the injector's time (see module doc)."""
 
-    def __init__(self, codec: Codec, *, lockstep: bool, now_ns=time.monotonic_ns):
+    def __init__(self, codec: Codec, *, lockstep: bool, now_ns=time.monotonic_ns, on_start=None):
         spec = codec.spec("PLANT_STATUS")
         self.status_id = spec.frame_id
         self.plant_ids = {s.frame_id for s in codec.sent_by("PLANT")}
@@ -48,11 +57,14 @@ class CycleClock:
         self.now_ns = now_ns
         self.cycle = -1          # the last PLANT_STATUS's cycle, unwrapped
         self.t0_ns: int | None = None
+        self.on_start = on_start   # called once with t0_ns, at the first frame
 
     def observe(self, can_id: int, data: bytes) -> int:
         """The plant cycle `can_id`'s frame belongs to (updating on PLANT_STATUS)."""
         if self.t0_ns is None:
             self.t0_ns = self.now_ns()
+            if self.on_start is not None:
+                self.on_start(self.t0_ns)
         if can_id == self.status_id and len(data) == 8:
             counter = (int.from_bytes(data, "little") >> self._start) & self._mask
             if self.cycle < 0:
@@ -183,23 +195,93 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def epilog() -> str:
-    return "faults:\n" + "\n".join(f"  {text}" for text in KINDS.values()) + "\n\n" + SPEC_HELP + (
-        "\nTARGET and ID are a CAN ID (0x120) or a message name (VEH_MOTION_1).\n"
+    return ("faults:\n" + "\n".join(f"  {text}" for text in KINDS.values())
+            + "\n\nbus faults (a timed local bus, through its broker; no --service-channel needed):\n"
+            + "\n".join(f"  {text}" for text in WIRE_KINDS.values()) + "\n\n" + SPEC_HELP + (
+        "\nTARGET and ID are a CAN ID (0x120) or a message name (VEH_MOTION_1). NODE is a node of the bus "
+        "(`hil bus ctl nodes`).\n"
         "Process faults (kill and restart a service or the broker), bad files and calibration requests are "
-        "the campaign's (hil campaign).")
+        "the campaign's (hil campaign)."))
+
+
+def _wire_refusal(args) -> str | None:
+    """Why bus faults cannot run with these options (None: they can, if the broker agrees: WireInjector.check)."""
+    if args.lockstep:
+        return ("bus faults act in the broker's wall-clock time, --lockstep counts plant cycles: run the services "
+                "in real time on a timed local bus")
+    backend = resolve_backend(bus_config_from_args(args))
+    if backend != "local":
+        return (f"bus faults need a timed local bus (--bus local); the {backend} bus has no wire model here (a "
+                "real interface's errors are its own)")
+    return None
+
+
+def _start_wire(wire: WireInjector, stop: threading.Event, *, end_when_done: bool):
+    """on_start for the first frame: the wire faults' thread, counting from it (see WireInjector.run)."""
+    started: list[threading.Thread] = []
+
+    def sent(entry: dict) -> None:
+        print(json.dumps({"sent": entry}), flush=True)
+
+    def go(t0_ns: int) -> None:
+        def body() -> None:
+            wire.run(t0_ns, stop, on_sent=sent)
+            if end_when_done:
+                stop.set()
+        if not started:
+            started.append(threading.Thread(target=body, daemon=True, name="wire-faults"))
+            started[0].start()
+    return go, started
+
+
+def _listen(bus: can.BusABC, on_first, stop: threading.Event) -> None:
+    """Only wire faults: the main bus's first frame starts their clock (as the proxy's first relayed frame)."""
+    first = True
+    while not stop.is_set():
+        try:
+            msg = bus.recv(0.05)
+        except can.CanError as exc:
+            print(f"hil inject: {exc}", file=sys.stderr)
+            stop.set()
+            return
+        if first and msg is not None and not msg.is_error_frame:
+            first = False
+            on_first(time.monotonic_ns())
+
+
+def _open_proxy(args):
+    """(broker started for the service's bus or None, service bus, main bus); BusError/ValueError as they come."""
+    broker = None
+    try:
+        broker = ensure_broker(BusConfig(backend="local", channel=args.service_channel))
+        service = open_bus(BusConfig(backend="local", channel=args.service_channel, autostart_hub=False))
+        try:
+            main = open_bus(bus_config_from_args(args))
+        except BaseException:
+            service.close()
+            raise
+    except BaseException:
+        if broker is not None:
+            broker.close()
+        raise
+    return broker, service, main
+
+
+def _check(args, faults) -> str | None:
+    """Why these options and faults cannot run (None: they can)."""
+    frame = [f for f in faults if not isinstance(f, WireFault)]
+    if frame and not args.service_channel:
+        return "--service-channel NAME is required (the private bus of the service behind the proxy)"
+    if frame and args.service_channel == args.channel:
+        return "--service-channel must differ from the main bus --channel"
+    if len(frame) < len(faults):
+        return _wire_refusal(args)
+    return None
 
 
 def run(args) -> int:
-
     if not args.fault:
         print("hil inject: give at least one --fault SPEC (see hil inject --help)", file=sys.stderr)
-        return 2
-    if not args.service_channel:
-        print("hil inject: --service-channel NAME is required (the private bus of the service behind the proxy)",
-              file=sys.stderr)
-        return 2
-    if args.service_channel == args.channel:
-        print("hil inject: --service-channel must differ from the main bus --channel", file=sys.stderr)
         return 2
     codec = load_codec()
     try:
@@ -207,28 +289,41 @@ def run(args) -> int:
     except FaultSpecError as exc:
         print(f"hil inject: {exc}", file=sys.stderr)
         return 2
-    service_config = BusConfig(backend="local", channel=args.service_channel)
-    broker = None
-    try:
-        broker = ensure_broker(service_config)
-        service = open_bus(BusConfig(backend="local", channel=args.service_channel, autostart_hub=False))
+    why = _check(args, faults)
+    frame = [f for f in faults if not isinstance(f, WireFault)]
+    wire = WireInjector(args.channel, [f for f in faults if isinstance(f, WireFault)])
+    if why is None and wire.faults:
         try:
-            main = open_bus(bus_config_from_args(args))
-        except BaseException:
-            service.close()
-            raise
-    except (BusError, ValueError) as exc:
-        if broker is not None:
-            broker.close()
-        print(f"hil inject: {exc}", file=sys.stderr)
+            wire.check()
+        except WireFaultError as exc:
+            why = str(exc)
+    if why is not None:
+        print(f"hil inject: {why}", file=sys.stderr)
         return 2
     stop = stop_on_signals()
-    proxy = Proxy(service.bus, main.bus, FaultInjector(faults, seed=args.seed), CycleClock(codec,
-                  lockstep=args.lockstep), inject_to_service=args.inject_to == "service")
-    threads = [threading.Thread(target=proxy.pump, args=(main.bus, service.bus, "to_service", stop), daemon=True,
-                                name="to-service"),
-               threading.Thread(target=proxy.pump, args=(service.bus, main.bus, "to_bus", stop), daemon=True,
-                                name="to-bus")]
+    on_first, wire_threads = _start_wire(wire, stop, end_when_done=not frame)
+    on_start = on_first if wire.faults else None
+    broker = proxy = None
+    try:
+        if frame:
+            broker, service, main = _open_proxy(args)
+            buses = [main, service]
+        else:
+            main = open_bus(bus_config_from_args(args, node_name="inject"))
+            buses = [main]
+    except (BusError, ValueError) as exc:
+        print(f"hil inject: {exc}", file=sys.stderr)
+        return 2
+    if frame:
+        proxy = Proxy(service.bus, main.bus, FaultInjector(frame, seed=args.seed),
+                      CycleClock(codec, lockstep=args.lockstep, on_start=on_start),
+                      inject_to_service=args.inject_to == "service")
+        threads = [threading.Thread(target=proxy.pump, args=(main.bus, service.bus, "to_service", stop),
+                                    daemon=True, name="to-service"),
+                   threading.Thread(target=proxy.pump, args=(service.bus, main.bus, "to_bus", stop), daemon=True,
+                                    name="to-bus")]
+    else:
+        threads = [threading.Thread(target=_listen, args=(main.bus, on_first, stop), daemon=True, name="listen")]
     for t in threads:
         t.start()
     print("READY", flush=True)
@@ -236,19 +331,28 @@ def run(args) -> int:
         stop.wait(args.duration)
     finally:
         stop.set()
-        for t in threads:
+        for t in threads + wire_threads:
             t.join(5)
-        main.close()
-        service.close()
+        for handle in buses:
+            handle.close()
         if broker is not None:
             broker.close()
+    return _summary(args, proxy, wire)
+
+
+def _summary(args, proxy: Proxy | None, wire: WireInjector) -> int:
+    """The --log file and the JSON summary line; 1 when the broker refused a bus fault at its time."""
+    frame_log = proxy.log if proxy is not None else []
     if args.log:
         with open(args.log, "w") as f:
-            for entry in proxy.log:
+            for entry in [*frame_log, *wire.log]:
                 f.write(json.dumps(entry) + "\n")
     kinds: dict[str, int] = {}
-    for entry in proxy.log:
+    for entry in frame_log:
         kinds[entry["kind"]] = kinds.get(entry["kind"], 0) + 1
-    print(json.dumps({"faults": args.fault, "altered": kinds,
-                      **{k: v.__dict__ for k, v in proxy.stats.items()}}), flush=True)
-    return 0
+    stats = {k: v.__dict__ for k, v in proxy.stats.items()} if proxy is not None else {}
+    print(json.dumps({"faults": args.fault, "altered": kinds, **stats, "wire": wire.log}), flush=True)
+    refused = [e for e in wire.log if "error" in e]
+    for e in refused:
+        print(f"hil inject: the broker refused {e['fault']} at its time: {e['error']}", file=sys.stderr)
+    return 1 if refused else 0

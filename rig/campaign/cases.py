@@ -16,15 +16,16 @@ KILL_AT = 100
 @dataclass(frozen=True)
 class Case:
     name: str
-    kind: str                                  # bus | process | service | file
+    kind: str                                  # bus | process | wire | service | file
     what: str                                  # one line for the table
-    specs: tuple[str, ...] = ()                # bus: hil inject specs
+    specs: tuple[str, ...] = ()                # bus, wire: hil inject specs
     receiver: str = "controller"               # bus: the service behind the proxy
     sides: tuple[str, ...] = ("controller",)   # who must react ("" for none: no false alarm allowed)
     modes: tuple[str, ...] = ("lockstep", "realtime")
     argv: tuple[str, ...] = ()                 # file: the command (after `python -m`)
     window: tuple[int, int] = (ONSET, CLEAR)
     backend: str = "local"                     # the bus: the local bus, or the loopback hub (python-can-remote)
+    max_block_bits: int | None = None          # wire: the longest a contract frame may wait behind the fault's frames
 
 
 def _w(spec: str, window=(ONSET, CLEAR)) -> str:
@@ -68,7 +69,28 @@ PROCESS_CASES = [
     Case("restart-hub", "process", "loopback hub (python-can-remote) SIGKILLed, restarted",
          sides=("controller", "plant"), modes=("realtime",), backend="hub"),
 ]
-RESTARTS = ("restart-broker", "restart-hub")   # the bus itself goes away: nothing can be seen on it meanwhile
+RESTARTS = ("restart-broker", "restart-hub")
+# On the wire of a timed local bus at 500 kbit/s (rig.campaign.wire): the broker's bus model carries the fault out.
+# Real time only: a lockstep run's bus is instant (bit rate 0), without a wire.
+MAX_FRAME_BITS = 135    # the longest classic frame: 8 data bytes, worst-case stuffing, intermission (can-utils)
+_RT = ("realtime",)
+WIRE_CASES = [
+    # A third of the attempts fail: each costs the sender 8 (and a good one takes 1 off), 7 frames a cycle keep
+    # its TEC low; every frame gets through on a later attempt, so nothing is lost and nobody may react.
+    Case("bit-errors", "wire", "VEH_MOTION_1: a bit error in 1/3 of its transmissions (error frame, retransmitted)",
+         (_w("biterr:VEH_MOTION_1:33%"),), sides=(), modes=_RT),
+    Case("busoff-controller", "wire", "the controller's node driven bus-off (restarts after 100 ms)",
+         ("busoff:controller@100c",), receiver="plant", sides=("plant",), modes=_RT, window=(100, 111)),
+    Case("busoff-plant", "wire", "the plant's node driven bus-off (restarts after 100 ms)", ("busoff:plant@100c",),
+         sides=("controller",), modes=_RT, window=(100, 111)),
+    Case("stuck-dominant", "wire", "the bus stuck dominant for 100 ms", (_w("stuck", (100, 110)),),
+         sides=("controller", "plant"), modes=_RT, window=(100, 110)),
+    Case("saturate-0x050", "wire", "a babbler at 0x050 (above every contract ID) holds the bus for 0.5 s",
+         (_w("saturate:0x050"),), sides=("controller", "plant"), modes=_RT),
+    # Below every contract ID: a contract frame waits at most for the one babbler frame on the wire.
+    Case("saturate-0x7F0", "wire", "a babbler at 0x7F0 (below every contract ID) for 0.5 s", (_w("saturate:0x7F0"),),
+         sides=(), modes=_RT, max_block_bits=MAX_FRAME_BITS),
+]   # the bus itself goes away: nothing can be seen on it meanwhile
 # The services around the loop (rig.campaign.services): none of these may touch the loop.
 SERVICE_CASES = [
     Case("recorder-disk-full", "service", "the recorder's file system fills up (a 64 kB tmpfs)", sides=()),
@@ -102,7 +124,7 @@ def file_cases() -> list[Case]:
     ]
 
 
-ALL_CASES = BUS_CASES + PROCESS_CASES + SERVICE_CASES + file_cases()
+ALL_CASES = BUS_CASES + PROCESS_CASES + WIRE_CASES + SERVICE_CASES + file_cases()
 NAMES = [c.name for c in ALL_CASES]
 
 

@@ -12,6 +12,7 @@ Cycle conventions (all counts in the plant's 10 ms cycles):
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 
@@ -213,6 +214,33 @@ def lost_frames(tl: Timeline, codec: Codec, *, exclude: tuple[int, int], plant: 
     return lost
 
 
+def blocking(frames: list[dict], blocker: str, ids: Iterable[int], bit_ns: float) -> dict:
+    """From the broker's frame log (hil.busctl.frames: per frame id, node, queued_ns, start_ns, end_ns): each
+    `ids` frame's wait for the bus (start - queued) and the part of it spent behind the frames of node `blocker`
+    (their time on the wire, from SOF to the end of the intermission, 3 bits after EOF, inside [queued, start]).
+    Returns the frames looked at and the worst wait and blocking, in all and per ID (ns)."""
+    ids = set(ids)
+    busy = sorted((f["start_ns"], f["end_ns"] + round(3 * bit_ns)) for f in frames if f["node"] == blocker)
+    starts = [a for a, _ in busy]
+    out = {"frames": 0, "worst_wait_ns": 0, "worst_block_ns": 0, "by_id": {}}
+    for f in frames:
+        if f["id"] not in ids:
+            continue
+        q, s = f["queued_ns"], f["start_ns"]
+        block = 0
+        for a, b in busy[max(bisect.bisect_right(starts, q) - 1, 0):]:
+            if a >= s:
+                break
+            block += max(0, min(b, s) - max(a, q))
+        wait = s - q
+        row = out["by_id"].setdefault(f["id"], {"frames": 0, "worst_wait_ns": 0, "worst_block_ns": 0})
+        for r in (out, row):
+            r["frames"] += 1
+            r["worst_wait_ns"] = max(r["worst_wait_ns"], wait)
+            r["worst_block_ns"] = max(r["worst_block_ns"], block)
+    return out
+
+
 def as_dict(obj) -> dict:
     return asdict(obj)
 
@@ -238,6 +266,7 @@ class Result:
     exit_code: int | None = None
     message: str = ""
     sides: dict = field(default_factory=dict)
+    bus: dict = field(default_factory=dict)   # wire faults: what the bus model counted (error frames, TEC, waits)
     failures: list[str] = field(default_factory=list)
     error: str = ""
     wall_s: float = 0.0
@@ -274,6 +303,13 @@ def judge(res: Result, case: Case) -> None:
         f.append(f"{res.false_alarms} cycles reacted outside the fault")
     if res.lost_outside:
         f.append(f"{res.lost_outside} frames lost outside the fault window")
+    if case.max_block_bits is not None:
+        worst, limit = res.bus.get("worst_block_ns"), res.bus.get("max_block_ns")
+        if worst is None or not res.bus.get("frames_measured"):
+            f.append("no contract frame's wait for the bus was measured")
+        elif worst > limit:
+            f.append(f"a contract frame waited {worst / 1000:.0f} us behind the fault's frames (more than "
+                     f"{case.max_block_bits} bits, {limit / 1000:.0f} us)")
     if res.recording_valid is False:
         f.append("the recording is not valid")
     if res.services_kept_running is False:

@@ -42,6 +42,10 @@ def write_report(results: list[Result], out: Path, extras: dict) -> None:
     if failed:
         lines += ["", "## Not met", ""]
         lines += [f"- **{r.name}** ({r.mode}): {'; '.join(r.failures) or r.error}" for r in failed]
+    wires = [r for r in results if r.kind == "wire" and r.bus]
+    if wires:
+        lines += ["", "## On the wire (timed local bus, 500 kbit/s)", ""]
+        lines += [f"- **{r.name}**: {wire_facts(r.bus)}" for r in wires]
     files = [r for r in results if r.kind == "file"]
     if files:
         lines += ["", "## Start-up messages", ""]
@@ -50,6 +54,21 @@ def write_report(results: list[Result], out: Path, extras: dict) -> None:
     for r in results:
         if r.kind != "file" and (r.name, r.mode) in extras:
             timeline_png(r, extras[(r.name, r.mode)], out / f"{r.name}-{r.mode}.png")
+
+
+def wire_facts(bus: dict) -> str:
+    """One line of what the bus model counted in a wire fault's run (rig.campaign.wire's Result.bus)."""
+    parts = [f"fault {fmt(bus.get('fault_ms'), 1)} ms", f"error frames {fmt(bus.get('error_frames'))}"]
+    for node in ("plant", "controller"):
+        n = bus.get(f"{node}_node")
+        if n:
+            parts.append(f"{node} TEC max {fmt(n['tec_max'])}, REC max {fmt(n['rec_max'])} "
+                         f"({', '.join(n['states'])}; bus-off {n['bus_offs']}x)")
+    if bus.get("frames_measured"):
+        parts.append(f"{bus['frames_measured']} contract frames: worst wait {bus['worst_wait_ns'] / 1000:.0f} us, "
+                     f"worst behind the babbler {bus['worst_block_ns'] / 1000:.0f} us (bound "
+                     f"{bus['max_block_ns'] / 1000:.0f} us)")
+    return "; ".join(parts)
 
 
 def timeline_png(r: Result, extra: dict, path: Path) -> None:

@@ -16,21 +16,19 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from controller_svc.params.store import FILE_FORMAT
 from hil.core.numbers import fmt
-from hil.core.types import PlantFlags, PlantMode
 from hil.telemetry.session import free_base_port
-from hil.timing import load_timing
 from rig.campaign import judge as fa
 from rig.campaign.cases import CYCLES, KILL_AT, PROCESS_CYCLES, RESTARTS, Case, plan
 from rig.campaign.judge import Result, judge, summarise
 from rig.campaign.report import write_report
 from rig.campaign.services import run_service_case
-from rig.campaign.stack import Stack, ready, recording_valid, tracebacks
+from rig.campaign.stack import Stack, own_timeline, ready, recording_valid, tracebacks
+from rig.campaign.wire import run_wire_case
 
 _FILES = itertools.count()
 
@@ -91,29 +89,6 @@ def run_bus_case(case: Case, mode: str, workdir: Path, *, rt: bool, seed: int = 
 
 
 # ---------------------------------------------------------------------------------------------- process faults
-def own_timeline(directory: Path) -> fa.Timeline | None:
-    """The services' own per-cycle view (what each decided, whether or not the bus carried it): the controller's
-    timing record (`--timing-out`: cycle, mode, flags; compute start as the cycle's time) and the plant's log
-    (`--out`: safe and command_held; row k, sampled at the start of cycle k, describes interval k - 1)."""
-    try:
-        ctrl = load_timing(directory, "controller")
-        with np.load(directory / "plant_log.npz") as data:
-            plant = {k: data[k] for k in ("t_s", "safe", "command_held")}
-    except (OSError, KeyError, ValueError):
-        return None
-    tl = fa.Timeline()
-    last = round(float(plant["t_s"][-1]) / 0.01) if len(plant["t_s"]) else -1
-    for c, mode, flags, t in zip(ctrl["cycle"], ctrl["mode"], ctrl["flags"], ctrl["start_ns"], strict=True):
-        if c <= last:   # after the plant's last cycle the controller's deadline timer runs on: not the run
-            tl.ctrl[int(c)] = (int(mode), int(flags))
-            tl.status_t_ns[int(c)] = int(t)
-    for t_s, safe, held in zip(plant["t_s"], plant["safe"], plant["command_held"], strict=True):
-        k = round(float(t_s) / 0.01)
-        flags = (PlantFlags.COMMAND_TIMEOUT if safe else 0) | (PlantFlags.COMMAND_HELD if held else 0)
-        tl.plant[k - 1] = (int(PlantMode.SAFE if safe else PlantMode.RUNNING), int(flags))
-    return tl if tl.ctrl and tl.plant else None
-
-
 def _kill_and_restart(case: Case, st: Stack, ctrl, plant):
     """The process fault itself; returns (controller, plant, the fault's clearing time in monotonic ns)."""
     if case.name == "kill-controller":
@@ -287,6 +262,8 @@ def run_case(case: Case, mode: str, workdir: Path, *, rt: bool = True, seed: int
         res, extra = run_process_case(case, mode, workdir, rt=rt)
     elif case.kind == "service":
         res, extra = run_service_case(case, mode, workdir, rt=rt)
+    elif case.kind == "wire":
+        res, extra = run_wire_case(case, mode, workdir, rt=rt, seed=seed)
     else:
         res, extra = run_file_case(case, workdir)
     res.wall_s = round(time.monotonic() - t0, 1)

@@ -1,6 +1,7 @@
-"""One fault run's processes: private buses (local bus brokers or loopback hubs), the services (each
-``python -m hil.proc MODULE ...`` through hil.supervise, so it dies with the campaign), bus observers; all
-stopped by PID, even when the run fails. And what is checked on them afterwards: the recording, the tracebacks."""
+"""One fault run's processes: private buses (local bus brokers, instant or timed, or loopback hubs), the services
+(each ``python -m hil.proc MODULE ...`` through hil.supervise, so it dies with the campaign), bus observers; all
+stopped by PID, even when the run fails. And what is read from them afterwards: the recording, the tracebacks, the
+services' own per-cycle records."""
 
 from __future__ import annotations
 
@@ -10,14 +11,19 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from hil import supervise
 from hil.bus import HubProcess, LocalBrokerProcess
 from hil.contract import load_codec
 from hil.core.codec import Codec
+from hil.core.types import PlantFlags, PlantMode
 from hil.hub import hub_url
 from hil.hubclient import HubBus
 from hil.localbus import LocalBus
 from hil.recording.reader import RecordingReadError, scan
+from hil.timing import load_timing
+from rig.campaign import judge as fa
 from rig.campaign.cases import KILL_AT
 
 _RUNS = itertools.count()
@@ -58,6 +64,16 @@ class Observer:
             if msg.arbitration_id == self.status_id and len(data) == 8:
                 self.last_counter = self._status.unpack(data)["CycleCounter"]
 
+    def first_status_ns(self, timeout_s: float) -> int | None:
+        """When the first PLANT_STATUS arrived (waiting for it up to `timeout_s`), or None."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            first = next((t for t, fid, _ in list(self.frames) if fid == self.status_id), None)
+            if first is not None:
+                return first
+            time.sleep(0.002)
+        return None
+
     def wait_cycle(self, cycle: int, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -75,8 +91,11 @@ class Observer:
 class Stack:
     """One fault run's processes, started and stopped here (by PID, even on failure)."""
 
-    def __init__(self, workdir: Path, mode: str, *, rt: bool, backend: str = "local"):
+    def __init__(self, workdir: Path, mode: str, *, rt: bool, backend: str = "local", bitrate_bps: int = 0,
+                 seed: int | None = None):
         self.backend = backend
+        self.bitrate_bps = bitrate_bps   # the local buses: 0 instant, else timed (hil.core.canbus)
+        self.seed = seed
         self.workdir = workdir
         self.mode = mode
         self.lockstep = mode == "lockstep"
@@ -93,7 +112,8 @@ class Stack:
         if self.backend == "hub":
             self.brokers[channel] = HubProcess("127.0.0.1", self._hub_port(channel))
         else:
-            self.brokers[channel] = LocalBrokerProcess(channel)
+            self.brokers[channel] = LocalBrokerProcess(channel, bitrate_bps=self.bitrate_bps,
+                                                       seed=self.seed if self.bitrate_bps else None)
 
     def _hub_port(self, channel: str) -> int:
         return self.hub_ports.setdefault(channel, supervise.free_port())
@@ -171,6 +191,29 @@ class Stack:
         for b in self.brokers.values():
             b.close()
         return services
+
+
+def own_timeline(directory: Path) -> fa.Timeline | None:
+    """The services' own per-cycle view (what each decided, whether or not the bus carried it): the controller's
+    timing record (`--timing-out`: cycle, mode, flags; compute start as the cycle's time) and the plant's log
+    (`--out`: safe and command_held; row k, sampled at the start of cycle k, describes interval k - 1)."""
+    try:
+        ctrl = load_timing(directory, "controller")
+        with np.load(directory / "plant_log.npz") as data:
+            plant = {k: data[k] for k in ("t_s", "safe", "command_held")}
+    except (OSError, KeyError, ValueError):
+        return None
+    tl = fa.Timeline()
+    last = round(float(plant["t_s"][-1]) / 0.01) if len(plant["t_s"]) else -1
+    for c, mode, flags, t in zip(ctrl["cycle"], ctrl["mode"], ctrl["flags"], ctrl["start_ns"], strict=True):
+        if c <= last:   # after the plant's last cycle the controller's deadline timer runs on: not the run
+            tl.ctrl[int(c)] = (int(mode), int(flags))
+            tl.status_t_ns[int(c)] = int(t)
+    for t_s, safe, held in zip(plant["t_s"], plant["safe"], plant["command_held"], strict=True):
+        k = round(float(t_s) / 0.01)
+        flags = (PlantFlags.COMMAND_TIMEOUT if safe else 0) | (PlantFlags.COMMAND_HELD if held else 0)
+        tl.plant[k - 1] = (int(PlantMode.SAFE if safe else PlantMode.RUNNING), int(flags))
+    return tl if tl.ctrl and tl.plant else None
 
 
 def recording_valid(directory: Path) -> bool | None:

@@ -25,3 +25,11 @@ from hil.faults.core.injector import (  # noqa: F401
     parse_window,
     sender_of,
 )
+from hil.faults.core.wirefaults import (  # noqa: F401
+    WIRE_KINDS,
+    BitErrors,
+    BusOff,
+    Saturate,
+    StuckDominant,
+    WireFault,
+)

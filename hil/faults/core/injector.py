@@ -34,7 +34,6 @@ with the receiver's reaction.
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -42,13 +41,15 @@ import numpy as np
 
 from hil.core.codec import Codec, MessageSpec
 from hil.core.e2e import COUNTER_MODULO, e2e_crc
+from hil.faults.core.spec import CYCLE_NS, FaultSpecError, Window, parse_time_ns, parse_window  # noqa: F401
+from hil.faults.core.spec import fraction as _fraction
+from hil.faults.core.spec import ids_of as _ids_of
+from hil.faults.core.spec import message as _message
+from hil.faults.core.spec import rate as _rate
+from hil.faults.core.spec import whole as _int
+from hil.faults.core.wirefaults import WIRE_KINDS, WireFault, parse_wire_fault
 
 BABBLE_ID = 0x000
-CYCLE_NS = 10_000_000
-
-
-class FaultSpecError(ValueError):
-    """A fault specification that cannot be carried out; the message says why."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,24 +58,6 @@ class Frame:
     data: bytes
     release_ns: int = 0          # the edge sends it no earlier than this (0: at once)
     is_extended: bool = False
-
-
-@dataclass(frozen=True, slots=True)
-class Window:
-    start_ns: int = 0
-    end_ns: int | None = None    # None: until the end
-
-    def __post_init__(self):
-        if self.start_ns < 0 or (self.end_ns is not None and self.end_ns <= self.start_ns):
-            raise FaultSpecError(f"fault window [{self.start_ns / 1e9:g} s, {(self.end_ns or 0) / 1e9:g} s) is empty "
-                                 "or negative")
-
-    def contains(self, t_ns: int) -> bool:
-        return self.start_ns <= t_ns and (self.end_ns is None or t_ns < self.end_ns)
-
-    def describe(self) -> str:
-        end = "end" if self.end_ns is None else f"{self.end_ns / 1e9:g} s"
-        return f"[{self.start_ns / 1e9:g} s, {end})"
 
 
 @dataclass(frozen=True, slots=True)
@@ -394,87 +377,9 @@ KINDS = {
     "babble": "babble[:HZ]         a babbling node at ID 0x000, top priority, at HZ (default 2000)",
 }
 SPEC_HELP = ("A fault is KIND:ARGS[@WINDOW]. WINDOW is START-END (END may be left out), in s (default), ms or c "
-             "(10 ms cycles): @2s-4s, @1500ms-2s, @100c-150c, @3s-. Without a window the fault lasts the whole run.")
-
-_TIME = re.compile(r"^\s*([0-9]*\.?[0-9]+)\s*(ms|s|c)?\s*$")
-
-
-def parse_time_ns(text: str, default_unit: str = "s") -> int:
-    m = _TIME.match(text)
-    if not m:
-        raise FaultSpecError(f"{text!r} is not a time (e.g. 2s, 1500ms, 100c)")
-    value, unit = float(m.group(1)), m.group(2) or default_unit
-    if not math.isfinite(value) or value > 1e6:
-        raise FaultSpecError(f"{text!r} is not a time (e.g. 2s, 1500ms, 100c)")
-    return round(value * {"s": 1e9, "ms": 1e6, "c": CYCLE_NS}[unit])
-
-
-def parse_window(text: str) -> Window:
-    start, sep, end = text.partition("-")
-    if not sep:
-        raise FaultSpecError(f"window {text!r} wants START-END, e.g. 2s-4s")
-    return Window(parse_time_ns(start), parse_time_ns(end) if end.strip() else None)
-
-
-def _message(codec: Codec, text: str) -> MessageSpec:
-    t = text.strip()
-    try:
-        frame_id = int(t, 0)
-    except ValueError:
-        frame_id = None
-    if frame_id is not None:
-        if frame_id not in codec.by_id:
-            raise FaultSpecError(f"0x{frame_id:03X} is not a message of the DBC")
-        return codec.by_id[frame_id]
-    try:
-        return codec.specs[t.upper()]
-    except KeyError:
-        raise FaultSpecError(f"{text!r} is neither a CAN ID nor a message of the DBC "
-                             f"({', '.join(sorted(codec.specs))})") from None
-
-
-def _ids_of(codec: Codec, target: str) -> frozenset[int]:
-    t = target.strip().lower()
-    if t in ("sensors", "plant"):
-        return frozenset(s.frame_id for s in codec.sent_by("PLANT"))
-    if t in ("commands", "controller"):
-        return frozenset(s.frame_id for s in codec.sent_by("CONTROLLER"))
-    if t == "all":
-        return frozenset(s.frame_id for s in codec.specs.values() if s.protected)
-    return frozenset({_message(codec, target).frame_id})
-
-
-def _fraction(text: str) -> float:
-    t = text.strip()
-    try:
-        value = float(t[:-1]) / 100.0 if t.endswith("%") else float(t)
-    except ValueError:
-        raise FaultSpecError(f"{text!r} is not a fraction (50% or 0.5)") from None
-    if not 0.0 < value <= 1.0:
-        raise FaultSpecError(f"{text!r} is not in (0, 100] %")
-    return value
-
-
-def _rate(text: str) -> float:
-    t = text.strip().lower().removesuffix("hz")
-    try:
-        value = float(t)
-    except ValueError:
-        raise FaultSpecError(f"{text!r} is not a rate in Hz (e.g. 1000hz)") from None
-    if not math.isfinite(value) or not 0 < value <= 100_000:
-        raise FaultSpecError(f"{text!r} is not a rate in (0, 100000] Hz")
-    return value
-
-
-def _int(text: str, what: str, lo: int, hi: int) -> int:
-    try:
-        value = int(text, 0)
-    except ValueError:
-        raise FaultSpecError(f"{what} {text!r} is not a whole number") from None
-    if not lo <= value <= hi:
-        raise FaultSpecError(f"{what} {value} not in [{lo}, {hi}]")
-    return value
-
+             "(10 ms cycles): @2s-4s, @1500ms-2s, @100c-150c, @3s-. Without a window the fault lasts the whole run. "
+             "A bus fault (biterr, busoff, stuck, saturate) acts on the wire of a timed local bus, through its "
+             "broker: it names its end (a window's END, a duration or a count; bus-off is an instant, @T).")
 
 def _bad_value(codec: Codec, target: str, what: str, window: Window) -> BadValue:
     name, dot, signal = target.partition(".")
@@ -519,15 +424,18 @@ def _bad_value(codec: Codec, target: str, what: str, window: Window) -> BadValue
                     counter=_CounterField(codec, spec) if spec.protected else None, data_id=spec.data_id)
 
 
-def parse_fault(text: str, codec: Codec) -> Fault:
-    """One fault from its specification (see KINDS and SPEC_HELP)."""
+def parse_fault(text: str, codec: Codec) -> Fault | WireFault:
+    """One fault from its specification (see KINDS, WIRE_KINDS and SPEC_HELP): a fault on frames, or on the wire
+    of a timed bus (hil.faults.core.wirefaults)."""
     body, at, window_text = text.strip().partition("@")
-    window = parse_window(window_text) if at else Window()
     kind, _, rest = body.partition(":")
     kind = kind.strip().lower()
     args = rest.split(":") if rest else []
+    if kind in WIRE_KINDS:
+        return parse_wire_fault(text, kind, args, window_text if at else None, codec)
+    window = parse_window(window_text) if at else Window()
     if kind not in KINDS:
-        raise FaultSpecError(f"unknown fault kind {kind!r}; choose from {', '.join(KINDS)}")
+        raise FaultSpecError(f"unknown fault kind {kind!r}; choose from {', '.join([*KINDS, *WIRE_KINDS])}")
 
     def need(n_min: int, n_max: int) -> None:
         if not n_min <= len(args) <= n_max:
