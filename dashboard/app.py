@@ -61,6 +61,17 @@ SLOW_PERIOD_S = 0.2  # status, trail, replay, recorder, timing: at most 5 Hz wha
 BUS_POLL_S = 1.0
 
 
+def read_bus_load(channel: str, window_s: float) -> BusLoad | None:
+    """What the broker of the local bus `channel` measured over its last `window_s` (hil.busctl.stats); None where
+    no broker answers or its bus is instant (bit rate 0: no wire, nothing measured)."""
+    try:
+        st = busctl.stats(channel, window_ms=window_s * 1000)
+    except busctl.BusCtlError:
+        return None
+    return BusLoad(channel, st["load_pct"], st["busy_pct"], st["window_ns"], st["window_bits"], st["bitrate_bps"],
+                   st["error_frames"], time.monotonic_ns())
+
+
 @dataclass(frozen=True)
 class Panels:
     replay: ReplayPanel
@@ -291,13 +302,7 @@ class Dashboard:
     # --- the bus's measured load ---------------------------------------------------------------------------
     def poll_bus(self) -> None:
         """The broker's figures for ``bus_channel`` into the model (None where no timed broker answers)."""
-        try:
-            st = busctl.stats(self.bus_channel, window_ms=self.bus_window_s * 1000)
-        except busctl.BusCtlError:
-            self.model.ingest_bus(None)
-            return
-        self.model.ingest_bus(BusLoad(self.bus_channel, st["load_pct"], st["busy_pct"], st["window_ns"],
-                                      st["window_bits"], st["bitrate_bps"], st["error_frames"], time.monotonic_ns()))
+        self.model.ingest_bus(read_bus_load(self.bus_channel, self.bus_window_s))
 
     def _bus_loop(self) -> None:
         while not self._stop.is_set():

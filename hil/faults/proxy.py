@@ -11,6 +11,14 @@ plant's cycles (cycle x 10 ms, read from PLANT_STATUS on the way through), so a 
 Each frame is attributed to a plant cycle: the plant's frames to the cycle their PLANT_STATUS closes, the
 controller's to the cycle they answer. `--log FILE` writes one JSON line per altered frame (cycle, ID, kind) when
 the proxy stops, and the proxy prints READY once both buses are open and a JSON summary at the end.
+
+Bus faults (biterr, busoff, stuck, saturate: hil.faults.core.wirefaults) need no proxy: they act on the wire of the
+main bus, a timed local bus, whose broker gets each one through its control socket when its window opens
+(hil.faults.wire), counted from the first frame seen on the main bus. Before anything runs, a bus that is not a
+timed local bus, or a node that is not on it, ends `hil inject` with exit code 2. Each request sent is printed as a
+JSON line `{"sent": ...}` with the broker's answer (and goes to `--log`); with only bus faults, `hil inject` joins the
+main bus as a listener and ends once every request is sent (exit 1 when the broker refused one at its time). Their
+randomness is the broker's (its --seed).
 """
 
 from __future__ import annotations

@@ -1,0 +1,102 @@
+"""The campaign's faults on the wire of a timed local bus (500 kbit/s), each on a real-time stack of its own: bit
+errors on a contract ID, the controller's and the plant's node driven bus-off, a stuck-dominant bus, a babbler above
+and one below the contract. Detection, safe state and recovery are asserted against the specified bounds (real
+time, so not exactly), the bus facts against what the rules give: ISO 11898-1's TEC arithmetic, the restart-ms of
+the broker, and a contract frame's blocking behind a lower-priority babbler bounded by the babbler's frame length,
+computed here by tests/test_timed_bus.py's independent encoder. Every process is stopped by its PID."""
+
+from __future__ import annotations
+
+import pytest
+
+from rig.campaign.cases import ALL_CASES, DETECT_WITHIN, MAX_FRAME_BITS, RECOVER_WITHIN, SAFE_WITHIN
+from rig.campaign.run import run_case
+from tests.test_timed_bus import wire_bits
+
+CASES = {c.name: c for c in ALL_CASES}
+BIT_NS = 1e9 / 500_000
+RESTART_MS = 100   # the broker's default restart-ms (LocalBrokerProcess leaves it)
+
+
+@pytest.fixture(autouse=True)
+def zenoh_ports(monkeypatch):
+    from hil.telemetry.session import free_base_port
+
+    monkeypatch.setenv("HIL_ZENOH_BASE_PORT", str(free_base_port()))
+
+
+def run(name, tmp_path):
+    res, extra = run_case(CASES[name], "realtime", tmp_path, rt=True)
+    assert not res.error, res.error
+    assert not res.traceback and res.services_kept_running and res.recording_valid
+    return res, extra
+
+
+def assert_reacted(res, side):
+    s = res.sides[side]
+    assert s["detect"] is not None and s["detect"] <= DETECT_WITHIN, (side, s)
+    assert s["safe"] is not None and s["safe"] <= SAFE_WITHIN, (side, s)
+    assert s["recover"] is not None and s["recover"] <= RECOVER_WITHIN, (side, s)
+
+
+def test_the_wire_rows_run_in_real_time_only():
+    wire = [c for c in ALL_CASES if c.kind == "wire"]
+    assert {c.name for c in wire} == {"bit-errors", "busoff-controller", "busoff-plant", "stuck-dominant",
+                                      "saturate-0x050", "saturate-0x7F0"}
+    assert all(c.modes == ("realtime",) for c in wire)
+
+
+@pytest.mark.slow
+def test_bit_errors_are_retransmitted_and_nothing_is_lost(tmp_path):
+    res, _ = run("bit-errors", tmp_path)
+    bus = res.bus
+    # A third of VEH_MOTION_1's attempts fail: each one an error frame and a retransmission; every frame arrives.
+    assert bus["error_frames"] > 10, bus
+    plant = bus["plant_node"]
+    assert plant["tec_max"] >= 8 and set(plant["states"]) <= {"active", "warning"}, plant
+    assert plant["bus_offs"] == 0 and bus["controller_node"]["tec_max"] == 0
+    assert res.lost_outside == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("name", "node", "side"), [("busoff-plant", "plant", "controller"),
+                                                    ("busoff-controller", "controller", "plant")])
+def test_a_node_driven_bus_off_is_detected_made_safe_and_back_after_its_restart(name, node, side, tmp_path):
+    res, _ = run(name, tmp_path)
+    n = res.bus[f"{node}_node"]
+    assert n["bus_offs"] == 1 and "bus_off" in n["states"] and n["tec_max"] > 255, n
+    # Off the bus from the fault until the restart-ms has passed and 128 x 11 recessive bits were seen.
+    assert res.bus["fault_ms"] >= RESTART_MS + 128 * 11 * BIT_NS / 1e6, res.bus
+    assert res.sustained
+    assert_reacted(res, side)
+    assert res.lost_outside == 0, res.lost_outside
+
+
+@pytest.mark.slow
+def test_a_stuck_dominant_bus_is_detected_by_both_and_both_recover(tmp_path):
+    res, _ = run("stuck-dominant", tmp_path)
+    assert res.bus["fault_ms"] >= 100.0
+    for side in ("controller", "plant"):
+        assert_reacted(res, side)
+    assert res.lost_outside == 0, res.lost_outside
+
+
+@pytest.mark.slow
+def test_a_babbler_above_the_contract_starves_it_and_both_react(tmp_path):
+    res, _ = run("saturate-0x050", tmp_path)
+    assert res.bus["fault_ms"] >= 500.0
+    for side in ("controller", "plant"):
+        assert_reacted(res, side)
+    assert res.lost_outside == 0, res.lost_outside
+
+
+@pytest.mark.slow
+def test_a_babbler_below_the_contract_delays_no_frame_more_than_one_frame(tmp_path):
+    res, _ = run("saturate-0x7F0", tmp_path)
+    bus = res.bus
+    assert bus["frames_measured"] > 40 * 11 and not bus["log_truncated"], bus   # 50 cycles x 11 frames, about
+    # Blocked at most by the one babbler frame on the wire when the frame was queued: 0x7F0 with 8 zero bytes.
+    assert 0 < bus["worst_block_ns"] <= wire_bits(0x7F0, bytes(8)) * BIT_NS + 1, bus
+    assert wire_bits(0x7F0, bytes(8)) <= MAX_FRAME_BITS
+    assert res.lost_outside == 0
+    assert res.verdict == "met", res.failures
