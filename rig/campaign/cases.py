@@ -74,21 +74,32 @@ RESTARTS = ("restart-broker", "restart-hub")
 # Real time only: a lockstep run's bus is instant (bit rate 0), without a wire.
 MAX_FRAME_BITS = 135    # the longest classic frame: 8 data bytes, worst-case stuffing, intermission (can-utils)
 _RT = ("realtime",)
+
+
+def _mid(spec: str, window=(ONSET, CLEAR), *, end: bool = True) -> str:
+    """A wire fault's window from mid-cycle to mid-cycle: its onset falls between the plant's frames and the
+    controller's answers of one cycle and the next plant's, so the first cycle it can hit is unambiguous."""
+    return f"{spec}@{window[0]}.5c" + (f"-{window[1]}.5c" if end else "")
+
+
 WIRE_CASES = [
     # A third of the attempts fail: each costs the sender 8 (and a good one takes 1 off), 7 frames a cycle keep
     # its TEC low; every frame gets through on a later attempt, so nothing is lost and nobody may react.
     Case("bit-errors", "wire", "VEH_MOTION_1: a bit error in 1/3 of its transmissions (error frame, retransmitted)",
-         (_w("biterr:VEH_MOTION_1:33%"),), sides=(), modes=_RT),
+         (_mid("biterr:VEH_MOTION_1:33%"),), sides=(), modes=_RT),
     Case("busoff-controller", "wire", "the controller's node driven bus-off (restarts after 100 ms)",
-         ("busoff:controller@100c",), receiver="plant", sides=("plant",), modes=_RT, window=(100, 111)),
-    Case("busoff-plant", "wire", "the plant's node driven bus-off (restarts after 100 ms)", ("busoff:plant@100c",),
+         (_mid("busoff:controller", end=False),), receiver="plant", sides=("plant",), modes=_RT,
+         window=(100, 111)),
+    Case("busoff-plant", "wire", "the plant's node driven bus-off (restarts after 100 ms)",
+         (_mid("busoff:plant", end=False),),
          sides=("controller",), modes=_RT, window=(100, 111)),
-    Case("stuck-dominant", "wire", "the bus stuck dominant for 100 ms", (_w("stuck", (100, 110)),),
+    Case("stuck-dominant", "wire", "the bus stuck dominant for 100 ms", (_mid("stuck", (100, 110)),),
          sides=("controller", "plant"), modes=_RT, window=(100, 110)),
     Case("saturate-0x050", "wire", "a babbler at 0x050 (above every contract ID) holds the bus for 0.5 s",
-         (_w("saturate:0x050"),), sides=("controller", "plant"), modes=_RT),
+         (_mid("saturate:0x050"),), sides=("controller", "plant"), modes=_RT),
     # Below every contract ID: a contract frame waits at most for the one babbler frame on the wire.
-    Case("saturate-0x7F0", "wire", "a babbler at 0x7F0 (below every contract ID) for 0.5 s", (_w("saturate:0x7F0"),),
+    Case("saturate-0x7F0", "wire", "a babbler at 0x7F0 (below every contract ID) for 0.5 s",
+         (_mid("saturate:0x7F0"),),
          sides=(), modes=_RT, max_block_bits=MAX_FRAME_BITS),
 ]   # the bus itself goes away: nothing can be seen on it meanwhile
 # The services around the loop (rig.campaign.services): none of these may touch the loop.

@@ -36,6 +36,7 @@ class Timeline:
     status_t_ns: dict[int, int] = field(default_factory=dict)         # cycle -> receipt of its PLANT_STATUS
     plant_frames: dict[int, set[int]] = field(default_factory=dict)   # cycle -> plant IDs received for it
     ctrl_frames: dict[int, set[int]] = field(default_factory=dict)    # cycle -> controller IDs answering it
+    ctrl_t_ns: dict[int, int] = field(default_factory=dict)           # cycle -> receipt of its CTRL_STATUS
 
     def cycle_at(self, t_ns: int) -> int | None:
         """The plant cycle running at `t_ns` (from the PLANT_STATUS receipts around it)."""
@@ -96,6 +97,7 @@ def build_timeline(frames: Iterable[tuple[int, int, bytes]], codec: Codec, *, lo
             d = (get(w, f_echo) - last_counter) % 65536
             g = last_global + (d if d < 32768 else d - 65536)
             tl.ctrl[g] = (get(w, f_cmode), get(w, f_cflags))
+            tl.ctrl_t_ns[g] = t
             tl.ctrl_frames[g] = pending_ctrl | {fid}
             pending_ctrl = set()
         elif fid in ctrl_ids:

@@ -60,7 +60,9 @@ class Observer:
             if msg is None:
                 continue
             data = bytes(msg.data)
-            self.frames.append((time.monotonic_ns(), msg.arbitration_id, data))
+            # A timed local bus stamps each frame with its end on the wire (the broker's CLOCK_MONOTONIC): exact
+            # where the receipt would add this thread's latency.
+            self.frames.append((getattr(msg, "wire_ns", None) or time.monotonic_ns(), msg.arbitration_id, data))
             if msg.arbitration_id == self.status_id and len(data) == 8:
                 self.last_counter = self._status.unpack(data)["CycleCounter"]
 
@@ -196,7 +198,9 @@ class Stack:
 def own_timeline(directory: Path) -> fa.Timeline | None:
     """The services' own per-cycle view (what each decided, whether or not the bus carried it): the controller's
     timing record (`--timing-out`: cycle, mode, flags; compute start as the cycle's time) and the plant's log
-    (`--out`: safe and command_held; row k, sampled at the start of cycle k, describes interval k - 1)."""
+    (`--out`: safe and command_held; row k, sampled at the start of cycle k, describes interval k - 1). A cycle the
+    controller ran twice (its deadline timer first, then the plant's frames of that cycle, held up on the bus and
+    delivered late) keeps its first record: what the controller did at that cycle's time."""
     try:
         ctrl = load_timing(directory, "controller")
         with np.load(directory / "plant_log.npz") as data:
@@ -206,7 +210,7 @@ def own_timeline(directory: Path) -> fa.Timeline | None:
     tl = fa.Timeline()
     last = round(float(plant["t_s"][-1]) / 0.01) if len(plant["t_s"]) else -1
     for c, mode, flags, t in zip(ctrl["cycle"], ctrl["mode"], ctrl["flags"], ctrl["start_ns"], strict=True):
-        if c <= last:   # after the plant's last cycle the controller's deadline timer runs on: not the run
+        if c <= last and int(c) not in tl.ctrl:   # after the plant's last cycle the deadline timer runs on
             tl.ctrl[int(c)] = (int(mode), int(flags))
             tl.status_t_ns[int(c)] = int(t)
     for t_s, safe, held in zip(plant["t_s"], plant["safe"], plant["command_held"], strict=True):

@@ -23,7 +23,8 @@ from pathlib import Path
 
 from hil import busctl
 from hil.faults.core import parse_fault
-from hil.faults.core.wirefaults import BitErrors, Saturate
+from hil.faults.core.spec import CYCLE_NS
+from hil.faults.core.wirefaults import BitErrors, BusOff
 from hil.faults.wire import WireFaultError, WireInjector
 from rig.campaign import judge as fa
 from rig.campaign.cases import CYCLES, Case
@@ -85,25 +86,45 @@ def _span(log: list[dict], poller: NodePoller) -> tuple[int, int]:
     return on, max(off, back) if back is not None else off
 
 
-def _cycle_from(tl: fa.Timeline, t_ns: int) -> int:
-    """The first cycle of `tl` that started at or after `t_ns` (one past the last if none did)."""
-    later = [c for c, t in tl.status_t_ns.items() if t >= t_ns]
-    return min(later) if later else max(tl.status_t_ns) + 1
+def _senders_hit(faults, codec) -> set[str]:
+    """Whose frames the faults hit first: a bus-off its node's, bit errors their IDs' senders', the rest everyone's."""
+    hit = set()
+    for f in faults:
+        if isinstance(f, BusOff):
+            hit.add(f.node)
+        elif isinstance(f, BitErrors) and f.ids is not None:
+            hit |= {codec.by_id[i].sender.lower() for i in f.ids}
+        else:
+            hit |= set(SERVICE_NODES)
+    return hit & set(SERVICE_NODES) or set(SERVICE_NODES)
 
 
-def _blocking(channel: str, case: Case, faults, codec, on: int, off: int) -> dict:
+def _fault_cycles(bus_tl: fa.Timeline, own_tl: fa.Timeline, on: int, off: int, hit: set[str]) -> tuple[int, int]:
+    """(onset, clear) in plant cycles. Onset: the first cycle a frame of a node the fault hits had not reached the
+    bus when it began (the plant's PLANT_STATUS closes its cycle, the controller's CTRL_STATUS answers it). Clear:
+    the first cycle whose PLANT_STATUS is due after the fault ended, at the plant's pace of 10 ms from its last
+    PLANT_STATUS before the fault (what the bus carries during and just after it may be stale)."""
+    plant = [(t, c) for c, t in bus_tl.status_t_ns.items() if t <= on]
+    answers = [c for c, t in bus_tl.ctrl_t_ns.items() if t <= on]
+    if not plant or not answers:
+        c = own_tl.cycle_at(on)
+        return (c + 1, own_tl.cycle_at(off) + 1) if c is not None else (0, 0)
+    t_p, g_p = max(plant)
+    onset = min(g + 1 for g, side in ((g_p, "plant"), (max(answers), "controller")) if side in hit)
+    return onset, max(g_p + -(-(off - t_p) // CYCLE_NS), onset)
+
+
+def _blocking(channel: str, case: Case, log: list[dict], codec, on: int, off: int) -> dict:
     """A babbler's effect on the contract's frames, from the broker's frame log over the fault."""
-    babbler = next((f for f in faults if isinstance(f, Saturate)), None)
-    if babbler is None:
+    babbler = next((e["answer"]["node"] for e in log if e["request"]["kind"] == "babble"), None)
+    if babbler is None or case.max_block_bits is None:
         return {}
     bit_ns = 1e9 / BITRATE_BPS
-    log = busctl.frames(channel, since_ns=on, until_ns=off)
-    names = {r["name"] for r in busctl.nodes(channel) if r.get("babbler")}
-    blocker = next((n for n in names if n.startswith(f"babbler-0x{babbler.can_id:03X}")), "")
+    frames = busctl.frames(channel, since_ns=on, until_ns=off)
     contract = {s.frame_id for s in codec.specs.values() if s.protected}
-    b = fa.blocking(log["frames"], blocker, contract, bit_ns)
+    b = fa.blocking(frames["frames"], babbler, contract, bit_ns)
     return {"frames_measured": b["frames"], "worst_wait_ns": b["worst_wait_ns"], "worst_block_ns": b["worst_block_ns"],
-            "max_block_ns": round((case.max_block_bits or 0) * bit_ns), "log_truncated": log["truncated"],
+            "max_block_ns": round((case.max_block_bits or 0) * bit_ns), "log_truncated": frames["truncated"],
             "by_id": {f"0x{k:03X}": v for k, v in sorted(b["by_id"].items())}}
 
 
@@ -138,7 +159,7 @@ def run_wire_case(case: Case, mode: str, workdir: Path, *, rt: bool, seed: int =
         if wire.log and all("answer" in e for e in wire.log):
             on, off = _span(wire.log, poller)
             res.bus = {"error_frames": busctl.stats(st.main)["error_frames"],
-                       **_blocking(st.main, case, faults, codec, on, off)}
+                       **_blocking(st.main, case, wire.log, codec, on, off)}
     except (RuntimeError, WireFaultError, busctl.BusCtlError) as exc:
         res.error = str(exc)
     finally:
@@ -161,24 +182,22 @@ def run_wire_case(case: Case, mode: str, workdir: Path, *, rt: bool, seed: int =
         return res, {"main": own_tl or fa.Timeline(), "actions": wire.log}
     if any(isinstance(f, BitErrors) for f in faults) and not res.bus.get("error_frames"):
         res.error = "the fault corrupted no frame"
-    _measure(res, case, own_tl, fa.build_timeline(obs.frames, codec), codec, *_span(wire.log, poller), poller)
+    _measure(res, case, own_tl, fa.build_timeline(obs.frames, codec), codec, *_span(wire.log, poller), poller,
+             _senders_hit(faults, codec))
     return res, {"main": own_tl, "actions": wire.log}
 
 
 def _measure(res: Result, case: Case, own_tl: fa.Timeline, bus_tl: fa.Timeline, codec, on: int, off: int,
-             poller: NodePoller) -> None:
+             poller: NodePoller, hit: set[str]) -> None:
     """Detection, safe state and recovery on the services' own records, frames lost on the bus, the bus facts."""
-    onset, clear = _cycle_from(own_tl, on), _cycle_from(own_tl, off)
-    clear = max(clear, onset)
+    onset, clear = _fault_cycles(bus_tl, own_tl, on, off, hit)
     res.onset, res.clear = onset, clear
     affected = list(range(onset, clear))
     res.sustained = fa.sustained_start(affected) is not None
     for side in ("controller", "plant"):
         res.sides[side] = fa.as_dict(fa.measure_side(own_tl, side, onset, clear, affected, stable=10))
     summarise(res, case)
-    running = own_tl.cycle_at(on)
-    res.lost_outside = fa.lost_frames(bus_tl, codec, exclude=(min(onset, running if running is not None else onset),
-                                                              clear + 1))
+    res.lost_outside = fa.lost_frames(bus_tl, codec, exclude=(onset, clear + 1))
     res.bus.update({"fault_ms": round((off - on) / 1e6, 1),
                     **{f"{n}_node": poller.node(n) for n in SERVICE_NODES}})
     judge(res, case)
