@@ -6,14 +6,16 @@ the codec's counters and CRCs): every 10 ms the plant's seven frames, and 2 ms l
 guest `canplayer` replays them onto the job's vcan with their timing while `canbusload -e IFACE@500000` counts
 each second's frames and bits (canframelen.c's CFL_EXACT, 3-bit intermission included). Here the same frames go
 into hil.core.canbus's TimedBus at 500 kbit/s in simulated time, and its stats give the load over whole seconds.
-Checked: every frame and every bit canbusload counted over the replay is what our bus sent, and the load of each
-full second canbusload printed is our bus's load within 0.5 percentage points. canbusload and canplayer come from
+Checked: every frame and every bit canbusload counted is what our bus sent, in all and second by second (each of
+its seconds holds the replay's next frames), and canbusload's load over the replay's full seconds is our bus's
+measured load within 0.5 percentage points. canbusload and canplayer come from
 Debian's can-utils on this machine (the guest runs on its root); skipped without QEMU or can-utils unless
 HIL_REQUIRE_QEMU=1 (CI).
 """
 
 from __future__ import annotations
 
+import itertools
 import os
 import re
 import shlex
@@ -48,22 +50,35 @@ def contract_traffic() -> list[tuple[int, str, int, bytes]]:
     return out
 
 
-def our_bus(traffic) -> tuple[TimedBus, dict[int, object]]:
-    """The frames through our timed bus in simulated time; its stats at every whole second."""
+def our_bus(traffic) -> tuple[TimedBus, dict[int, object], list[int]]:
+    """The frames through our timed bus in simulated time: the bus, its stats at every whole second, and its count
+    of bits sent after each frame it delivered (in the order it delivered them)."""
     bus = TimedBus(BPS)
     nodes = {name: bus.add_node(name) for name in ("plant", "controller")}
-    snapshots = {}
+    snapshots, cumulative = {}, []
+
+    def advance(t_ns: int) -> None:
+        if any(ev.kind == "tx_done" for ev in bus.advance(t_ns)):   # one frame at most: events come one by one
+            cumulative.append(bus.stats().bits_sent)
+
+    def run_until(t_ns: int) -> None:
+        """Event by event up to t_ns, with a snapshot at each whole second on the way."""
+        while True:
+            nxt = bus.next_event_ns()
+            last = nxt is None or nxt > t_ns
+            upto = t_ns if last else nxt
+            for s in range(len(snapshots), upto // S + 1):
+                advance(s * S)
+                snapshots[s] = bus.stats()
+            advance(upto)
+            if last:
+                return
+
     for t, sender, frame_id, data in traffic:
-        for s in range(len(snapshots), t // S + 1):   # a snapshot at each whole second before this frame
-            bus.advance(s * S)
-            snapshots[s] = bus.stats()
-        bus.advance(t)
+        run_until(t)
         assert bus.submit(nodes[sender], Frame(frame_id, dlc=len(data), data=data), t)
-    end = (traffic[-1][0] // S + 2) * S
-    for s in range(len(snapshots), end // S + 1):
-        bus.advance(s * S)
-        snapshots[s] = bus.stats()
-    return bus, snapshots
+    run_until((traffic[-1][0] // S + 1) * S)
+    return bus, snapshots, cumulative
 
 
 def candump_log(traffic, iface: str = "can0") -> str:
@@ -107,25 +122,29 @@ kill $lpid
     rows = [m.groups() for m in map(LINE.match, out.read_text().splitlines()) if m]
     assert rows, out.read_text()[-2000:]
     seconds = [(int(frames), int(bits), int(pct)) for _, rate, frames, bits, _, pct in rows if int(rate) == BPS]
-    bus, snaps = our_bus(traffic)
+    bus, snaps, cumulative = our_bus(traffic)
     st = bus.stats()
     # Every frame and every bit: canbusload counted exactly what our bus sent.
-    assert sum(f for f, _, _ in seconds) == st.frames_sent == len(traffic)
+    assert sum(f for f, _, _ in seconds) == st.frames_sent == len(cumulative) == len(traffic)
     assert sum(b for _, b, _ in seconds) == st.bits_sent
-    # The load of each full second of the replay (the first and last are partial), against our bus's load per
-    # second of the same traffic. canbusload's seconds fall anywhere in ours: compare with the mean of ours over
-    # the replay's whole seconds, which differ from one another by a few bits.
-    busy = [(f, b) for f, b, _ in seconds if f]
-    full = busy[1:-1]
+    # Second by second too: vcan keeps the frames' order, so each of canbusload's seconds holds the next frames of
+    # the replay, and their bits are our bus's bits for those same frames.
+    edges = [0]
+    for frames, _, _ in seconds:
+        edges.append(edges[-1] + frames)
+    ours_bits = [0, *cumulative]
+    assert [b for _, b, _ in seconds] == [ours_bits[hi] - ours_bits[lo] for lo, hi in itertools.pairwise(edges)]
+    # The load: canbusload's over the full seconds of the replay (the first and last are partial) against our
+    # bus's measured load per second of the same traffic. The guest's seconds hold 98-101 cycles each (its timer
+    # and the replay's pace under emulation), so the mean over them is compared; each second is printed.
+    full = [b for f, b, _ in seconds if f][1:-1]
     assert len(full) >= 3, seconds
-    per_cycle = len(traffic) // CYCLES
-    assert all(abs(f - 100 * per_cycle) <= per_cycle for f, _ in full), \
-        f"the replay did not keep 100 cycles a second in the guest: {full}"
+    theirs = 100.0 * sum(full) / (len(full) * BPS)
     ours = [snaps[s + 1].load_pct(snaps[s]) for s in range(CYCLES * CYCLE_NS // S)]
     mean_ours = sum(ours) / len(ours)
     assert max(ours) - min(ours) < 0.1, ours
-    for _, bits in full:
-        theirs = 100.0 * bits / BPS
-        assert abs(theirs - mean_ours) <= 0.5, (theirs, mean_ours, full)
-    print(f"canbusload -e per full second {[round(100.0 * b / BPS, 3) for _, b in full]} %, our bus "
-          f"{mean_ours:.3f} % ({st.bits_sent} bits, {st.frames_sent} frames each); guest job {result.total_s:.1f} s")
+    assert abs(theirs - mean_ours) <= 0.5, (theirs, mean_ours, seconds)
+    each = [round(100.0 * b / BPS, 2) for b in full]
+    print(f"canbusload -e {theirs:.3f} % over {len(full)} full seconds (each {each} %), our timed bus "
+          f"{mean_ours:.3f} % (per second {[round(x, 3) for x in ours]} %); {st.frames_sent} frames, "
+          f"{st.bits_sent} bits on both; guest job {result.total_s:.1f} s")
