@@ -18,6 +18,7 @@ from hil.bus import HubProcess, LocalBrokerProcess
 from hil.contract import load_codec
 from hil.core.codec import Codec
 from hil.core.types import PlantFlags, PlantMode
+from hil.faults.core.spec import CYCLE_NS
 from hil.hub import hub_url
 from hil.hubclient import HubBus
 from hil.localbus import LocalBus
@@ -199,8 +200,9 @@ def own_timeline(directory: Path) -> fa.Timeline | None:
     """The services' own per-cycle view (what each decided, whether or not the bus carried it): the controller's
     timing record (`--timing-out`: cycle, mode, flags; compute start as the cycle's time) and the plant's log
     (`--out`: safe and command_held; row k, sampled at the start of cycle k, describes interval k - 1). A cycle the
-    controller ran twice (its deadline timer first, then the plant's frames of that cycle, held up on the bus and
-    delivered late) keeps its first record: what the controller did at that cycle's time."""
+    controller ran twice keeps what it did at that cycle's time: the later run replaces the first only when it
+    started within a cycle of it (the plant's frames just after its deadline timer ran), not the late replay of
+    frames held up on the bus."""
     try:
         ctrl = load_timing(directory, "controller")
         with np.load(directory / "plant_log.npz") as data:
@@ -210,9 +212,11 @@ def own_timeline(directory: Path) -> fa.Timeline | None:
     tl = fa.Timeline()
     last = round(float(plant["t_s"][-1]) / 0.01) if len(plant["t_s"]) else -1
     for c, mode, flags, t in zip(ctrl["cycle"], ctrl["mode"], ctrl["flags"], ctrl["start_ns"], strict=True):
-        if c <= last and int(c) not in tl.ctrl:   # after the plant's last cycle the deadline timer runs on
-            tl.ctrl[int(c)] = (int(mode), int(flags))
-            tl.status_t_ns[int(c)] = int(t)
+        c, t = int(c), int(t)
+        first = tl.status_t_ns.get(c)
+        if c <= last and (first is None or t - first < CYCLE_NS):   # after the plant's last cycle: not the run
+            tl.ctrl[c] = (int(mode), int(flags))
+            tl.status_t_ns.setdefault(c, t)
     for t_s, safe, held in zip(plant["t_s"], plant["safe"], plant["command_held"], strict=True):
         k = round(float(t_s) / 0.01)
         flags = (PlantFlags.COMMAND_TIMEOUT if safe else 0) | (PlantFlags.COMMAND_HELD if held else 0)

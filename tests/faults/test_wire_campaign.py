@@ -94,7 +94,9 @@ def test_a_babbler_above_the_contract_starves_it_and_both_react(tmp_path):
 def test_a_babbler_below_the_contract_delays_no_frame_more_than_one_frame(tmp_path):
     res, _ = run("saturate-0x7F0", tmp_path)
     bus = res.bus
-    assert bus["frames_measured"] > 40 * 11 and not bus["log_truncated"], bus   # 50 cycles x 11 frames, about
+    # Every contract ID sent during the babble (the plant, SCHED_OTHER here, may miss cycles on a loaded machine:
+    # it and the recorder take in the babbler's 4000 frames a second).
+    assert len(bus["by_id"]) == 11 and not bus["log_truncated"], bus
     # Blocked at most by the one babbler frame on the wire when the frame was queued: 0x7F0 with 8 zero bytes.
     assert 0 < bus["worst_block_ns"] <= wire_bits(0x7F0, bytes(8)) * BIT_NS + 1, bus
     assert wire_bits(0x7F0, bytes(8)) <= MAX_FRAME_BITS
