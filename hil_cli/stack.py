@@ -104,7 +104,7 @@ def _contract_traffic(bus, listen_s: float = 0.3) -> str | None:
     deadline = time.monotonic() + listen_s
     while (left := deadline - time.monotonic()) > 0:
         msg = bus.recv(left)
-        if msg is not None and msg.arbitration_id in ids:
+        if msg is not None and not msg.is_error_frame and msg.arbitration_id in ids:
             return ids[msg.arbitration_id]
     return None
 
@@ -116,7 +116,7 @@ def _preflight(args, console) -> tuple | None:
         resolve_token(args)
         if args.expose_hub and not args.expose:
             raise SecurityError("--expose-hub needs --expose ADDR")
-        config = bus_config_from_args(args)
+        config = bus_config_from_args(args, lockstep=False, node_name="up")
         if args.params_file:  # the controller would refuse it after the bus is up: say so now
             from controller_svc.params.store import ParameterError, ParameterStore  # why: only with --params-file
 
@@ -215,6 +215,9 @@ class _Stack:
                                                                                      else [])
         where = (f"hub ws://{config.hub_host}:{config.hub_port}/" if handle.backend == "hub"
                  else f"{handle.backend} {config.channel}")
+        if handle.backend == "local":
+            rate = getattr(handle.bus, "bitrate", 0)
+            where += f" at {rate} bit/s" if rate else " (instant)"
         self.console.say(f"hil up: bus on {where}{' (started)' if handle.hub or self.hub else ''}")
         recorder = None
         if args.record:
