@@ -241,8 +241,10 @@ class _Stack:
         self.ready(plant, "READY", 30, "plant")
         url = None
         if not args.no_dashboard:
+            # The Status tab's measured bus load comes from the local bus's broker, so it must know which one.
+            bus_channel = ["--bus-channel", config.channel] if handle.backend == "local" else []
             dash = self.spawn("dashboard", ["dashboard", "--port", str(args.port), "--scenario", args.manoeuvre,
-                                            "--frame-hz", str(args.dashboard_hz), *expose_args])
+                                            "--frame-hz", str(args.dashboard_hz), *bus_channel, *expose_args])
             self.ready(dash, "dashboard on", 60, "dashboard")
             host = args.expose or "127.0.0.1"
             url = f"http://{f'[{host}]' if ':' in host else host}:{args.port}/"
