@@ -9,6 +9,7 @@ changes nothing.
 
 from __future__ import annotations
 
+import heapq
 import json
 import logging
 import math
@@ -18,6 +19,7 @@ import time
 from collections import deque
 
 from hil import canerror
+from hil.localwire import CAN_EFF_FLAG, CAN_RTR_FLAG
 
 log = logging.getLogger("hil.localbus")
 
@@ -25,6 +27,8 @@ MAX_LINE = 65536
 SAMPLE_NS = 10_000_000          # the busy-time samples behind a window's load
 MAX_WINDOW_MS = 60_000
 _WINDOW_SAMPLES = MAX_WINDOW_MS * 1_000_000 // SAMPLE_NS + 2
+MAX_TRACE_FRAMES = 1_000_000    # a trace holds this many frames; later ones are counted, not kept
+_LINGER_BITS = 2 * 160          # a finished babbler leaves the model two maximal frames after its end
 
 
 class Refused(ValueError):
@@ -65,6 +69,12 @@ class ControlServer:
         self._conns: list[_Conn] = []
         self._samples: deque[tuple[int, int]] = deque(maxlen=_WINDOW_SAMPLES)
         self._codec = None
+        self._trace: list[tuple] | None = None      # frames delivered since `trace start`
+        self._trace_last: tuple[int, int | None] | None = None
+        self._trace_lost = 0
+        self._babblers: list[tuple[int, int, str]] = []   # (leave the model at, node, name), a heap
+        self._retired: dict[str, dict] = {}               # finished babblers' last rows, by name
+        self._babbles = 0
 
     # ----------------------------------------------------------------------------------- sockets
     def accept(self, sel: selectors.BaseSelector) -> None:
@@ -130,7 +140,7 @@ class ControlServer:
 
     def handle(self, req: dict) -> dict:
         ops = {"info": self.op_info, "nodes": self.op_nodes, "stats": self.op_stats, "fault": self.op_fault,
-               "restart": self.op_restart}
+               "restart": self.op_restart, "trace": self.op_trace}
         op = ops.get(req["op"])
         if op is None:
             return {"ok": False, "error": f"unknown op {req['op']!r}; choose from {', '.join(ops)}"}
@@ -170,6 +180,7 @@ class ControlServer:
         for node, name in b.node_names.items():
             if node not in known:   # babblers: nodes of the model with no client
                 out.append({"name": name, "joined": False, **self._node_row(node)})
+        out += self._retired.values()
         return {"nodes": out}
 
     def _node_row(self, node: int) -> dict:
@@ -236,9 +247,39 @@ class ControlServer:
             self._samples.append((st.t_ns, st.bits_sent, st.busy_ns))
 
     def tick(self, now_ns: int) -> None:
-        """Called by the loop: a sample of the bits sent and the busy time every SAMPLE_NS, for a window's load."""
+        """Called by the loop: a sample of the bits sent and the busy time every SAMPLE_NS, for a window's load;
+        a babbler whose babble is over leaves the model (its last row stays in `nodes`), so that a babble
+        repeated every few milliseconds does not pile up nodes for the arbitration to scan."""
         if self.broker.bus is not None and (not self._samples or now_ns - self._samples[-1][0] >= SAMPLE_NS):
             self._sample(self.broker.bus.stats())
+        while self._babblers and self._babblers[0][0] <= now_ns:
+            _, node, name = heapq.heappop(self._babblers)
+            self._retired[name] = {"name": name, "joined": False, **self._node_row(node), "retired": True}
+            self.broker.bus.remove_node(node)
+            self.broker.node_names.pop(node, None)
+
+    def record(self, events, relay_ns: int) -> None:
+        """Called by the loop with the model's events, handed on at `relay_ns`: while a trace runs, each frame
+        delivered (its sender's tx_done, or its receivers' rx for a babbler, which has no client) once."""
+        trace = self._trace
+        if trace is None:
+            return
+        last, names = self._trace_last, self.broker.node_names
+        for ev in events:
+            if ev.kind != "tx_done" and ev.kind != "rx":
+                continue
+            key = (ev.t_ns, ev.sender)
+            if key == last:
+                continue
+            last = key
+            if len(trace) >= MAX_TRACE_FRAMES:
+                self._trace_lost += 1
+                continue
+            f = ev.frame
+            can_id = f.can_id | (CAN_EFF_FLAG if f.extended else 0) | (CAN_RTR_FLAG if f.remote else 0)
+            trace.append((ev.t_queued_ns, ev.t_start_ns, ev.t_ns, relay_ns, can_id, f.dlc, f.data,
+                          names.get(ev.sender, "?")))
+        self._trace_last = last
 
     def op_fault(self, req: dict) -> dict:
         bus = self._timed("fault")
@@ -303,8 +344,13 @@ class ControlServer:
             raise Refused(f"dlc must be a whole number in [0, 8], not {dlc!r}")
         start, until = self._window(req, now, need_duration=True)
         node = bus.babble(can_id, dlc=dlc, start_ns=start, until_ns=until)
+        self._babbles += 1
         name = self.broker.unique_name(f"babbler-0x{can_id:03X}")
+        if name in self._retired:
+            name = self.broker.unique_name(f"babbler-0x{can_id:03X}-{self._babbles}")
         self.broker.node_names[node] = name
+        self._retired.pop(name, None)
+        heapq.heappush(self._babblers, (until + _LINGER_BITS * 1_000_000_000 // bus.bitrate_bps, node, name))
         return {"node": name, "id": can_id, "dlc": dlc, "start_ns": start, "until_ns": until}
 
     def op_restart(self, req: dict) -> dict:
@@ -317,6 +363,33 @@ class ControlServer:
                           "node restarts")
         bus.restart(node, time.monotonic_ns())
         return {"node": req["node"]}
+
+
+    def op_trace(self, req: dict) -> dict:
+        """start=true: record every frame delivered from now on (a new trace). Otherwise the frames recorded
+        whose end of frame is after since_ns (default all), as columns; stop=true ends the trace as well."""
+        _check_keys(req, {"start", "stop", "since_ns"})
+        self._timed("trace")
+        since = req.get("since_ns", 0)
+        if isinstance(since, bool) or not isinstance(since, int) or since < 0:
+            raise Refused(f"since_ns must be a whole number of ns >= 0, not {since!r}")
+        if req.get("start"):
+            self._trace, self._trace_last, self._trace_lost = [], None, 0
+            return {"recording": True, "t_ns": time.monotonic_ns()}
+        if self._trace is None:
+            raise Refused("no trace is recording: start one with start=true")
+        rows = [r for r in self._trace if r[2] > since]
+        out = {name: [r[k] for r in rows] for k, name in enumerate(TRACE_COLUMNS)}
+        out["data"] = [d.hex() for d in out["data"]]
+        out.update(frames=len(rows), lost=self._trace_lost, recording=not req.get("stop"))
+        if req.get("stop"):
+            self._trace = None
+        return out
+
+
+# The trace's columns: the model's times of each frame (queued at its node, start of frame, end of frame as its
+# records carry it), when the broker woke and handed it on, and the frame (data as hex) and its sender.
+TRACE_COLUMNS = ("t_queued_ns", "t_start_ns", "t_end_ns", "t_relay_ns", "id", "dlc", "data", "node")
 
 
 def level(st) -> str:

@@ -10,8 +10,13 @@ Ops (`request(channel, op, **args)`; the functions below wrap them):
   bits, busy time, error frames: hil.core.canbus's BusStats) and load_pct, the busy share of the last window;
 - `fault`, kind `corrupt` (ids: IDs or DBC names; sender: a node; rate in (0, 1]; count; start_ms;
   duration_ms), `bus_off` (node: its next transmissions fail until it is off), `stuck_dominant` (start_ms,
-  duration_ms), `babble` (id, dlc, start_ms, duration_ms; answers the babbler's node name);
-- `restart` (node): a bus-off node back on the bus.
+  duration_ms), `babble` (id, dlc, start_ms, duration_ms; answers the babbler's node name; once its babble is
+  over the babbler leaves the bus and `nodes` keeps its last row, marked retired);
+- `restart` (node): a bus-off node back on the bus;
+- `trace`: start=true records every frame delivered from then on; then (since_ns: only frames ending after it)
+  the frames as columns t_queued_ns, t_start_ns, t_end_ns (the model's times: queued at its node, start and end
+  of frame), t_relay_ns (when the broker woke and handed it on), id, dlc, data (hex), node (the sender), with
+  frames and lost (beyond the trace's capacity); stop=true ends the trace.
 
 A refused request (unknown node or message, a bad argument, a fault on an instant bus) raises BusCtlError with
 the broker's message, and changed nothing.
@@ -82,3 +87,10 @@ def fault(channel: str, kind: str, **args) -> dict:
 
 def restart(channel: str, name: str) -> dict:
     return request(channel, "restart", node=name)
+
+
+def trace(channel: str, *, start: bool = False, stop: bool = False, since_ns: int | None = None,
+          timeout_s: float = 60.0) -> dict:
+    """The broker's frame trace (op `trace`): start one, or read it (and stop it)."""
+    args = {k: v for k, v in (("start", start), ("stop", stop), ("since_ns", since_ns)) if v}
+    return request(channel, "trace", timeout_s=timeout_s, **args)

@@ -36,7 +36,8 @@ Definitions (the README's "Timing" section repeats them):
   it (`p99_all_cycles_ms`, None when the p99 falls on one of them).
 * **Percentiles** are nearest-rank: p(q) is the ceil(q*n)-th smallest value.
 * **Bus load**: frames x (55 + 10*8) bits (worst-case stuffing, can-utils' formula, `hil.core.busload`) over
-  the window at 500 kbit/s.
+  the window at the bus's bit rate (500 kbit/s for a bus without one). On the timed local bus the broker's
+  trace gives the exact figures, and the wire time, waits and extra delays: rig.bench.wire.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ STD_OVER_PERIOD_MAX = 0.10           # std of the plant period / 10 ms
 E2E_P99_MAX_NS = 3_000_000           # end-to-end latency p99
 LATENESS_RATIO_MAX = 2.0             # our p99 wake-up lateness <= 2x the reference's p99 ...
 LATENESS_FLOOR_NS = 500_000          # ... or 0.5 ms, whichever is larger
-# degraded controller cycles <= the reference's stall count in the same run (no constant)
+# degraded controller cycles, and late or unanswered plant cycles, <= the reference's stall count in the same run
 BREAKDOWN_TOLERANCE = 0.05           # the parts sum to the total within 5 % (the test checks it)
 
 PARTS = ("transport_out", "queue_decode", "compute", "encode_send", "transport_back")
@@ -414,6 +415,8 @@ def run_checks(plant: Mapping, ctrl: Mapping, e2e: Mapping, reference: Mapping) 
         note)
     add("degraded controller cycles <= reference stalls", ctrl["degraded_cycles"], reference["stalls"],
         ctrl["degraded_cycles"] <= reference["stalls"], "cycles")
+    add("late or unanswered plant cycles <= reference stalls", e2e["unanswered"], reference["stalls"],
+        e2e["unanswered"] <= reference["stalls"], "cycles")
     ours, ref = plant["lateness_ms"]["p99"], reference["lateness_ms"]["p99"]
     if ours is None or ref is None:
         add("wake-up lateness p99 <= max(2x reference p99, 0.5 ms)", ours, None, False, "ms", "no samples")

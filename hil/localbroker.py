@@ -317,9 +317,11 @@ class Broker:
     # ------------------------------------------------------------------------------------ the wire
     def _advance(self) -> None:
         """Timed bus: what the model did up to now, to the nodes concerned."""
-        events = self.bus.advance(time.monotonic_ns())
+        now = time.monotonic_ns()
+        events = self.bus.advance(now)
         if not events:
             return
+        self.control.record(events, now)
         out: dict[_Client, list[bytes]] = {}
         flushed = []
         for ev in events:

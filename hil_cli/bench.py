@@ -10,12 +10,17 @@ processes pings over a private bus of the same backend (200 pings, one every 10 
 the stack's 7 frames out and 4 back), so the stack's own overhead shows beside its end-to-end latency.
 
 `--load cpu` adds one CPU hog per core, `--load bus` a flood of 8-byte frames on 0x700-0x7DF (below every
-contract ID and XCP's 0x7E0/0x7E1 in priority) at `--bus-load-pct` of 500 kbit/s from a separate process on
-the stack's bus (and on the ping's); with `--load` the runner measures the unloaded run and each loaded one,
-side by side. `--bus local,hub` runs each backend in turn. The analysis is hil.latency (definitions there and
-in the README's "Timing" section). Output in `--out`: bench.json (everything), summary.txt (the screen
-printed), lateness_<run>.png and latency_<run>.png, and per run the raw timing files and the reference's
-output.
+contract ID and XCP's 0x7E0/0x7E1 in priority) at `--bus-load-pct` of the bit rate from a separate process on
+the stack's bus (and on the ping's), `--load daq` a pyxcp master running the largest DAQ list the controller's
+bus budget (60 %) admits, `--load babble` the timed broker's babble fault, duty-cycled, above and below the
+contract's IDs; with `--load` the runner measures the unloaded run and each loaded one, side by side. `--bus
+local,hub` runs each backend in turn. On the local bus every bus the bench starts runs at `--bitrate` (500000:
+a bit-timed CAN bus, as `hil up` in real time; 0: the instant bus), and the broker's frame trace gives each
+cycle's wire time beside the model, each contract frame's wait for the bus and, under load, its extra delay
+against the bound (rig.bench.wire). vcan and the hub have no wire time, and their figures hold for a bus
+without one. The analysis is hil.latency and rig.bench.wire (definitions there and in the README's "Timing" and
+"Bus timing"). Output in `--out`: bench.json (everything), summary.txt (the screen printed), lateness_<run>.png
+and latency_<run>.png, and per run the raw timing files, the broker's trace and the reference's output.
 
 Exit status: 0 done (and with --check every threshold held), 1 a --check threshold failed (each is printed),
 2 bad arguments, 3 the bench could not run (the stack or the reference did not start).
@@ -26,9 +31,10 @@ from __future__ import annotations
 import argparse
 
 from hil import argtypes
+from rig.bench.plan import BABBLE_HIGH_ID, BABBLE_HIGH_MS, BABBLE_LOW_ID, BABBLE_LOW_MS, BABBLE_PERIOD_MS, BITRATE_BPS
 
 BUSES = ("auto", "socketcan", "hub", "local")
-LOADS = ("cpu", "bus", "browser")
+LOADS = ("cpu", "bus", "daq", "babble", "browser")
 
 _duration = argtypes.number(float, lo=0, hi=86_400, lo_open=True, unit="s", what="a number of seconds")
 _warmup = argtypes.number(float, lo=0, hi=600, unit="s", what="a number of seconds")
@@ -81,11 +87,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "if vcan0 exists, else the hub), socketcan, hub, local (default auto)")
     p.add_argument("--load", type=_load_list, default=[], metavar="LIST",
                    help="also run under load: cpu (one busy process per core), bus (a frame flood on 0x700-0x7DF "
-                        "from a separate process), browser (the dashboard with headless Debian Chromium viewing it; "
-                        "the whole bench then runs in a private network namespace), or a list such as cpu,bus "
-                        "(each alone and all together); the unloaded run comes first")
+                        "from a separate process), daq (a pyxcp DAQ list at the controller's 60 %% bus budget), "
+                        f"babble (timed local bus: every {BABBLE_PERIOD_MS:g} ms a babbler on 0x{BABBLE_HIGH_ID:03X} "
+                        f"for {BABBLE_HIGH_MS:g} ms and one on 0x{BABBLE_LOW_ID:03X} for {BABBLE_LOW_MS:g} ms), "
+                        "browser (the dashboard with headless Debian Chromium viewing it; the whole bench then runs "
+                        "in a private network namespace), or a list such as cpu,bus (each alone and all together); "
+                        "the unloaded run comes first")
     p.add_argument("--bus-load-pct", type=_pct, default=50.0, metavar="P",
-                   help="--load bus: the flood's worst-case load in %% of 500 kbit/s (default 50)")
+                   help="--load bus: the flood's worst-case load in %% of the bit rate (default 50)")
+    p.add_argument("--bitrate", type=argtypes.bitrate, default=BITRATE_BPS, metavar="BPS",
+                   help=f"local bus: the bit rate of every bus the bench starts, the stack's and the ping pair's, "
+                        f"{argtypes.bitrate.span} and at least what the contract's 11 frames need in a 10 ms cycle; "
+                        f"0: the instant bus, without wire time (default {BITRATE_BPS}, as `hil up` in real time)")
     p.add_argument("--reference", choices=["auto", "cyclictest", "python"], default="auto",
                    help="the reference loop: cyclictest (rt-tests), the Python loop, or auto: cyclictest where "
                         "installed (default auto)")

@@ -13,7 +13,42 @@ import numpy as np
 from hil import latency as L
 from hil.contract import load_codec
 from hil.timing import load_timing
-from rig.bench.plan import FLOOD_IDS, INTERVAL_US, RunSpec, Settings
+from rig.bench import wire
+from rig.bench.plan import BITRATE_BPS, FLOOD_IDS, INTERVAL_US, RunSpec, Settings
+
+NO_WIRE_TIME = ("vcan and the hub have no wire time (nor the local bus at --bitrate 0): a frame is delivered as soon "
+                "as the software passes it on, so these figures hold for a bus with no wire time; --bus local gives "
+                "the bit-timed bus, where vcan exists too")
+
+
+def save_trace(trace: dict, path: Path) -> None:
+    """The broker's frame trace of a run (hil.busctl `trace`) as arrays: times, id, dlc, data (n x 8), node."""
+    n = len(trace["id"])
+    data = np.zeros((n, 8), dtype=np.uint8)
+    for i, h in enumerate(trace["data"]):
+        raw = bytes.fromhex(h)
+        data[i, :len(raw)] = np.frombuffer(raw, dtype=np.uint8)
+    np.savez_compressed(path, **{k: np.asarray(trace[k], dtype=np.int64) for k in wire.TRACE_TIMES},
+                        id=np.asarray(trace["id"], dtype=np.int64), dlc=np.asarray(trace["dlc"], dtype=np.int64),
+                        data=data, node=np.asarray(trace["node"], dtype=str), lost=np.int64(trace.get("lost", 0)))
+
+
+def load_trace(path: Path) -> dict:
+    with np.load(path) as z:
+        out = {k: z[k] for k in z.files}
+    out["data"] = [bytes(row) for row in out["data"]]
+    out["lost"] = int(out["lost"])
+    return out
+
+
+def _status_counter(codec):
+    """(ID, data) of PLANT_STATUS or CTRL_STATUS -> its CycleCounter or CycleEcho."""
+    signals = {codec.spec("PLANT_STATUS").frame_id: "CycleCounter", codec.spec("CTRL_STATUS").frame_id: "CycleEcho"}
+
+    def counter(can_id: int, data: bytes) -> int:
+        return int(codec.db.decode_message(can_id, data, decode_choices=False)[signals[can_id]])
+
+    return counter
 
 
 def reference_samples(kind: str, run_dir: Path) -> tuple[np.ndarray, dict]:
@@ -31,8 +66,9 @@ def reference_samples(kind: str, run_dir: Path) -> tuple[np.ndarray, dict]:
 
 
 def analyse(spec: RunSpec, info: dict, run_dir: Path, reference_kind: str, transport: dict, flood_stats,
-            bus_load_pct: float) -> dict:
-    """One run's report: jitter, end-to-end latency, the reference, bus load and arbitration, the checks."""
+            bus_load_pct: float, trace: dict | None = None) -> dict:
+    """One run's report: jitter, end-to-end latency, the reference, bus load and arbitration, on the timed bus
+    the wire (rig.bench.wire, from the broker's trace), the checks."""
     plant = load_timing(run_dir, "plant")
     ctrl = load_timing(run_dir, "controller")
     window = (info["window"]["start_ns"], info["window"]["end_ns"])
@@ -49,22 +85,30 @@ def analyse(spec: RunSpec, info: dict, run_dir: Path, reference_kind: str, trans
     frames = {"plant": pj["cycles"] * len(plant_ids), "controller": cj["rows"] * len(ctrl_ids)}
     if flood_stats is not None:
         frames["flood"] = round(flood_stats["rate_fps"] * window_s)
-    bus = L.bus_load(frames, window_s)
+    bitrate = info.get("bitrate_bps") or BITRATE_BPS
+    bus = L.bus_load(frames, window_s, bitrate_bps=bitrate)
     bus["frames_per_cycle"] = {"plant": len(plant_ids), "controller": len(ctrl_ids)}
     if flood_stats is not None:
         bus["flood"] = {**flood_stats, "target_pct": bus_load_pct,
                         "ids": f"0x{FLOOD_IDS[0]:03X}-0x{FLOOD_IDS[-1]:03X}"}
     arbitration = {
-        "note": "vcan and the hub have no arbitration and no wire time: a frame is delivered as soon as the "
-                "software passes it on, so the measured transport is software alone",
-        "unloaded": L.can_arbitration(plant_ids + ctrl_ids, len(plant_ids), len(ctrl_ids)),
-        "under_flood": L.can_arbitration(plant_ids + ctrl_ids, len(plant_ids), len(ctrl_ids), FLOOD_IDS),
+        "note": "response-time analysis of a real bus at the worst-case frame length"
+                + ("" if trace is not None else "; " + NO_WIRE_TIME),
+        "unloaded": L.can_arbitration(plant_ids + ctrl_ids, len(plant_ids), len(ctrl_ids), bitrate_bps=bitrate),
+        "under_flood": L.can_arbitration(plant_ids + ctrl_ids, len(plant_ids), len(ctrl_ids), FLOOD_IDS,
+                                         bitrate_bps=bitrate),
     }
+    wire_report = None
+    if trace is not None:
+        wire_report = wire.analyse(trace, info["bitrate_bps"], plant_ids, ctrl_ids, window, _status_counter(codec))
     result = {**info, "reference_kind": reference_kind, "plant": pj, "controller": cj, "end_to_end": e2e,
               "reference": ref, "ratios_lateness": L.ratios(pj["lateness_ms"], ref["lateness_ms"]),
-              "transport": transport, "bus_load": bus, "arbitration": arbitration,
+              "transport": transport, "bus_load": bus, "arbitration": arbitration, "wire": wire_report,
+              "wire_time": trace is not None, "no_wire_time_note": None if trace is not None else NO_WIRE_TIME,
               "timing_dropped_rows": {"plant": int(plant.get("dropped", 0)), "controller": int(ctrl.get("dropped", 0))}}
     result["checks"] = L.run_checks(pj, cj, e2e, ref)
+    if wire_report is not None:
+        result["checks"].append(wire.wire_check(wire_report))
     result["consistency"] = consistency(result)
     return result
 
@@ -78,6 +122,11 @@ def consistency(r: dict) -> dict:
 
     stats = [p["lateness_ms"], p["period_ms"], p["period_error_ms"], c["answer_period_ms"], c["compute_ms"],
              e["total_ms"], *e["parts_ms"].values(), ref["lateness_ms"]]
+    w = r.get("wire")
+    if w:
+        wc = w["cycles"]
+        stats += [wc["wire_ms"], wc["model_exact_ms"], wc["answer_on_wire_ms"], *wc["wait_ms"].values(),
+                  w["relay_lateness_ms"], w["extra_delay"]["extra_ms"]]
     out = {
         "plant_periods_are_cycles_minus_one": p["periods"] == max(p["cycles"] - 1, 0),
         "plant_lateness_samples_are_cycles": p["lateness_ms"]["n"] == p["cycles"],
@@ -91,6 +140,12 @@ def consistency(r: dict) -> dict:
         "reference_histogram_sums_to_samples": sum(ref["lateness_histogram"]["counts"]) == ref["samples"],
         "percentiles_ordered": all(ordered(s) for s in stats),
     }
+    if w:
+        per, done = r["bus_load"]["frames_per_cycle"], w["cycles"]["complete"]
+        out["wire_waits_are_the_complete_cycles_frames"] = (
+            w["cycles"]["wait_ms"]["plant"]["n"] == per["plant"] * done
+            and w["cycles"]["wait_ms"]["controller"]["n"] == per["controller"] * done
+            and w["extra_delay"]["frames"] == (per["plant"] + per["controller"]) * done)
     rep = ref.get("histogram_report")
     if rep:
         out["cyclictest_cycles_are_samples"] = rep["cycles"] == ref["samples"]
@@ -119,6 +174,7 @@ def report_doc(s: Settings, out: Path, reference_kind: str, results: list[dict],
                  "kernel": platform.release(), "loadavg_start": loadavg_start, "loadavg_end": list(os.getloadavg())},
         "settings": {"duration_s": s.duration, "warmup_s": s.warmup, "interval_ms": INTERVAL_US / 1000,
                      "buses": list(s.bus), "loads": list(s.load), "bus_load_pct": s.bus_load_pct,
+                     "bitrate_bps": s.bitrate,
                      "reference": reference_kind, "pings": s.pings, "strategy": s.strategy,
                      "realtime": not s.no_rt},
         "thresholds": {"mean_period_tolerance": L.MEAN_PERIOD_TOLERANCE, "std_over_period_max": L.STD_OVER_PERIOD_MAX,
@@ -127,5 +183,6 @@ def report_doc(s: Settings, out: Path, reference_kind: str, results: list[dict],
                        "degraded_cycles_max": "the reference's stall count in the same run",
                        "stall_threshold_ms": L.STALL_NS / 1e6},
         "definitions": L.__doc__,
+        "wire_definitions": wire.__doc__,
         "runs": results,
     }

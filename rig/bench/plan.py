@@ -10,7 +10,14 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 INTERVAL_US = 10_000
+BITRATE_BPS = 500_000                      # the bench's buses, as `hil up`'s in real time (hil.bus)
 FLOOD_IDS = tuple(range(0x700, 0x7E0))     # 0x700-0x7DF: lower priority than every contract ID; not XCP's
+# --load babble: the broker's babble fault, duty-cycled: every BABBLE_PERIOD_MS a babbler above every contract ID
+# in priority holds the bus for BABBLE_HIGH_MS and one below them takes every idle slot for BABBLE_LOW_MS.
+BABBLE_HIGH_ID, BABBLE_LOW_ID = 0x0F0, 0x130
+BABBLE_PERIOD_MS, BABBLE_HIGH_MS, BABBLE_LOW_MS = 7.0, 0.5, 1.0
+CONTRACT_FRAMES = 11                       # 7 plant + 4 controller frames of 8 bytes per 10 ms cycle
+DAQ_MAX_SIGNALS = 16                       # --load daq tries this many signals first, then one fewer until admitted
 PING_OUT_IDS = (0x120, 0x121, 0x122, 0x123, 0x124, 0x125, 0x12F)   # the plant's IDs, PLANT_STATUS last
 PING_BACK_IDS = (0x100, 0x101, 0x108, 0x109)                        # the controller's, CTRL_STATUS last
 PING_WARMUP = 20
@@ -31,8 +38,9 @@ class Settings:
     duration: float = 60.0                # measured window per run
     warmup: float = 3.0
     bus: tuple[str, ...] = ("auto",)
-    load: tuple[str, ...] = ()            # cpu, bus, browser
+    load: tuple[str, ...] = ()            # cpu, bus, daq, babble, browser
     bus_load_pct: float = 50.0
+    bitrate: int = BITRATE_BPS            # every local bus the bench starts (0: the instant bus)
     reference: str = "auto"               # auto | cyclictest | python
     pings: int = 200
     out: str | None = None
@@ -91,8 +99,21 @@ def worker_argv(role: str, *extra: str) -> list[str]:
     return [sys.executable, "-m", "rig.bench.workers", role, *extra]
 
 
-def bus_options(backend: str, channel: str, hub_port: int) -> list[str]:
-    return ["--bus", backend, "--channel", channel, "--hub-port", str(hub_port)]
+def bus_options(backend: str, channel: str, hub_port: int, bitrate_bps: int) -> list[str]:
+    """The bus options of the stack and the workers; the bit rate is the local bus's (a kernel interface has its
+    own, the hub none)."""
+    rate = ["--bitrate", str(bitrate_bps)] if backend == "local" else []
+    return ["--bus", backend, "--channel", channel, "--hub-port", str(hub_port), *rate]
+
+
+def timed(backend: str, bitrate_bps: int) -> bool:
+    """A bus with wire time: the local bus above 0 bit/s (vcan, the hub and the instant local bus have none)."""
+    return backend == "local" and bitrate_bps > 0
+
+
+def min_bitrate_bps(frame_bits: int) -> int:
+    """The lowest bit rate whose 10 ms cycle holds the contract's frames at `frame_bits` each."""
+    return -(-CONTRACT_FRAMES * frame_bits * 1_000_000 // INTERVAL_US)
 
 
 def reference_argv(kind: str, n: int, json_path: Path, out_path: Path, no_rt: bool) -> list[str]:

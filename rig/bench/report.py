@@ -24,6 +24,39 @@ def _pp(s: dict, a: str = "p50", b: str = "p99") -> str:
 _BROWSER_ROW = ("Browser on the dashboard, rendered frames/s", lambda r: _f((r.get("browser") or {}).get("fps"), 1))
 
 
+def _w(r: dict) -> dict:
+    return r["wire"]
+
+
+def _us(v) -> str:
+    return _f(None if v is None else v * 1000, 1)
+
+
+def _rows_wire() -> list:
+    """The timed bus, from the broker's trace (rig.bench.wire); '-' on a bus without wire time."""
+    R = [("Timed bus, the broker's trace (ms unless said)", None)]
+    R.append(("  bit rate (bit/s)", lambda r: str(r["bitrate_bps"]) if r.get("wire") else "no wire time"))
+    R.append(("  cycles complete / unanswered / overlapping", lambda r: "/".join(
+        str(_w(r)["cycles"][k]) for k in ("complete", "unanswered_on_wire", "answer_overlapping_next"))))
+    R.append(("  wire time per cycle p50/max", lambda r: _pp(_w(r)["cycles"]["wire_ms"], "p50", "max")))
+    R.append(("  model, exact stuffing, p50/max", lambda r: _pp(_w(r)["cycles"]["model_exact_ms"], "p50", "max")))
+    R.append(("  model, worst case 135 bit a frame", lambda r: _f(_w(r)["cycles"]["worst_case_ms"])))
+    R.append(("  measured vs model, worst cycle (%)", lambda r: _f(
+        None if _w(r)["cycles"]["max_rel_deviation"] is None else 100 * _w(r)["cycles"]["max_rel_deviation"], 2)))
+    R.append(("  wait for the bus, plant p50/p99", lambda r: _pp(_w(r)["cycles"]["wait_ms"]["plant"])))
+    R.append(("  wait for the bus, controller p50/p99", lambda r: _pp(_w(r)["cycles"]["wait_ms"]["controller"])))
+    R.append(("  answer on the wire p50/p99", lambda r: _pp(_w(r)["cycles"]["answer_on_wire_ms"])))
+    R.append(("  broker relay after end of frame p50/p99", lambda r: _pp(_w(r)["relay_lateness_ms"])))
+    R.append(("  extra delay by load, worst (us)", lambda r: _f(_w(r)["extra_delay"]["worst_extra_us"], 1)))
+    R.append(("  its bound: (higher ahead + 1) x max frame (us)", lambda r: (
+        f"{_f(_w(r)['extra_delay']['worst_bound_us'], 1)} ({_w(r)['extra_delay']['worst_higher_ahead']}+1)")))
+    R.append(("  contract frames over their bound", lambda r: str(_w(r)["extra_delay"]["over_bound"])))
+    R.append(("  exact load contract/XCP/other (%)", lambda r: "/".join(
+        _f(_w(r)["load_pct"][k], 1) for k in ("contract", "xcp", "other"))))
+    R.append(("  DAQ signals (pyxcp, --load daq)", lambda r: _f((r.get("daq") or {}).get("signals"))))
+    return R
+
+
 def _rows_jitter() -> list:
     R = []
     R.append(("Plant cycle, 10 ms absolute deadlines (ms)", None))
@@ -55,7 +88,7 @@ def _rows_jitter() -> list:
         str(r["controller"][k]) for k in ("deadline_cycles", "held_cycles", "degraded_cycles"))))
     R.append(("  unanswered plant cycles (late+missing)", lambda r: _f(r["end_to_end"]["unanswered"])))
     R.append(_BROWSER_ROW)
-    return R
+    return R + _rows_wire()
 
 
 def _rows_latency() -> list:
@@ -81,7 +114,7 @@ def _rows_latency() -> list:
                                                 + r["bus_load"]["load_pct"]["controller"], 2)))
     R.append(("  flood", lambda r: _f(r["bus_load"]["load_pct"].get("flood"), 2)))
     R.append(("  total", lambda r: _f(r["bus_load"]["total_pct"], 2)))
-    R.append(("A real 500 kbit/s bus would add (us)", None))
+    R.append(("A real bus would add, worst case (us)", None))
     R.append(("  wire time of 7+4 frames", lambda r: _f(r["arbitration"]["unloaded"]["wire_time_us"], 0)))
     R.append(("  blocking by other traffic (2 x B)", lambda r: _f(_arb(r)["added_by_other_traffic_us"], 0)))
     R.append(("  e2e p99 + both (ms)", lambda r: _f(None if r["end_to_end"]["total_ms"]["p99"] is None else
@@ -94,7 +127,7 @@ def _rows_latency() -> list:
     R.append(("  reference stalls / degraded cycles", lambda r: f"{r['reference']['stalls']}/"
               f"{r['controller']['degraded_cycles']}"))
     R.append(_BROWSER_ROW)
-    return R
+    return R + _rows_wire()
 
 
 def _arb(r: dict) -> dict:
@@ -146,14 +179,23 @@ def summary_text(report: dict, view: str) -> str:
         notes.append(f"Lateness check: 2x the reference's p99 is below the {L.LATENESS_FLOOR_NS / 1e6:g} ms floor in "
                      f"{', '.join(floored)}, so the floor applies (a C loop's wake-up is no fair bar for Python "
                      "services sharing 2 cores with their peer, the broker and the reference).")
+    bare = [r["label"] for r in runs if not r.get("wire_time")]
+    if bare:
+        notes.append(f"{', '.join(bare)}: {next(r['no_wire_time_note'] for r in runs if not r.get('wire_time'))}.")
+    if any(r.get("wire") for r in runs):
+        notes.append("Timed bus: wire time = per burst, first start of frame to last end of frame plus its "
+                     "intermission, out + back; the model counts each frame's exact bits (hil.core.canframe), the "
+                     "worst case 135 bits. Extra delay = time load frames held the bus while a contract frame "
+                     "waited; bound = one maximal frame per higher-priority frame ahead of it, plus one "
+                     "(rig.bench.wire).")
     if view == "latency":
         notes.append("The five parts sum to the total for every cycle (telescoping stamps); means add up, "
                      "percentiles do not. Latency is over the answered cycles: an answer after the plant's next "
                      "deadline counts as late, not in the percentiles; 'over every plant cycle' counts those as "
                      "beyond the deadline.")
-        notes.append("vcan and the hub have no arbitration and no wire time. On a real 500 kbit/s bus each direction "
-                     "adds R = B + I + n*C: C = 135 bit = 270 us per 8-byte frame, B = C (one lower-priority frame "
-                     "in transmission) when other traffic is present, I = 0 (no flood ID outranks 0x100-0x12F).")
+        notes.append("Worst case on a real bus, each direction R = B + I + n*C: C = 135 bit (270 us at 500 kbit/s) "
+                     "per 8-byte frame, B = C (one lower-priority frame in transmission) when other traffic is "
+                     "present, I = 0 (no flood ID outranks 0x100-0x12F).")
     else:
         notes.append("Lateness = wake-up - absolute deadline; period error = period - 10 ms; stalls: wake-ups "
                      "> 5 ms late (cyclictest skips the swallowed periods, so one stall is one sample).")

@@ -19,14 +19,15 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+from hil import busctl, supervise
 from hil import latency as L
-from hil import supervise
 from hil.bus import BusConfig, HubProcess, LocalBrokerProcess, interface_exists, kernel_has_can, resolve_backend
 from hil.hub import hub_reachable
 from hil.localbus import broker_reachable, socket_path
 from rig import browser
 from rig.bench import analysis, report
 from rig.bench.plan import (
+    DAQ_MAX_SIGNALS,
     INTERVAL_US,
     PING_WARMUP,
     STACK_READY,
@@ -35,9 +36,11 @@ from rig.bench.plan import (
     RunSpec,
     Settings,
     bus_options,
+    min_bitrate_bps,
     plan_runs,
     reference_argv,
     run_seconds,
+    timed,
     worker_argv,
 )
 
@@ -115,14 +118,16 @@ def ping(spec: RunSpec, s: Settings, run_dir: Path, progress: Progress) -> dict:
         broker = HubProcess("127.0.0.1", port)
     elif spec.bus == "local":
         channel = f"{s.channel_prefix}-ping-{os.getpid()}"
-        broker = LocalBrokerProcess(channel)
-    opts = bus_options(spec.bus, channel, port)
+        broker = LocalBrokerProcess(channel, bitrate_bps=s.bitrate)
+    opts = bus_options(spec.bus, channel, port, s.bitrate)
     rt = ["--no-rt"] if s.no_rt else []
     sup = supervise.Supervisor()
     try:
         if "bus" in spec.loads:
             _start_ready(sup, "ping-flood", worker_argv("flood", *opts, "--pct", str(s.bus_load_pct)),
                          "the ping bus's flood")
+        if "babble" in spec.loads:
+            _start_ready(sup, "ping-babble", worker_argv("babble", *opts), "the ping bus's babbler")
         _start_ready(sup, "echo", worker_argv("echo", *opts, *rt), "the ping echo")
         pinger = sup.start("ping", worker_argv("ping", *opts, "--n", str(s.pings), *rt), lifeline=False)
         deadline = time.monotonic() + 2 * (s.pings + PING_WARMUP) * 0.01 * 2 + 60
@@ -141,6 +146,7 @@ def ping(spec: RunSpec, s: Settings, run_dir: Path, progress: Progress) -> dict:
     (run_dir / "transport.json").write_text(json.dumps(result))
     return {"backend": spec.bus, "pings": s.pings, "spacing_ms": INTERVAL_US / 1000,
             "private_bus": True, "realtime": not s.no_rt,
+            "bitrate_bps": s.bitrate if spec.bus == "local" else None,
             "rtt_1x1_ms": L.stats_ms(result["rtt_1x1_ns"]), "rtt_7x4_ms": L.stats_ms(result["rtt_7x4_ns"]),
             "lost": result["lost"]}
 
@@ -191,6 +197,13 @@ def _start_stack(spec: RunSpec, s: Settings, sup: supervise.Supervisor, opts: li
         progress.phase(f"{spec.label}: starting the bus flood ({s.bus_load_pct:g} %)")
         loads["flood"] = _start_ready(sup, "flood", worker_argv("flood", *opts, "--pct", str(s.bus_load_pct)),
                                       "the bus flood")
+    if "daq" in spec.loads:
+        progress.phase(f"{spec.label}: starting a pyxcp DAQ list at the controller's bus budget")
+        loads["daq"] = _start_ready(sup, "daq", worker_argv("daq", *opts, "--n", str(DAQ_MAX_SIGNALS)),
+                                    "the pyxcp DAQ master", 120, tick=progress.tick)
+    if "babble" in spec.loads:
+        progress.phase(f"{spec.label}: starting the duty-cycled babbler")
+        loads["babble"] = _start_ready(sup, "babble", worker_argv("babble", *opts), "the babbler")
     return stack, keep, loads
 
 
@@ -238,13 +251,15 @@ def run_one(spec: RunSpec, index: int, s: Settings, out: Path, progress: Progres
     except supervise.PortError:
         raise BenchError("no free range of loopback ports for Zenoh") from None
     env = dict(os.environ, HIL_ZENOH_BASE_PORT=str(zenoh_base), HIL_UP_VERBOSE="1")
-    opts = bus_options(spec.bus, channel, hub_port)
+    opts = bus_options(spec.bus, channel, hub_port, s.bitrate)
+    wire_time = timed(spec.bus, s.bitrate)
     sup = supervise.Supervisor()
     info: dict = {"label": spec.label, "bus": spec.bus, "requested_bus": spec.requested, "load": list(spec.loads),
                   "channel": channel if spec.bus != "hub" else None,
                   "hub_port": hub_port if spec.bus == "hub" else None,
-                  "zenoh_base_port": zenoh_base, "loadavg_start": list(os.getloadavg())}
-    flood_stats = None
+                  "zenoh_base_port": zenoh_base, "loadavg_start": list(os.getloadavg()),
+                  "bitrate_bps": s.bitrate if spec.bus == "local" else None}
+    flood_stats = trace = None
     try:
         stack, keep, loads = _start_stack(spec, s, sup, opts, env, run_dir, progress)
         progress.phase(f"{spec.label}: warm-up {s.warmup:g} s")
@@ -252,14 +267,23 @@ def run_one(spec: RunSpec, index: int, s: Settings, out: Path, progress: Progres
         _wait(s.warmup, progress)
         if not stack.alive:
             raise BenchError(f"{spec.label}: the stack stopped during the warm-up:\n{stack.tail()}")
+        if wire_time:
+            _bus_request(busctl.trace, channel, spec, start=True)
         t_start, t_end = _measure(spec, s, sup, run_dir, progress, reference_kind, info)
         if not stack.alive:
             raise BenchError(f"{spec.label}: the stack stopped during the window:\n{stack.tail()}")
         # A margin of cycles after the window, so that stopping the stack cuts no answer to a cycle inside it.
         _wait(TAIL_MARGIN_S, progress)
+        if wire_time:
+            trace = _bus_request(busctl.trace, channel, spec, stop=True)
+            analysis.save_trace(trace, run_dir / "wire_trace.npz")
         if "flood" in loads:
             loads["flood"].stop(timeout_s=15)
             flood_stats = _last_json(loads["flood"])
+        for name in ("daq", "babble"):
+            if name in loads:
+                loads[name].stop(timeout_s=30)
+                info[name] = _last_json(loads[name])
         if "browser" in loads:
             loads["browser"].stop(timeout_s=15)
             info["browser"] = _last_json(loads["browser"])
@@ -277,7 +301,15 @@ def run_one(spec: RunSpec, index: int, s: Settings, out: Path, progress: Progres
         progress.end_timed()
     info["loadavg_end"] = list(os.getloadavg())
     info["window"] = {"start_ns": t_start, "end_ns": t_end, "duration_s": round((t_end - t_start) / 1e9, 6)}
-    return analysis.analyse(spec, info, run_dir, reference_kind, transport, flood_stats, s.bus_load_pct)
+    return analysis.analyse(spec, info, run_dir, reference_kind, transport, flood_stats, s.bus_load_pct, trace)
+
+
+def _bus_request(fn, channel: str, spec: RunSpec, **args) -> dict:
+    """A request to the stack's broker (hil.busctl); its refusal ends the bench (exit 3)."""
+    try:
+        return fn(channel, **args)
+    except busctl.BusCtlError as exc:
+        raise BenchError(f"{spec.label}: the bus broker's control socket: {exc}") from None
 
 
 # ------------------------------------------------------------------------------------------------ the bench
@@ -313,6 +345,13 @@ def _refused(s: Settings, prog: str, runs: list[RunSpec]) -> str | None:
             return f"--channel: {exc}"
     if s.reference == "cyclictest" and not shutil.which("cyclictest"):
         return "cyclictest is not installed (Debian: apt-get install rt-tests); use --reference python"
+    least = min_bitrate_bps(L.frame_bits_worst(8))
+    if 0 < s.bitrate < least and any(spec.bus == "local" for spec in runs):
+        return (f"--bitrate {s.bitrate}: the contract's 11 frames take up to {least * INTERVAL_US // 1_000_000} "
+                f"bits every 10 ms, so the bus needs at least {least} bit/s (0: the instant bus)")
+    if "babble" in s.load and not all(timed(spec.bus, s.bitrate) for spec in runs):
+        return ("--load babble: the babble is the timed local bus's fault; use --bus local with --bitrate above 0 "
+                "(vcan, the hub and the instant bus have no wire to babble on)")
     return None
 
 

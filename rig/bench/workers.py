@@ -1,7 +1,7 @@
 """The bench's helper processes, each run as ``python -m rig.bench.workers ROLE ...`` and started and stopped by
-the runner (rig.bench.run): a CPU hog, a bus flood, the ping pair of the bare transport round trip, the Python
-reference loop and the headless browser on the dashboard. Each prints READY when it is ready (the reference loop
-none) and its result as one JSON line at the end."""
+the runner (rig.bench.run): a CPU hog, a bus flood, a pyxcp DAQ master, the duty-cycled babbler, the ping pair of
+the bare transport round trip, the Python reference loop and the headless browser on the dashboard. Each prints
+READY when it is ready (the reference loop none) and its result as one JSON line at the end."""
 
 from __future__ import annotations
 
@@ -16,7 +16,20 @@ import time
 from pathlib import Path
 
 from hil import latency as L
-from rig.bench.plan import FIFO_PRIORITY, FLOOD_IDS, INTERVAL_US, PING_BACK_IDS, PING_OUT_IDS, PING_WARMUP
+from rig.bench.plan import (
+    BABBLE_HIGH_ID,
+    BABBLE_HIGH_MS,
+    BABBLE_LOW_ID,
+    BABBLE_LOW_MS,
+    BABBLE_PERIOD_MS,
+    BITRATE_BPS,
+    FIFO_PRIORITY,
+    FLOOD_IDS,
+    INTERVAL_US,
+    PING_BACK_IDS,
+    PING_OUT_IDS,
+    PING_WARMUP,
+)
 from rig.browser import CHROMIUM, CHROMIUM_FLAGS
 
 
@@ -40,7 +53,8 @@ def _rt(no_rt: bool, role: str) -> None:
 def _open(a):
     from hil.bus import BusConfig, open_bus  # why: start-up time (the hog and the reference loop need no bus)
 
-    return open_bus(BusConfig(backend=a.bus, channel=a.channel, hub_port=a.hub_port, autostart_hub=False))
+    return open_bus(BusConfig(backend=a.bus, channel=a.channel, hub_port=a.hub_port, autostart_hub=False,
+                              bitrate_bps=a.bitrate if a.bus == "local" else None))
 
 
 def hog(a) -> int:
@@ -51,14 +65,16 @@ def hog(a) -> int:
 
 
 def flood(a) -> int:
-    """cangen-like: 8-byte frames on 0x700-0x7DF, paced to `--pct` of 500 kbit/s (worst-case frame length)."""
+    """cangen-like: 8-byte frames on 0x700-0x7DF, paced to `--pct` of the bit rate (worst-case frame length; the
+    instant bus: of 500 kbit/s). Frames the transmit queue refuses (ENOBUFS) are counted and sent again later."""
     import can  # why: start-up time (the hog and the reference loop need no bus)
 
     from hil.bus import send_burst  # why: as above
 
     stop = _stop_flag()
-    rate = a.pct / 100.0 * L.BITRATE_BPS / L.frame_bits_worst(8)
-    sent = dropped = 0
+    bitrate = a.bitrate or BITRATE_BPS
+    rate = a.pct / 100.0 * bitrate / L.frame_bits_worst(8)
+    sent = dropped = refused = 0
     with _open(a) as h:
         print("READY", flush=True)
         t0 = time.monotonic()
@@ -72,16 +88,124 @@ def flood(a) -> int:
                     msgs = [can.Message(arbitration_id=FLOOD_IDS[(sent + k) % len(FLOOD_IDS)],
                                         data=(sent + k).to_bytes(8, "little"), is_extended_id=False)
                             for k in range(due)]
-                    send_burst(h.bus, msgs)
-                    sent += due
+                    n_refused = send_burst(h.bus, msgs)
+                    sent += due - n_refused
+                    refused += n_refused
                 stop.wait(0.001)
         except Exception as exc:  # the bus went away under us: report what was sent
             print(f"flood: {exc}", file=sys.stderr, flush=True)
         duration = time.monotonic() - t0
-    print(json.dumps({"frames": sent, "dropped_backlog": dropped, "duration_s": round(duration, 6),
+    print(json.dumps({"frames": sent, "refused_enobufs": refused, "dropped_backlog": dropped,
+                      "duration_s": round(duration, 6), "bitrate_bps": bitrate,
                       "rate_fps": round(sent / duration, 3) if duration > 0 else 0.0,
-                      "achieved_pct": round(100.0 * sent * L.frame_bits_worst(8) / (L.BITRATE_BPS * duration), 4)
+                      "achieved_pct": round(100.0 * sent * L.frame_bits_worst(8) / (bitrate * duration), 4)
                       if duration > 0 else 0.0}), flush=True)
+    return 0
+
+
+def _pyxcp_config(a, folder: str) -> str:
+    """A pyxcp_conf.py for the stack's bus (the README's "Calibrate with an XCP tool")."""
+    interface, channel = {"local": ("hil_local", a.channel), "hub": ("remote", f"ws://127.0.0.1:{a.hub_port}/"),
+                          "socketcan": ("socketcan", a.channel)}[a.bus]
+    path = Path(folder) / "pyxcp_conf.py"
+    path.write_text(f"c = get_config()  # noqa: F821\nc.Transport.layer = 'CAN'\nc.Transport.timeout = 2.0\n"
+                    f"c.Transport.Can.interface = {interface!r}\nc.Transport.Can.channel = {channel!r}\n"
+                    "c.Transport.Can.can_id_master = 0x7E0\nc.Transport.Can.can_id_slave = 0x7E1\n"
+                    "c.Transport.Can.bitrate = 500000\n")
+    return str(path)
+
+
+def daq(a) -> int:
+    """A pyxcp master on the stack's controller: the largest DAQ list of its measurements (one per DTO) that the
+    controller's bus budget admits (a larger one is refused with ERR_DAQ_CONFIG), sampled every cycle until
+    stopped; prints how many signals and samples."""
+    # why (each import below): pyxcp and the controller's memory map only in this worker
+    from pyxcp import config as pyxcp_config
+    from pyxcp.daq_stim import DaqList, DaqOnlinePolicy
+    from pyxcp.master import Master
+    from pyxcp.master.errorhandler import SystemExit as PyxcpSystemExit
+
+    from controller_svc.params.store import parameter_specs
+    from controller_svc.xcp.core.memory import MemoryMap
+
+    class Count(DaqOnlinePolicy):
+        samples = 0
+
+        def initialize(self):
+            pass
+
+        def finalize(self):
+            pass
+
+        def on_daq_list(self, daq_list, timestamp0, timestamp1, payload):
+            self.samples += 1
+
+    stop = _stop_flag()
+    kinds = {"f32": "F32", "u32": "U32", "i32": "I32"}
+    meas = [e for e in MemoryMap(parameter_specs()).meas if e.type in kinds]
+    with tempfile.TemporaryDirectory() as folder:
+        app = pyxcp_config.PyXCP()
+        app.initialize(["pyxcp", "-c", _pyxcp_config(a, folder), "--log_level", "ERROR"])
+        app.start()
+        pyxcp_config.set_application(app)
+        for n in range(min(a.n, len(meas)), 0, -1):
+            policy = Count([DaqList(name="bench", event_num=0, stim=False, enable_timestamps=True, priority=0,
+                                    prescaler=1, measurements=[(e.name, e.address, 0, kinds[e.type])
+                                                               for e in meas[:n]])])
+            with Master(app.transport.layer, config=app, policy=policy) as x:
+                x.connect()
+                x.getCommModeInfo()
+                try:
+                    policy.setup()
+                    policy.start()
+                except PyxcpSystemExit:   # ERR_DAQ_CONFIG: beyond the budget; one signal fewer
+                    x.disconnect()
+                    continue
+                print(f"READY {n} signals", flush=True)
+                t0 = time.monotonic()
+                while not stop.wait(0.2):
+                    pass
+                policy.stop()
+                x.disconnect()
+                seconds = time.monotonic() - t0
+                print(json.dumps({"signals": n, "samples": policy.samples, "seconds": round(seconds, 3),
+                                  "names": [e.name for e in meas[:n]]}), flush=True)
+                return 0
+    print("daq: the controller admitted no DAQ list", file=sys.stderr, flush=True)
+    return 1
+
+
+def babble(a) -> int:
+    """The duty-cycled babbler: every BABBLE_PERIOD_MS the broker's babble fault (hil.busctl) on BABBLE_HIGH_ID
+    (above every contract ID in priority) for BABBLE_HIGH_MS and on BABBLE_LOW_ID (below them) for BABBLE_LOW_MS,
+    so the bus is never held for long; counts the babbles asked for."""
+    from hil import busctl  # why: start-up time (only this worker talks to the broker's control socket)
+
+    stop = _stop_flag()
+    period_ns = int(BABBLE_PERIOD_MS * 1e6)
+    count = refused = 0
+    next_t = time.monotonic_ns()
+    while not stop.is_set():
+        for can_id, ms in ((BABBLE_HIGH_ID, BABBLE_HIGH_MS), (BABBLE_LOW_ID, BABBLE_LOW_MS)):
+            try:
+                busctl.fault(a.channel, "babble", id=can_id, duration_ms=ms)
+            except busctl.BusCtlError as exc:
+                refused += 1
+                if not count:
+                    print(f"babble: {exc}", file=sys.stderr, flush=True)
+                    return 1
+        count += 1
+        if count == 1:
+            print("READY", flush=True)
+        next_t += period_ns
+        wait = next_t - time.monotonic_ns()
+        if wait > 0:
+            stop.wait(wait / 1e9)
+        else:
+            next_t = time.monotonic_ns()   # behind (a stall): no catching up, the babble stays duty-cycled
+    print(json.dumps({"babbles": count, "refused": refused, "period_ms": BABBLE_PERIOD_MS,
+                      "high": {"id": f"0x{BABBLE_HIGH_ID:03X}", "ms": BABBLE_HIGH_MS},
+                      "low": {"id": f"0x{BABBLE_LOW_ID:03X}", "ms": BABBLE_LOW_MS}}), flush=True)
     return 0
 
 
@@ -204,7 +328,8 @@ def browser(a) -> int:
     return 0
 
 
-WORKERS = {"browser": browser, "hog": hog, "flood": flood, "echo": echo, "ping": ping, "pyref": pyref}
+WORKERS = {"browser": browser, "hog": hog, "flood": flood, "daq": daq, "babble": babble, "echo": echo, "ping": ping,
+           "pyref": pyref}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -214,6 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--channel", default="vcan0")
     p.add_argument("--hub-port", type=int, default=54701)
     p.add_argument("--pct", type=float, default=50.0)
+    p.add_argument("--bitrate", type=int, default=BITRATE_BPS)
     p.add_argument("--n", type=int, default=200)
     p.add_argument("--interval-us", type=int, default=INTERVAL_US)
     p.add_argument("--out")
