@@ -44,7 +44,7 @@ def request(channel: str, op: str, *, timeout_s: float = 5.0, **args) -> dict:
         except OSError as exc:
             raise BusCtlError(f"no local bus broker's control socket at {path} ({exc.strerror or exc})") from exc
         s.sendall(json.dumps({"op": op, **args}).encode() + b"\n")
-        data = b""
+        data = bytearray()   # a trace's answer runs to megabytes: no quadratic concatenation
         try:
             while not data.endswith(b"\n"):
                 chunk = s.recv(65536)

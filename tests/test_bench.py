@@ -4,6 +4,7 @@ numbers belong in the bench's output, not here."""
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 import os
@@ -16,10 +17,12 @@ import pytest
 
 from controller_svc.core.types import FaultFlags
 from hil import latency as L
+from hil.core.canframe import Frame
 from hil.timing import CONTROLLER_COLUMNS, PLANT_COLUMNS, load_timing
 from hil_cli.main import main
 from rig.bench.plan import plan_runs
 from tests.conftest import ROOT
+from tests.test_canframe import ref_length
 
 MS = 1_000_000
 US = 1_000
@@ -242,12 +245,64 @@ def test_plan_runs_side_by_side():
     (["--bus", "local,virtual"], "in-process only"),
     (["--load", "gpu"], "unknown load"),
     (["--bus-load-pct", "150"], "not in (0, 100]"),
+    (["--bitrate", "-1"], "not in [0, 1000000]"),
+    (["--bitrate", "2000000"], "not in [0, 1000000]"),
+    (["--bitrate", "250k"], "bit/s"),
 ])
 def test_bad_arguments_exit_2(argv, message, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["bench", "latency", *argv])
     assert exc.value.code == 2
     assert message in capsys.readouterr().err
+
+
+# 11 frames of 8 bytes at worst-case stuffing, 55 + 10 * 8 = 135 bits each, every 10 ms
+CONTRACT_WORST_BPS = 11 * 135 * 100
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--bus", "local", "--bitrate", str(CONTRACT_WORST_BPS - 1)], f"at least {CONTRACT_WORST_BPS} bit/s"),
+    (["--bus", "local", "--bitrate", "0", "--load", "babble"], "--load babble"),
+    (["--bus", "hub", "--load", "babble"], "--load babble"),
+])
+def test_a_bus_too_slow_for_the_contract_or_babble_without_a_wire_is_refused(argv, message, capsys, tmp_path):
+    assert main(["bench", "latency", "--out", str(tmp_path / "out"), *argv]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()   # refused before anything ran
+
+
+def test_the_flood_counts_only_the_frames_the_bus_took(tmp_path):
+    """A flood far beyond what a one-frame transmit queue holds: the frames refused (ENOBUFS) are counted apart,
+    and what it reports as sent is what the bus carried (the broker's own count), give or take the one frame in
+    flight when it left."""
+    from hil import busctl, localbus
+    from hil.bus import LocalBrokerProcess
+
+    path = str(tmp_path / "bus.sock")
+    broker = LocalBrokerProcess(path, bitrate_bps=500_000, tx_queue_frames=0)
+    flood = listener = None
+    try:
+        listener = localbus.LocalBus(path, node_name="listener")
+        flood = subprocess.Popen([sys.executable, "-m", "rig.bench.workers", "flood", "--bus", "local", "--channel",
+                                  path, "--bitrate", "500000", "--pct", "95"], cwd=ROOT, stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True)
+        assert flood.stdout.readline().strip() == "READY"
+        for _ in range(1000):   # the flood runs: a thousand of its frames arrived
+            assert listener.recv(30) is not None
+        flood.terminate()
+        out, err = flood.communicate(timeout=30)
+        assert flood.returncode == 0, err
+        result = json.loads(out.strip().splitlines()[-1])
+        carried = busctl.stats(path)["frames_sent"]
+    finally:
+        if flood is not None and flood.poll() is None:
+            flood.kill()
+            flood.wait(10)
+        if listener is not None:
+            listener.shutdown()
+        broker.close()
+    assert result["refused_enobufs"] > 0
+    assert result["frames"] - 1 <= carried <= result["frames"]
 
 
 def test_python_reference_loop_writes_its_window(tmp_path):
@@ -271,23 +326,31 @@ def _stats_dicts(obj, path=""):
 
 
 @pytest.mark.slow
-def test_a_short_bench_report_is_complete_and_self_consistent(tmp_path):
+def test_a_short_timed_bench_with_babble_is_complete_self_consistent_and_on_the_model(tmp_path):
+    """One bench on the timed local bus (500 kbit/s, the default), unloaded and with the babbler: the report is
+    complete and consistent, every cycle's wire time is the model's (frame lengths from the frames' contents,
+    encoded here independently) and under the babble every contract frame's extra delay is within its bound."""
     out = tmp_path / "bench"
     channel = f"bt-{uuid.uuid4().hex[:8]}"
-    proc = subprocess.run([sys.executable, "-m", "hil_cli", "bench", "latency", "--duration", "5", "--warmup", "1",
-                           "--bus", "local", "--channel", channel, "--pings", "50", "--out", str(out)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=600, env=os.environ.copy())
+    proc = subprocess.run([sys.executable, "-m", "hil_cli", "bench", "latency", "--duration", "3", "--warmup", "1",
+                           "--bus", "local", "--load", "babble", "--channel", channel, "--pings", "20",
+                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                          env=os.environ.copy())
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "End-to-end" in proc.stdout and "Traceback" not in proc.stderr
     report = json.loads((out / "bench.json").read_text())
     assert (out / "summary.txt").read_text() == proc.stdout
-    assert report["settings"]["duration_s"] == 5 and report["settings"]["warmup_s"] == 1
+    assert report["settings"]["duration_s"] == 3 and report["settings"]["warmup_s"] == 1
+    assert report["settings"]["bitrate_bps"] == 500_000
     assert set(report["thresholds"]) >= {"e2e_p99_max_ms", "lateness_floor_ms", "std_over_period_max"}
-    (run,) = report["runs"]
-    assert run["label"] == "local"
+    run, babbled = report["runs"]
+    assert (run["label"], babbled["label"]) == ("local", "local+babble")
     for name in report["plots"]:
         assert (out / name).stat().st_size > 1000
     assert {"lateness_local.png", "latency_local.png"} <= set(report["plots"])
+    assert all(babbled["consistency"].values()), babbled["consistency"]
+    _check_wire_time_is_the_model(out / "local", run)
+    _check_babble_within_the_bound(out / "local+babble", babbled)
 
     plant, ctrl, e2e, ref = run["plant"], run["controller"], run["end_to_end"], run["reference"]
     # counts match the cycles
@@ -319,7 +382,7 @@ def test_a_short_bench_report_is_complete_and_self_consistent(tmp_path):
     assert np.all(np.abs(summed - total) <= L.BREAKDOWN_TOLERANCE * np.abs(total))
     # the reference section
     assert ref["kind"] in ("cyclictest", "python")
-    assert ref["samples"] == ref["expected_samples"] == 500 == sum(ref["lateness_histogram"]["counts"])
+    assert ref["samples"] == ref["expected_samples"] == 300 == sum(ref["lateness_histogram"]["counts"])
     assert isinstance(ref["stalls"], int) and ref["stall_threshold_ms"] == 5.0
     if ref["kind"] == "cyclictest":
         assert ref["histogram_report"]["cycles"] == ref["samples"]
@@ -328,14 +391,115 @@ def test_a_short_bench_report_is_complete_and_self_consistent(tmp_path):
     # the bare transport beside it, and the checks (their verdicts are timing, not asserted)
     assert run["transport"]["backend"] == "local"
     t = run["transport"]
-    assert t["rtt_1x1_ms"]["n"] <= 50 and t["rtt_7x4_ms"]["n"] <= 50
-    assert t["rtt_1x1_ms"]["n"] + t["rtt_7x4_ms"]["n"] + t["lost"] >= 2 * 50   # every recorded ping or lost
+    assert t["rtt_1x1_ms"]["n"] <= 20 and t["rtt_7x4_ms"]["n"] <= 20 and t["bitrate_bps"] == 500_000
+    assert t["rtt_1x1_ms"]["n"] + t["rtt_7x4_ms"]["n"] + t["lost"] >= 2 * 20   # every recorded ping or lost
     assert [c["name"] for c in run["checks"]] == [
         "mean plant period within 1 % of 10 ms", "plant period std/period", "end-to-end latency p99",
-        "degraded controller cycles <= reference stalls", "wake-up lateness p99 <= max(2x reference p99, 0.5 ms)"]
+        "degraded controller cycles <= reference stalls", "late or unanswered plant cycles <= reference stalls",
+        "wake-up lateness p99 <= max(2x reference p99, 0.5 ms)", "cycle wire time within 2 % of the model"]
     assert all(isinstance(c["passed"], bool) for c in run["checks"])
     assert all(run["consistency"].values()), run["consistency"]
     assert math.isclose(run["arbitration"]["under_flood"]["added_by_other_traffic_us"], 540.0)
+
+
+
+BIT_NS = 2_000                                                    # 500 kbit/s
+PLANT_IDS = (0x120, 0x121, 0x122, 0x123, 0x124, 0x125, 0x12F)    # dbc/vehicle.dbc, PLANT_STATUS last
+CTRL_IDS = (0x100, 0x101, 0x108, 0x109)                          # CTRL_STATUS last
+MAX_FRAME_NS = 135 * BIT_NS                                       # an 8-byte 11-bit frame, worst-case stuffing
+
+
+def _trace(run_dir):
+    """The broker's trace of a run, frames in order of their start of frame."""
+    with np.load(run_dir / "wire_trace.npz") as z:
+        rows = [{"q": int(q), "s": int(st), "e": int(e), "id": int(i), "data": bytes(d[:n])}
+                for q, st, e, i, n, d in zip(z["t_queued_ns"], z["t_start_ns"], z["t_end_ns"], z["id"], z["dlc"],
+                                             z["data"], strict=True)]
+    return sorted(rows, key=lambda r: r["s"])
+
+
+def _bits(row) -> int:
+    return ref_length(Frame(row["id"], dlc=len(row["data"]), data=row["data"]))
+
+
+def _bursts(rows, ids):
+    out, burst = [], []
+    for r in rows:
+        if r["id"] in ids:
+            burst.append(r)
+            if r["id"] == ids[-1]:
+                if tuple(x["id"] for x in burst) == ids:
+                    out.append(burst)
+                burst = []
+    return out
+
+
+def _nearest_rank(values, q):
+    v = sorted(values)
+    return v[max(math.ceil(q * len(v)), 1) - 1]
+
+
+def _check_wire_time_is_the_model(run_dir, run):
+    """Per cycle: each burst's first start of frame to its last end of frame plus the 3-bit intermission, out +
+    back, equals the frames' own bit times, with no other frame on the bus."""
+    from hil.contract import load_codec
+
+    db = load_codec().db
+    rows = _trace(run_dir)
+    assert {r["id"] for r in rows} <= set(PLANT_IDS + CTRL_IDS), "nothing else on the unloaded bus"
+    plant, ctrl = _bursts(rows, PLANT_IDS), _bursts(rows, CTRL_IDS)
+    w0, w1 = run["window"]["start_ns"], run["window"]["end_ns"]
+    measured, model = [], []
+    for k, out in enumerate(plant):
+        if not w0 <= out[-1]["s"] <= w1:
+            continue
+        cycle = db.decode_message(0x12F, out[-1]["data"])["CycleCounter"]
+        back = next((b for b in ctrl if b[0]["q"] >= out[-1]["e"]
+                     and db.decode_message(0x109, b[-1]["data"])["CycleEcho"] == cycle), None)
+        if back is None or (k + 1 < len(plant) and back[-1]["e"] > plant[k + 1][0]["s"]):
+            continue
+        measured.append(sum(b[-1]["e"] - b[0]["s"] + 3 * BIT_NS for b in (out, back)))
+        model.append(sum(_bits(r) for r in out + back) * BIT_NS)
+    cycles = run["wire"]["cycles"]
+    assert len(measured) == cycles["complete"] >= 0.9 * run["plant"]["cycles"]
+    assert measured == model, "every cycle's wire time is the model's, to the ns"
+    assert cycles["max_rel_deviation"] == 0 and cycles["measured_equals_model_cycles"] == len(model)
+    for key in ("wire_ms", "model_exact_ms"):
+        assert cycles[key]["p50"] == round(_nearest_rank(model, 0.5) / 1e6, 6)
+        assert cycles[key]["max"] == round(max(model) / 1e6, 6)
+    # 11 frames of 8 bytes are 111..135 bits each with stuffing: between the unstuffed and the worst case
+    assert min(model) >= 11 * 111 * BIT_NS and max(model) <= 11 * 135 * BIT_NS
+    assert cycles["worst_case_ms"] == 11 * 135 * BIT_NS / 1e6
+    assert run["wire"]["extra_delay"]["worst_extra_us"] == 0   # no other traffic held the bus
+
+
+def _check_babble_within_the_bound(run_dir, run):
+    """While each contract frame waited for the bus, the babblers' frames held it for at most one maximal frame
+    per babble frame of higher priority on the wire in that time, plus one (the frame on the wire when it was
+    queued); the babble of higher priority did delay frames (the check is not vacuous)."""
+    rows = _trace(run_dir)
+    load = [r for r in rows if r["id"] not in PLANT_IDS + CTRL_IDS]
+    assert {r["id"] for r in load} == {0x0F0, 0x130}
+    starts = [r["s"] for r in load]
+    ends = [r["s"] + _bits(r) * BIT_NS for r in load]
+    w0, w1 = run["window"]["start_ns"], run["window"]["end_ns"]
+    worst, most_higher, checked = 0, 0, 0
+    for c in (r for r in rows if r["id"] in PLANT_IDS + CTRL_IDS and w0 <= r["s"] <= w1):
+        k = bisect.bisect_left(starts, c["s"]) - 1
+        extra = higher = 0
+        while k >= 0 and ends[k] > c["q"]:
+            overlap = min(ends[k], c["s"]) - max(starts[k], c["q"])
+            if overlap > 0:
+                extra += overlap
+                higher += load[k]["id"] < c["id"]
+            k -= 1
+        assert extra <= (higher + 1) * MAX_FRAME_NS, (hex(c["id"]), extra, higher)
+        worst, most_higher, checked = max(worst, extra), max(most_higher, higher), checked + 1
+    assert checked > 0 and most_higher > 0 and worst > MAX_FRAME_NS
+    e = run["wire"]["extra_delay"]
+    assert e["over_bound"] == 0 and e["worst_extra_us"] <= e["worst_bound_us"]
+    assert 0 < e["worst_extra_us"] <= worst / 1e3
+    assert e["max_frame_us"] == MAX_FRAME_NS / 1e3
 
 
 @pytest.mark.slow
