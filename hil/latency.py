@@ -62,7 +62,7 @@ FRAME_BYTES = 8
 # ------------------------------------------------------------------------------------ `hil bench --check`
 MEAN_PERIOD_TOLERANCE = 0.01         # mean plant period within 1 % of 10 ms
 STD_OVER_PERIOD_MAX = 0.10           # std of the plant period / 10 ms
-E2E_P99_MAX_NS = 3_000_000           # end-to-end latency p99
+E2E_P99_MAX_NS = 3_000_000           # end-to-end latency p99 (on a timed bus, plus the contract's wire time)
 LATENESS_RATIO_MAX = 2.0             # our p99 wake-up lateness <= 2x the reference's p99 ...
 LATENESS_FLOOR_NS = 500_000          # ... or 0.5 ms, whichever is larger
 # degraded controller cycles, and late or unanswered plant cycles, <= the reference's stall count in the same run
@@ -387,9 +387,11 @@ def lateness_limit_ns(reference_p99_ns: float) -> tuple[float, str]:
         "reference itself, so the floor applies")
 
 
-def run_checks(plant: Mapping, ctrl: Mapping, e2e: Mapping, reference: Mapping) -> list[dict]:
+def run_checks(plant: Mapping, ctrl: Mapping, e2e: Mapping, reference: Mapping, wire_allowance_ns: int = 0,
+               ) -> list[dict]:
     """The --check thresholds on one run's summaries (plant_jitter, controller_jitter, end_to_end,
-    reference_summary); each check says its value, its limit and whether it passed."""
+    reference_summary); each check says its value, its limit and whether it passed. `wire_allowance_ns`: what
+    the bus's wire adds to the end-to-end limit (a timed bus: the contract's frames at their worst case)."""
     out = []
 
     def add(name, value, limit, passed, unit, note=""):
@@ -411,8 +413,11 @@ def run_checks(plant: Mapping, ctrl: Mapping, e2e: Mapping, reference: Mapping) 
                 "latency is censored there); over every cycle the p99 is "
                 + ("beyond the deadline" if e2e.get("p99_all_cycles_ms") is None
                    else f"{e2e['p99_all_cycles_ms']:.3f} ms"))
-    add("end-to-end latency p99", p99, E2E_P99_MAX_NS / 1e6, p99 is not None and p99 <= E2E_P99_MAX_NS / 1e6, "ms",
-        note)
+    e2e_limit_ms = (E2E_P99_MAX_NS + wire_allowance_ns) / 1e6
+    if wire_allowance_ns:
+        note = (f"the limit is {E2E_P99_MAX_NS / 1e6:g} ms plus the contract frames' worst-case wire time, "
+                f"{wire_allowance_ns / 1e6:g} ms. " + note).strip()
+    add("end-to-end latency p99", p99, round(e2e_limit_ms, 6), p99 is not None and p99 <= e2e_limit_ms, "ms", note)
     add("degraded controller cycles <= reference stalls", ctrl["degraded_cycles"], reference["stalls"],
         ctrl["degraded_cycles"] <= reference["stalls"], "cycles")
     add("late or unanswered plant cycles <= reference stalls", e2e["unanswered"], reference["stalls"],

@@ -65,11 +65,13 @@ def add_parsers(sub) -> None:
     from hil import latency as L  # why: start-up time (numpy), only once the bench's parser is built
 
     epilog = (f"--check thresholds (hil.latency): mean plant period within {L.MEAN_PERIOD_TOLERANCE:.0%} of 10 ms; "
-              f"period std/period <= {L.STD_OVER_PERIOD_MAX:g}; end-to-end p99 <= {L.E2E_P99_MAX_NS / 1e6:g} ms; "
-              "degraded controller cycles <= the reference's stalls (samples > 5 ms late) in the same run; our p99 "
+              f"period std/period <= {L.STD_OVER_PERIOD_MAX:g}; end-to-end p99 <= {L.E2E_P99_MAX_NS / 1e6:g} ms "
+              "(on the timed bus plus the contract's worst-case wire time, 2.97 ms at 500 kbit/s); "
+              "degraded controller cycles, and late or unanswered plant cycles, each <= the reference's stalls "
+              "(samples > 5 ms late) in the same run; our p99 "
               f"wake-up lateness <= max({L.LATENESS_RATIO_MAX:g} x the reference's p99, "
-              f"{L.LATENESS_FLOOR_NS / 1e6:g} ms). Exit 0 done, 1 a threshold failed (--check), 2 bad "
-              "arguments, 3 the bench could not run.")
+              f"{L.LATENESS_FLOOR_NS / 1e6:g} ms); on the timed local bus, every cycle's wire time within 2 % of "
+              "the model. Exit 0 done, 1 a threshold failed (--check), 2 bad arguments, 3 the bench could not run.")
     for name, (help_text, description) in VIEWS.items():
         p = sub.add_parser(name, help=help_text, description=" ".join([description, *__doc__.split("\n\n")[1:3]]),
                            epilog=epilog)

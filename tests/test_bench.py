@@ -185,9 +185,13 @@ def test_reference_stall_and_checks_by_hand():
     assert limit == pytest.approx(0.8 * MS) and note == ""
     plant = L.plant_jitter(plant_log(np.arange(100) * 10 * MS, np.full(100, 100 * US)))
     ctrl = {"degraded_cycles": 2}
-    e2e = {"total_ms": {"p99": 2.5}}
+    e2e = {"total_ms": {"p99": 2.5}, "unanswered": 1}
     checks = {c["name"]: c for c in L.run_checks(plant, ctrl, e2e, ref)}
-    assert len(checks) == 5
+    assert len(checks) == 6
+    assert checks["late or unanswered plant cycles <= reference stalls"]["passed"]   # 1 <= 1
+    e2e["unanswered"] = 2
+    assert not {c["name"]: c for c in L.run_checks(plant, ctrl, e2e, ref)}[
+        "late or unanswered plant cycles <= reference stalls"]["passed"]
     assert checks["mean plant period within 1 % of 10 ms"]["passed"]
     assert checks["plant period std/period"]["passed"]
     assert checks["end-to-end latency p99"]["passed"]
@@ -441,7 +445,8 @@ def _nearest_rank(values, q):
 
 def _check_wire_time_is_the_model(run_dir, run):
     """Per cycle: each burst's first start of frame to its last end of frame plus the 3-bit intermission, out +
-    back, equals the frames' own bit times, with no other frame on the bus."""
+    back, equals the bit times of the frames the bus carried in that time: the burst's own and, where a late
+    answer of the controller's was queued during the plant's burst, those 4 frames too."""
     from hil.contract import load_codec
 
     db = load_codec().db
@@ -449,7 +454,7 @@ def _check_wire_time_is_the_model(run_dir, run):
     assert {r["id"] for r in rows} <= set(PLANT_IDS + CTRL_IDS), "nothing else on the unloaded bus"
     plant, ctrl = _bursts(rows, PLANT_IDS), _bursts(rows, CTRL_IDS)
     w0, w1 = run["window"]["start_ns"], run["window"]["end_ns"]
-    measured, model = [], []
+    measured, carried, own = [], [], []
     for k, out in enumerate(plant):
         if not w0 <= out[-1]["s"] <= w1:
             continue
@@ -459,16 +464,17 @@ def _check_wire_time_is_the_model(run_dir, run):
         if back is None or (k + 1 < len(plant) and back[-1]["e"] > plant[k + 1][0]["s"]):
             continue
         measured.append(sum(b[-1]["e"] - b[0]["s"] + 3 * BIT_NS for b in (out, back)))
-        model.append(sum(_bits(r) for r in out + back) * BIT_NS)
+        carried.append(sum(_bits(r) for b in (out, back) for r in rows if b[0]["s"] <= r["s"] <= b[-1]["e"]) * BIT_NS)
+        own.append(sum(_bits(r) for r in out + back) * BIT_NS)
     cycles = run["wire"]["cycles"]
     assert len(measured) == cycles["complete"] >= 0.9 * run["plant"]["cycles"]
-    assert measured == model, "every cycle's wire time is the model's, to the ns"
-    assert cycles["max_rel_deviation"] == 0 and cycles["measured_equals_model_cycles"] == len(model)
-    for key in ("wire_ms", "model_exact_ms"):
-        assert cycles[key]["p50"] == round(_nearest_rank(model, 0.5) / 1e6, 6)
-        assert cycles[key]["max"] == round(max(model) / 1e6, 6)
+    assert measured == carried, "every cycle's wire time is the model's, to the ns"
+    assert cycles["max_rel_deviation"] == 0 and cycles["measured_equals_model_cycles"] == len(measured)
+    for key, values in (("wire_ms", measured), ("model_inside_ms", carried), ("model_exact_ms", own)):
+        assert cycles[key]["p50"] == round(_nearest_rank(values, 0.5) / 1e6, 6), key
+        assert cycles[key]["max"] == round(max(values) / 1e6, 6), key
     # 11 frames of 8 bytes are 111..135 bits each with stuffing: between the unstuffed and the worst case
-    assert min(model) >= 11 * 111 * BIT_NS and max(model) <= 11 * 135 * BIT_NS
+    assert min(own) >= 11 * 111 * BIT_NS and max(own) <= 11 * 135 * BIT_NS
     assert cycles["worst_case_ms"] == 11 * 135 * BIT_NS / 1e6
     assert run["wire"]["extra_delay"]["worst_extra_us"] == 0   # no other traffic held the bus
 

@@ -106,7 +106,10 @@ def analyse(spec: RunSpec, info: dict, run_dir: Path, reference_kind: str, trans
               "transport": transport, "bus_load": bus, "arbitration": arbitration, "wire": wire_report,
               "wire_time": trace is not None, "no_wire_time_note": None if trace is not None else NO_WIRE_TIME,
               "timing_dropped_rows": {"plant": int(plant.get("dropped", 0)), "controller": int(ctrl.get("dropped", 0))}}
-    result["checks"] = L.run_checks(pj, cj, e2e, ref)
+    allowance = 0
+    if trace is not None:   # the wire is part of the loop: the contract's frames at their worst case
+        allowance = round((len(plant_ids) + len(ctrl_ids)) * L.frame_bits_worst(8) * 1e9 / info["bitrate_bps"])
+    result["checks"] = L.run_checks(pj, cj, e2e, ref, allowance)
     if wire_report is not None:
         result["checks"].append(wire.wire_check(wire_report))
     result["consistency"] = consistency(result)
