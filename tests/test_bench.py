@@ -416,9 +416,9 @@ MAX_FRAME_NS = 135 * BIT_NS                                       # an 8-byte 11
 def _trace(run_dir):
     """The broker's trace of a run, frames in order of their start of frame."""
     with np.load(run_dir / "wire_trace.npz") as z:
-        rows = [{"q": int(q), "s": int(st), "e": int(e), "id": int(i), "data": bytes(d[:n])}
-                for q, st, e, i, n, d in zip(z["t_queued_ns"], z["t_start_ns"], z["t_end_ns"], z["id"], z["dlc"],
-                                             z["data"], strict=True)]
+        rows = [{"q": int(q), "s": int(st), "e": int(e), "id": int(i), "data": bytes(d[:n]), "node": str(node)}
+                for q, st, e, i, n, d, node in zip(z["t_queued_ns"], z["t_start_ns"], z["t_end_ns"], z["id"],
+                                                   z["dlc"], z["data"], z["node"], strict=True)]
     return sorted(rows, key=lambda r: r["s"])
 
 
@@ -480,30 +480,39 @@ def _check_wire_time_is_the_model(run_dir, run):
 
 
 def _check_babble_within_the_bound(run_dir, run):
-    """While each contract frame waited for the bus, the babblers' frames held it for at most one maximal frame
-    per babble frame of higher priority on the wire in that time, plus one (the frame on the wire when it was
-    queued); the babble of higher priority did delay frames (the check is not vacuous)."""
+    """While each contract frame waited for the bus, the babblers' frames (nodes of their own) held it for at most
+    one maximal frame per babble frame that won the arbitration (of higher priority than the frame then at the
+    head of the contract frame's node's queue), plus one (the frame on the wire when it was queued), and at most
+    one babble frame that did not win; the babble of higher priority did delay frames (not vacuous)."""
     rows = _trace(run_dir)
+    queue = {}   # per node its frames in start order: the head of its queue at t is the next to start after t
+    for r in rows:
+        queue.setdefault(r["node"], []).append(r)
     load = [r for r in rows if r["id"] not in PLANT_IDS + CTRL_IDS]
     assert {r["id"] for r in load} == {0x0F0, 0x130}
+    assert all(r["node"].startswith("babbler-") for r in load)
     starts = [r["s"] for r in load]
     ends = [r["s"] + _bits(r) * BIT_NS for r in load]
     w0, w1 = run["window"]["start_ns"], run["window"]["end_ns"]
     worst, most_higher, checked = 0, 0, 0
     for c in (r for r in rows if r["id"] in PLANT_IDS + CTRL_IDS and w0 <= r["s"] <= w1):
         k = bisect.bisect_left(starts, c["s"]) - 1
-        extra = higher = 0
+        extra = higher = lower = 0
+        mine = queue[c["node"]]
         while k >= 0 and ends[k] > c["q"]:
             overlap = min(ends[k], c["s"]) - max(starts[k], c["q"])
             if overlap > 0:
                 extra += overlap
-                higher += load[k]["id"] < c["id"]
+                head = next(r for r in mine if r["s"] > starts[k])
+                won = load[k]["id"] < head["id"]   # 11-bit data frames: the lower ID wins
+                higher, lower = higher + won, lower + (not won)
             k -= 1
         assert extra <= (higher + 1) * MAX_FRAME_NS, (hex(c["id"]), extra, higher)
+        assert lower <= 1, (hex(c["id"]), lower)
         worst, most_higher, checked = max(worst, extra), max(most_higher, higher), checked + 1
     assert checked > 0 and most_higher > 0 and worst > MAX_FRAME_NS
     e = run["wire"]["extra_delay"]
-    assert e["over_bound"] == 0 and e["worst_extra_us"] <= e["worst_bound_us"]
+    assert e["over_bound"] == 0 and e["worst_extra_us"] <= e["worst_bound_us"] and e["most_lower_ahead"] <= 1
     assert 0 < e["worst_extra_us"] <= worst / 1e3
     assert e["max_frame_us"] == MAX_FRAME_NS / 1e3
 

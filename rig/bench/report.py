@@ -48,9 +48,11 @@ def _rows_wire() -> list:
     R.append(("  answer on the wire p50/p99", lambda r: _pp(_w(r)["cycles"]["answer_on_wire_ms"])))
     R.append(("  broker relay after end of frame p50/p99", lambda r: _pp(_w(r)["relay_lateness_ms"])))
     R.append(("  extra delay by load, worst (us)", lambda r: _f(_w(r)["extra_delay"]["worst_extra_us"], 1)))
-    R.append(("  its bound: (higher ahead + 1) x max frame (us)", lambda r: (
-        f"{_f(_w(r)['extra_delay']['worst_bound_us'], 1)} ({_w(r)['extra_delay']['worst_higher_ahead']}+1)")))
+    R.append(("  its bound: (ahead + 1) x max frame (us)", lambda r: (
+        f"{_f(_w(r)['extra_delay']['worst_bound_us'], 1)} ({_w(r)['extra_delay']['worst_higher_ahead']}"
+        f"+{_w(r)['extra_delay']['worst_fifo_ahead']}+1)")))
     R.append(("  contract frames over their bound", lambda r: str(_w(r)["extra_delay"]["over_bound"])))
+    R.append(("  lower-priority frames ahead, most (<= 1)", lambda r: str(_w(r)["extra_delay"]["most_lower_ahead"])))
     R.append(("  exact load contract/XCP/other (%)", lambda r: "/".join(
         _f(_w(r)["load_pct"][k], 1) for k in ("contract", "xcp", "other"))))
     R.append(("  DAQ signals (pyxcp, --load daq)", lambda r: _f((r.get("daq") or {}).get("signals"))))
@@ -186,7 +188,8 @@ def summary_text(report: dict, view: str) -> str:
         notes.append("Timed bus: wire time = per burst, first start of frame to last end of frame plus its "
                      "intermission, out + back; the model counts each frame's exact bits (hil.core.canframe), the "
                      "worst case 135 bits. Extra delay = time load frames held the bus while a contract frame "
-                     "waited; bound = one maximal frame per higher-priority frame ahead of it, plus one "
+                     "waited; bound = one maximal frame per frame ahead of it, higher-priority from another node "
+                     "+ ahead in its own node's FIFO (the controller's XCP DTOs share its queue), plus one "
                      "(rig.bench.wire).")
     if view == "latency":
         notes.append("The five parts sum to the total for every cycle (telescoping stamps); means add up, "

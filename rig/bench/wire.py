@@ -17,8 +17,10 @@ Definitions (the README's "Bus timing" repeats them):
 * **Wait for the bus** of a frame: queued at its node (the broker read it) to its start of frame.
 * **Extra delay** of a contract frame: the time other frames (the load) held the bus while it waited.
   **Bound**: one maximal frame time (135 bits for an 11-bit ID, 160 when the load has 29-bit IDs) per load frame
-  of higher priority that went ahead of it, plus one for the lower-priority frame that may be on the wire when
-  it is queued (a frame on the wire is never pre-empted).
+  ahead of it: ahead in its own node's FIFO (no arbitration reorders one node's queue, and the controller's XCP
+  DTOs share its queue), or from another node and of higher priority than the frame then at the head of its
+  node's FIFO (it won the arbitration); plus one for the lower-priority frame that may be on the wire when it is
+  queued (never pre-empted). A load frame of lower priority than that head can only be that one.
 * **Answer on the wire**: PLANT_STATUS's end of frame to CTRL_STATUS's end of frame of a complete cycle.
 * **Relay lateness**: when the broker woke and handed a frame on, after its end of frame in the model.
 * **Load**: the exact bits of the frames that ended in the window over the bits the window holds.
@@ -45,6 +47,7 @@ def frames_of(trace: Mapping) -> list[Frame]:
     """The trace's frames (columns id, dlc, data as hex or bytes) as hil.core.canframe Frames."""
     out = []
     for can_id, dlc, data in zip(trace["id"], trace["dlc"], trace["data"], strict=True):
+        can_id, dlc = int(can_id), int(dlc)   # numpy integers from a saved trace
         raw = bytes.fromhex(data) if isinstance(data, str) else bytes(data)
         remote = bool(can_id & CAN_RTR_FLAG)
         out.append(Frame(can_id & 0x1FFF_FFFF, extended=bool(can_id & CAN_EFF_FLAG), remote=remote, dlc=dlc,
@@ -151,41 +154,51 @@ def extra_delay(trace: Mapping, frames: list[Frame], bits: np.ndarray, bit_ns: f
     """Per contract frame (indices `contract`), the time load frames held the bus while it waited, and the
     bound (module docstring); the worst frame and how many exceeded their bound."""
     t_q, t_s = (np.asarray(trace[k], dtype=np.int64) for k in ("t_queued_ns", "t_start_ns"))
+    node = np.asarray(trace["node"])
     dur = np.round(bits * bit_ns).astype(np.int64)
     load = np.nonzero(load_mask)[0]
     load = load[np.argsort(t_s[load], kind="stable")]
     l_start, l_end = t_s[load], t_s[load] + dur[load]
     ranks = np.asarray([arbitration_rank(f) for f in frames], dtype=np.int64)
+    by_node = {}   # per node its frames in start order: the head of its FIFO at t is its next frame to start
+    for name in set(node.tolist()):
+        mine = np.nonzero(node == name)[0]
+        mine = mine[np.argsort(t_s[mine], kind="stable")]
+        by_node[name] = (t_s[mine], ranks[mine])
     extended = any(frames[i].extended for i in load)
     c_max_ns = round((MAX_FRAME_BITS if extended else frame_bits_worst(8)) * bit_ns)
-    worst = {"extra_ns": 0, "bound_ns": c_max_ns, "higher_ahead": 0, "lower_ahead": 0, "frame": None}
-    over, extras, most_lower = 0, [], 0
+    worst = {"extra_ns": 0, "bound_ns": c_max_ns, "higher": 0, "fifo": 0, "lower": 0, "frame": None}
+    over, extras, most_lower, most_fifo = 0, [], 0, 0
     hi_of_start = np.searchsorted(l_start, t_s[list(contract)], side="left") if len(contract) else []
     for i, hi in zip(contract, hi_of_start, strict=True):
         q, s = int(t_q[i]), int(t_s[i])
         k = hi - 1
-        extra = higher = lower = 0
+        extra = higher = fifo = lower = 0
         while k >= 0 and l_end[k] > q:   # load frames started before i, back to its queueing (none overlap)
             a, b = max(int(l_start[k]), q), min(int(l_end[k]), s)
             if b > a:
                 extra += b - a
-                if ranks[load[k]] < ranks[i]:
+                j = load[k]
+                starts, head_ranks = by_node[node[i]]
+                if node[j] == node[i]:
+                    fifo += 1
+                elif ranks[j] < head_ranks[np.searchsorted(starts, l_start[k], side="right")]:
                     higher += 1
                 else:
                     lower += 1
             k -= 1
-        bound = (higher + 1) * c_max_ns
+        bound = (higher + fifo + 1) * c_max_ns
         extras.append(extra)
-        most_lower = max(most_lower, lower)
+        most_lower, most_fifo = max(most_lower, lower), max(most_fifo, fifo)
         over += extra > bound
         if extra > worst["extra_ns"]:
-            worst = {"extra_ns": extra, "bound_ns": bound, "higher_ahead": higher, "lower_ahead": lower,
+            worst = {"extra_ns": extra, "bound_ns": bound, "higher": higher, "fifo": fifo, "lower": lower,
                      "frame": f"0x{frames[i].can_id:03X}"}
     return {"frames": len(extras), "extra_ms": stats_ms(extras), "max_frame_us": round(c_max_ns / 1e3, 3),
             "worst_extra_us": round(worst["extra_ns"] / 1e3, 3), "worst_bound_us": round(worst["bound_ns"] / 1e3, 3),
-            "worst_higher_ahead": worst["higher_ahead"], "worst_lower_ahead": worst["lower_ahead"],
-            "worst_frame": worst["frame"], "over_bound": int(over), "most_lower_ahead": most_lower,
-            "load_frames": len(load)}
+            "worst_higher_ahead": worst["higher"], "worst_fifo_ahead": worst["fifo"],
+            "worst_lower_ahead": worst["lower"], "worst_frame": worst["frame"], "over_bound": int(over),
+            "most_lower_ahead": most_lower, "most_fifo_ahead": most_fifo, "load_frames": len(load)}
 
 
 def load_by_source(ids: np.ndarray, bits: np.ndarray, t_end: np.ndarray, contract_ids: Sequence[int],
