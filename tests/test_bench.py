@@ -513,7 +513,7 @@ def _check_babble_within_the_bound(run_dir, run):
     assert checked > 0 and most_higher > 0 and worst > MAX_FRAME_NS
     e = run["wire"]["extra_delay"]
     assert e["over_bound"] == 0 and e["worst_extra_us"] <= e["worst_bound_us"] and e["most_lower_ahead"] <= 1
-    assert 0 < e["worst_extra_us"] <= worst / 1e3
+    assert e["frames"] == checked and e["worst_extra_us"] == round(worst / 1e3, 3)
     assert e["max_frame_us"] == MAX_FRAME_NS / 1e3
 
 

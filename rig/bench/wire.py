@@ -15,7 +15,8 @@ Definitions (the README's "Bus timing" repeats them):
   that went on the wire inside a burst (none on an idle bus); **worst case**: 135 bits per 8-byte frame
   (can-utils' 55 + 10·8), 11·270 us = 2.97 ms at 500 kbit/s.
 * **Wait for the bus** of a frame: queued at its node (the broker read it) to its start of frame.
-* **Extra delay** of a contract frame: the time other frames (the load) held the bus while it waited.
+* **Extra delay** of a contract frame (every one that started in the window, whether its cycle completed or
+  not): the time other frames (the load) held the bus while it waited.
   **Bound**: one maximal frame time (135 bits for an 11-bit ID, 160 when the load has 29-bit IDs) per load frame
   ahead of it: ahead in its own node's FIFO (no arbitration reorders one node's queue, and the controller's XCP
   DTOs share its queue), or from another node and of higher priority than the frame then at the head of its
@@ -145,7 +146,6 @@ def _cycle_summary(rows, bit_ns: float, n_frames: int, incomplete: int, unanswer
         "measured_equals_model_cycles": int(np.count_nonzero(measured == np.round(inside))),
         "wait_ms": {k: stats_ms(v) for k, v in waits.items()},
         "answer_on_wire_ms": stats_ms([r[3] for r in rows]),
-        "contract_frames": [i for r in rows for i in (*r[4], *r[5])],
     }
 
 
@@ -226,8 +226,10 @@ def analyse(trace: Mapping, bitrate_bps: int, plant_ids: Sequence[int], ctrl_ids
     t_end = np.asarray(trace["t_end_ns"], dtype=np.int64)
     cyc = cycles(trace, frames, bits, bit_ns, plant_ids, ctrl_ids, window, counter)
     contract_ids = (*plant_ids, *ctrl_ids)
-    contract = cyc.pop("contract_frames")
-    extra = extra_delay(trace, frames, bits, bit_ns, contract, ~np.isin(ids, list(contract_ids)))
+    t_start = np.asarray(trace["t_start_ns"], dtype=np.int64)
+    is_contract = np.isin(ids, list(contract_ids))
+    contract = np.nonzero(is_contract & (t_start >= window[0]) & (t_start <= window[1]))[0].tolist()
+    extra = extra_delay(trace, frames, bits, bit_ns, contract, ~is_contract)
     in_window = (t_end >= window[0]) & (t_end <= window[1])
     relay = np.asarray(trace["t_relay_ns"], dtype=np.int64)[in_window] - t_end[in_window]
     return {"bitrate_bps": bitrate_bps, "bit_ns": bit_ns, "frames": int(in_window.sum()),
