@@ -396,6 +396,9 @@ def test_a_short_timed_bench_with_babble_is_complete_self_consistent_and_on_the_
     assert run["transport"]["backend"] == "local"
     t = run["transport"]
     assert t["rtt_1x1_ms"]["n"] <= 20 and t["rtt_7x4_ms"]["n"] <= 20 and t["bitrate_bps"] == 500_000
+    # the ping pair's bus is timed too: no round trip is shorter than its frames' wire time (111 bits at least
+    # for an 8-byte frame), which an instant bus would undercut by far
+    assert t["rtt_1x1_ms"]["min"] >= 2 * 111 * BIT_NS / 1e6 and t["rtt_7x4_ms"]["min"] >= 11 * 111 * BIT_NS / 1e6
     assert t["rtt_1x1_ms"]["n"] + t["rtt_7x4_ms"]["n"] + t["lost"] >= 2 * 20   # every recorded ping or lost
     assert [c["name"] for c in run["checks"]] == [
         "mean plant period within 1 % of 10 ms", "plant period std/period", "end-to-end latency p99",
