@@ -119,14 +119,13 @@ def daq(a) -> int:
     """A pyxcp master on the stack's controller: the largest DAQ list of its measurements (one per DTO) that the
     controller's bus budget admits (a larger one is refused with ERR_DAQ_CONFIG), sampled every cycle until
     stopped; prints how many signals and samples."""
-    # why (each import below): pyxcp and the controller's memory map only in this worker
-    from pyxcp import config as pyxcp_config
-    from pyxcp.daq_stim import DaqList, DaqOnlinePolicy
-    from pyxcp.master import Master
-    from pyxcp.master.errorhandler import SystemExit as PyxcpSystemExit
+    from pyxcp import config as pyxcp_config  # why: pyxcp only in this worker
+    from pyxcp.daq_stim import DaqList, DaqOnlinePolicy  # why: as above
+    from pyxcp.master import Master  # why: as above
+    from pyxcp.master.errorhandler import SystemExit as PyxcpSystemExit  # why: as above
 
-    from controller_svc.params.store import parameter_specs
-    from controller_svc.xcp.core.memory import MemoryMap
+    from controller_svc.params.store import parameter_specs  # why: the controller's memory map only here
+    from controller_svc.xcp.core.memory import MemoryMap  # why: as above
 
     class Count(DaqOnlinePolicy):
         samples = 0
