@@ -368,9 +368,9 @@ def can_arbitration(our_ids: Iterable[int], n_out: int, n_back: int, other_ids: 
         "wire_time_us": round((n_out + n_back) * c_ns / 1e3, 3),
         "added_by_other_traffic_us": round(2 * blocking / 1e3, 3),
         "round_trip_added_us": round((out_ns + back_ns) / 1e3, 3),
-        "formula": "R = B + I + n*C per direction; C = (55+10*8) bit / 500 kbit/s = 270 us; B = C if a lower-"
-                   "priority frame may be on the wire, else 0; I = 0 (no other ID is numerically below ours, "
-                   "i.e. of higher priority)"
+        "formula": f"R = B + I + n*C per direction; C = (55+10*8) bit / {bitrate_bps / 1000:g} kbit/s = "
+                   f"{c_ns / 1e3:g} us; B = C if a lower-priority frame may be on the wire, else 0; I = 0 (no other "
+                   "ID is numerically below ours, i.e. of higher priority)"
                    if not higher else "R = B + I + n*C; I > 0: other traffic has IDs of higher priority than ours",
     }
 

@@ -86,7 +86,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds of the running stack skipped before the window (default 3)")
     p.add_argument("--bus", type=_bus_list, default=["auto"], metavar="LIST",
                    help="bus backend(s), comma-separated, each run in turn: auto (what `hil up` picks: socketcan "
-                        "if vcan0 exists, else the hub), socketcan, hub, local (default auto)")
+                        "if vcan0 exists, which has no wire time, else the local bus), socketcan, hub, local (the "
+                        "bit-timed bus at --bitrate) (default auto)")
     p.add_argument("--load", type=_load_list, default=[], metavar="LIST",
                    help="also run under load: cpu (one busy process per core), bus (a frame flood on 0x700-0x7DF "
                         "from a separate process), daq (a pyxcp DAQ list at the controller's 60 %% bus budget), "

@@ -18,7 +18,7 @@ from rig.bench.plan import BITRATE_BPS, FLOOD_IDS, INTERVAL_US, RunSpec, Setting
 
 NO_WIRE_TIME = ("vcan and the hub have no wire time (nor the local bus at --bitrate 0): a frame is delivered as soon "
                 "as the software passes it on, so these figures hold for a bus with no wire time; --bus local gives "
-                "the bit-timed bus, where vcan exists too")
+                "the bit-timed bus (at its default --bitrate 500000), where vcan exists too")
 
 
 def save_trace(trace: dict, path: Path) -> None:
