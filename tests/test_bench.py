@@ -5,6 +5,7 @@ numbers belong in the bench's output, not here."""
 from __future__ import annotations
 
 import bisect
+import csv
 import json
 import math
 import os
@@ -471,6 +472,10 @@ def _check_wire_time_is_the_model(run_dir, run):
         own.append(sum(_bits(r) for r in out + back) * BIT_NS)
     cycles = run["wire"]["cycles"]
     assert len(measured) == cycles["complete"] >= 0.9 * run["plant"]["cycles"]
+    with (run_dir / "wire_cycles.csv").open() as f:
+        table = list(csv.DictReader(f))
+    assert [int(row["wire_ns"]) for row in table] == measured
+    assert [int(row["model_exact_ns"]) for row in table] == own
     assert measured == carried, "every cycle's wire time is the model's, to the ns"
     assert cycles["max_rel_deviation"] == 0 and cycles["measured_equals_model_cycles"] == len(measured)
     for key, values in (("wire_ms", measured), ("model_inside_ms", carried), ("model_exact_ms", own)):

@@ -33,6 +33,13 @@ def save_trace(trace: dict, path: Path) -> None:
                         data=data, node=np.asarray(trace["node"], dtype=str), lost=np.int64(trace.get("lost", 0)))
 
 
+def write_columns(columns: dict, path: Path) -> None:
+    """Equal-length columns as a CSV file with a header line."""
+    names = list(columns)
+    lines = [",".join(names)] + [",".join(str(v) for v in row) for row in zip(*columns.values(), strict=True)]
+    path.write_text("\n".join(lines) + "\n")
+
+
 def load_trace(path: Path) -> dict:
     with np.load(path) as z:
         out = {k: z[k] for k in z.files}
@@ -101,6 +108,7 @@ def analyse(spec: RunSpec, info: dict, run_dir: Path, reference_kind: str, trans
     wire_report = None
     if trace is not None:
         wire_report = wire.analyse(trace, info["bitrate_bps"], plant_ids, ctrl_ids, window, _status_counter(codec))
+        write_columns(wire_report["cycles"].pop("per_cycle"), run_dir / "wire_cycles.csv")
     result = {**info, "reference_kind": reference_kind, "plant": pj, "controller": cj, "end_to_end": e2e,
               "reference": ref, "ratios_lateness": L.ratios(pj["lateness_ms"], ref["lateness_ms"]),
               "transport": transport, "bus_load": bus, "arbitration": arbitration, "wire": wire_report,

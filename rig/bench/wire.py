@@ -119,7 +119,8 @@ def cycles(trace: Mapping, frames: list[Frame], bits: np.ndarray, bit_ns: float,
                      int(bits[out].sum() + bits[back].sum()),
                      _inside_bits(out, starts_sorted, order, bits, t_s, t_e)
                      + _inside_bits(back, starts_sorted, order, bits, t_s, t_e),
-                     int(t_e[back[-1]]) - end_out, out, back))
+                     int(t_e[back[-1]]) - end_out, out, back, counter(plant_ids[-1], frames[status].data),
+                     int(t_s[out[0]])))
     return _cycle_summary(rows, bit_ns, len(plant_ids) + len(ctrl_ids), incomplete, unanswered, overlapping,
                           (t_q, t_s))
 
@@ -135,7 +136,14 @@ def _cycle_summary(rows, bit_ns: float, n_frames: int, incomplete: int, unanswer
     for r in rows:
         waits["plant"] += [int(t_s[i] - t_q[i]) for i in r[4]]
         waits["controller"] += [int(t_s[i] - t_q[i]) for i in r[5]]
+    per_cycle = {"cycle": [r[6] for r in rows], "plant_first_start_ns": [r[7] for r in rows],
+                 "wire_ns": measured.tolist(), "model_exact_ns": np.round(own).astype(np.int64).tolist(),
+                 "model_inside_ns": np.round(inside).astype(np.int64).tolist(),
+                 "answer_on_wire_ns": [r[3] for r in rows],
+                 "plant_wait_max_ns": [max(int(t_s[i] - t_q[i]) for i in r[4]) for r in rows],
+                 "controller_wait_max_ns": [max(int(t_s[i] - t_q[i]) for i in r[5]) for r in rows]}
     return {
+        "per_cycle": per_cycle,
         "complete": len(rows), "incomplete": incomplete, "unanswered_on_wire": unanswered,
         "answer_overlapping_next": overlapping,
         "wire_ms": stats_ms(measured), "model_exact_ms": stats_ms(np.round(own)),
