@@ -10,10 +10,15 @@ Ops (`request(channel, op, **args)`; the functions below wrap them):
   bits, busy time, error frames: hil.core.canbus's BusStats) and load_pct, the busy share of the last window;
 - `fault`, kind `corrupt` (ids: IDs or DBC names; sender: a node; rate in (0, 1]; count; start_ms;
   duration_ms), `bus_off` (node: its next transmissions fail until it is off), `stuck_dominant` (start_ms,
-  duration_ms), `babble` (id, dlc, start_ms, duration_ms; answers the babbler's node name);
+  duration_ms), `babble` (id, dlc, start_ms, duration_ms; answers the babbler's node name; once its babble is
+  over the babbler leaves the bus and `nodes` keeps its last row, marked retired);
 - `restart` (node): a bus-off node back on the bus;
 - `frames` (since_ns, until_ns): the frames the wire carried, each with its ID, sender, and when it was queued,
   started and ended (its wait for the bus is start - queued); the first request starts the log.
+- `trace`: start=true records every frame delivered from then on; then (since_ns: only frames ending after it)
+  the frames as columns t_queued_ns, t_start_ns, t_end_ns (the model's times: queued at its node, start and end
+  of frame), t_relay_ns (when the broker woke and handed it on), id, dlc, data (hex), node (the sender), with
+  frames and lost (beyond the trace's capacity); stop=true ends the trace.
 
 A refused request (unknown node or message, a bad argument, a fault on an instant bus) raises BusCtlError with
 the broker's message, and changed nothing.
@@ -41,7 +46,7 @@ def request(channel: str, op: str, *, timeout_s: float = 5.0, **args) -> dict:
         except OSError as exc:
             raise BusCtlError(f"no local bus broker's control socket at {path} ({exc.strerror or exc})") from exc
         s.sendall(json.dumps({"op": op, **args}).encode() + b"\n")
-        data = b""
+        data = bytearray()   # a trace's answer runs to megabytes: no quadratic concatenation
         try:
             while not data.endswith(b"\n"):
                 chunk = s.recv(65536)
@@ -90,3 +95,8 @@ def frames(channel: str, since_ns: int | None = None, until_ns: int | None = Non
     """The broker's frame log (the first call starts it): logging_since_ns, frames, truncated."""
     return request(channel, "frames", **{k: v for k, v in (("since_ns", since_ns), ("until_ns", until_ns))
                                          if v is not None})
+def trace(channel: str, *, start: bool = False, stop: bool = False, since_ns: int | None = None,
+          timeout_s: float = 60.0) -> dict:
+    """The broker's frame trace (op `trace`): start one, or read it (and stop it)."""
+    args = {k: v for k, v in (("start", start), ("stop", stop), ("since_ns", since_ns)) if v}
+    return request(channel, "trace", timeout_s=timeout_s, **args)

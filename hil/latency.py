@@ -36,7 +36,8 @@ Definitions (the README's "Timing" section repeats them):
   it (`p99_all_cycles_ms`, None when the p99 falls on one of them).
 * **Percentiles** are nearest-rank: p(q) is the ceil(q*n)-th smallest value.
 * **Bus load**: frames x (55 + 10*8) bits (worst-case stuffing, can-utils' formula, `hil.core.busload`) over
-  the window at 500 kbit/s.
+  the window at the bus's bit rate (500 kbit/s for a bus without one). On the timed local bus the broker's
+  trace gives the exact figures, and the wire time, waits and extra delays: rig.bench.wire.
 """
 
 from __future__ import annotations
@@ -61,10 +62,10 @@ FRAME_BYTES = 8
 # ------------------------------------------------------------------------------------ `hil bench --check`
 MEAN_PERIOD_TOLERANCE = 0.01         # mean plant period within 1 % of 10 ms
 STD_OVER_PERIOD_MAX = 0.10           # std of the plant period / 10 ms
-E2E_P99_MAX_NS = 3_000_000           # end-to-end latency p99
+E2E_P99_MAX_NS = 3_000_000           # end-to-end latency p99 (on a timed bus, plus the contract's wire time)
 LATENESS_RATIO_MAX = 2.0             # our p99 wake-up lateness <= 2x the reference's p99 ...
 LATENESS_FLOOR_NS = 500_000          # ... or 0.5 ms, whichever is larger
-# degraded controller cycles <= the reference's stall count in the same run (no constant)
+# degraded controller cycles, and late or unanswered plant cycles, <= the reference's stall count in the same run
 BREAKDOWN_TOLERANCE = 0.05           # the parts sum to the total within 5 % (the test checks it)
 
 PARTS = ("transport_out", "queue_decode", "compute", "encode_send", "transport_back")
@@ -367,9 +368,9 @@ def can_arbitration(our_ids: Iterable[int], n_out: int, n_back: int, other_ids: 
         "wire_time_us": round((n_out + n_back) * c_ns / 1e3, 3),
         "added_by_other_traffic_us": round(2 * blocking / 1e3, 3),
         "round_trip_added_us": round((out_ns + back_ns) / 1e3, 3),
-        "formula": "R = B + I + n*C per direction; C = (55+10*8) bit / 500 kbit/s = 270 us; B = C if a lower-"
-                   "priority frame may be on the wire, else 0; I = 0 (no other ID is numerically below ours, "
-                   "i.e. of higher priority)"
+        "formula": f"R = B + I + n*C per direction; C = (55+10*8) bit / {bitrate_bps / 1000:g} kbit/s = "
+                   f"{c_ns / 1e3:g} us; B = C if a lower-priority frame may be on the wire, else 0; I = 0 (no other "
+                   "ID is numerically below ours, i.e. of higher priority)"
                    if not higher else "R = B + I + n*C; I > 0: other traffic has IDs of higher priority than ours",
     }
 
@@ -386,9 +387,11 @@ def lateness_limit_ns(reference_p99_ns: float) -> tuple[float, str]:
         "reference itself, so the floor applies")
 
 
-def run_checks(plant: Mapping, ctrl: Mapping, e2e: Mapping, reference: Mapping) -> list[dict]:
+def run_checks(plant: Mapping, ctrl: Mapping, e2e: Mapping, reference: Mapping, wire_allowance_ns: int = 0,
+               ) -> list[dict]:
     """The --check thresholds on one run's summaries (plant_jitter, controller_jitter, end_to_end,
-    reference_summary); each check says its value, its limit and whether it passed."""
+    reference_summary); each check says its value, its limit and whether it passed. `wire_allowance_ns`: what
+    the bus's wire adds to the end-to-end limit (a timed bus: the contract's frames at their worst case)."""
     out = []
 
     def add(name, value, limit, passed, unit, note=""):
@@ -410,10 +413,15 @@ def run_checks(plant: Mapping, ctrl: Mapping, e2e: Mapping, reference: Mapping) 
                 "latency is censored there); over every cycle the p99 is "
                 + ("beyond the deadline" if e2e.get("p99_all_cycles_ms") is None
                    else f"{e2e['p99_all_cycles_ms']:.3f} ms"))
-    add("end-to-end latency p99", p99, E2E_P99_MAX_NS / 1e6, p99 is not None and p99 <= E2E_P99_MAX_NS / 1e6, "ms",
-        note)
+    e2e_limit_ms = (E2E_P99_MAX_NS + wire_allowance_ns) / 1e6
+    if wire_allowance_ns:
+        note = (f"the limit is {E2E_P99_MAX_NS / 1e6:g} ms plus the contract frames' worst-case wire time, "
+                f"{wire_allowance_ns / 1e6:g} ms. " + note).strip()
+    add("end-to-end latency p99", p99, round(e2e_limit_ms, 6), p99 is not None and p99 <= e2e_limit_ms, "ms", note)
     add("degraded controller cycles <= reference stalls", ctrl["degraded_cycles"], reference["stalls"],
         ctrl["degraded_cycles"] <= reference["stalls"], "cycles")
+    add("late or unanswered plant cycles <= reference stalls", e2e["unanswered"], reference["stalls"],
+        e2e["unanswered"] <= reference["stalls"], "cycles")
     ours, ref = plant["lateness_ms"]["p99"], reference["lateness_ms"]["p99"]
     if ours is None or ref is None:
         add("wake-up lateness p99 <= max(2x reference p99, 0.5 ms)", ours, None, False, "ms", "no samples")
