@@ -6,7 +6,9 @@ this cycle boundary, steps the controller and returns the four answer frames (CT
 cycle). If a frame was missing or bad, the cycle runs with `inputs_valid=False` on the values held from the
 last good frames (the controller bridges two such cycles, then degrades: CONTROL.md). If no PLANT_STATUS
 comes at all, the real-time service calls `on_deadline`, which runs a cycle on held inputs flagged
-INPUT_TIMEOUT.
+INPUT_TIMEOUT. A deadline can fire while a late plant cycle is arriving: `deadline_frames` then says how many
+of its frames the cycle ran on, which the real-time service reports (`deadline_event_message`) so that a replay
+of a recording can run that cycle where the controller did (the bus order of the recording does not show it).
 
 The controller's time is the plant's: t = cycle·10 ms, from the unwrapped 16-bit cycle counter, so lockstep
 and in-process runs are deterministic. The compute time is measured with the injected `perf_ns` clock and
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import math
 import operator
+import re
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -133,6 +136,8 @@ class ControllerNode:
             raise ValueError("CTRL_STATUS must be the controller's last frame")
         self._fresh: set[str] = set()
         self._bad = False
+        self._taken = 0          # plant frames taken in since the last cycle ran
+        self.deadline_frames = 0  # of the last cycle, if a deadline cycle: the plant frames it had of its cycle
         self._cycle: int | None = None   # unwrapped plant cycle of the last answered cycle
         self.last: CycleRecord | None = None
         self.cycles = 0
@@ -175,6 +180,7 @@ class ControllerNode:
         result = self.rx.feed(frame_id, data, t_ns)
         if result.status is RxStatus.UNKNOWN_ID:
             return None
+        self._taken += 1
         if result.status is not RxStatus.OK:
             self._bad = True
             return None
@@ -190,6 +196,7 @@ class ControllerNode:
             flags |= FaultFlags.INPUT_TIMEOUT
         self._fresh.clear()
         self._bad = False
+        self.deadline_frames = 0
         return self._request(cycle, valid=complete and not flags, flags=flags)
 
     def intake_deadline(self, t_ns: int) -> CycleRequest:
@@ -200,6 +207,7 @@ class ControllerNode:
         self.rx.poll(t_ns)
         cycle = (self._cycle + 1) if self._cycle is not None else 0
         flags = FaultFlags.INPUT_TIMEOUT | (FaultFlags.INPUT_E2E_INVALID if self._bad else FaultFlags.NONE)
+        self.deadline_frames = self._taken
         self._fresh.clear()
         self._bad = False
         return self._request(cycle, valid=False, flags=flags)
@@ -207,6 +215,7 @@ class ControllerNode:
     def _request(self, cycle: int, *, valid: bool, flags: FaultFlags) -> CycleRequest:
         held = {name: self.rx.values(name) or _NEUTRAL[name] for name in PLANT_MESSAGES[:-1]}
         self._cycle = cycle
+        self._taken = 0
         return CycleRequest(cycle, valid, flags, inputs_from_messages(held))
 
     def compute(self, request: CycleRequest) -> CycleRecord:
@@ -255,6 +264,22 @@ class ControllerNode:
             frame_id, data, _ = self.codec.encode_saturated(name, messages[name])
             frames.append((frame_id, data))
         return frames
+
+
+DEADLINE_EVENT = "deadline_mid_cycle"  # the event code of a deadline cycle that had part of a plant cycle
+_DEADLINE_MESSAGE = re.compile(r"cycle (\d+) ran at its deadline on (\d+) plant frame")
+
+
+def deadline_event_message(cycle: int, frames: int) -> str:
+    """The event text of a deadline cycle that ran on ``frames`` plant frames of its cycle (the rest held)."""
+    return (f"cycle {cycle} ran at its deadline on {frames} plant frame(s) of its cycle, the rest held "
+            f"(the plant was late)")
+
+
+def parse_deadline_event(message: str) -> tuple[int, int] | None:
+    """(cycle, frames) of a ``deadline_event_message``, None for any other text."""
+    m = _DEADLINE_MESSAGE.match(message)
+    return (int(m[1]), int(m[2])) if m else None
 
 
 def answer_of(record: CycleRecord) -> tuple:

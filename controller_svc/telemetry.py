@@ -1,4 +1,5 @@
-"""The controller's Zenoh edge: state at 100 Hz, health at 1 Hz, the calibration plane, strategy switching.
+"""The controller's Zenoh edge: state at 100 Hz, health at 1 Hz, the calibration plane, strategy switching, and
+an event for each deadline cycle that ran on part of a late plant cycle (`ControllerNode.deadline_frames`).
 
 Everything here runs off the hot path: `on_cycle` builds one payload and enqueues it (the publisher's own
 thread does the put), queries are answered on worker threads, and a strategy switch or a calibration write
@@ -12,7 +13,7 @@ import time
 import zenoh
 
 from controller_svc.calibration import CalibrationServer, CommitNotifier
-from controller_svc.node import ControllerNode
+from controller_svc.node import DEADLINE_EVENT, ControllerNode, deadline_event_message
 from controller_svc.params.store import CommitResult
 from hil.core.types import Strategy
 from hil.telemetry import payloads as p
@@ -77,6 +78,9 @@ class ControllerTelemetry:
             rec.telemetry, timestamp_ns=now, cycle=rec.cycle, param_version=rec.param_version,
             compute_time_us=rec.compute_us, steer_cmd_rad=rec.commands.steer_rad,
             torque_cmd_nm=rec.commands.torque_nm))
+        if node.deadline_frames:  # what this cycle ran on, which a recording's bus order does not show
+            self.publisher.event(p.Severity.WARNING, DEADLINE_EVENT,
+                                 deadline_event_message(rec.cycle, node.deadline_frames))
         if now - self._window_start_ns >= 1_000_000_000:
             self._health(now, stats)
 

@@ -5,8 +5,12 @@ recorded parameter set (the ``parameters.json`` attachment, rolled back to the v
 with the calibration log) and the recorded strategy. Each recorded calibration change is staged just before the
 cycle the log says first used it, so the node commits it at that cycle's boundary, as the live controller did.
 A recorded answer with no PLANT_STATUS before it was a deadline cycle of the live controller (no plant cycle in
-time); the replay runs ``on_deadline`` at the same point of the stream. Every replayed answer is compared with
-the recorded one signal by signal (`evaluation.replay.compare` gives the tolerances).
+time); the replay runs ``on_deadline`` once the frames the live controller had then are fed: by default none of
+the next plant cycle's, and for a deadline that fired while a late plant cycle was arriving, as many of its
+frames as the controller's ``deadline_mid_cycle`` event says. (The bus order cannot say it: on a timed bus the
+answer goes out after the frame on the wire, and a loaded controller sends it milliseconds after it decided.)
+Every replayed answer is compared with the recorded one signal by signal (`evaluation.replay.compare` gives the
+tolerances).
 
 On a recording of 3 s and more, with two cores, the controller's half of the node (``ControllerNode.compute``:
 the calibration commits, the strategy switches and the steps, about half of the work) runs in a forked process
@@ -168,6 +172,20 @@ def _label_deadlines(answers: list[_Answer], statuses: list[tuple[int, int]]) ->
     return labels[::-1]
 
 
+def _match_views(answers: list[_Answer], is_deadline: list[bool], recorded: list[tuple[int, int]]
+                 ) -> dict[int, int]:
+    """The recorded (cycle, frames) views on the deadline answers that echo their cycle, in order."""
+    by_echo: dict[int, deque[int]] = {}
+    for cycle, frames in recorded:
+        by_echo.setdefault(cycle % 65536, deque()).append(frames)
+    views: dict[int, int] = {}
+    for i, a in enumerate(answers):
+        waiting = by_echo.get(a.echo) if is_deadline[i] else None
+        if waiting:
+            views[i] = waiting.popleft()
+    return views
+
+
 PARALLEL_MIN_CYCLES = 300  # below this, starting the worker costs more than it saves
 FRAMES_PER_CYCLE = len(PLANT_MESSAGES) + len(CONTROLLER_MESSAGES)
 
@@ -232,9 +250,18 @@ class _Replay:
         self.replayed: list[list[tuple[int, bytes]]] = []
         self.recorded: list[dict[int, bytes]] = []
         self.cycles = 0  # cycles run (the replayed answers, some of them still in the worker)
+        self.taken = 0   # plant frames fed since the last cycle ran
         self.deadline_cycles = 0
         self.applied = 0
         self.is_deadline = _label_deadlines(answers, statuses)
+        # deadline answer -> plant frames of its cycle the live controller had when it ran
+        self.views = _match_views(answers, self.is_deadline, session.deadline_views)
+        if session.deadline_views:
+            self.notes.append(f"{len(self.views)} deadline cycle(s) ran on part of a late plant cycle: each replayed "
+                              "after the frames the controller had then (its deadline_mid_cycle events)"
+                              + ("" if len(self.views) == len(session.deadline_views) else
+                                 f"; {len(session.deadline_views) - len(self.views)} such event(s) matched no "
+                                 "recorded deadline answer"))
         self.requested = node.controller.strategy_id
         self.plant_status = SignalReader(codec, "PLANT_STATUS", ("CycleCounter",))
         self.comparison = Comparison(codec, {codec.spec(n).frame_id: n for n in CONTROLLER_MESSAGES})
@@ -271,6 +298,7 @@ class _Replay:
     def run(self, request) -> None:
         self.ctrl.run(request)
         self.cycles += 1
+        self.taken = 0
         answers_now = self.ctrl.ready()
         if answers_now:
             self.replayed.extend(self.node.answer_frames(*answer) for answer in answers_now)
@@ -278,10 +306,12 @@ class _Replay:
             # be one the recording does not hold in full).
             self.compare_up_to(min(len(self.recorded), len(self.replayed) - 1))
 
-    def due_deadlines(self) -> None:
-        # The live controller's timer fired before it read what comes next on the bus.
-        answers, is_deadline, node = self.answers, self.is_deadline, self.node
-        while self.cycles < len(answers) and is_deadline[self.cycles]:
+    def due_deadlines(self, upto: int = -1) -> None:
+        """Run the deadline cycles that are next, each once the live controller's view of it is fed (all those up
+        to answer ``upto`` at once: the recording holds that answer's frames)."""
+        answers, is_deadline, node, views = self.answers, self.is_deadline, self.node, self.views
+        while self.cycles < len(answers) and is_deadline[self.cycles] and (
+                self.cycles <= upto or self.taken >= views.get(self.cycles, 0)):
             self.stage_changes_for((node._cycle + 1) if node._cycle is not None else 0)
             self.follow_strategy(self.cycles)
             self.run(node.intake_deadline(answers[self.cycles].ts))
@@ -306,12 +336,13 @@ class _Replay:
                     self.stage_changes_for(self.upcoming_cycle_from_status(data))
                     self.follow_strategy(self.cycles)
                 request = node.intake_frame(fid, data, ts)
+                self.taken += 1
                 if request is not None:
                     self.run(request)
                     last_trigger_after_last_answer = True
             elif fid in ctrl_ids:
                 if k in deadline_at and self.cycles <= deadline_at[k]:
-                    self.due_deadlines()
+                    self.due_deadlines(deadline_at[k])
                 burst[fid] = data
                 last_trigger_after_last_answer = False
                 if fid == last_ctrl_id:

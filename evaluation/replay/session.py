@@ -1,5 +1,6 @@
 """A recording read for a replay: its CAN frames in bus order, the controller's parameters at its start, the
-calibration log, and (for a resimulation) the run infos and the plant's and controller's states."""
+calibration log, what the controller's deadline cycles ran on (its ``deadline_mid_cycle`` events), and (for a
+resimulation) the run infos and the plant's and controller's states."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from pathlib import Path
 
 import msgspec
 
+from controller_svc.node import DEADLINE_EVENT, parse_deadline_event
 from hil.recording import format as F
 from hil.recording.reader import ReadResult, read
 
@@ -31,16 +33,19 @@ class Session:
     plant_states: list[dict]
     controller_states: list[dict]
     notes: list[str] = field(default_factory=list)
+    # (cycle, plant frames of its cycle it ran on) of each deadline cycle the controller ran on part of a cycle
+    deadline_views: list[tuple[int, int]] = field(default_factory=list)
 
 
 def load_session(path: str | Path, *, with_states: bool = False) -> Session:
     """The session of the recording at ``path``; ``with_states``: the plant and controller states too."""
     res = ReadResult()
     plant_topic, ctrl_topic = F.telemetry_topic("hil/plant/state"), F.telemetry_topic("hil/controller/state")
-    topics = [F.RAW_TOPIC, F.CALIBRATION_TOPIC, F.telemetry_topic("hil/plant/run_info")]
+    events_topic = F.telemetry_topic("hil/controller/events")
+    topics = [F.RAW_TOPIC, F.CALIBRATION_TOPIC, F.telemetry_topic("hil/plant/run_info"), events_topic]
     if with_states:
         topics += [plant_topic, ctrl_topic]
-    frames, changes, runs, plant, ctrl = [], [], [], [], []
+    frames, changes, runs, plant, ctrl, views = [], [], [], [], [], []
     raw_topic, decode = F.RAW_TOPIC, F.decode_raw_frame
     skipped = 0
     for m in read(path, topics=topics, result=res):
@@ -54,6 +59,10 @@ def load_session(path: str | Path, *, with_states: bool = False) -> Session:
                 frames.append((m.log_time_ns if fr.timestamp_ns is None else fr.timestamp_ns, fr.id, fr.data))
         elif m.topic == F.CALIBRATION_TOPIC:
             changes.append({**_json(m.data), "_log_time_ns": m.log_time_ns})
+        elif m.topic == events_topic:
+            view = _deadline_view(m.data)
+            if view is not None:
+                views.append(view)
         elif m.topic == plant_topic:
             plant.append({**_json(m.data), "_log_time_ns": m.log_time_ns})
         elif m.topic == ctrl_topic:
@@ -72,7 +81,17 @@ def load_session(path: str | Path, *, with_states: bool = False) -> Session:
     if working is not None:
         for c in reversed([c for c in working_changes if c["version"] <= version]):
             working[c["parameter"]] = c["old"]  # the attachment was taken after these: roll them back
-    return Session(frames, working, version, working_changes, runs, plant, ctrl, notes)
+    return Session(frames, working, version, working_changes, runs, plant, ctrl, notes, views)
+
+
+def _deadline_view(data: bytes) -> tuple[int, int] | None:
+    try:
+        event = _json(data)
+    except msgspec.DecodeError:
+        return None
+    if not isinstance(event, dict) or event.get("code") != DEADLINE_EVENT:
+        return None
+    return parse_deadline_event(str(event.get("message", "")))
 
 
 def _start_parameters(res: ReadResult, notes: list[str]) -> tuple[dict | None, int]:

@@ -111,6 +111,7 @@ class FrameChannels:
         self._rx = RxMonitor(codec)
         self._sender = {s.frame_id: s.sender.lower() for s in codec.specs.values()}
         self._channels = {s.frame_id: F.frame_channel(s) for s in codec.specs.values() if s.protected}
+        self._signals = {s.frame_id: frozenset(g.name for g in s.signals) for s in codec.specs.values()}
         self._raw_templates: dict[tuple[int, bool, bool, bool], bytes] = {}  # /can/raw JSON per kind of frame
 
     def observe(self, frame_id: int, data: bytes, ts_ns: int, *, is_extended: bool = False) -> None:
@@ -140,7 +141,9 @@ class FrameChannels:
         if result.status is not RxStatus.OK:
             values = None
             with contextlib.suppress(Exception):  # show what a bad frame decodes to, if anything
-                values = self.codec.db.decode_message(frame_id, data, decode_choices=False)
+                decoded = self.codec.db.decode_message(frame_id, data, decode_choices=False)
+                names = self._signals[frame_id]  # the channel's signals: not the E2E counter and CRC
+                values = {k: v for k, v in decoded.items() if k in names}
         writer.write(channel, ts_ns, F.frame_json(ts_ns, result.status.value, values))
 
 
