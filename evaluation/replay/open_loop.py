@@ -256,6 +256,7 @@ class _Replay:
         self.is_deadline = _label_deadlines(answers, statuses)
         # deadline answer -> plant frames of its cycle the live controller had when it ran
         self.views = _match_views(answers, self.is_deadline, session.deadline_views)
+        self.unsure: set[int] = set()  # deadline answers run without a view before plant frames of their cycle
         if session.deadline_views:
             self.notes.append(f"{len(self.views)} deadline cycle(s) ran on part of a late plant cycle: each replayed "
                               "after the frames the controller had then (its deadline_mid_cycle events)"
@@ -312,6 +313,8 @@ class _Replay:
         answers, is_deadline, node, views = self.answers, self.is_deadline, self.node, self.views
         while self.cycles < len(answers) and is_deadline[self.cycles] and (
                 self.cycles <= upto or self.taken >= views.get(self.cycles, 0)):
+            if self.cycles > upto and self.cycles not in views:
+                self.unsure.add(self.cycles)  # plant frames came before its answer: the controller may have had some
             self.stage_changes_for((node._cycle + 1) if node._cycle is not None else 0)
             self.follow_strategy(self.cycles)
             self.run(node.intake_deadline(answers[self.cycles].ts))
@@ -360,6 +363,12 @@ class _Replay:
         notes = self.notes
         if self.changes:
             notes.append(f"{len(self.changes)} recorded change(s) after the last replayed cycle were not applied")
+        first = min((s.first_diff_answer for s in signals if s.failed), default=None)
+        unknown = [d for d in (first, (first or 0) - 1) if d in self.unsure]
+        if unknown:
+            notes.append(f"the first difference is at deadline answer {unknown[0]} or just after it: if the plant was "
+                         "late, that deadline may have fired during its cycle, and the recording holds no "
+                         "deadline_mid_cycle event saying what the controller had of it")
         return ControllerReplayReport(
             file=file, strategy=strategy, answers_recorded=len(self.recorded),
             answers_replayed=len(self.replayed), deadline_cycles=self.deadline_cycles,

@@ -140,6 +140,8 @@ def test_a_deadline_in_a_late_cycle_replays_where_the_controller_ran_it(plant, t
     without = R.replay_controller(dataclasses.replace(with_event, deadline_views=[]), parallel=False)
     assert not without.passed
     assert min(s.first_diff_answer for s in without.signals if s.failed) in (d, d + 1)
+    assert any(f"the first difference is at deadline answer {d} or just after it" in n for n in without.notes)
+    assert not any("the first difference" in n for n in rep.notes)
 
 
 def test_an_event_for_no_recorded_deadline_is_noted_and_changes_nothing(plant, tmp_path):
