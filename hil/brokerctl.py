@@ -9,6 +9,7 @@ changes nothing.
 
 from __future__ import annotations
 
+import bisect
 import heapq
 import json
 import logging
@@ -16,6 +17,7 @@ import math
 import selectors
 import socket
 import time
+from array import array
 from collections import deque
 
 from hil import canerror
@@ -33,6 +35,23 @@ _LINGER_BITS = 2 * 160          # a finished babbler leaves the model two maxima
 
 class Refused(ValueError):
     """A request refused with a message for its sender."""
+
+
+class _Trace:
+    """The frames delivered while a trace runs, in flat arrays: no object per frame for the broker's garbage
+    collector to walk."""
+
+    __slots__ = ("data", "dlc", "ids", "last", "lost", "names", "nodes", "times")
+
+    def __init__(self):
+        self.times = array("q")    # per frame: t_queued, t_start, t_end, t_relay (ns)
+        self.ids = array("L")
+        self.dlc = array("B")
+        self.data = bytearray()    # 8 bytes a frame
+        self.nodes = array("I")    # index into names
+        self.names: dict[str, int] = {}
+        self.last: tuple[int, int | None] | None = None
+        self.lost = 0
 
 
 class _Conn:
@@ -69,12 +88,9 @@ class ControlServer:
         self._conns: list[_Conn] = []
         self._samples: deque[tuple[int, int]] = deque(maxlen=_WINDOW_SAMPLES)
         self._codec = None
-        self._trace: list[tuple] | None = None      # frames delivered since `trace start`
-        self._trace_last: tuple[int, int | None] | None = None
-        self._trace_lost = 0
+        self._trace: _Trace | None = None           # frames delivered since `trace start`
         self._babblers: list[tuple[int, int, str]] = []   # (leave the model at, node, name), a heap
         self._retired: dict[str, dict] = {}               # finished babblers' last rows, by name
-        self._babbles = 0
 
     # ----------------------------------------------------------------------------------- sockets
     def accept(self, sel: selectors.BaseSelector) -> None:
@@ -261,10 +277,10 @@ class ControlServer:
     def record(self, events, relay_ns: int) -> None:
         """Called by the loop with the model's events, handed on at `relay_ns`: while a trace runs, each frame
         delivered (its sender's tx_done, or its receivers' rx for a babbler, which has no client) once."""
-        trace = self._trace
-        if trace is None:
+        tr = self._trace
+        if tr is None:
             return
-        last, names = self._trace_last, self.broker.node_names
+        last, names = tr.last, self.broker.node_names
         for ev in events:
             if ev.kind != "tx_done" and ev.kind != "rx":
                 continue
@@ -272,14 +288,16 @@ class ControlServer:
             if key == last:
                 continue
             last = key
-            if len(trace) >= MAX_TRACE_FRAMES:
-                self._trace_lost += 1
+            if len(tr.ids) >= MAX_TRACE_FRAMES:
+                tr.lost += 1
                 continue
             f = ev.frame
-            can_id = f.can_id | (CAN_EFF_FLAG if f.extended else 0) | (CAN_RTR_FLAG if f.remote else 0)
-            trace.append((ev.t_queued_ns, ev.t_start_ns, ev.t_ns, relay_ns, can_id, f.dlc, f.data,
-                          names.get(ev.sender, "?")))
-        self._trace_last = last
+            tr.times.extend((ev.t_queued_ns, ev.t_start_ns, ev.t_ns, relay_ns))
+            tr.ids.append(f.can_id | (CAN_EFF_FLAG if f.extended else 0) | (CAN_RTR_FLAG if f.remote else 0))
+            tr.dlc.append(f.dlc)
+            tr.data += f.data.ljust(8, b"\0")
+            tr.nodes.append(tr.names.setdefault(names.get(ev.sender, "?"), len(tr.names)))
+        tr.last = last
 
     def op_fault(self, req: dict) -> dict:
         bus = self._timed("fault")
@@ -344,12 +362,9 @@ class ControlServer:
             raise Refused(f"dlc must be a whole number in [0, 8], not {dlc!r}")
         start, until = self._window(req, now, need_duration=True)
         node = bus.babble(can_id, dlc=dlc, start_ns=start, until_ns=until)
-        self._babbles += 1
         name = self.broker.unique_name(f"babbler-0x{can_id:03X}")
-        if name in self._retired:
-            name = self.broker.unique_name(f"babbler-0x{can_id:03X}-{self._babbles}")
         self.broker.node_names[node] = name
-        self._retired.pop(name, None)
+        self._retired.pop(name, None)   # a finished babbler's name is free again: the newest keeps it
         heapq.heappush(self._babblers, (until + _LINGER_BITS * 1_000_000_000 // bus.bitrate_bps, node, name))
         return {"node": name, "id": can_id, "dlc": dlc, "start_ns": start, "until_ns": until}
 
@@ -364,7 +379,6 @@ class ControlServer:
         bus.restart(node, time.monotonic_ns())
         return {"node": req["node"]}
 
-
     def op_trace(self, req: dict) -> dict:
         """start=true: record every frame delivered from now on (a new trace). Otherwise the frames recorded
         whose end of frame is after since_ns (default all), as columns; stop=true ends the trace as well."""
@@ -374,14 +388,18 @@ class ControlServer:
         if isinstance(since, bool) or not isinstance(since, int) or since < 0:
             raise Refused(f"since_ns must be a whole number of ns >= 0, not {since!r}")
         if req.get("start"):
-            self._trace, self._trace_last, self._trace_lost = [], None, 0
+            self._trace = _Trace()
             return {"recording": True, "t_ns": time.monotonic_ns()}
-        if self._trace is None:
+        tr = self._trace
+        if tr is None:
             raise Refused("no trace is recording: start one with start=true")
-        rows = [r for r in self._trace if r[2] > since]
-        out = {name: [r[k] for r in rows] for k, name in enumerate(TRACE_COLUMNS)}
-        out["data"] = [d.hex() for d in out["data"]]
-        out.update(frames=len(rows), lost=self._trace_lost, recording=not req.get("stop"))
+        first = bisect.bisect_right(tr.times[2::4], since)   # delivered in order: the ends ascend
+        names = {i: name for name, i in tr.names.items()}
+        out = {name: tr.times[k::4][first:].tolist() for k, name in enumerate(TRACE_COLUMNS[:4])}
+        out.update(id=tr.ids[first:].tolist(), dlc=tr.dlc[first:].tolist(),
+                   data=[tr.data[8 * i:8 * i + n].hex() for i, n in enumerate(tr.dlc) if i >= first],
+                   node=[names[i] for i in tr.nodes[first:]])
+        out.update(frames=len(tr.ids) - first, lost=tr.lost, recording=not req.get("stop"))
         if req.get("stop"):
             self._trace = None
         return out

@@ -11,7 +11,8 @@ Ops (`request(channel, op, **args)`; the functions below wrap them):
 - `fault`, kind `corrupt` (ids: IDs or DBC names; sender: a node; rate in (0, 1]; count; start_ms;
   duration_ms), `bus_off` (node: its next transmissions fail until it is off), `stuck_dominant` (start_ms,
   duration_ms), `babble` (id, dlc, start_ms, duration_ms; answers the babbler's node name; once its babble is
-  over the babbler leaves the bus and `nodes` keeps its last row, marked retired);
+  over the babbler leaves the bus and `nodes` keeps its last row, marked retired, until a new babbler takes
+  its name);
 - `restart` (node): a bus-off node back on the bus;
 - `trace`: start=true records every frame delivered from then on; then (since_ns: only frames ending after it)
   the frames as columns t_queued_ns, t_start_ns, t_end_ns (the model's times: queued at its node, start and end

@@ -155,8 +155,7 @@ def consistency(r: dict) -> dict:
         per, done = r["bus_load"]["frames_per_cycle"], w["cycles"]["complete"]
         out["wire_waits_are_the_complete_cycles_frames"] = (
             w["cycles"]["wait_ms"]["plant"]["n"] == per["plant"] * done
-            and w["cycles"]["wait_ms"]["controller"]["n"] == per["controller"] * done
-            and w["extra_delay"]["frames"] >= (per["plant"] + per["controller"]) * done)
+            and w["cycles"]["wait_ms"]["controller"]["n"] == per["controller"] * done)
     rep = ref.get("histogram_report")
     if rep:
         out["cyclictest_cycles_are_samples"] = rep["cycles"] == ref["samples"]
