@@ -269,6 +269,7 @@ CONTRACT_WORST_BPS = 11 * 135 * 100
     (["--bus", "local", "--bitrate", str(CONTRACT_WORST_BPS - 1)], f"at least {CONTRACT_WORST_BPS} bit/s"),
     (["--bus", "local", "--bitrate", "0", "--load", "babble"], "--load babble"),
     (["--bus", "hub", "--load", "babble"], "--load babble"),
+    (["--bus", "hub", "--load", "daq"], "--load daq"),
 ])
 def test_a_bus_too_slow_for_the_contract_or_babble_without_a_wire_is_refused(argv, message, capsys, tmp_path):
     assert main(["bench", "latency", "--out", str(tmp_path / "out"), *argv]) == 2

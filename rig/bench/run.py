@@ -349,6 +349,9 @@ def _refused(s: Settings, prog: str, runs: list[RunSpec]) -> str | None:
     if 0 < s.bitrate < least and any(spec.bus == "local" for spec in runs):
         return (f"--bitrate {s.bitrate}: the contract's 11 frames take up to {least * INTERVAL_US // 1_000_000} "
                 f"bits every 10 ms, so the bus needs at least {least} bit/s (0: the instant bus)")
+    if "daq" in s.load and any(spec.bus == "hub" for spec in runs):
+        return ("--load daq: pyxcp's python-can transport does not connect to the hub (its 'remote' bus fails with "
+                "ENOTCONN when pyxcp opens it); use --bus local or socketcan")
     if "babble" in s.load and not all(timed(spec.bus, s.bitrate) for spec in runs):
         return ("--load babble: the babble is the timed local bus's fault; use --bus local with --bitrate above 0 "
                 "(vcan, the hub and the instant bus have no wire to babble on)")

@@ -105,8 +105,8 @@ def flood(a) -> int:
 
 def _pyxcp_config(a, folder: str) -> str:
     """A pyxcp_conf.py for the stack's bus (the README's "Calibrate with an XCP tool")."""
-    interface, channel = {"local": ("hil_local", a.channel), "hub": ("remote", f"ws://127.0.0.1:{a.hub_port}/"),
-                          "socketcan": ("socketcan", a.channel)}[a.bus]
+    interface = {"local": "hil_local", "socketcan": "socketcan"}[a.bus]   # the hub: refused by the runner
+    channel = a.channel
     path = Path(folder) / "pyxcp_conf.py"
     path.write_text(f"c = get_config()  # noqa: F821\nc.Transport.layer = 'CAN'\nc.Transport.timeout = 2.0\n"
                     f"c.Transport.Can.interface = {interface!r}\nc.Transport.Can.channel = {channel!r}\n"
