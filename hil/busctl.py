@@ -11,7 +11,8 @@ Ops (`request(channel, op, **args)`; the functions below wrap them):
 - `fault`, kind `corrupt` (ids: IDs or DBC names; sender: a node; rate in (0, 1]; count; start_ms;
   duration_ms), `bus_off` (node: its next transmissions fail until it is off), `stuck_dominant` (start_ms,
   duration_ms), `babble` (id, dlc, start_ms, duration_ms; answers the babbler's node name; once its babble is
-  over the babbler leaves the bus and `nodes` keeps its last row, marked retired);
+  over the babbler leaves the bus and `nodes` keeps its last row, marked retired, until a new babbler takes
+  its name);
 - `restart` (node): a bus-off node back on the bus;
 - `frames` (since_ns, until_ns): the frames the wire carried, each with its ID, sender, and when it was queued,
   started and ended (its wait for the bus is start - queued); the first request starts the log.
