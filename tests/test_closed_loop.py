@@ -79,7 +79,9 @@ class Listener(threading.Thread):
 
 def test_real_time_plant_with_passthrough_controller_completes(hub_port, procs):
     port, _ = hub_port
-    controller = spawn("controller_svc", ["--strategy", "passive", "--idle-timeout", "5"], port)
+    # The idle timeout runs from READY: on a busy machine the plant's start-up alone took over 5 s, and the
+    # controller left before its first frame (0 answered). It only ends the controller; the fixture stops it anyway.
+    controller = spawn("controller_svc", ["--strategy", "passive", "--idle-timeout", "60"], port)
     procs.append(controller)
     assert controller.stdout.readline().strip() == "READY"
     plant = spawn("plant_svc", ["--manoeuvre", "hdlc", "--speed", "60"], port)
@@ -98,7 +100,7 @@ def test_killing_the_sensor_stream_degrades_within_three_cycles_and_recovers_wit
     listener = Listener(port)
     listener.start()
     try:
-        controller = spawn("controller_svc", ["--strategy", "proposed", "--idle-timeout", "5"], port)
+        controller = spawn("controller_svc", ["--strategy", "proposed", "--idle-timeout", "60"], port)
         procs.append(controller)
         assert controller.stdout.readline().strip() == "READY"
         plant = spawn("plant_svc", ["--manoeuvre", "hdlc", "--speed", "50", "--mute", "150:40",
