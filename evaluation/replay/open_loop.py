@@ -187,6 +187,7 @@ def _match_views(answers: list[_Answer], is_deadline: list[bool], recorded: list
 
 
 PARALLEL_MIN_CYCLES = 300  # below this, starting the worker costs more than it saves
+MAX_UNANSWERED_AT_END = 10  # plant cycles after the controller's last answer, sent while the stack stopped
 FRAMES_PER_CYCLE = len(PLANT_MESSAGES) + len(CONTROLLER_MESSAGES)
 
 
@@ -329,7 +330,7 @@ class _Replay:
         last_ctrl_id = codec.spec("CTRL_STATUS").frame_id
         deadline_at = {a.index: i for i, a in enumerate(self.answers) if self.is_deadline[i]}
         burst: dict[int, bytes] = {}
-        last_trigger_after_last_answer = False
+        unanswered = 0  # plant cycles run since the last recorded controller frame
         deadlines = any(self.is_deadline)  # without any, due_deadlines never has one to run
         for k, (ts, fid, data) in enumerate(frames):
             if fid in plant_ids:
@@ -342,20 +343,35 @@ class _Replay:
                 self.taken += 1
                 if request is not None:
                     self.run(request)
-                    last_trigger_after_last_answer = True
+                    unanswered += 1
             elif fid in ctrl_ids:
                 if k in deadline_at and self.cycles <= deadline_at[k]:
                     self.due_deadlines(deadline_at[k])
                 burst[fid] = data
-                last_trigger_after_last_answer = False
+                unanswered = 0
                 if fid == last_ctrl_id:
                     recorded.append(burst)
                     burst = {}
         self.replayed.extend(node.answer_frames(*answer) for answer in self.ctrl.finish())
-        if len(self.replayed) == len(recorded) + 1 and (burst or last_trigger_after_last_answer):
-            self.replayed.pop()  # the recording stopped before the controller's last answer was complete
+        self.drop_unanswered(unanswered + bool(burst), partial=bool(burst))
+
+    def drop_unanswered(self, unanswered: int, partial: bool) -> None:
+        """The replayed answers to the plant cycles at the end that the recording holds no complete answer to.
+
+        The recording may stop in the middle of an answer; and `hil up` stops the controller and the plant at the
+        same moment, so a plant behind time under load still sends the cycles in its transmit queue, which the
+        recorder records and no controller answers. Up to MAX_UNANSWERED_AT_END such cycles are not compared;
+        more stay a difference in the number of answers."""
+        extra = len(self.replayed) - len(self.recorded)
+        if not 0 < extra == unanswered <= MAX_UNANSWERED_AT_END:
+            return
+        del self.replayed[len(self.recorded):]
+        if extra == 1 and partial:
             self.notes.append("the recording ends before the controller's last answer was complete: that cycle "
                               "is not compared")
+        else:
+            self.notes.append(f"the recording ends {extra} plant cycle(s) after the controller's last answer "
+                              "(the controller, or the recording, stopped first): they are not compared")
 
     def report(self, file: str, strategy: str) -> ControllerReplayReport:
         self.compare_up_to(min(len(self.recorded), len(self.replayed)))
