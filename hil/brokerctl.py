@@ -32,6 +32,7 @@ _WINDOW_SAMPLES = MAX_WINDOW_MS * 1_000_000 // SAMPLE_NS + 2
 FRAME_LOG = 65536               # frames the "frames" op keeps (the newest)
 MAX_FRAMES_ANSWERED = 20000
 MAX_TRACE_FRAMES = 1_000_000    # a trace holds this many frames; later ones are counted, not kept
+_LEFT_NAMES = 4096                # babblers gone whose names the frame log still gives
 _LINGER_BITS = 2 * 160          # a finished babbler leaves the model two maximal frames after its end
 
 
@@ -95,6 +96,7 @@ class ControlServer:
         self._trace: _Trace | None = None           # frames delivered since `trace start`
         self._babblers: list[tuple[int, int, str]] = []   # (leave the model at, node, name), a heap
         self._retired: dict[str, dict] = {}               # finished babblers' last rows, by name
+        self._left_names: dict[int, str] = {}             # model node -> name of babblers gone (the frame log)
 
     # ----------------------------------------------------------------------------------- sockets
     def accept(self, sel: selectors.BaseSelector) -> None:
@@ -276,7 +278,9 @@ class ControlServer:
             _, node, name = heapq.heappop(self._babblers)
             self._retired[name] = {"name": name, "joined": False, **self._node_row(node), "retired": True}
             self.broker.bus.remove_node(node)
-            self.broker.node_names.pop(node, None)
+            self._left_names[node] = self.broker.node_names.pop(node, name)
+            if len(self._left_names) > _LEFT_NAMES:
+                del self._left_names[next(iter(self._left_names))]
 
     def record(self, events, relay_ns: int) -> None:
         """Called by the loop with the model's events, handed on at `relay_ns`: while a trace runs, each frame
@@ -396,7 +400,7 @@ class ControlServer:
         for key, value in (("since_ns", since), ("until_ns", until)):
             if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
                 raise Refused(f"{key} must be a whole number of ns (CLOCK_MONOTONIC), not {value!r}")
-        names = self.broker.node_names
+        names = {**self._left_names, **self.broker.node_names}
         rows = [{"id": key, "node": names.get(sender, str(sender)), "queued_ns": queued, "start_ns": start,
                  "end_ns": end}
                 for end, key, sender, queued, start in self._frames

@@ -263,3 +263,7 @@ def test_the_brokers_frame_log_gives_each_frames_wait_and_a_low_babbler_blocks_a
     res = blocking(log, babble["node"], {0x120, 0x121, 0x122, 0x123}, BIT_NS)
     assert res["frames"] == len(ours)
     assert 0 < res["worst_block_ns"] <= wire_bits(0x7F0, bytes(8)) * BIT_NS + 1
+    # Asked again once the babbler has left the model (as the campaign asks, after its run): its frames keep its name.
+    wait_nodes(bus, lambda n: n.get(babble["node"], {}).get("retired"))
+    again = busctl.frames(bus, since_ns=babble["start_ns"], until_ns=babble["until_ns"])["frames"]
+    assert {f["node"] for f in again if f["id"] == 0x7F0} == {babble["node"]}
