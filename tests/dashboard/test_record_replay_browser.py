@@ -322,9 +322,21 @@ def scenario(host, out_dir: str) -> dict:
         page.locator("#hil-replay[data-paused='true']").wait_for(state="visible", timeout=ms(20))
         slider = page.get_by_role("slider").first
 
-        def home() -> None:  # to the start of the timeline: a seek to 0
+        def press(key: str) -> None:
             slider.focus()
-            slider.press("Home")
+            slider.press(key)
+
+        # The replay loops: paused in a new pass's first 50 ms, the timeline already shows 0 (its step is 0.1 s)
+        # and Home would move nothing. One step on first, to a position the player then reports.
+        before = slider.get_attribute("aria-valuenow")
+        key = "ArrowLeft" if before == slider.get_attribute("aria-valuemax") else "ArrowRight"
+        act_until(lambda: press(key), lambda: slider.get_attribute("aria-valuenow") != before,
+                  what="the timeline stepped on")
+        stepped = min(float(slider.get_attribute("aria-valuenow")), player.status().duration_s)
+        check("seek a step on", wait_until(lambda: abs(player.status().position_s - stepped) < 1e-6, 20))
+
+        def home() -> None:  # to the start of the timeline: a seek to 0
+            press("Home")
 
         act_until(home, lambda: slider.get_attribute("aria-valuenow") == "0", what="the timeline at 0 on the page")
         check("seek to 0", wait_until(lambda: player.status().position_s == 0.0, 20))
