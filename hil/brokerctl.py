@@ -29,10 +29,7 @@ MAX_LINE = 65536
 SAMPLE_NS = 10_000_000          # the busy-time samples behind a window's load
 MAX_WINDOW_MS = 60_000
 _WINDOW_SAMPLES = MAX_WINDOW_MS * 1_000_000 // SAMPLE_NS + 2
-FRAME_LOG = 65536               # frames the "frames" op keeps (the newest)
-MAX_FRAMES_ANSWERED = 20000
 MAX_TRACE_FRAMES = 1_000_000    # a trace holds this many frames; later ones are counted, not kept
-_LEFT_NAMES = 4096                # babblers gone whose names the frame log still gives
 _LINGER_BITS = 2 * 160          # a finished babbler leaves the model two maximal frames after its end
 
 
@@ -91,12 +88,9 @@ class ControlServer:
         self._conns: list[_Conn] = []
         self._samples: deque[tuple[int, int]] = deque(maxlen=_WINDOW_SAMPLES)
         self._codec = None
-        self._frames: deque[tuple[int, int, int, int, int]] | None = None   # the "frames" op's log, once asked
-        self._frames_from_ns = 0
         self._trace: _Trace | None = None           # frames delivered since `trace start`
         self._babblers: list[tuple[int, int, str]] = []   # (leave the model at, node, name), a heap
         self._retired: dict[str, dict] = {}               # finished babblers' last rows, by name
-        self._left_names: dict[int, str] = {}             # model node -> name of babblers gone (the frame log)
 
     # ----------------------------------------------------------------------------------- sockets
     def accept(self, sel: selectors.BaseSelector) -> None:
@@ -162,7 +156,7 @@ class ControlServer:
 
     def handle(self, req: dict) -> dict:
         ops = {"info": self.op_info, "nodes": self.op_nodes, "stats": self.op_stats, "fault": self.op_fault,
-               "restart": self.op_restart, "frames": self.op_frames, "trace": self.op_trace}
+               "restart": self.op_restart, "trace": self.op_trace}
         op = ops.get(req["op"])
         if op is None:
             return {"ok": False, "error": f"unknown op {req['op']!r}; choose from {', '.join(ops)}"}
@@ -278,9 +272,7 @@ class ControlServer:
             _, node, name = heapq.heappop(self._babblers)
             self._retired[name] = {"name": name, "joined": False, **self._node_row(node), "retired": True}
             self.broker.bus.remove_node(node)
-            self._left_names[node] = self.broker.node_names.pop(node, name)
-            if len(self._left_names) > _LEFT_NAMES:
-                del self._left_names[next(iter(self._left_names))]
+            self.broker.node_names.pop(node, None)
 
     def record(self, events, relay_ns: int) -> None:
         """Called by the loop with the model's events, handed on at `relay_ns`: while a trace runs, each frame
@@ -386,47 +378,6 @@ class ControlServer:
                           "node restarts")
         bus.restart(node, time.monotonic_ns())
         return {"node": req["node"]}
-
-    def op_frames(self, req: dict) -> dict:
-        """The frames the wire carried since the first "frames" request (which starts the log and answers none):
-        per frame its ID key (CAN_EFF_FLAG for 29-bit IDs), sender, when it was queued, when it started and when
-        its EOF ended (delivery), in the broker's CLOCK_MONOTONIC ns; the newest FRAME_LOG are kept."""
-        _check_keys(req, {"since_ns", "until_ns"})
-        bus = self._timed("frames")
-        if self._frames is None:
-            self._log_frames(bus)
-            return {"logging_since_ns": self._frames_from_ns, "frames": [], "truncated": False}
-        since, until = req.get("since_ns", 0), req.get("until_ns")
-        for key, value in (("since_ns", since), ("until_ns", until)):
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
-                raise Refused(f"{key} must be a whole number of ns (CLOCK_MONOTONIC), not {value!r}")
-        names = {**self._left_names, **self.broker.node_names}
-        rows = [{"id": key, "node": names.get(sender, str(sender)), "queued_ns": queued, "start_ns": start,
-                 "end_ns": end}
-                for end, key, sender, queued, start in self._frames
-                if end >= since and (until is None or start < until)]
-        return {"logging_since_ns": self._frames_from_ns, "frames": rows[:MAX_FRAMES_ANSWERED],
-                "truncated": len(rows) > MAX_FRAMES_ANSWERED}
-
-    def _log_frames(self, bus) -> None:
-        """From now on every frame the model delivers goes into the log: its events pass through here on their
-        way to the broker (the model's advance, wrapped; an "rx" per receiver and a "tx_done" are one frame)."""
-        log = self._frames = deque(maxlen=FRAME_LOG)
-        self._frames_from_ns = time.monotonic_ns()
-        advance = bus.advance
-
-        def logged(now_ns: int):
-            events = advance(now_ns)
-            last = None
-            for ev in events:
-                if ev.kind in ("rx", "tx_done") and (ev.sender, ev.t_start_ns) != last:
-                    last = (ev.sender, ev.t_start_ns)
-                    f = ev.frame
-                    log.append((ev.t_ns, f.can_id | (CAN_EFF_FLAG if f.extended else 0), ev.sender,
-                                ev.t_queued_ns, ev.t_start_ns))
-            return events
-
-        bus.advance = logged
 
     def op_trace(self, req: dict) -> dict:
         """start=true: record every frame delivered from now on (a new trace). Otherwise the frames recorded

@@ -14,12 +14,11 @@ Ops (`request(channel, op, **args)`; the functions below wrap them):
   over the babbler leaves the bus and `nodes` keeps its last row, marked retired, until a new babbler takes
   its name);
 - `restart` (node): a bus-off node back on the bus;
-- `frames` (since_ns, until_ns): the frames the wire carried, each with its ID, sender, and when it was queued,
-  started and ended (its wait for the bus is start - queued); the first request starts the log.
 - `trace`: start=true records every frame delivered from then on; then (since_ns: only frames ending after it)
   the frames as columns t_queued_ns, t_start_ns, t_end_ns (the model's times: queued at its node, start and end
   of frame), t_relay_ns (when the broker woke and handed it on), id, dlc, data (hex), node (the sender), with
-  frames and lost (beyond the trace's capacity); stop=true ends the trace.
+  frames and lost (beyond the trace's capacity); stop=true ends the trace. A frame's wait for the bus is
+  t_start_ns - t_queued_ns.
 
 A refused request (unknown node or message, a bad argument, a fault on an instant bus) raises BusCtlError with
 the broker's message, and changed nothing.
@@ -92,10 +91,6 @@ def restart(channel: str, name: str) -> dict:
     return request(channel, "restart", node=name)
 
 
-def frames(channel: str, since_ns: int | None = None, until_ns: int | None = None) -> dict:
-    """The broker's frame log (the first call starts it): logging_since_ns, frames, truncated."""
-    return request(channel, "frames", **{k: v for k, v in (("since_ns", since_ns), ("until_ns", until_ns))
-                                         if v is not None})
 def trace(channel: str, *, start: bool = False, stop: bool = False, since_ns: int | None = None,
           timeout_s: float = 60.0) -> dict:
     """The broker's frame trace (op `trace`): start one, or read it (and stop it)."""

@@ -143,6 +143,7 @@ class Broker:
         # of microseconds.
         self._sel = selectors.SelectSelector() if self.bus is not None else selectors.DefaultSelector()
         self._running = True   # from the start: a stop() that comes before serve_forever() must hold
+        self.idle_collector = None   # hil.timing.IdleCollector when run() froze the garbage collector
         self._next_name = 0
         self._lifeline: int | None = None
         self._greeting = localwire.greeting(bitrate_bps, tx_queue_frames)
@@ -430,6 +431,10 @@ class Broker:
             return _IDLE_S
         return min(max(t - time.monotonic_ns(), 0) / 1e9, _IDLE_S)
 
+    def _slack_ns(self) -> int:
+        """Time until the wire next needs the loop (the select timeout's, in ns)."""
+        return int(self._timeout() * 1e9)
+
     def serve_forever(self, ready=None) -> None:
         if ready is not None:
             ready()
@@ -454,6 +459,8 @@ class Broker:
                 if self.bus is not None:
                     self._advance()
                     control.tick(time.monotonic_ns())
+                if self.idle_collector is not None:
+                    self.idle_collector.maybe(self._slack_ns())
         finally:
             self.close()
 
@@ -507,11 +514,13 @@ def _fine_timer_slack() -> None:
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    from hil.timing import realtime_setup  # why: numpy (~0.1 s) for the broker only; every bus client imports us
+    from hil.timing import IdleCollector, realtime_setup  # why: numpy (~0.1 s); every bus client imports us
 
     # The broker relays every frame of the loop: at the services' SCHED_FIFO priority where permitted (set up
-    # before the socket exists: a broker that answers must also be ready to stop cleanly).
-    setup = realtime_setup(freeze_gc=False)
+    # before the socket exists: a broker that answers must also be ready to stop cleanly). Its collector is
+    # frozen as the services' are (a collection of the start-up's objects paused it 2-5 ms, 30-55 ms in its first
+    # seconds) and runs where the wire leaves the loop slack.
+    setup = realtime_setup()
     for notice in setup.notices:
         log.warning("%s", notice)
     # The handlers come before the socket: a SIGTERM right after it answers must still clean it up.
@@ -536,6 +545,8 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"hil bus up: {exc.strerror or exc}", file=sys.stderr)
         return 1
+    if setup.gc_frozen:
+        broker.idle_collector = IdleCollector(min_slack_ns=2_000_000)
     brokers.append(broker)
     if stopping:
         broker.stop()

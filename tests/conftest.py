@@ -153,3 +153,38 @@ def procs():
         if p.poll() is None:
             p.kill()
         p.wait(10)
+
+
+@pytest.fixture
+def start_broker(tmp_path):
+    """Start a local bus broker process on a fresh socket, timed at `bitrate_bps` (default 500 kbit/s, 0: the
+    instant relay); each is stopped by its PID afterwards."""
+    from hil.bus import LocalBrokerProcess
+
+    started: list = []
+
+    def start(bitrate_bps: int = 500_000, **opts) -> str:
+        path = str(tmp_path / f"bus{len(started)}.sock")
+        started.append(LocalBrokerProcess(path, timeout_s=scaled(20), bitrate_bps=bitrate_bps, **opts))
+        return path
+
+    yield start
+    for broker in reversed(started):
+        broker.close()
+
+
+@pytest.fixture
+def buses():
+    """Local bus nodes (python-can LocalBus) a test opens on a broker's channel; shut down afterwards."""
+    from hil import localbus
+
+    opened: list = []
+
+    def bus(channel: str, name: str, **kw):
+        b = localbus.LocalBus(channel, node_name=name, **kw)
+        opened.append(b)
+        return b
+
+    yield bus
+    for b in opened:
+        b.shutdown()

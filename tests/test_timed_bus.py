@@ -19,7 +19,7 @@ import can
 import pytest
 
 from hil import busctl, localbus, supervise
-from hil.bus import BusConfig, BusError, LocalBrokerProcess, open_bus, send_burst
+from hil.bus import BusConfig, BusError, open_bus, send_burst
 from tests.conftest import scaled
 
 SLOW_BPS = 1000          # 1 ms a bit: a frame lasts over 50 ms, long enough to queue others behind it
@@ -67,36 +67,7 @@ def test_the_independent_length_agrees_with_a_hand_count_and_the_bounds():
                for n in range(9) for i in (0x000, 0x2AA, 0x7F0) for v in (0x00, 0xAA, 0xFF))
 
 
-# ------------------------------------------------------------------------------------------------ fixtures
-@pytest.fixture
-def start_broker(tmp_path):
-    """Start a broker process (`hil.localbus`, timed) on a fresh socket; each is stopped by its PID afterwards."""
-    started: list[LocalBrokerProcess] = []
-
-    def start(bitrate_bps: int = SLOW_BPS, **opts) -> str:
-        path = str(tmp_path / f"bus{len(started)}.sock")
-        started.append(LocalBrokerProcess(path, timeout_s=scaled(20), bitrate_bps=bitrate_bps, **opts))
-        return path
-
-    yield start
-    for broker in reversed(started):
-        broker.close()
-
-
-@pytest.fixture
-def buses():
-    opened: list[can.BusABC] = []
-
-    def bus(channel: str, name: str, **kw) -> localbus.LocalBus:
-        b = localbus.LocalBus(channel, node_name=name, **kw)
-        opened.append(b)
-        return b
-
-    yield bus
-    for b in opened:
-        b.shutdown()
-
-
+# ------------------------------------------------------------------------------------------------ helpers
 def msg(can_id: int, data: bytes) -> can.Message:
     return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
 
@@ -145,7 +116,7 @@ def gaps_ns(frames: list[can.Message]) -> list[int]:
 
 # ------------------------------------------------------------------------------------------------- the tests
 def test_three_nodes_queued_at_once_go_lowest_id_first_back_to_back(start_broker, buses):
-    ch = start_broker()
+    ch = start_broker(SLOW_BPS)
     blocker, rx = buses(ch, "blocker"), buses(ch, "rx")
     a, b, c = buses(ch, "a"), buses(ch, "b"), buses(ch, "c", receive_own_messages=True)
     frames = {a: (0x300, bytes([0x11, 0x22, 0x33])), b: (0x100, bytes(range(8))), c: (0x200, b"\x00\x00")}
@@ -170,7 +141,7 @@ def test_three_nodes_queued_at_once_go_lowest_id_first_back_to_back(start_broker
 
 
 def test_a_nodes_own_fifo_holds_its_urgent_frame_behind_its_slow_one(start_broker, buses):
-    ch = start_broker()
+    ch = start_broker(SLOW_BPS)
     blocker, rx, a, b = (buses(ch, n) for n in ("blocker", "rx", "a", "b"))
     slow, urgent, other = (0x300, bytes([0xFF] * 8)), (0x050, bytes([0x01] * 4)), (0x100, bytes([0x80]))
 
@@ -190,7 +161,7 @@ def test_a_nodes_own_fifo_holds_its_urgent_frame_behind_its_slow_one(start_broke
 
 
 def test_a_flooding_client_gets_enobufs_counted_and_loses_nothing_it_was_not_told_of(start_broker, buses):
-    ch = start_broker(tx_queue_frames=2)
+    ch = start_broker(SLOW_BPS, tx_queue_frames=2)
     rx, flood = buses(ch, "rx"), buses(ch, "flood")
     sent = 0
     with pytest.raises(can.CanOperationError) as exc:
@@ -289,7 +260,7 @@ def test_a_refused_request_changes_nothing(start_broker, buses):
 
 
 def test_a_client_asking_another_bit_rate_is_refused_and_told_the_bus_s(start_broker):
-    ch = start_broker()
+    ch = start_broker(SLOW_BPS)
     with pytest.raises(can.CanInitializationError, match=f"runs at {SLOW_BPS} bit/s, not 500000"):
         localbus.LocalBus(ch, bus_bitrate=500_000)
     with pytest.raises(BusError, match=f"join it with --bitrate {SLOW_BPS}"):

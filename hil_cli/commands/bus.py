@@ -54,9 +54,10 @@ def add_subparser(subparsers) -> None:
                                        "answer (hil.busctl lists the ops). Values are JSON where they parse as JSON, "
                                        "else text: `hil bus ctl fault kind=corrupt ids='[\"STEER_CMD\"]' count=3`, "
                                        "`hil bus ctl restart node=plant`, `hil bus ctl stats window_ms=500`, "
-                                       "`hil bus ctl frames` (each frame's queue, start and end times). Exit 2 "
-                                       "when the broker refuses (nothing changed).")
-    b_ctl.add_argument("op", choices=["info", "nodes", "stats", "frames", "fault", "restart"], help="the request")
+                                       "`hil bus ctl trace start=true`, later `hil bus ctl trace stop=true` (each "
+                                       "frame's queue, start and end times). Exit 2 when the broker refuses (nothing "
+                                       "changed).")
+    b_ctl.add_argument("op", choices=["info", "nodes", "stats", "trace", "fault", "restart"], help="the request")
     b_ctl.add_argument("args", nargs="*", metavar="KEY=VALUE", help="its arguments")
     b_ctl.add_argument("--channel", default="vcan0", type=at.channel_name,
                        help="local bus name or socket path (default vcan0)")

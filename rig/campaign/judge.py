@@ -216,26 +216,28 @@ def lost_frames(tl: Timeline, codec: Codec, *, exclude: tuple[int, int], plant: 
     return lost
 
 
-def blocking(frames: list[dict], blocker: str, ids: Iterable[int], bit_ns: float) -> dict:
-    """From the broker's frame log (hil.busctl.frames: per frame id, node, queued_ns, start_ns, end_ns): each
-    `ids` frame's wait for the bus (start - queued) and the part of it spent behind the frames of node `blocker`
-    (their time on the wire, from SOF to the end of the intermission, 3 bits after EOF, inside [queued, start]).
-    Returns the frames looked at and the worst wait and blocking, in all and per ID (ns)."""
+def blocking(trace: dict, blocker: str, ids: Iterable[int], bit_ns: float, until_ns: int | None = None) -> dict:
+    """From the broker's frame trace (hil.busctl.trace: columns id, node, t_queued_ns, t_start_ns, t_end_ns):
+    each `ids` frame's wait for the bus (start - queued) and the part of it spent behind the frames of node
+    `blocker` (their time on the wire, from SOF to the end of the intermission, 3 bits after EOF, inside
+    [queued, start]); frames that start at or after `until_ns` are left out. Returns the frames looked at and the
+    worst wait and blocking, in all and per ID (ns)."""
     ids = set(ids)
-    busy = sorted((f["start_ns"], f["end_ns"] + round(3 * bit_ns)) for f in frames if f["node"] == blocker)
+    rows = list(zip(trace["id"], trace["node"], trace["t_queued_ns"], trace["t_start_ns"], trace["t_end_ns"],
+                    strict=True))
+    busy = sorted((s, e + round(3 * bit_ns)) for _, node, _, s, e in rows if node == blocker)
     starts = [a for a, _ in busy]
     out = {"frames": 0, "worst_wait_ns": 0, "worst_block_ns": 0, "by_id": {}}
-    for f in frames:
-        if f["id"] not in ids:
+    for can_id, _, q, s, _ in rows:
+        if can_id not in ids or (until_ns is not None and s >= until_ns):
             continue
-        q, s = f["queued_ns"], f["start_ns"]
         block = 0
         for a, b in busy[max(bisect.bisect_right(starts, q) - 1, 0):]:
             if a >= s:
                 break
             block += max(0, min(b, s) - max(a, q))
         wait = s - q
-        row = out["by_id"].setdefault(f["id"], {"frames": 0, "worst_wait_ns": 0, "worst_block_ns": 0})
+        row = out["by_id"].setdefault(can_id, {"frames": 0, "worst_wait_ns": 0, "worst_block_ns": 0})
         for r in (out, row):
             r["frames"] += 1
             r["worst_wait_ns"] = max(r["worst_wait_ns"], wait)

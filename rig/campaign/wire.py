@@ -2,7 +2,7 @@
 errors, a node driven bus-off, a stuck-dominant bus and a babbling node; in real time only (a lockstep run's bus is
 instant, bit rate 0, and has no wire).
 
-Each run: the main bus's broker at 500 kbit/s with its frame log on, an observer, the recorder, the controller
+Each run: the main bus's broker at 500 kbit/s with its frame trace on, an observer, the recorder, the controller
 (with its per-cycle record, `--timing-out`) and the plant (with its log, `--out`). The fault's request goes to the
 broker (hil.faults.wire) at its cycle, counted from the plant's first PLANT_STATUS on the bus; a poller reads the
 broker's nodes every POLL_S (state, TEC, REC). The fault lasts from its onset to the end of what it does: the
@@ -12,7 +12,7 @@ Judged as a restarted bus is: where the wire stops the services' frames their re
 detection, safe state and recovery come from the services' own per-cycle records (rig.campaign.stack.own_timeline)
 and the frames lost are counted on the bus, outside the fault. Beside the verdict, in `Result.bus`: the error frames
 the model counted, each service node's worst TEC and REC and the states it went through, and for a babbler every
-contract frame's wait for the bus and the part of it spent behind the babbler's frames (the broker's frame log).
+contract frame's wait for the bus and the part of it spent behind the babbler's frames (the broker's frame trace).
 """
 
 from __future__ import annotations
@@ -115,16 +115,16 @@ def _fault_cycles(bus_tl: fa.Timeline, own_tl: fa.Timeline, on: int, off: int, h
 
 
 def _blocking(channel: str, case: Case, log: list[dict], codec, on: int, off: int) -> dict:
-    """A babbler's effect on the contract's frames, from the broker's frame log over the fault."""
+    """A babbler's effect on the contract's frames, from the broker's frame trace over the fault."""
     babbler = next((e["answer"]["node"] for e in log if e["request"]["kind"] == "babble"), None)
     if babbler is None or case.max_block_bits is None:
         return {}
     bit_ns = 1e9 / BITRATE_BPS
-    frames = busctl.frames(channel, since_ns=on, until_ns=off)
+    trace = busctl.trace(channel, since_ns=on, stop=True)
     contract = {s.frame_id for s in codec.specs.values() if s.protected}
-    b = fa.blocking(frames["frames"], babbler, contract, bit_ns)
+    b = fa.blocking(trace, babbler, contract, bit_ns, until_ns=off)
     return {"frames_measured": b["frames"], "worst_wait_ns": b["worst_wait_ns"], "worst_block_ns": b["worst_block_ns"],
-            "max_block_ns": round((case.max_block_bits or 0) * bit_ns), "log_truncated": frames["truncated"],
+            "max_block_ns": round((case.max_block_bits or 0) * bit_ns), "log_truncated": trace["lost"] > 0,
             "by_id": {f"0x{k:03X}": v for k, v in sorted(b["by_id"].items())}}
 
 
@@ -139,7 +139,7 @@ def run_wire_case(case: Case, mode: str, workdir: Path, *, rt: bool, seed: int =
     try:
         st.broker(st.main)
         obs = st.observer(st.main)
-        busctl.frames(st.main)   # the broker's frame log from here on (the babbler's blocking)
+        busctl.trace(st.main, start=True)   # every frame from here on (the babbler's blocking)
         st.start("recorder", ["hil_cli", "record", "--no-telemetry", "--out", str(rec_dir), "--flush-interval",
                               "0.2", *st.bus_args(st.main)], marker=None)
         ctrl = st.start("controller", [*st.controller_argv(st.main), "--timing-out", str(own_dir)], marker=None)

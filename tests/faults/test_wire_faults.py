@@ -13,8 +13,7 @@ import time
 import can
 import pytest
 
-from hil import busctl, localbus, supervise
-from hil.bus import LocalBrokerProcess
+from hil import busctl, supervise
 from hil.contract import load_codec
 from hil.faults.core import (
     BitErrors,
@@ -39,34 +38,6 @@ VEH_MOTION_1 = 0x120
 @pytest.fixture(scope="module")
 def codec():
     return load_codec()
-
-
-@pytest.fixture
-def start_broker(tmp_path):
-    started: list[LocalBrokerProcess] = []
-
-    def start(bitrate_bps: int = BPS, **opts) -> str:
-        path = str(tmp_path / f"bus{len(started)}.sock")
-        started.append(LocalBrokerProcess(path, timeout_s=scaled(20), bitrate_bps=bitrate_bps, **opts))
-        return path
-
-    yield start
-    for broker in reversed(started):
-        broker.close()
-
-
-@pytest.fixture
-def nodes():
-    opened: list[can.BusABC] = []
-
-    def node(channel: str, name: str) -> localbus.LocalBus:
-        b = localbus.LocalBus(channel, node_name=name, receive_own_messages=True)
-        opened.append(b)
-        return b
-
-    yield node
-    for b in opened:
-        b.shutdown()
 
 
 @pytest.fixture
@@ -152,9 +123,9 @@ def test_bad_wire_specs_are_refused(codec, spec, says):
 
 
 # ------------------------------------------------------------------------------- refused before anything runs
-def test_inject_refuses_bus_faults_it_cannot_carry_out_and_changes_nothing(start_broker, nodes, capsys):
+def test_inject_refuses_bus_faults_it_cannot_carry_out_and_changes_nothing(start_broker, buses, capsys):
     timed, instant = start_broker(), start_broker(bitrate_bps=0)
-    a, b = nodes(timed, "a"), nodes(timed, "b")
+    a, b = buses(timed, "a", receive_own_messages=True), buses(timed, "b", receive_own_messages=True)
     wait_nodes(timed, lambda n: {"a", "b"} <= set(n))
     refusals = [
         (["--fault", "busoff:nobody@0s", "--bus", "local", "--channel", timed], "no node 'nobody' on the bus"),
@@ -177,9 +148,9 @@ def test_inject_refuses_bus_faults_it_cannot_carry_out_and_changes_nothing(start
 
 
 # ---------------------------------------------------------------------------------------- on the wire
-def test_bit_errors_are_retransmitted_and_cost_the_sender_8_each(start_broker, nodes, inject):
+def test_bit_errors_are_retransmitted_and_cost_the_sender_8_each(start_broker, buses, inject):
     bus = start_broker()
-    a, b = nodes(bus, "a"), nodes(bus, "b")
+    a, b = buses(bus, "a", receive_own_messages=True), buses(bus, "b", receive_own_messages=True)
     wait_nodes(bus, lambda n: {"a", "b"} <= set(n))
     child = inject(bus, "biterr:VEH_MOTION_1:100%:3@0s")
     a.send(msg(0x100))                       # the first frame starts the fault's clock; not a target
@@ -200,9 +171,9 @@ def test_bit_errors_are_retransmitted_and_cost_the_sender_8_each(start_broker, n
     assert [e["fault"] for e in summary["wire"]] == ["biterr"]
 
 
-def test_bus_off_stuck_dominant_and_a_babbler(start_broker, nodes, inject):
+def test_bus_off_stuck_dominant_and_a_babbler(start_broker, buses, inject):
     bus = start_broker(restart_ms=0)
-    a, b = nodes(bus, "a"), nodes(bus, "b")
+    a, b = buses(bus, "a", receive_own_messages=True), buses(bus, "b", receive_own_messages=True)
     wait_nodes(bus, lambda n: {"a", "b"} <= set(n))
     child = inject(bus, "stuck:300ms@0s", "saturate:0x000@400ms-500ms", "busoff:a@600ms")
     a.send(msg(0x100))
@@ -238,12 +209,12 @@ def test_bus_off_stuck_dominant_and_a_babbler(start_broker, nodes, inject):
     assert child.proc.wait(scaled(30)) == 0
 
 
-def test_the_brokers_frame_log_gives_each_frames_wait_and_a_low_babbler_blocks_at_most_one_frame(
-        start_broker, nodes):
+def test_the_brokers_frame_trace_gives_each_frames_wait_and_a_low_babbler_blocks_at_most_one_frame(
+        start_broker, buses):
     bus = start_broker()
-    a, b = nodes(bus, "a"), nodes(bus, "b")
+    a, b = buses(bus, "a", receive_own_messages=True), buses(bus, "b", receive_own_messages=True)
     wait_nodes(bus, lambda n: {"a", "b"} <= set(n))
-    assert busctl.frames(bus)["frames"] == []        # the log starts now
+    assert busctl.trace(bus, start=True)["recording"]        # every frame from now on
     babble = busctl.fault(bus, "babble", id=0x7F0, duration_ms=300)
     burst = [msg(0x120 + k, bytes([k] * 8)) for k in range(4)]
     bursts = 0
@@ -254,16 +225,16 @@ def test_the_brokers_frame_log_gives_each_frames_wait_and_a_low_babbler_blocks_a
             ids += [m.arbitration_id for m in recv_frames(b, 1)]
         bursts += 1
     assert bursts > 0, "the babble ended before the first burst (a stalled machine)"
-    log = busctl.frames(bus, since_ns=babble["start_ns"], until_ns=babble["until_ns"])["frames"]
-    ours = [f for f in log if f["node"] == "a"]
-    assert ours and all(f["queued_ns"] <= f["start_ns"] < f["end_ns"] for f in ours)
-    for f in ours:   # delivered at the end of EOF: the frame's length less the 3-bit intermission
-        data = bytes([f["id"] - 0x120] * 8)
-        assert f["end_ns"] - f["start_ns"] == pytest.approx((wire_bits(f["id"], data) - 3) * BIT_NS, abs=1)
-    res = blocking(log, babble["node"], {0x120, 0x121, 0x122, 0x123}, BIT_NS)
+    # Read once the babbler has left the model (as the campaign reads, after its run): its frames keep its name.
+    wait_nodes(bus, lambda n: n.get(babble["node"], {}).get("retired"))
+    trace = busctl.trace(bus, since_ns=babble["start_ns"], stop=True)
+    rows = list(zip(trace["id"], trace["node"], trace["t_queued_ns"], trace["t_start_ns"], trace["t_end_ns"],
+                    strict=True))
+    ours = [r for r in rows if r[1] == "a" and r[3] < babble["until_ns"]]
+    assert ours and all(q <= s < e for _, _, q, s, e in ours)
+    for can_id, _, _, s, e in ours:   # delivered at the end of EOF: the frame's length less the 3-bit intermission
+        assert e - s == pytest.approx((wire_bits(can_id, bytes([can_id - 0x120] * 8)) - 3) * BIT_NS, abs=1)
+    assert {node for can_id, node, *_ in rows if can_id == 0x7F0} == {babble["node"]}
+    res = blocking(trace, babble["node"], {0x120, 0x121, 0x122, 0x123}, BIT_NS, until_ns=babble["until_ns"])
     assert res["frames"] == len(ours)
     assert 0 < res["worst_block_ns"] <= wire_bits(0x7F0, bytes(8)) * BIT_NS + 1
-    # Asked again once the babbler has left the model (as the campaign asks, after its run): its frames keep its name.
-    wait_nodes(bus, lambda n: n.get(babble["node"], {}).get("retired"))
-    again = busctl.frames(bus, since_ns=babble["start_ns"], until_ns=babble["until_ns"])["frames"]
-    assert {f["node"] for f in again if f["id"] == 0x7F0} == {babble["node"]}
