@@ -86,7 +86,7 @@ class ControlServer:
         self.broker = broker
         self.listener = listener
         self._conns: list[_Conn] = []
-        self._samples: deque[tuple[int, int]] = deque(maxlen=_WINDOW_SAMPLES)
+        self._samples: deque[tuple[int, int, int]] = deque(maxlen=_WINDOW_SAMPLES)
         self._codec = None
         self._trace: _Trace | None = None           # frames delivered since `trace start`
         self._babblers: list[tuple[int, int, str]] = []   # (leave the model at, node, name), a heap
@@ -246,7 +246,7 @@ class ControlServer:
         bus = self._timed("stats")
         window_ns = int(_ms(req, "window_ms", 1000.0, lo=1.0, hi=float(MAX_WINDOW_MS)) * 1e6)
         st = bus.stats()
-        self._sample(st)
+        self._sample((st.t_ns, st.bits_sent, st.busy_ns))
         # The newest sample at least a window old (or the oldest there is: a bus younger than the window).
         then = next((s for s in reversed(self._samples) if s[0] <= st.t_ns - window_ns), self._samples[0])
         span = st.t_ns - then[0]
@@ -258,16 +258,17 @@ class ControlServer:
                 "load_pct": 100.0 * bits * 1e9 / (span * st.bitrate_bps) if span > 0 else 0.0,
                 "busy_pct": 100.0 * busy / span if span > 0 else 0.0}
 
-    def _sample(self, st) -> None:
-        if not self._samples or st.t_ns - self._samples[-1][0] >= SAMPLE_NS:
-            self._samples.append((st.t_ns, st.bits_sent, st.busy_ns))
+    def _sample(self, usage: tuple[int, int, int]) -> None:
+        """A (t_ns, bits_sent, busy_ns) sample (TimedBus.usage), at most one per SAMPLE_NS."""
+        if not self._samples or usage[0] - self._samples[-1][0] >= SAMPLE_NS:
+            self._samples.append(usage)
 
     def tick(self, now_ns: int) -> None:
         """Called by the loop: a sample of the bits sent and the busy time every SAMPLE_NS, for a window's load;
         a babbler whose babble is over leaves the model (its last row stays in `nodes`), so that a babble
         repeated every few milliseconds does not pile up nodes for the arbitration to scan."""
         if self.broker.bus is not None and (not self._samples or now_ns - self._samples[-1][0] >= SAMPLE_NS):
-            self._sample(self.broker.bus.stats())
+            self._sample(self.broker.bus.usage())
         while self._babblers and self._babblers[0][0] <= now_ns:
             _, node, name = heapq.heappop(self._babblers)
             self._retired[name] = {"name": name, "joined": False, **self._node_row(node), "retired": True}

@@ -431,17 +431,14 @@ class Broker:
             return _IDLE_S
         return min(max(t - time.monotonic_ns(), 0) / 1e9, _IDLE_S)
 
-    def _slack_ns(self) -> int:
-        """Time until the wire next needs the loop (the select timeout's, in ns)."""
-        return int(self._timeout() * 1e9)
-
     def serve_forever(self, ready=None) -> None:
         if ready is not None:
             ready()
-        control = self.control
+        control, collector = self.control, self.idle_collector
+        timeout = self._timeout()
         try:
             while self._running:
-                for key, events in self._sel.select(self._timeout()):
+                for key, events in self._sel.select(timeout):
                     client = key.data
                     if client is None:
                         self._accept()
@@ -459,8 +456,12 @@ class Broker:
                 if self.bus is not None:
                     self._advance()
                     control.tick(time.monotonic_ns())
-                if self.idle_collector is not None:
-                    self.idle_collector.maybe(self._slack_ns())
+                timeout = self._timeout()
+                if collector is not None:
+                    done = collector.collections
+                    collector.maybe(int(timeout * 1e9))
+                    if collector.collections != done:   # it took some of the slack
+                        timeout = self._timeout()
         finally:
             self.close()
 

@@ -385,27 +385,41 @@ class TimedBus:
         return index
 
     def next_event_ns(self) -> int | None:
-        times = [t for t in (self._agenda[0][0] if self._agenda else None, self._arbitration_ns(),
-                             self._recovery_ns()) if t is not None]
-        return min(times) if times else None
+        t = self._agenda[0][0] if self._agenda else None
+        if self._recovering:
+            t_recover = self._recovery_ns()
+            if t_recover is not None and (t is None or t_recover < t):
+                t = t_recover
+        if self._idle_ns is not None:
+            arb = self._arbitration()
+            if arb is not None and (t is None or arb[0] < t):
+                t = arb[0]
+        return t
 
     def advance(self, now_ns: int) -> list[BusEvent]:
         events: list[BusEvent] = []
+        agenda = self._agenda
         while True:
-            t_agenda = self._agenda[0][0] if self._agenda else None
-            t_recover = self._recovery_ns() if self._recovering else None
-            t_start = self._arbitration_ns()
-            times = [t for t in (t_agenda, t_recover, t_start) if t is not None]
-            if not times or min(times) > now_ns:
+            # The earliest of the agenda, a recovery and the next start of frame; on a tie in that order.
+            t = agenda[0][0] if agenda else None
+            source, winner = 0, None
+            if self._recovering:
+                t_recover = self._recovery_ns()
+                if t_recover is not None and (t is None or t_recover < t):
+                    t, source = t_recover, 1
+            if self._idle_ns is not None:
+                arb = self._arbitration()
+                if arb is not None and (t is None or arb[0] < t):
+                    (t, winner), source = arb, 2
+            if t is None or t > now_ns:
                 break
-            t = min(times)
-            if t == t_agenda:
-                _, _, _, kind, arg = heapq.heappop(self._agenda)
+            if source == 0:
+                _, _, _, kind, arg = heapq.heappop(agenda)
                 self._dispatch(kind, arg, t, events)
-            elif t == t_recover:
+            elif source == 1:
                 self._recover(t, events)
             else:
-                self._start(t)
+                self._start(t, winner)
         self._now = max(self._now, now_ns)
         return events
 
@@ -435,28 +449,28 @@ class TimedBus:
         elif kind == "tick":
             self._tick(arg, t, events)
 
-    def _contends_from(self, n: _Node) -> int | None:
-        """When `n`'s head frame may start on the idle bus (None: nothing to send, or bus-off)."""
-        if n.state is NodeState.BUS_OFF or not n.fifo:
-            return None
-        t = max(n.fifo[0].t_queued_ns, n.eligible_ns, self._idle_ns)
-        if n.babble_frame is not None and t >= n.babble_until_ns:
-            return None
-        return t
-
     def _pending(self, n: _Node, t: int) -> bool:
         return (n.state is not NodeState.BUS_OFF and bool(n.fifo) and n.fifo[0].t_queued_ns <= t
                 and (n.babble_frame is None or t < n.babble_until_ns))
 
-    def _arbitration_ns(self) -> int | None:
-        if self._idle_ns is None:
-            return None
-        times = [t for t in map(self._contends_from, self._nodes.values()) if t is not None]
-        return min(times) if times else None
+    def _arbitration(self) -> tuple[int, _Node] | None:
+        """On the idle bus: when the next frame starts and whose it is. Each node may start its FIFO's head once
+        it is queued, the node eligible (an error-passive node's suspend) and the bus idle; of the nodes that
+        can start earliest the lowest arbitration rank wins (then the lowest node number). None: nobody sends."""
+        idle = self._idle_ns
+        best_t, best_key, winner = 0, None, None
+        for n in self._nodes.values():
+            if n.state is NodeState.BUS_OFF or not n.fifo:
+                continue
+            head = n.fifo[0]
+            t = max(head.t_queued_ns, n.eligible_ns, idle)
+            if n.babble_frame is not None and t >= n.babble_until_ns:
+                continue
+            if winner is None or t < best_t or (t == best_t and (head.rank, n.index) < best_key):
+                best_t, best_key, winner = t, (head.rank, n.index), n
+        return None if winner is None else (best_t, winner)
 
-    def _start(self, t: int) -> None:
-        winner = min((n for n in self._nodes.values() if self._contends_from(n) == t),
-                     key=lambda n: (n.fifo[0].rank, n.index))
+    def _start(self, t: int, winner: _Node) -> None:
         entry = winner.fifo[0]
         bit0 = self._grid_bit(t)
         self._close_run(t)
@@ -520,7 +534,8 @@ class TimedBus:
                 events.append(self._event("tx_done", t, sender, act))
             elif t < sender.babble_until_ns:
                 sender.fifo.append(_Entry(sender.babble_frame, t, entry.rank))
-            self._settle(sender, t, events)
+            if sender.level != "active":   # a counter that fell cannot raise an error-active node's level
+                self._settle(sender, t, events)
         for index in act.receivers:
             n = self._nodes.get(index)
             if n is None or n.state is NodeState.BUS_OFF:
@@ -529,7 +544,8 @@ class TimedBus:
             n.rx_frames += 1
             if n.babble_frame is None:
                 events.append(self._event("rx", t, n, act))
-            self._settle(n, t, events)
+            if n.level != "active":
+                self._settle(n, t, events)
 
     def _idle(self, act: _Activity, t: int) -> None:
         self._busy_ns += t - act.start_ns
@@ -687,12 +703,17 @@ class TimedBus:
         self._cur = act
         self._push(self._t(act.end_bit), "idle", act)
 
-    def stats(self) -> BusStats:
+    def usage(self) -> tuple[int, int, int]:
+        """(now, bits sent, busy ns) as stats() has them, without its copies: a load sample for the hot path."""
         busy = self._busy_ns
         if self._cur is not None:
             busy += max(0, self._now - self._cur.start_ns)
         elif self._stuck_end is not None:
             busy += max(0, self._now - self._stuck_from)
+        return self._now, self._bits_sent, busy
+
+    def stats(self) -> BusStats:
+        _, _, busy = self.usage()
         return BusStats(
             t_ns=self._now, bitrate_bps=self.bitrate_bps, bits_sent=self._bits_sent, frames_sent=self._frames_sent,
             bits_by_id=dict(self._bits_by_id), frames_by_id=dict(self._frames_by_id), busy_ns=busy,
