@@ -1,4 +1,4 @@
-"""Cost of the bit-timed bus model per frame: frame_length_bits (fresh and cached frames) and TimedBus
+"""Cost of the bit-timed bus model per frame: frame_length_bits and TimedBus
 carrying a contract-like load (a plant and a controller node, 7 + 4 eight-byte frames every 10 ms with
 changing data, and a listener), driven as a broker drives it: advance to now, submit, advance.
 
@@ -32,12 +32,8 @@ def main() -> None:
 
     rng = random.Random(1)
     fresh = [Frame(rng.randrange(0x800), dlc=8, data=rng.randbytes(8)) for _ in range(20_000)]
-    uncached = frame_length_bits.__wrapped__
-    fresh_us = median_us(lambda: [uncached(f) for f in fresh], len(fresh), args.repeats)
-    print(f"frame_length_bits, new frame:    {fresh_us:.2f} us")
-    same = fresh[:50] * 400
-    cached_us = median_us(lambda: [frame_length_bits(f) for f in same], len(same), args.repeats)
-    print(f"frame_length_bits, cached frame: {cached_us:.2f} us")
+    fresh_us = median_us(lambda: [frame_length_bits(f) for f in fresh], len(fresh), args.repeats)
+    print(f"frame_length_bits:               {fresh_us:.2f} us (once per frame queued)")
 
     cycles = int(args.seconds * 100)
     plant_ids, ctrl_ids = range(0x100, 0x107), range(0x200, 0x204)

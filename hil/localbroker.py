@@ -547,7 +547,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"hil bus up: {exc.strerror or exc}", file=sys.stderr)
         return 1
     if setup.gc_frozen:
-        broker.idle_collector = IdleCollector(min_slack_ns=2_000_000)
+        # Never the oldest generation: the wire's slack does not say when a client sends next, and a full pass
+        # held the broker 6-9 ms (a late cycle of the loop once a minute).
+        broker.idle_collector = IdleCollector(min_slack_ns=2_000_000, oldest=1)
     brokers.append(broker)
     if stopping:
         broker.stop()

@@ -116,6 +116,7 @@ def load_timing(directory: str | Path, role: str) -> dict[str, np.ndarray]:
 
 # ------------------------------------------------------------------------------------------ real-time set-up
 MCL_CURRENT, MCL_FUTURE = 1, 2
+GIL_SWITCH_INTERVAL_S = 0.0005  # a waiting thread has the GIL within this (Python's default: 5 ms)
 DEFAULT_FIFO_PRIORITY = 10  # above normal tasks, far below the kernel's own threads (50) and watchdogs (99)
 # With memory locked (MCL_FUTURE) every new thread's stack is faulted in whole when the thread is created, in the
 # creating thread: 5.6 ms for the default 8 MiB, 0.5 ms for 512 KiB (measured here with threads alive at once). The
@@ -129,6 +130,7 @@ class RealtimeSetup:
     memory_locked: bool = False
     cpu: int | None = None
     gc_frozen: bool = False
+    switch_interval_s: float = 0.005     # the GIL's (sys.setswitchinterval)
     notices: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
@@ -166,6 +168,10 @@ def realtime_setup(*, fifo_priority: int | None = DEFAULT_FIFO_PRIORITY, lock_me
                 threading.stack_size(LOCKED_THREAD_STACK_BYTES)
         except OSError as exc:
             res.notices.append(f"mlockall unavailable: {exc}")
+    # A service's other threads (telemetry, calibration, XCP) hold the GIL for up to the switch interval, 5 ms
+    # by default, while the loop's thread waits with its frame in hand.
+    sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
+    res.switch_interval_s = sys.getswitchinterval()
     if freeze_gc:
         gc.collect()
         gc.freeze()
@@ -179,9 +185,10 @@ class IdleCollector:
     rarely; with `gc.disable()` the loop's allocations would otherwise never be collected."""
 
     def __init__(self, *, every_s: float = 1.0, full_every: int = 60, min_slack_ns: int = 4_000_000,
-                 enabled: bool = True):
+                 enabled: bool = True, oldest: int = 2):
         self.every_ns = int(every_s * 1e9)
         self.full_every = full_every
+        self.oldest = oldest   # the generation of every full_every-th collection
         self.min_slack_ns = min_slack_ns
         self.enabled = enabled
         self._next_ns = 0
@@ -196,7 +203,7 @@ class IdleCollector:
             return
         self._next_ns = now + self.every_ns
         self._count += 1
-        gc.collect(2 if self._count % self.full_every == 0 else 0)
+        gc.collect(self.oldest if self._count % self.full_every == 0 else 0)
         self.collections += 1
 
 

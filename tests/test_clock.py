@@ -67,3 +67,40 @@ def test_a_memory_locked_process_gives_new_threads_small_stacks_that_still_hold_
         pytest.skip(proc.stdout)
     out = json.loads(proc.stdout)
     assert out["stack"] and out["depth"] == out["limit"] - 50 and out["json"] == 2 * 900 + 2, out
+
+
+def test_the_real_time_setup_hands_the_gil_over_within_half_a_millisecond():
+    """A service's other threads (telemetry, calibration) must not keep its loop's thread waiting for the GIL
+    for Python's default 5 ms: a bench found answers late by 6-8 ms behind them."""
+    code = textwrap.dedent("""
+        import json, sys
+        from hil.timing import GIL_SWITCH_INTERVAL_S, realtime_setup
+        before = sys.getswitchinterval()
+        res = realtime_setup(fifo_priority=None, lock_memory=False, freeze_gc=False)
+        print(json.dumps([before, sys.getswitchinterval(), res.switch_interval_s, GIL_SWITCH_INTERVAL_S]))
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=scaled(60), cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    before, after, reported, limit = json.loads(proc.stdout)
+    assert before == 0.005 and limit <= 0.0005
+    assert after == pytest.approx(reported) and after <= limit * 1.01
+
+
+def test_the_idle_collector_collects_the_young_generation_where_there_is_slack_and_the_oldest_chosen_rarely(
+        monkeypatch):
+    import gc
+
+    from hil import timing
+
+    calls = []
+    monkeypatch.setattr(gc, "collect", lambda generation=2: calls.append(generation))
+    now = [0]
+    monkeypatch.setattr(timing.time, "monotonic_ns", lambda: now[0])
+    c = timing.IdleCollector(every_s=1.0, full_every=3, min_slack_ns=2_000_000, oldest=1)
+    c.maybe(1_000_000)                 # not enough slack: nothing
+    assert calls == []
+    for _ in range(6):
+        now[0] += 1_000_000_000
+        c.maybe(5_000_000)
+        c.maybe(5_000_000)             # at most once per every_s
+    assert calls == [0, 0, 1, 0, 0, 1] and c.collections == 6

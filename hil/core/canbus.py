@@ -199,6 +199,7 @@ class _Entry:
     frame: Frame
     t_queued_ns: int
     rank: int
+    bits: int      # frame_length_bits, once: a frame's data changes every cycle, so no cache would hit
 
 
 @dataclass(slots=True)
@@ -345,7 +346,7 @@ class TimedBus:
         if len(n.fifo) > self._txq:
             n.enobufs += 1
             return False
-        n.fifo.append(_Entry(frame, max(now_ns, self._now), arbitration_rank(frame)))
+        n.fifo.append(_Entry(frame, max(now_ns, self._now), arbitration_rank(frame), frame_length_bits(frame)))
         return True
 
     def restart(self, node: int, now_ns: int) -> None:
@@ -381,7 +382,7 @@ class TimedBus:
         index = self.add_node(f"babbler {can_id:#x}")
         n = self._nodes[index]
         n.babble_frame, n.babble_until_ns = frame, until_ns
-        n.fifo.append(_Entry(frame, max(start_ns, self._now), arbitration_rank(frame)))
+        n.fifo.append(_Entry(frame, max(start_ns, self._now), arbitration_rank(frame), frame_length_bits(frame)))
         return index
 
     def next_event_ns(self) -> int | None:
@@ -479,7 +480,7 @@ class TimedBus:
         act = _Activity(t, bit0, entry, winner.index, receivers, (winner.index,))
         rule = self._pick_rule(winner.index, entry.frame, t)
         if rule is None:
-            length = frame_length_bits(entry.frame)
+            length = entry.bits
             self._push(self._t(bit0 + length - 3), "deliver", act)
             tail, end = length - 11, length
         else:
@@ -520,7 +521,7 @@ class TimedBus:
     def _deliver(self, act: _Activity, t: int, events: list[BusEvent]) -> None:
         entry = act.entry
         key = id_key(entry.frame)
-        length = frame_length_bits(entry.frame)
+        length = entry.bits
         self._bits_sent += length
         self._frames_sent += 1
         self._bits_by_id[key] = self._bits_by_id.get(key, 0) + length
@@ -533,7 +534,7 @@ class TimedBus:
             if sender.babble_frame is None:
                 events.append(self._event("tx_done", t, sender, act))
             elif t < sender.babble_until_ns:
-                sender.fifo.append(_Entry(sender.babble_frame, t, entry.rank))
+                sender.fifo.append(_Entry(sender.babble_frame, t, entry.rank, entry.bits))
             if sender.level != "active":   # a counter that fell cannot raise an error-active node's level
                 self._settle(sender, t, events)
         for index in act.receivers:
@@ -633,7 +634,8 @@ class TimedBus:
             n.state, n.level = NodeState.ERROR_ACTIVE, "active"
             n.eligible_ns = t
             if n.babble_frame is not None and t < n.babble_until_ns:
-                n.fifo.append(_Entry(n.babble_frame, t, arbitration_rank(n.babble_frame)))
+                n.fifo.append(_Entry(n.babble_frame, t, arbitration_rank(n.babble_frame),
+                                     frame_length_bits(n.babble_frame)))
             events.append(self._event("state", t, n, None, "active"))
 
     def _close_run(self, t: int) -> None:

@@ -22,7 +22,6 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import lru_cache
 
 SFF_MAX_ID = 0x7FF
 EFF_MAX_ID = 0x1FFF_FFFF
@@ -185,7 +184,6 @@ _STUFF_TABLE = _stuff_table()
 _PAD = 0x55
 
 
-@lru_cache(maxsize=8192)
 def frame_length_bits(frame: Frame) -> int:
     """Bit times the frame occupies the bus: stuffed SOF..CRC, then 3 + 7 + 3 (intermission included)."""
     value, nbits = _sof_to_crc(frame)
