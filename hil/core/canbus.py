@@ -92,6 +92,7 @@ from .canframe import (
     id_key,
     stuffed_index,
 )
+from .rng import SplitMix64
 
 BITRATE_MAX_BPS = 1_000_000
 DEFAULT_TX_QUEUE_FRAMES = 10
@@ -104,7 +105,6 @@ RECOVERY_RUNS = 128
 RECOVERY_RUN_BITS = 11
 SUSPEND_BITS = 8
 _NS = 1_000_000_000
-_MASK64 = (1 << 64) - 1
 
 
 class NodeState(enum.Enum):
@@ -175,23 +175,6 @@ class BusStats:
     def busy_pct(self, since: BusStats) -> float:
         """Share of the window the bus was not idle (error frames and stuck time included)."""
         return 100.0 * (self.busy_ns - since.busy_ns) / self._window_ns(since)
-
-
-class _SplitMix64:
-    """A seeded 64-bit generator (SplitMix64): deterministic faults without the random module."""
-
-    def __init__(self, seed: int) -> None:
-        self._state = seed & _MASK64
-
-    def next(self) -> int:
-        self._state = (self._state + 0x9E3779B97F4A7C15) & _MASK64
-        z = self._state
-        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
-        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK64
-        return z ^ (z >> 31)
-
-    def random(self) -> float:
-        return (self.next() >> 11) / (1 << 53)
 
 
 @dataclass(slots=True)
@@ -268,7 +251,7 @@ class TimedBus:
         self.bitrate_bps = bitrate_bps
         self._txq = tx_queue_frames
         self._restart_ns = restart_ns
-        self._rng = _SplitMix64(seed)
+        self._rng = SplitMix64(seed)
         self._nodes: dict[int, _Node] = {}
         self._next_index = 0
         self._agenda: list[tuple] = []
@@ -385,37 +368,32 @@ class TimedBus:
         n.fifo.append(_Entry(frame, max(start_ns, self._now), arbitration_rank(frame), frame_length_bits(frame)))
         return index
 
-    def next_event_ns(self) -> int | None:
+    def _next(self) -> tuple[int | None, int, _Node | None]:
+        """The earliest of the agenda (0), a recovery (1) and the next start of frame (2, with its winner);
+        on a tie in that order."""
         t = self._agenda[0][0] if self._agenda else None
+        source, winner = 0, None
         if self._recovering:
             t_recover = self._recovery_ns()
             if t_recover is not None and (t is None or t_recover < t):
-                t = t_recover
+                t, source = t_recover, 1
         if self._idle_ns is not None:
             arb = self._arbitration()
             if arb is not None and (t is None or arb[0] < t):
-                t = arb[0]
-        return t
+                (t, winner), source = arb, 2
+        return t, source, winner
+
+    def next_event_ns(self) -> int | None:
+        return self._next()[0]
 
     def advance(self, now_ns: int) -> list[BusEvent]:
         events: list[BusEvent] = []
-        agenda = self._agenda
         while True:
-            # The earliest of the agenda, a recovery and the next start of frame; on a tie in that order.
-            t = agenda[0][0] if agenda else None
-            source, winner = 0, None
-            if self._recovering:
-                t_recover = self._recovery_ns()
-                if t_recover is not None and (t is None or t_recover < t):
-                    t, source = t_recover, 1
-            if self._idle_ns is not None:
-                arb = self._arbitration()
-                if arb is not None and (t is None or arb[0] < t):
-                    (t, winner), source = arb, 2
+            t, source, winner = self._next()
             if t is None or t > now_ns:
                 break
             if source == 0:
-                _, _, _, kind, arg = heapq.heappop(agenda)
+                _, _, _, kind, arg = heapq.heappop(self._agenda)
                 self._dispatch(kind, arg, t, events)
             elif source == 1:
                 self._recover(t, events)
