@@ -17,6 +17,7 @@ contract frame's wait for the bus and the part of it spent behind the babbler's 
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from pathlib import Path
@@ -67,6 +68,10 @@ class NodePoller:
                 "rec_max": max((r["rec"] for r in rows), default=None),
                 "states": sorted({r["state"] for r in rows}), "bus_offs": max((r.get("bus_offs", 0) for r in rows),
                                                                               default=0)}
+
+    def worst_gap_ms(self) -> float:
+        """The longest time between two samples: a starved poller can miss a short state altogether."""
+        return round(max((b[0] - a[0] for a, b in itertools.pairwise(self.samples)), default=0) / 1e6, 1)
 
     def back_ns(self, names, since_ns: int) -> int | None:
         """When the last of `names` that was bus-off after `since_ns` was first seen back (None: none was)."""
@@ -198,6 +203,6 @@ def _measure(res: Result, case: Case, own_tl: fa.Timeline, bus_tl: fa.Timeline, 
         res.sides[side] = fa.as_dict(fa.measure_side(own_tl, side, onset, clear, affected, stable=10))
     summarise(res, case)
     res.lost_outside = fa.lost_frames(bus_tl, codec, exclude=(onset, clear + 1))
-    res.bus.update({"fault_ms": round((off - on) / 1e6, 1),
+    res.bus.update({"fault_ms": round((off - on) / 1e6, 1), "poll_gap_ms": poller.worst_gap_ms(),
                     **{f"{n}_node": poller.node(n) for n in SERVICE_NODES}})
     judge(res, case)

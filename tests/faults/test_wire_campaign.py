@@ -72,6 +72,11 @@ def test_bit_errors_are_retransmitted_and_nothing_is_lost(tmp_path):
 def test_a_node_driven_bus_off_is_detected_made_safe_and_back_after_its_restart(name, node, side, tmp_path):
     res, _ = run(name, tmp_path)
     n = res.bus[f"{node}_node"]
+    if "bus_off" not in n["states"] and res.bus["poll_gap_ms"] >= RESTART_MS:
+        # The poller of the broker's nodes (this process, SCHED_OTHER) was held longer than the bus-off lasts: the
+        # run shows nothing either way (seen once on CI beside a hog). One more run, in a fresh directory.
+        res, _ = run(name, tmp_path / "again")
+        n = res.bus[f"{node}_node"]
     assert n["bus_offs"] == 1 and "bus_off" in n["states"] and n["tec_max"] > 255, n
     # Off the bus from the fault until the restart-ms has passed and 128 x 11 recessive bits were seen.
     assert res.bus["fault_ms"] >= RESTART_MS + 128 * 11 * BIT_NS / 1e6, res.bus
