@@ -154,7 +154,9 @@ def fake_dashboard(*, loop_runs: bool = True, scenario: str = "hdlc"):
     b = open_session("dashboard", listen=[], connect=[ep])
     fake = FakeStack(a, scenario=scenario, loop_runs=loop_runs).start()
     server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
-    dash = Dashboard(server, b, scenario=scenario).start()
+    # The calibration's reply within 10 s, not the product's 3: an Apply came back empty in a CI run beside a hog
+    # (17 min of tests), most likely that timeout; no test here times the calibration.
+    dash = Dashboard(server, b, scenario=scenario, calib_timeout_s=scaled(10.0)).start()
     try:
         wait_for(lambda: len(dash.params) == len(fake.store.specs()), what="parameter inputs")
         yield fake, dash, server
