@@ -21,6 +21,7 @@ from rig.campaign.judge import Result
 from rig.campaign.report import timeline_png
 from rig.campaign.run import run_case
 from tests.conftest import ROOT
+from tests.faults.test_wire_campaign import assert_reacted
 
 CASES = {c.name: c for c in ALL_CASES}
 
@@ -146,12 +147,10 @@ def test_a_restarted_bus_is_detected_made_safe_and_every_client_reconnects_realt
     assert res.services_kept_running, "a service did not survive the restart"
     assert res.recording_valid, "the recorder did not survive the restart"
     assert res.sustained, "the outage should outlast the hold"
-    # judged on the services' own per-cycle records: the bus carried nothing during the outage
+    # judged on the services' own per-cycle records: the bus carried nothing during the outage. The onset is placed
+    # on the cycles by wall-clock time, as on the wire rows: an idle CI run had the controller safe at 4 against 3.
     for side in ("controller", "plant"):
-        s = res.sides[side]
-        assert s["detect"] is not None and s["detect"] <= DETECT_WITHIN, (side, s)
-        assert s["safe"] is not None and s["safe"] <= SAFE_WITHIN, (side, s)
-        assert s["recover"] is not None and s["recover"] <= RECOVER_WITHIN, (side, s)
+        assert_reacted(res, side)
     assert not res.traceback
 
 

@@ -39,8 +39,8 @@ def run(name, tmp_path):
 
 def assert_reacted(res, side):
     # Within the specified bounds, give or take the one cycle that placing the fault's onset on the plant's cycles
-    # by wall-clock time can be off: the SCHED_OTHER plant running behind its pace under a CI worker and a hog
-    # showed a safe state at 4 against 3 (once in four CI runs), its detection at 2 as specified.
+    # by wall-clock time can be off in real time: the SCHED_OTHER plant running behind its pace under a CI worker
+    # and a hog showed a safe state at 4 against 3, its detection at 2 as specified (also the restart rows).
     s = res.sides[side]
     assert s["detect"] is not None and s["detect"] <= DETECT_WITHIN + RT_CYCLE, (side, s)
     assert s["safe"] is not None and s["safe"] <= SAFE_WITHIN + RT_CYCLE, (side, s)
