@@ -316,12 +316,12 @@ class Broker:
             self._deliver(client, b"".join(refused))
 
     # ------------------------------------------------------------------------------------ the wire
-    def _advance(self) -> None:
-        """Timed bus: what the model did up to now, to the nodes concerned."""
+    def _advance(self) -> int:
+        """Timed bus: what the model did up to now, to the nodes concerned; returns that now."""
         now = time.monotonic_ns()
         events = self.bus.advance(now)
         if not events:
-            return
+            return now
         self.control.record(events, now)
         out: dict[_Client, list[bytes]] = {}
         flushed = []
@@ -341,6 +341,7 @@ class Broker:
         for client, records in out.items():
             if client.sock.fileno() in self._clients:
                 self._deliver(client, b"".join(records))
+        return now
 
     @staticmethod
     def _record_of(ev, client: _Client) -> bytes | None:
@@ -454,8 +455,9 @@ class Broker:
                         if events & selectors.EVENT_READ and client.sock.fileno() in self._clients:
                             self._read(client)
                 if self.bus is not None:
-                    self._advance()
-                    control.tick(time.monotonic_ns())
+                    # The model's time, not the clock's: a babbler must not leave the model (and its name the
+                    # trace) before the model has delivered its last frame, however long the loop was held.
+                    control.tick(self._advance())
                 timeout = self._timeout()
                 if collector is not None:
                     done = collector.collections
