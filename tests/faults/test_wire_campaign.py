@@ -86,18 +86,11 @@ def test_a_node_driven_bus_off_is_detected_made_safe_and_back_after_its_restart(
 
 
 @pytest.mark.slow
-def test_a_stuck_dominant_bus_is_detected_by_both_and_both_recover(tmp_path):
-    res, _ = run("stuck-dominant", tmp_path)
-    assert res.bus["fault_ms"] >= 100.0
-    for side in ("controller", "plant"):
-        assert_reacted(res, side)
-    assert res.lost_outside <= LOAD_LOSS, res.lost_outside
-
-
-@pytest.mark.slow
-def test_a_babbler_above_the_contract_starves_it_and_both_react(tmp_path):
-    res, _ = run("saturate-0x050", tmp_path)
-    assert res.bus["fault_ms"] >= 500.0
+@pytest.mark.parametrize(("name", "fault_ms"), [("stuck-dominant", 100.0),     # a stuck-dominant bus
+                                                ("saturate-0x050", 500.0)])    # a babbler above the contract
+def test_a_fault_that_takes_the_bus_from_both_is_detected_by_both_and_both_recover(name, fault_ms, tmp_path):
+    res, _ = run(name, tmp_path)
+    assert res.bus["fault_ms"] >= fault_ms
     for side in ("controller", "plant"):
         assert_reacted(res, side)
     assert res.lost_outside <= LOAD_LOSS, res.lost_outside
