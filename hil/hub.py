@@ -96,9 +96,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _realtime() -> None:
     """The hub relays every frame of the loop: it runs at the services' SCHED_FIFO priority where permitted
     (as an ordinary process it delayed frames by up to ~30 ms under load while the services ran on time)."""
-    from hil.timing import realtime_setup  # why: numpy (~0.1 s) for the serving hub only, not for its probes
+    from hil.timing import BUS_FIFO_PRIORITY, realtime_setup  # why: numpy (~0.1 s), for the serving hub only
 
-    setup = realtime_setup(freeze_gc=False)
+    setup = realtime_setup(fifo_priority=BUS_FIFO_PRIORITY, freeze_gc=False)
     for notice in setup.notices:
         log.warning("%s", notice)
     log.info("real time: %s", setup.summary())

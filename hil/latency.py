@@ -325,6 +325,22 @@ def cyclictest_histogram(report: Mapping, thread: int = 0) -> dict:
             "over_stall_threshold": sum(v for k, v in hist.items() if k * 1000 > STALL_NS) + int(t["cycles"]) - total}
 
 
+def machine_stalls(report: Mapping, interval_us: int) -> dict:
+    """The stall sampler's --json report (cyclictest, one pinned thread per CPU): its stalls per CPU and in all."""
+    threads = sorted(report["thread"], key=int)
+    per_cpu = [cyclictest_histogram(report, int(k))["over_stall_threshold"] for k in threads]
+    return {"interval_ms": interval_us / 1000, "cpus": [report["thread"][k].get("cpu") for k in threads],
+            "per_cpu": per_cpu, "stalls": sum(per_cpu),
+            "definition": f"wake-ups more than {STALL_NS / 1e6:g} ms late of a cyclictest thread on each CPU every "
+                          f"{interval_us / 1000:g} ms, above the services and the bus in priority"}
+
+
+def stall_bound(reference: Mapping) -> int:
+    """What the loop's late cycles are held to: the machine's stalls where the sampler ran, else the reference's."""
+    sampled = reference.get("machine_stalls")
+    return int(sampled["stalls"]) if sampled else int(reference["stalls"])
+
+
 # --------------------------------------------------------------------------------------------- bus load, CAN
 def bus_load(frames: Mapping[str, int], duration_s: float, bitrate_bps: int = BITRATE_BPS,
              n_bytes: int = FRAME_BYTES) -> dict:
@@ -418,10 +434,11 @@ def run_checks(plant: Mapping, ctrl: Mapping, e2e: Mapping, reference: Mapping, 
         note = (f"the limit is {E2E_P99_MAX_NS / 1e6:g} ms plus the contract frames' worst-case wire time, "
                 f"{wire_allowance_ns / 1e6:g} ms. " + note).strip()
     add("end-to-end latency p99", p99, round(e2e_limit_ms, 6), p99 is not None and p99 <= e2e_limit_ms, "ms", note)
-    add("degraded controller cycles <= reference stalls", ctrl["degraded_cycles"], reference["stalls"],
-        ctrl["degraded_cycles"] <= reference["stalls"], "cycles")
-    add("late or unanswered plant cycles <= reference stalls", e2e["unanswered"], reference["stalls"],
-        e2e["unanswered"] <= reference["stalls"], "cycles")
+    bound = stall_bound(reference)
+    add("degraded controller cycles <= reference stalls", ctrl["degraded_cycles"], bound,
+        ctrl["degraded_cycles"] <= bound, "cycles")
+    add("late or unanswered plant cycles <= reference stalls", e2e["unanswered"], bound,
+        e2e["unanswered"] <= bound, "cycles")
     ours, ref = plant["lateness_ms"]["p99"], reference["lateness_ms"]["p99"]
     if ours is None or ref is None:
         add("wake-up lateness p99 <= max(2x reference p99, 0.5 ms)", ours, None, False, "ms", "no samples")

@@ -517,13 +517,13 @@ def _fine_timer_slack() -> None:
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    from hil.timing import IdleCollector, realtime_setup  # why: numpy (~0.1 s); every bus client imports us
+    from hil.timing import BUS_FIFO_PRIORITY, IdleCollector, realtime_setup  # why: numpy; bus clients import us
 
     # The broker relays every frame of the loop: at the services' SCHED_FIFO priority where permitted (set up
     # before the socket exists: a broker that answers must also be ready to stop cleanly). Its collector is
     # frozen as the services' are (a collection of the start-up's objects paused it 2-5 ms, 30-55 ms in its first
     # seconds) and runs where the wire leaves the loop slack.
-    setup = realtime_setup()
+    setup = realtime_setup(fifo_priority=BUS_FIFO_PRIORITY)
     for notice in setup.notices:
         log.warning("%s", notice)
     # The handlers come before the socket: a SIGTERM right after it answers must still clean it up.

@@ -118,6 +118,9 @@ def load_timing(directory: str | Path, role: str) -> dict[str, np.ndarray]:
 MCL_CURRENT, MCL_FUTURE = 1, 2
 GIL_SWITCH_INTERVAL_S = 0.0005  # a waiting thread has the GIL within this (Python's default: 5 ms)
 DEFAULT_FIFO_PRIORITY = 10  # above normal tasks, far below the kernel's own threads (50) and watchdogs (99)
+# The bus (local broker, hub) stands for the wire, which no node's CPU can hold: one step above the services, so a
+# service busy at its own priority on the broker's CPU (SCHED_FIFO does not pre-empt an equal) cannot delay frames.
+BUS_FIFO_PRIORITY = DEFAULT_FIFO_PRIORITY + 1
 # With memory locked (MCL_FUTURE) every new thread's stack is faulted in whole when the thread is created, in the
 # creating thread: 5.6 ms for the default 8 MiB, 0.5 ms for 512 KiB (measured here with threads alive at once). The
 # hub creates two threads per client, so a restarted hub took 50-60 ms to take its four clients back.

@@ -197,6 +197,21 @@ def test_reference_stall_and_checks_by_hand():
     assert checks["plant period std/period"]["passed"]
     assert checks["end-to-end latency p99"]["passed"]
     assert not checks["degraded controller cycles <= reference stalls"]["passed"]   # 2 > 1
+    # With the stall sampler's report the bound is the machine's stalls on every CPU, not the reference's one.
+    sampler = {"thread": {"0": {"cycles": 999, "min": 2, "max": 7600, "avg": 9.0, "cpu": 0,
+                                "histogram": {"3": 997, "5001": 1, "7600": 1}},
+                          "1": {"cycles": 1000, "min": 2, "max": 30000, "avg": 40.0, "cpu": 1,
+                                "histogram": {"3": 998, "4999": 1}}}}   # and one overflow (30 ms)
+    machine = L.machine_stalls(sampler, 1000)
+    assert machine["per_cpu"] == [2, 1] and machine["stalls"] == 3 and machine["cpus"] == [0, 1]
+    e2e["unanswered"] = 3
+    sampled = {c["name"]: c for c in L.run_checks(plant, {"degraded_cycles": 3}, e2e,
+                                                  {**ref, "machine_stalls": machine})}
+    assert sampled["late or unanswered plant cycles <= reference stalls"]["passed"]   # 3 <= 3
+    assert sampled["degraded controller cycles <= reference stalls"]["passed"]
+    e2e["unanswered"] = 4
+    assert not {c["name"]: c for c in L.run_checks(plant, ctrl, e2e, {**ref, "machine_stalls": machine})}[
+        "late or unanswered plant cycles <= reference stalls"]["passed"]
     lateness = checks["wake-up lateness p99 <= max(2x reference p99, 0.5 ms)"]
     assert lateness["passed"] and lateness["limit"] == 0.5 and lateness["note"]
     assert L.ratios({"p50": 1.0, "p99": 2.0, "p999": 3.0, "max": 4.0},
@@ -393,6 +408,11 @@ def test_a_short_timed_bench_with_babble_is_complete_self_consistent_and_on_the_
     if ref["kind"] == "cyclictest":
         assert ref["histogram_report"]["cycles"] == ref["samples"]
         assert ref["histogram_report"]["over_stall_threshold"] == ref["stalls"]
+        # the stall sampler: a pinned 1 ms thread on every CPU, its stalls summed
+        machine = ref["machine_stalls"]
+        assert sorted(machine["cpus"]) == list(range(os.cpu_count())) and machine["interval_ms"] == 1.0
+        assert machine["stalls"] == sum(machine["per_cpu"]) and len(machine["per_cpu"]) == os.cpu_count()
+        assert " -i 1000 " in run["stall_sampler_command"] and " -a " in run["stall_sampler_command"]
     assert set(run["ratios_lateness"]) == {"p50", "p99", "p999", "max"}
     # the bare transport beside it, and the checks (their verdicts are timing, not asserted)
     assert run["transport"]["backend"] == "local"

@@ -14,7 +14,7 @@ from hil import latency as L
 from hil.contract import load_codec
 from hil.timing import load_timing
 from rig.bench import wire
-from rig.bench.plan import BITRATE_BPS, FLOOD_IDS, INTERVAL_US, RunSpec, Settings
+from rig.bench.plan import BITRATE_BPS, FLOOD_IDS, INTERVAL_US, STALL_SAMPLER_US, RunSpec, Settings
 
 NO_WIRE_TIME = ("vcan and the hub have no wire time (nor the local bus at --bitrate 0): a frame is delivered as soon "
                 "as the software passes it on, so these figures hold for a bus with no wire time; --bus local gives "
@@ -67,6 +67,9 @@ def reference_samples(kind: str, run_dir: Path) -> tuple[np.ndarray, dict]:
             extra["histogram_report"] = L.cyclictest_histogram(json.loads((run_dir / "cyclictest.json").read_text()))
         except (OSError, ValueError, KeyError) as exc:
             extra["histogram_report_error"] = str(exc)
+        sampler = run_dir / "stall_sampler.json"
+        if sampler.exists():
+            extra["machine_stalls"] = L.machine_stalls(json.loads(sampler.read_text()), STALL_SAMPLER_US)
         return lat, extra
     lat = np.asarray(json.loads((run_dir / "reference_samples.json").read_text())["lateness_ns"], dtype=np.int64)
     return lat, {"loop": "absolute 10 ms deadlines, time.sleep, SCHED_FIFO 10 + mlockall unless --no-rt, gc off"}

@@ -24,6 +24,11 @@ PING_WARMUP = 20
 STACK_READY = "Ctrl-C stops"
 TAIL_MARGIN_S = 0.5                       # the stack runs on this long after the window
 FIFO_PRIORITY = 10                        # hil.timing.DEFAULT_FIFO_PRIORITY, and cyclictest -p
+# The machine's stalls: cyclictest every 1 ms on every CPU (pinned), above the services and the bus, so it sees
+# each stall of a vCPU that the 10 ms reference, waking at one phase of one CPU, mostly sleeps through (a VM here
+# holds one vCPU 7-8 ms about every 6 s, idle). The loop's late cycles are bounded by these, not by the reference's.
+STALL_SAMPLER_US = 1_000
+STALL_SAMPLER_PRIORITY = 12               # hil.timing.BUS_FIFO_PRIORITY + 1
 
 
 class BenchError(RuntimeError):
@@ -124,6 +129,14 @@ def reference_argv(kind: str, n: int, json_path: Path, out_path: Path, no_rt: bo
                 "-h", "20000", "-v", f"--json={json_path}"]
     return worker_argv("pyref", "--n", str(n), "--interval-us", str(INTERVAL_US), "--out", str(out_path),
                        *(["--no-rt"] if no_rt else []))
+
+
+def stall_sampler_argv(seconds: float, json_path: Path, no_rt: bool) -> list[str]:
+    """cyclictest as the machine's stall sampler: one thread per CPU, pinned, every STALL_SAMPLER_US."""
+    rt = [] if no_rt else ["-p", str(STALL_SAMPLER_PRIORITY), "-m"]
+    n = max(1, round(seconds * 1e6 / STALL_SAMPLER_US))
+    return [shutil.which("cyclictest") or "cyclictest", "-i", str(STALL_SAMPLER_US), *rt,
+            "-t", str(os.cpu_count() or 1), "-a", "-l", str(n), "-h", "20000", "-q", f"--json={json_path}"]
 
 
 def run_seconds(settings: Settings) -> float:

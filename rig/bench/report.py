@@ -78,6 +78,7 @@ def _rows_jitter() -> list:
     for k, name in (("p50", "p50"), ("p99", "p99"), ("p999", "p99.9"), ("max", "max")):
         R.append((f"  wake-up lateness {name}", lambda r, k=k: _f(r["reference"]["lateness_ms"][k])))
     R.append(("  stalls (samples > 5 ms late)", lambda r: _f(r["reference"]["stalls"])))
+    R.append(("  machine stalls (> 5 ms, 1 ms on every CPU)", lambda r: _f(_machine(r), 0)))
     R.append(("Ours / reference, wake-up lateness", None))
     for k, name in (("p50", "p50"), ("p99", "p99"), ("p999", "p99.9"), ("max", "max")):
         R.append((f"  ratio {name}", lambda r, k=k: _f(r["ratios_lateness"][k], 2)))
@@ -126,10 +127,15 @@ def _rows_latency() -> list:
     R.append(("  controller compute p50/p99", lambda r: _pp(r["controller"]["compute_ms"])))
     R.append(("  plant wake-up lateness p99", lambda r: _f(r["plant"]["lateness_ms"]["p99"])))
     R.append(("  reference lateness p99", lambda r: _f(r["reference"]["lateness_ms"]["p99"])))
-    R.append(("  reference stalls / degraded cycles", lambda r: f"{r['reference']['stalls']}/"
-              f"{r['controller']['degraded_cycles']}"))
+    R.append(("  reference stalls / machine stalls / degraded cycles", lambda r: f"{r['reference']['stalls']}/"
+              f"{_f(_machine(r), 0)}/{r['controller']['degraded_cycles']}"))
     R.append(_BROWSER_ROW)
     return R + _rows_wire()
+
+
+def _machine(r: dict) -> int | None:
+    sampled = r["reference"].get("machine_stalls")
+    return sampled["stalls"] if sampled else None
 
 
 def _arb(r: dict) -> dict:
@@ -201,7 +207,10 @@ def summary_text(report: dict, view: str) -> str:
                      "present, I = 0 (no flood ID outranks 0x100-0x12F).")
     else:
         notes.append("Lateness = wake-up - absolute deadline; period error = period - 10 ms; stalls: wake-ups "
-                     "> 5 ms late (cyclictest skips the swallowed periods, so one stall is one sample).")
+                     "> 5 ms late (cyclictest skips the swallowed periods, so one stall is one sample). The checks "
+                     "on late cycles count the machine's stalls: cyclictest every 1 ms on every CPU, above the "
+                     "services and the bus (the 10 ms reference wakes at one phase on one CPU and sleeps through "
+                     "most of them).")
     lines += notes
     lines.append(f"files: {report['out']}")
     return "\n".join(lines) + "\n"

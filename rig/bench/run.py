@@ -40,6 +40,7 @@ from rig.bench.plan import (
     plan_runs,
     reference_argv,
     run_seconds,
+    stall_sampler_argv,
     timed,
     worker_argv,
 )
@@ -219,6 +220,11 @@ def _measure(spec: RunSpec, s: Settings, sup: supervise.Supervisor, run_dir: Pat
         ref_argv = reference_argv(reference_kind, n_samples, ref_json, ref_out, s.no_rt)
         info["reference_command"] = " ".join(Path(ref_argv[0]).name if k == 0 else x for k, x in enumerate(ref_argv))
         info["reference_expected_samples"] = n_samples
+        sampler = None
+        if reference_kind == "cyclictest":
+            sampler_argv = stall_sampler_argv(s.duration, run_dir / "stall_sampler.json", s.no_rt)
+            info["stall_sampler_command"] = " ".join([Path(sampler_argv[0]).name, *sampler_argv[1:]])
+            sampler = sup.start("stall-sampler", sampler_argv, lifeline=False)
         ref = sup.start("reference", ref_argv, lifeline=False, stdout=ref_txt or supervise.LINES)
         deadline = time.monotonic() + 2 * s.duration + 60
         # wait() returns as soon as it exits: the window's end is stamped right after
@@ -227,12 +233,19 @@ def _measure(spec: RunSpec, s: Settings, sup: supervise.Supervisor, run_dir: Pat
         if ref.alive:
             raise BenchError(f"{spec.label}: the reference did not finish in time")
         t_end = time.monotonic_ns()
+        while sampler is not None and sampler.wait(0.05) is None and time.monotonic() < deadline:
+            progress.tick()
     finally:
         if ref_txt is not None:
             ref_txt.close()
-    ref.reap(0)
-    if ref.returncode != 0:
-        raise BenchError(f"{spec.label}: the reference exited with {ref.returncode}:\n{ref.tail()}")
+    for what, child in (("the reference", ref), ("the stall sampler", sampler)):
+        if child is None:
+            continue
+        if child.alive:
+            raise BenchError(f"{spec.label}: {what} did not finish in time")
+        child.reap(0)
+        if child.returncode != 0:
+            raise BenchError(f"{spec.label}: {what} exited with {child.returncode}:\n{child.tail()}")
     if reference_kind == "python":  # its window, not the interpreter's start-up before it
         own = json.loads(ref_out.read_text())
         t_start, t_end = own["start_ns"], own["end_ns"]
