@@ -73,14 +73,22 @@ def pytest_configure(config):
                                            for _ in range(hogs)]
 
 
+# The two long groups go first (after pytest-randomly's shuffle, which runs before this hook): xdist hands the
+# groups out in collection order, and a group of 4-6 minutes drawn last left one worker running alone at the end.
+_FIRST = ("browser", "qemu")
+
+
 def pytest_collection_modifyitems(config, items):
     # `--dist loadgroup`: a file's tests stay on one worker (module fixtures: one browser, one stack) and every
     # QEMU test runs on the worker that booted the session's guest.
+    groups = {}
     for item in items:
         # The browser files run one after another too: two Chromiums at once on two cores starve both pages.
         group = ("qemu" if item.get_closest_marker("qemu") else
                  "browser" if item.get_closest_marker("browser") else item.nodeid.split("::")[0])
         item.add_marker(pytest.mark.xdist_group(group))
+        groups[item.nodeid] = group
+    items.sort(key=lambda item: _FIRST.index(groups[item.nodeid]) if groups[item.nodeid] in _FIRST else len(_FIRST))
 
 
 def pytest_report_header(config):

@@ -1,4 +1,4 @@
-"""Acceptance of the main job against a live `hil up`: browser end to end, loopback only, clean Ctrl-C."""
+"""Acceptance of the main job against a live `hil up`: browser end to end, clean Ctrl-C (loopback only: tests/test_exposure.py)."""
 
 import os
 import signal
@@ -13,7 +13,6 @@ import pytest
 from hil.supervise import free_port
 from tests.conftest import ROOT, scaled
 from tests.dashboard.dashlib import browser_host_fixture
-from tests.netcheck import igmp_groups, listening_addresses, non_loopback
 
 pytestmark = pytest.mark.slow
 browser_host = browser_host_fixture()
@@ -89,21 +88,6 @@ def up():
         for child in (u.descendants() if u.proc.poll() is None else []):
             child.kill()
         u.stop()
-
-
-def test_no_stack_socket_listens_beyond_loopback_and_no_multicast_group_is_joined(up):
-    groups_before = igmp_groups()
-    stack = up()
-    stack.wait_ready()
-    time.sleep(2.0)
-    pids = [stack.proc.pid, *(c.pid for c in stack.descendants())]
-    assert len(pids) >= 5  # hil up, hub, controller, plant, dashboard
-    addresses = listening_addresses(pids)
-    assert addresses, "the stack should be listening somewhere (hub, Zenoh, dashboard)"
-    assert non_loopback(addresses) == [], addresses
-    udp = [(pid, c.laddr) for pid in pids for c in psutil.Process(pid).net_connections(kind="udp")]
-    assert udp == [], f"UDP sockets (multicast scouting?): {udp}"
-    assert igmp_groups() <= groups_before, "a multicast group was joined"
 
 
 def test_ctrl_c_stops_everything_and_leaves_no_process(up):
