@@ -334,3 +334,14 @@ def summarise(res: Result, case: Case) -> None:
     res.recover = worst("recover")
     res.false_alarms = sum(v["false_alarms"] for v in vals) if case.sides else sum(
         1 for s in ("controller", "plant") if res.sides[s]["detect"] is not None)
+
+
+def judge_own_records(res: Result, case: Case, own_tl: Timeline, onset: int, clear: int, *, stable: int = 10) -> None:
+    """A row judged on the services' own per-cycle records (the bus cannot show it): the fault's cycles, each
+    side's detection, safe state and recovery, and the worst of them."""
+    res.onset, res.clear = onset, clear
+    affected = list(range(onset, clear))
+    res.sustained = sustained_start(affected) is not None
+    for side in ("controller", "plant"):
+        res.sides[side] = as_dict(measure_side(own_tl, side, onset, clear, affected, stable=stable))
+    summarise(res, case)

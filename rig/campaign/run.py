@@ -117,13 +117,7 @@ def _measure_restart(res: Result, case: Case, tl: fa.Timeline, own_tl: fa.Timeli
     """A restarted bus: without the broker the bus carries nothing, so the reaction inside the outage cannot be
     seen on it; it is judged on the services' own per-cycle records (own_timeline), the frames lost on the bus."""
     o_kill, o_clear = own_tl.cycle_at(t_kill), own_tl.cycle_at(t_clear)
-    o_onset, o_clear = o_kill + 1, max(o_clear, o_kill + 1)
-    res.onset, res.clear = o_onset, o_clear
-    affected = list(range(o_onset, o_clear))
-    res.sustained = fa.sustained_start(affected) is not None
-    for side in ("controller", "plant"):
-        res.sides[side] = fa.as_dict(fa.measure_side(own_tl, side, o_onset, o_clear, affected, stable=10))
-    summarise(res, case)
+    fa.judge_own_records(res, case, own_tl, o_kill + 1, max(o_clear, o_kill + 1))
     seen = sorted(tl.status_t_ns)
     back = [c for p, c in itertools.pairwise(seen) if c - p > 3 and tl.status_t_ns[c] >= t_kill]
     bus_back = back[0] if back else clear

@@ -29,7 +29,7 @@ from hil.faults.core.wirefaults import BitErrors, BusOff
 from hil.faults.wire import WireFaultError, WireInjector
 from rig.campaign import judge as fa
 from rig.campaign.cases import CYCLES, Case
-from rig.campaign.judge import Result, judge, summarise
+from rig.campaign.judge import Result, judge
 from rig.campaign.stack import Stack, own_timeline, ready, recording_valid, tracebacks
 
 BITRATE_BPS = 500_000
@@ -196,12 +196,7 @@ def _measure(res: Result, case: Case, own_tl: fa.Timeline, bus_tl: fa.Timeline, 
              poller: NodePoller, hit: set[str]) -> None:
     """Detection, safe state and recovery on the services' own records, frames lost on the bus, the bus facts."""
     onset, clear = _fault_cycles(bus_tl, own_tl, on, off, hit)
-    res.onset, res.clear = onset, clear
-    affected = list(range(onset, clear))
-    res.sustained = fa.sustained_start(affected) is not None
-    for side in ("controller", "plant"):
-        res.sides[side] = fa.as_dict(fa.measure_side(own_tl, side, onset, clear, affected, stable=10))
-    summarise(res, case)
+    fa.judge_own_records(res, case, own_tl, onset, clear)
     res.lost_outside = fa.lost_frames(bus_tl, codec, exclude=(onset, clear + 1))
     res.bus.update({"fault_ms": round((off - on) / 1e6, 1), "poll_gap_ms": poller.worst_gap_ms(),
                     **{f"{n}_node": poller.node(n) for n in SERVICE_NODES}})

@@ -1,4 +1,5 @@
-"""Acceptance of the main job against a live `hil up`: browser end to end, clean Ctrl-C (loopback only: tests/test_exposure.py)."""
+"""Acceptance of the main job against a live `hil up`: browser end to end, clean Ctrl-C (loopback only: in
+tests/test_exposure.py)."""
 
 import os
 import signal
