@@ -17,7 +17,7 @@ from pathlib import Path
 
 from controller_svc.calibration import CalibrationClient, CalibrationError, CalibrationTimeout
 from controller_svc.params.store import ParameterStore, parameter_specs, write_text_atomic
-from controller_svc.xcp.core.a2l import a2l_text
+from controller_svc.xcp.core.a2l import DEFAULT_ASAP2_VERSION, a2l_text
 from controller_svc.xcp.core.dcm import DcmError, DcmValue, dcm_text, parse_dcm
 from controller_svc.xcp.core.memory import MemoryMap
 from controller_svc.xcp.endpoint import DEFAULT_BUDGET_PCT, XcpOptions
@@ -36,16 +36,16 @@ def _write_text(path: str | None, text: str) -> None:
 
 
 # --- hil a2l -------------------------------------------------------------------------------------------------
-def a2l_for_controller() -> str:
+def a2l_for_controller(asap2_version: str = DEFAULT_ASAP2_VERSION) -> str:
 
     opts = XcpOptions(budget_pct=DEFAULT_BUDGET_PCT)
     return a2l_text(MemoryMap(parameter_specs()), can_id_master=opts.cmd_id, can_id_slave=opts.res_id,
-                    bitrate_bps=opts.bitrate_bps)
+                    bitrate_bps=opts.bitrate_bps, asap2_version=asap2_version)
 
 
 def cmd_a2l(args) -> int:
     try:
-        _write_text(args.out, a2l_for_controller())
+        _write_text(args.out, a2l_for_controller(getattr(args, "asap2_version", DEFAULT_ASAP2_VERSION)))
     except OSError as exc:
         print(f"hil a2l: cannot write {args.out}: {exc.strerror or exc}", file=sys.stderr)
         return 2

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-HELP = "write the controller's A2L (ASAP2 1.71) for an XCP tool"
+HELP = "write the controller's A2L (ASAP2 1.70, or 1.71) for an XCP tool"
 
 
 def add_subparser(subparsers) -> None:
@@ -14,6 +14,9 @@ def add_subparser(subparsers) -> None:
                                                "MEASUREMENT, XCP on CAN 0x7E0/0x7E1 at 500 kbit/s, EPK included.")
     parser.add_argument("--out", metavar="FILE", type=argtypes.output_path,
                         help="write here (default: standard output)")
+    # The versions by name, not from controller_svc: its import costs this parser's start-up.
+    parser.add_argument("--asap2-version", choices=("1.70", "1.71"), default="1.70",
+                        help="the file's ASAP2 version (default 1.70: CANape 14 does not load 1.71)")
     parser.set_defaults(func=run)
 
 

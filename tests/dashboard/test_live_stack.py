@@ -1,5 +1,4 @@
-"""Acceptance of the main job against a live `hil up`: browser end to end, clean Ctrl-C (loopback only: in
-tests/test_exposure.py)."""
+"""Acceptance of the main job against a live `hil up`: browser end to end, loopback only, clean Ctrl-C."""
 
 import os
 import signal
@@ -14,6 +13,7 @@ import pytest
 from hil.supervise import free_port
 from tests.conftest import ROOT, scaled
 from tests.dashboard.dashlib import browser_host_fixture
+from tests.netcheck import igmp_groups, listening_addresses, non_loopback
 
 pytestmark = pytest.mark.slow
 browser_host = browser_host_fixture()
@@ -89,6 +89,27 @@ def up():
         for child in (u.descendants() if u.proc.poll() is None else []):
             child.kill()
         u.stop()
+
+
+def test_no_stack_socket_listens_beyond_loopback_and_no_multicast_group_is_joined(up):
+    groups_before = igmp_groups()
+    stack = up()
+    stack.wait_ready()
+    # Every listener up: the hub, the web server and the Zenoh sessions of the plant, controller and dashboard.
+    deadline = time.monotonic() + scaled(30)
+    while True:
+        pids = [stack.proc.pid, *(c.pid for c in stack.descendants())]
+        addresses = listening_addresses(pids)
+        ports = {a[2] for a in addresses}
+        if {stack.hub, stack.http} <= ports and len(addresses) >= 5:
+            break
+        assert time.monotonic() < deadline, f"the stack's listeners never all came up: {addresses}"
+        time.sleep(0.1)
+    assert len(pids) >= 5  # hil up, hub, controller, plant, dashboard
+    assert non_loopback(addresses) == [], addresses
+    udp = [(pid, c.laddr) for pid in pids for c in psutil.Process(pid).net_connections(kind="udp")]
+    assert udp == [], f"UDP sockets (multicast scouting?): {udp}"
+    assert igmp_groups() <= groups_before, "a multicast group was joined"
 
 
 def test_ctrl_c_stops_everything_and_leaves_no_process(up):

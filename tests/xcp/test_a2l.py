@@ -19,8 +19,8 @@ A2LTOOL = shutil.which("a2ltool", path=str(Path(sys.executable).parent)) or shut
 pytestmark = pytest.mark.skipif(A2LTOOL is None, reason="a2ltool (pip install a2ltool) is not installed")
 
 
-def write_a2l(path: Path) -> str:
-    proc = subprocess.run([sys.executable, "-m", "hil_cli", "a2l", "--out", str(path)], cwd=ROOT,
+def write_a2l(path: Path, *extra: str) -> str:
+    proc = subprocess.run([sys.executable, "-m", "hil_cli", "a2l", "--out", str(path), *extra], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     return path.read_text()
@@ -38,11 +38,34 @@ def characteristics(text: str) -> dict[str, tuple[int, str, float, float, str]]:
     return out
 
 
-@pytest.fixture(scope="module")
-def a2l_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp("a2l") / "hil4ws_controller.a2l"
-    write_a2l(path)
+@pytest.fixture(scope="module", params=["default", "1.71"])
+def a2l_file(request, tmp_path_factory):
+    """The A2L as `hil a2l` writes it: the default (ASAP2 1.70) and with --asap2-version 1.71."""
+    path = tmp_path_factory.mktemp("a2l") / f"hil4ws_controller-{request.param}.a2l"
+    write_a2l(path, *([] if request.param == "default" else ["--asap2-version", request.param]))
     return path
+
+
+def test_the_asap2_version_is_1_70_unless_asked_and_the_file_has_no_pageless_data_segment(a2l_file):
+    text = a2l_file.read_text()
+    asked = a2l_file.stem.rsplit("-", 1)[1]
+    assert text.splitlines()[0] == ("ASAP2_VERSION 1 71" if asked == "1.71" else "ASAP2_VERSION 1 70")
+    # Every DATA segment is a calibration segment with its XCP pages (a ROM segment without pages beside a
+    # two-page one is the layout CANape is known to trip on); the EPK is still at ADDR_EPK.
+    segments = re.findall(r"/begin MEMORY_SEGMENT (\S+) .*?\n\s+(\S+) (\S+).*?/end MEMORY_SEGMENT", text, re.S)
+    assert [(name, kind) for name, kind, _ in segments] == [("CAL_PARAMS", "DATA"), ("MEAS_SIGNALS", "VARIABLES")]
+    cal = text[text.index("/begin MEMORY_SEGMENT CAL_PARAMS"):text.index("/begin MEMORY_SEGMENT MEAS_SIGNALS")]
+    assert "/begin PAGE 0" in cal and "/begin PAGE 1" in cal
+    assert re.search(r"ADDR_EPK 0x[0-9A-F]+", text)
+
+
+def test_asap2_versions_by_option_and_a_bad_one_refused(tmp_path):
+    assert write_a2l(tmp_path / "a.a2l").startswith("ASAP2_VERSION 1 70\n")
+    assert write_a2l(tmp_path / "b.a2l", "--asap2-version", "1.71").startswith("ASAP2_VERSION 1 71\n")
+    proc = subprocess.run([sys.executable, "-m", "hil_cli", "a2l", "--asap2-version", "1.6", "--out",
+                           str(tmp_path / "c.a2l")], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "invalid choice: '1.6'" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "c.a2l").exists()
 
 
 def test_the_a2l_passes_a2ltool_strict_and_every_if_data_parses_against_its_a2ml(a2l_file, tmp_path):
@@ -71,7 +94,6 @@ def test_the_checks_can_fail(a2l_file, tmp_path):
 
 def test_the_a2l_describes_every_parameter_with_the_stores_limits_and_every_signal(a2l_file):
     text = a2l_file.read_text()
-    assert text.startswith("ASAP2_VERSION 1 71")
     chars = characteristics(text)
     specs = ParameterStore.specs()
     assert list(chars) == [s.name for s in specs]
