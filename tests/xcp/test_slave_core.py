@@ -292,3 +292,20 @@ def test_every_truncated_command_answers_an_error_or_nothing_and_never_raises(ri
             out = rig.slave.command(packet, 0)
             assert all(p[0] in (0xFE, 0xFF) for p in out)
     assert rig.slave.stats.internal_errors == 0
+
+
+def test_the_readme_lists_exactly_the_commands_the_slave_serves(rig):
+    """README's XCP section: the "Served" list is the slave's command table, and no served command is also
+    listed as not implemented."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    served = re.search(r"^- Served: (.*?)\n- Not implemented: (.*?)\n\n", text, re.M | re.S)
+    assert served, "README's XCP section has no Served / Not implemented lists"
+    listed = set(re.findall(r"`([A-Z_]+)`", served.group(1)))
+    missing = set(re.findall(r"`([A-Z_]+)`(?! type)", served.group(2)))   # "`GET_ID` type 4": one type of it
+    handled = {Cmd(code).name for code in rig.slave._handlers}
+    assert listed == handled, (sorted(listed - handled), sorted(handled - listed))
+    assert not (missing & handled), sorted(missing & handled)
+    assert missing <= {c.name for c in Cmd}, sorted(missing - {c.name for c in Cmd})
