@@ -78,17 +78,18 @@ def pytest_configure(config):
 _FIRST = ("browser", "qemu")
 
 
+def _group(item) -> str:
+    # The browser files run one after another too: two Chromiums at once on two cores starve both pages.
+    return ("qemu" if item.get_closest_marker("qemu") else
+            "browser" if item.get_closest_marker("browser") else item.nodeid.split("::")[0])
+
+
 def pytest_collection_modifyitems(config, items):
     # `--dist loadgroup`: a file's tests stay on one worker (module fixtures: one browser, one stack) and every
     # QEMU test runs on the worker that booted the session's guest.
-    groups = {}
     for item in items:
-        # The browser files run one after another too: two Chromiums at once on two cores starve both pages.
-        group = ("qemu" if item.get_closest_marker("qemu") else
-                 "browser" if item.get_closest_marker("browser") else item.nodeid.split("::")[0])
-        item.add_marker(pytest.mark.xdist_group(group))
-        groups[item.nodeid] = group
-    items.sort(key=lambda item: _FIRST.index(groups[item.nodeid]) if groups[item.nodeid] in _FIRST else len(_FIRST))
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
+    items.sort(key=lambda item: _FIRST.index(g) if (g := _group(item)) in _FIRST else len(_FIRST))
 
 
 def pytest_report_header(config):

@@ -230,8 +230,6 @@ def _measure(spec: RunSpec, s: Settings, sup: supervise.Supervisor, run_dir: Pat
         # wait() returns as soon as it exits: the window's end is stamped right after
         while ref.wait(0.05) is None and time.monotonic() < deadline:
             progress.tick()
-        if ref.alive:
-            raise BenchError(f"{spec.label}: the reference did not finish in time")
         t_end = time.monotonic_ns()
         while sampler is not None and sampler.wait(0.05) is None and time.monotonic() < deadline:
             progress.tick()

@@ -66,6 +66,13 @@ def test_asap2_versions_by_option_and_a_bad_one_refused(tmp_path):
                            str(tmp_path / "c.a2l")], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "invalid choice: '1.6'" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "c.a2l").exists()
+    # The parser names the versions itself (it must not import the generator): the two lists are one.
+    from controller_svc.xcp.core.a2l import ASAP2_VERSIONS, DEFAULT_ASAP2_VERSION
+    from hil_cli.main import build_parser
+    from tests.test_cli import _parser_at
+
+    option = next(a for a in _parser_at(build_parser(), ["a2l"])._actions if a.dest == "asap2_version")
+    assert tuple(option.choices) == tuple(ASAP2_VERSIONS) and option.default == DEFAULT_ASAP2_VERSION
 
 
 def test_the_a2l_passes_a2ltool_strict_and_every_if_data_parses_against_its_a2ml(a2l_file, tmp_path):
