@@ -49,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+STOP_STACKS_AFTER_S = 2.0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import ipaddress  # why: start-up time
@@ -110,6 +113,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         stop.wait(args.duration_s)
     finally:
+        import faulthandler  # why: only at the stop
+
+        # Should the stop hang, every thread's stack goes to stderr, where `hil up` shows it when it kills us.
+        faulthandler.dump_traceback_later(STOP_STACKS_AFTER_S, file=sys.__stderr__)
         dash.close()
         if fake is not None:
             fake.close()

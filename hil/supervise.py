@@ -49,6 +49,7 @@ class Child:
                  on_line: Callable[[str], None] | None, stderr_path: Path | None, stderr_file: IO[str] | None):
         self.name = name
         self.proc = proc
+        self.stop_timeout_s: float | None = None   # stop_all's wait for this child, when not its own default
         self._lines: collections.deque[str] = collections.deque(maxlen=max_lines)
         self.received = 0            # lines read so far, including those no longer in `lines`
         self.stderr_path = stderr_path
@@ -238,13 +239,19 @@ def start(name: str, argv: list[str], *, env: dict | None = None, lifeline: bool
                  stderr_file=stderr_file)
 
 
-def stop_all(children: Iterable[Child], sig: int = signal.SIGTERM, timeout_s: float = 10.0) -> None:
-    """`sig` to every child, newest (last) first, then wait for each (SIGKILL after `timeout_s`)."""
+def stop_all(children: Iterable[Child], sig: int = signal.SIGTERM, timeout_s: float = 10.0) -> list[Child]:
+    """`sig` to every child, newest (last) first, then wait for each (SIGKILL after its `stop_timeout_s`, else
+    `timeout_s`); returns those that had to be killed."""
     newest_first = list(children)[::-1]
     for child in newest_first:
         child.send_signal(sig)
+    killed = []
     for child in newest_first:
-        child.reap(timeout_s)
+        wait_s = timeout_s if child.stop_timeout_s is None else child.stop_timeout_s
+        if child.wait(wait_s) is None:
+            killed.append(child)
+        child.reap(0)
+    return killed
 
 
 class Supervisor:

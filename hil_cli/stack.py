@@ -27,6 +27,9 @@ from hil.core.types import MU_MAX, MU_MIN
 from hil.hub import hub_reachable, is_loopback
 from hil.security import SecurityError, add_exposure_arguments, is_wildcard, resolve_token
 
+SERVICE_STOP_S = 10.0    # a service's stop (it writes its logs) before SIGKILL
+DASHBOARD_STOP_S = 3.0   # a viewer holds nothing to save: the stack's stop does not wait longer for it
+
 
 def add_arguments(parser) -> None:
     from plant_svc.core.manoeuvres import SCENARIOS  # why: start-up time (numpy, scipy)
@@ -246,6 +249,7 @@ class _Stack:
             dash = self.spawn("dashboard", ["dashboard", "--port", str(args.port), "--scenario", args.manoeuvre,
                                             "--frame-hz", str(args.dashboard_hz), *bus_channel, *expose_args])
             self.ready(dash, "dashboard on", 60, "dashboard")
+            dash.stop_timeout_s = DASHBOARD_STOP_S
             host = args.expose or "127.0.0.1"
             url = f"http://{f'[{host}]' if ':' in host else host}:{args.port}/"
         self.console.say(f"hil up: controller pid {ctrl.pid}, plant pid {plant.pid}"
@@ -274,13 +278,18 @@ class _Stack:
         return 0
 
     def close(self) -> None:
-        """Every child by PID, newest first (SIGKILL after 10 s), then the bus, then the hub started here."""
+        """Every child by PID, newest first (SIGKILL after SERVICE_STOP_S, the dashboard after DASHBOARD_STOP_S),
+        then the bus, then the hub started here. A child that had to be killed is named, with its last lines."""
         if self.children or self.handle is not None or self.hub:
             self.console.say("hil up: stopping")
-        supervise.stop_all(self.children, timeout_s=10)
+        killed = supervise.stop_all(self.children, timeout_s=SERVICE_STOP_S)
         if self.handle is not None:
             self.handle.close()
-        supervise.stop_all(self.hub, timeout_s=10)
+        killed += supervise.stop_all(self.hub, timeout_s=SERVICE_STOP_S)
+        for child in killed:
+            wait_s = child.stop_timeout_s or SERVICE_STOP_S
+            self.console.err(f"hil up: the {child.name} did not stop within {wait_s:g} s and was killed; its last "
+                             f"lines:\n{child.tail(40)}")
 
 
 def run(args) -> int:

@@ -209,6 +209,24 @@ def test_hil_up_killed_on_the_hub_frees_the_hub_port(tracked, tmp_path):
 
 
 @pytest.mark.slow
+def test_a_dashboard_that_does_not_stop_is_killed_and_named_and_the_stack_still_ends_in_time(tracked, tmp_path):
+    from hil_cli.stack import DASHBOARD_STOP_S
+
+    t, lines, ports, channel = _up(tracked, tmp_path)
+    _check_stack_started(t, lines, "hil.localbus")
+    (dash,) = [pid for pid, cmd in t.alive().items() if "dashboard --port" in cmd]
+    os.kill(dash, signal.SIGSTOP)     # frozen: it cannot act on SIGTERM
+    start = time.monotonic()
+    t.proc.send_signal(signal.SIGHUP)
+    alive, held = _wait_gone(t, ports, start,
+                             lambda: [f"local bus {channel}"] if localbus.broker_reachable(channel) else [])
+    assert alive == {} and held == [], f"left after {DEADLINE_S} s: {alive} {held}"
+    assert t.proc.wait(max(0.1, DEADLINE_S - (time.monotonic() - start))) == 0
+    err = (tmp_path / "up.err").read_text()
+    assert f"the dashboard did not stop within {DASHBOARD_STOP_S:g} s and was killed" in err, err
+
+
+@pytest.mark.slow
 def test_ctrl_c_while_the_stack_starts_stops_what_started(tracked, tmp_path):
     t, _, ports, channel = _up(tracked, tmp_path, ready="hil up: bus on")
     start = time.monotonic()
