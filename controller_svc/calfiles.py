@@ -1,8 +1,9 @@
 """`hil a2l` and `hil dcm` (parsers in hil_cli.commands): the controller's A2L for an XCP tool, and its parameters as
 ASAM DCM files.
 
-* ``hil a2l [--out FILE]``: the ASAP2 1.71 description of exactly the memory map the controller's XCP slave
-  serves (same parameter set, same EPK).
+* ``hil a2l [--out FILE] [--asap2-version 1.70|1.71]``: the ASAP2 description (1.70 by default) of exactly the
+  memory map the controller's XCP slave serves (same parameter set, same EPK); the slave serves the same text
+  by GET_ID type 4.
 * ``hil dcm export [--params JSON | from the running controller] [--page working|reference] [--out FILE]``
 * ``hil dcm import FILE.dcm [--params JSON | into the running controller]``: every name and value is checked
   first (unknown name, type, range, cross-field rules); one bad entry refuses the whole file and nothing
@@ -16,11 +17,10 @@ import sys
 from pathlib import Path
 
 from controller_svc.calibration import CalibrationClient, CalibrationError, CalibrationTimeout
-from controller_svc.params.store import ParameterStore, parameter_specs, write_text_atomic
-from controller_svc.xcp.core.a2l import DEFAULT_ASAP2_VERSION, a2l_text
+from controller_svc.params.store import ParameterStore, write_text_atomic
+from controller_svc.xcp.core.a2l import DEFAULT_ASAP2_VERSION
 from controller_svc.xcp.core.dcm import DcmError, DcmValue, dcm_text, parse_dcm
-from controller_svc.xcp.core.memory import MemoryMap
-from controller_svc.xcp.endpoint import DEFAULT_BUDGET_PCT, XcpOptions
+from controller_svc.xcp.endpoint import DEFAULT_BUDGET_PCT, XcpOptions, controller_a2l
 from hil.telemetry.session import open_session
 
 
@@ -37,10 +37,7 @@ def _write_text(path: str | None, text: str) -> None:
 
 # --- hil a2l -------------------------------------------------------------------------------------------------
 def a2l_for_controller(asap2_version: str = DEFAULT_ASAP2_VERSION) -> str:
-
-    opts = XcpOptions(budget_pct=DEFAULT_BUDGET_PCT)
-    return a2l_text(MemoryMap(parameter_specs()), can_id_master=opts.cmd_id, can_id_slave=opts.res_id,
-                    bitrate_bps=opts.bitrate_bps, asap2_version=asap2_version)
+    return controller_a2l(XcpOptions(budget_pct=DEFAULT_BUDGET_PCT), asap2_version)
 
 
 def cmd_a2l(args) -> int:

@@ -144,6 +144,15 @@ def _values_from_params(params: ControllerParams) -> dict[str, float | int]:
     return out
 
 
+def write_params_file(path: str | Path, values: dict[str, float | int], *, page: str, version: int) -> None:
+    """A parameter file (what ``load_json`` reads): every parameter of ``values`` in index order."""
+    doc = {
+        "format": FILE_FORMAT, "format_version": FILE_FORMAT_VERSION, "page": page,
+        "param_version": version, "parameters": {s.name: values[s.name] for s in _SPECS},
+    }
+    write_text_atomic(path, json.dumps(doc, indent=2) + "\n")
+
+
 class ParameterStore:
     """Thread-safe calibration store; the controller thread commits and snapshots once per cycle."""
 
@@ -231,6 +240,12 @@ class ParameterStore:
             ControllerParams.from_blocks(blocks)
             self._staged.update(checked)
             self._sources.update(dict.fromkeys(checked, (source, op)))
+
+    @staticmethod
+    def check_values(values: dict[str, Any]) -> dict[str, float | int]:
+        """Each value checked alone (name, type, range; no cross-field rule), converted to its type; raises
+        ``ParameterError`` at the first that fails."""
+        return {name: _validate(name, value) for name, value in values.items()}
 
     @staticmethod
     def check_page(values: dict[str, Any]) -> None:
@@ -331,11 +346,7 @@ class ParameterStore:
         with self._lock:
             values = dict(self._page(page))
             version = self._version
-        doc = {
-            "format": FILE_FORMAT, "format_version": FILE_FORMAT_VERSION, "page": page,
-            "param_version": version, "parameters": {s.name: values[s.name] for s in _SPECS},
-        }
-        write_text_atomic(path, json.dumps(doc, indent=2) + "\n")
+        write_params_file(path, values, page=page, version=version)
 
     def load_json(self, path: str | Path, page: str = "working", *, source: str = "file",
                   discard_pending: bool = False) -> int:

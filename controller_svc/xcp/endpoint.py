@@ -7,6 +7,11 @@ frame is never queued behind XCP work: an XCP command delays a control cycle by 
 being answered when the cycle's last frame arrives. Answers go out on the response ID (0x7E1) with the
 packet's own length. DAQ is sampled by ``after_cycle``, called after the cycle's four frames were sent.
 
+The DAQ clock (DAQ timestamps and GET_DAQ_CLOCK): in real time the controller's monotonic clock from the
+endpoint's start, in 10 us ticks, each sample stamped when its cycle's frames are out; in lockstep and batch the
+simulated time, cycle x 10 ms, so a lockstep recording is deterministic. GET_ID type 4 serves the A2L that
+``hil a2l`` writes; SET_REQUEST stores page 0 as ``XCP_STORE_FILE`` in ``--param-dir`` (refused without one).
+
 Everything runs on the service's thread, so the slave, the node's commit and the DAQ sampling never race;
 the slave stages writes in the node's ``ParameterStore`` and the node commits them at its next cycle start.
 A fresh node (``--batch`` re-arm) brings a fresh store: the slave serves that one from its next command.
@@ -17,19 +22,23 @@ from __future__ import annotations
 import logging
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 
-from controller_svc.params.store import ParameterStore, parameter_specs
+from controller_svc.params.store import ParameterStore, parameter_specs, write_params_file
 from controller_svc.xcp import DEFAULT_BUDGET_PCT, XCP_CMD_ID, XCP_RES_ID
+from controller_svc.xcp.core.a2l import DEFAULT_ASAP2_VERSION, a2l_text
 from controller_svc.xcp.core.daq import DaqConfig, frame_bits_worst_case
 from controller_svc.xcp.core.memory import MemoryMap
 from controller_svc.xcp.core.signals import record_values
 from controller_svc.xcp.core.slave import SlaveConfig, XcpSlave
+from hil.clock import Clock, MonotonicClock
 from hil.core.codec import Codec
 
 log = logging.getLogger("controller_svc.xcp")
 
 CYCLE_NS = 10_000_000
 DEFAULT_QUEUE_FRAMES = 512
+XCP_STORE_FILE = "xcp_stored.json"
 
 
 def contract_bits_per_s(codec: Codec) -> float:
@@ -56,14 +65,29 @@ class XcpOptions:
             raise ValueError("queue_frames must be positive")
 
 
+def controller_a2l(options: XcpOptions | None = None, asap2_version: str = DEFAULT_ASAP2_VERSION) -> str:
+    """The A2L of the slave that ``options`` configure: ``hil a2l`` writes it, GET_ID type 4 serves it."""
+    opts = options or XcpOptions()
+    return a2l_text(MemoryMap(parameter_specs()), can_id_master=opts.cmd_id, can_id_slave=opts.res_id,
+                    bitrate_bps=opts.bitrate_bps, asap2_version=asap2_version)
+
+
 class XcpEndpoint:
-    def __init__(self, codec: Codec, options: XcpOptions | None = None):
+    def __init__(self, codec: Codec, options: XcpOptions | None = None, *, clock: Clock | None = None,
+                 param_dir: str | Path | None = None):
+        """``clock``: the DAQ clock in real time (None: the simulated time); ``param_dir``: where SET_REQUEST
+        stores calibration data (None: it is refused)."""
         self.options = options or XcpOptions()
         self.memory = MemoryMap(parameter_specs())
         daq = DaqConfig(bitrate_bps=self.options.bitrate_bps, contract_bits_per_s=contract_bits_per_s(codec),
                         budget_pct=self.options.budget_pct, event_cycle_ns=CYCLE_NS)
+        self.clock = clock
+        self._t0_ns = clock.now_ns() if clock is not None else 0
+        self.param_dir = Path(param_dir) if param_dir is not None else None
         self._spare_store = ParameterStore()    # served when a node has no store: writes reach no controller
-        self.slave = XcpSlave(self.memory, self._spare_store, SlaveConfig(daq=daq), measurement=self._measurement)
+        self.slave = XcpSlave(self.memory, self._spare_store, SlaveConfig(daq=daq, cmd_can_id=self.options.cmd_id),
+                              measurement=self._measurement, a2l=lambda: controller_a2l(self.options).encode(),
+                              store_calibration=self._store_calibration if self.param_dir is not None else None)
         self._queue: deque[bytes] = deque()
         self.dropped = 0
         self._record = None
@@ -109,10 +133,14 @@ class XcpEndpoint:
         if self._record is None:
             self._record = node.last
 
-    @staticmethod
-    def _time_ns(node) -> int:
-        """The controller's time: the plant's, cycle x 10 ms of the last cycle (deterministic in lockstep)."""
+    def _time_ns(self, node) -> int:
+        """The DAQ clock: the monotonic clock from the start in real time, else cycle x 10 ms of the last cycle."""
+        if self.clock is not None:
+            return self.clock.now_ns() - self._t0_ns
         return node.last.cycle * CYCLE_NS if node.last is not None else 0
+
+    def _store_calibration(self, values: dict[str, float | int]) -> None:
+        write_params_file(self.param_dir / XCP_STORE_FILE, values, page="working", version=self.slave.store.version)
 
     def _measurement(self) -> bytes:
         rec = self._record
@@ -126,4 +154,6 @@ class XcpEndpoint:
 def xcp_from_args(args, codec: Codec) -> XcpEndpoint | None:
     if getattr(args, "no_xcp", False):
         return None
-    return XcpEndpoint(codec, XcpOptions(budget_pct=getattr(args, "xcp_budget", DEFAULT_BUDGET_PCT)))
+    return XcpEndpoint(codec, XcpOptions(budget_pct=getattr(args, "xcp_budget", DEFAULT_BUDGET_PCT)),
+                       clock=None if getattr(args, "lockstep", False) else MonotonicClock(),
+                       param_dir=getattr(args, "param_dir", None))

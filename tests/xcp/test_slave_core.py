@@ -309,3 +309,10 @@ def test_the_readme_lists_exactly_the_commands_the_slave_serves(rig):
     assert listed == handled, (sorted(listed - handled), sorted(handled - listed))
     assert not (missing & handled), sorted(missing & handled)
     assert missing <= {c.name for c in Cmd}, sorted(missing - {c.name for c in Cmd})
+
+
+def test_the_a2l_announces_exactly_the_optional_commands_the_slave_serves(rig):
+    from controller_svc.xcp.core.a2l import OPTIONAL_COMMANDS
+
+    mandatory = {Cmd.CONNECT, Cmd.DISCONNECT, Cmd.GET_STATUS, Cmd.SYNCH}
+    assert set(OPTIONAL_COMMANDS) == set(rig.slave._handlers) - mandatory

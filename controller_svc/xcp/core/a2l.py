@@ -34,7 +34,8 @@ OPTIONAL_COMMANDS = (
     Cmd.COPY_CAL_PAGE, Cmd.SET_DAQ_PTR, Cmd.WRITE_DAQ, Cmd.SET_DAQ_LIST_MODE, Cmd.GET_DAQ_LIST_MODE,
     Cmd.START_STOP_DAQ_LIST, Cmd.START_STOP_SYNCH, Cmd.GET_DAQ_CLOCK, Cmd.GET_DAQ_PROCESSOR_INFO,
     Cmd.GET_DAQ_RESOLUTION_INFO, Cmd.GET_DAQ_EVENT_INFO, Cmd.FREE_DAQ, Cmd.ALLOC_DAQ, Cmd.ALLOC_ODT,
-    Cmd.ALLOC_ODT_ENTRY,
+    Cmd.ALLOC_ODT_ENTRY, Cmd.SET_REQUEST, Cmd.GET_SEGMENT_INFO, Cmd.GET_PAGE_INFO, Cmd.CLEAR_DAQ_LIST,
+    Cmd.TRANSPORT_LAYER_CMD, Cmd.USER_CMD,
 )
 
 GROUP_TITLES = {
@@ -439,6 +440,8 @@ def _if_data_xcp(daq: DaqConfig, can_id_master: int, can_id_slave: int, bitrate_
         f"IDENTIFICATION_FIELD_TYPE_ABSOLUTE GRANULARITY_ODT_ENTRY_SIZE_DAQ_BYTE {daq.max_entry_size} "
         "NO_OVERLOAD_INDICATION",
         "        PRESCALER_SUPPORTED",
+        "        /* DAQ clock: in real time the controller's monotonic clock from its start, each sample stamped at",
+        "           the end of its cycle; in lockstep and batch runs the simulated time, cycle x 10 ms */",
         f"        /begin TIMESTAMP_SUPPORTED 0x{daq.timestamp_ticks:X} {_TIMESTAMP_SIZE[daq.timestamp_size]} "
         f"{_TIMESTAMP_UNIT[daq.timestamp_unit]} /end TIMESTAMP_SUPPORTED",
         f"        /begin EVENT {_q(EVENT_NAME)} {_q(EVENT_SHORT_NAME)} 0 DAQ 0xFF {daq.event_time_cycle} "

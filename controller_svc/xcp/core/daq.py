@@ -166,6 +166,17 @@ class DaqProcessor:
         self.reset()
         return res()
 
+    def clear_list(self, daq: int) -> bytes:
+        """CLEAR_DAQ_LIST: the list stops and its entries are emptied; its allocation (ODTs, entry counts) stays."""
+        d = self._list(daq)
+        if d is None:
+            return err(Err.OUT_OF_RANGE)
+        d.running = d.selected = False
+        d.mode, d.event, d.prescaler, d.priority, d.counter = 0, None, 1, 0, 0
+        for odt in d.odts or ():
+            odt.entries = [OdtEntry() for _ in odt.entries]
+        return res()
+
     def alloc_daq(self, count: int) -> bytes:
         if self.running:
             return err(Err.DAQ_ACTIVE)

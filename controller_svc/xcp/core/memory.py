@@ -9,6 +9,7 @@ A2L generator, so the two cannot disagree. Byte order Intel, address granularity
 |         |             | two pages (0 working/RAM, 1 reference/FLASH)                              |
 | MEAS    | 0x0002_0000 | measurement signal ``i`` at base + 4·i (float32, uint32 or int32), read-only |
 | ID      | 0x0003_0000 | EPK (the A2L's ADDR_EPK), GET_ID strings, the event channel's name; read-only |
+| A2L     | 0x0010_0000 | the A2L file GET_ID type 4 offers, for UPLOAD only (not a MEMORY_SEGMENT)   |
 
 The EPK is a digest of everything that decides how a tool reads the map (names, types, addresses, limits,
 units), so an A2L from another build of the parameter set is detected by its EPK.
@@ -29,6 +30,7 @@ from controller_svc.xcp.core.signals import SIGNAL_STRUCT_CODES, SIGNALS, Signal
 CAL_BASE = 0x0001_0000
 MEAS_BASE = 0x0002_0000
 ID_BASE = 0x0003_0000
+A2L_FILE_BASE = 0x0010_0000
 SLOT_BYTES = 4
 ID_SLOT_BYTES = 64
 EVENT_NAME = "cycle_10ms"

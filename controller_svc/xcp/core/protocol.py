@@ -101,7 +101,24 @@ class Err(IntEnum):
 class GetIdType(IntEnum):
     ASCII_TEXT = 0
     ASAM_MC2_NAME = 1   # the A2L file name without path and extension
+    ASAM_MC2_UPLOAD = 4  # the A2L file itself, uploaded from the MTA the answer sets
     EPK = 5
+
+
+# SET_REQUEST mode bits; the event the slave sends once calibration data is stored
+STORE_CAL_REQ = 0x01
+EV_STORE_CAL = 0x03
+
+# TRANSPORT_LAYER_CMD sub-commands of XCP on CAN
+TL_GET_SLAVE_ID = 0xFF
+
+
+class UserCmd(IntEnum):
+    """USER_CMD sub-commands: a calibration data set written between BEGIN and END applies whole or not at all."""
+
+    BEGIN_DATA_SET = 0x01
+    END_DATA_SET = 0x02
+    ABORT_DATA_SET = 0x03
 
 
 class ChecksumType(IntEnum):

@@ -24,8 +24,19 @@ Calibration
   the reference values as the running values (from the next cycle) and keeps the RAM page aside, where the
   master can go on calibrating it; switching back stages the RAM page again. COPY_CAL_PAGE copies either way.
 
-What is not implemented answers ERR_CMD_UNKNOWN: seed and key (no resource is protected), SET_REQUEST,
-SHORT_DOWNLOAD (does not fit classic CAN), DOWNLOAD_MAX, MODIFY_BITS, segment/page info, STIM, programming.
+* A data set: between USER_CMD BEGIN_DATA_SET and END_DATA_SET each write is checked alone (name, type, range)
+  and collected; END checks the whole set with the cross-field rules and stages all of it, to apply in one
+  parameter version, or none of it (ERR_OUT_OF_RANGE, ``last_refusal`` names the rule). So a tool may write a
+  set in any order, through states the rules refuse. ABORT_DATA_SET, DISCONNECT or a new store drop the set.
+* SET_REQUEST STORE_CAL_REQ hands page 0 (as the master sees it) to the injected ``store_calibration`` and
+  answers with RES then EV_STORE_CAL; without one (no parameter folder configured) it is ERR_ACCESS_DENIED.
+
+Identification: GET_ID types 0, 1 and 5 from the ID segment; type 4 offers the injected A2L text for UPLOAD at
+``A2L_FILE_BASE``. TRANSPORT_LAYER_CMD GET_SLAVE_ID (CAN device detection) is answered even unconnected.
+
+What is not implemented answers ERR_CMD_UNKNOWN: seed and key (no resource is protected), SHORT_DOWNLOAD (does
+not fit classic CAN), DOWNLOAD_MAX, MODIFY_BITS, segment modes (FREEZE), GET_DAQ_LIST_INFO, READ_DAQ, STIM,
+programming.
 """
 
 from __future__ import annotations
@@ -37,14 +48,18 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from controller_svc.xcp.core.daq import DaqConfig, DaqProcessor
-from controller_svc.xcp.core.memory import MemoryMap
+from controller_svc.xcp.core.memory import A2L_FILE_BASE, CAL_BASE, MemoryMap
 from controller_svc.xcp.core.protocol import (
     CAL_PAGE_ALL,
     CAL_PAGE_ECU,
     CAL_PAGE_XCP,
+    EV_STORE_CAL,
     MAX_CTO,
     MAX_DTO,
+    PID_EV,
     PROTOCOL_LAYER_VERSION,
+    STORE_CAL_REQ,
+    TL_GET_SLAVE_ID,
     TRANSPORT_LAYER_VERSION,
     UPLOAD_MAX_BYTES,
     XCP_DRIVER_VERSION,
@@ -52,6 +67,7 @@ from controller_svc.xcp.core.protocol import (
     Cmd,
     Err,
     GetIdType,
+    UserCmd,
     err,
     res,
 )
@@ -66,6 +82,7 @@ class CalibrationStore(Protocol):
     def stage_many(self, values: dict[str, Any], *, source: str = "", op: str = "set") -> None: ...
     def check_page(self, values: dict[str, Any]) -> None: ...
     def set_reference_values(self, values: dict[str, Any]) -> dict: ...
+    def check_values(self, values: dict[str, Any]) -> dict[str, float | int]: ...
     def copy_reference_to_working(self, *, source: str = "") -> None: ...
 
 
@@ -75,6 +92,7 @@ class SlaveConfig:
     min_st_100us: int = 0             # separation time the master keeps between block frames
     max_checksum_block: int = 0x1_0000
     source: str = "xcp"               # the calibration log's source of every write
+    cmd_can_id: int | None = None     # the CAN ID of commands, which GET_SLAVE_ID reports (None: not answered)
     daq: DaqConfig = field(default_factory=DaqConfig)
 
     def __post_init__(self):
@@ -96,11 +114,15 @@ class SlaveStats:
 
 class XcpSlave(CalibrationWrites):
     def __init__(self, memory: MemoryMap, store: CalibrationStore, config: SlaveConfig | None = None, *,
-                 measurement: Callable[[], bytes] | None = None):
+                 measurement: Callable[[], bytes] | None = None, a2l: Callable[[], bytes] | None = None,
+                 store_calibration: Callable[[dict[str, float | int]], None] | None = None):
         self.memory = memory
         self.config = config or SlaveConfig()
         self.store = store
         self._measurement = measurement
+        self._a2l = a2l
+        self._a2l_bytes: bytes | None = None
+        self._store_calibration = store_calibration
         self.daq = DaqProcessor(self.config.daq, self._readable)
         self.stats = SlaveStats()
         self.connected = False
@@ -109,6 +131,7 @@ class XcpSlave(CalibrationWrites):
         self.xcp_page = WORKING_PAGE
         self._ram: dict[str, float | int] | None = None   # the RAM page while the ECU runs the reference page
         self._txn = None
+        self.data_set: dict[str, float | int] | None = None   # a USER_CMD data set being written
         self.last_refusal = ""
         self._handlers: dict[int, Callable[[bytes, int], list[bytes]]] = {
             Cmd.CONNECT: self._connect, Cmd.DISCONNECT: self._disconnect, Cmd.GET_STATUS: self._get_status,
@@ -125,6 +148,9 @@ class XcpSlave(CalibrationWrites):
             Cmd.WRITE_DAQ: self._write_daq, Cmd.SET_DAQ_LIST_MODE: self._set_daq_list_mode,
             Cmd.GET_DAQ_LIST_MODE: self._get_daq_list_mode, Cmd.START_STOP_DAQ_LIST: self._start_stop_daq_list,
             Cmd.START_STOP_SYNCH: self._start_stop_synch, Cmd.GET_DAQ_CLOCK: self._get_daq_clock,
+            Cmd.SET_REQUEST: self._set_request, Cmd.GET_SEGMENT_INFO: self._segment_info,
+            Cmd.GET_PAGE_INFO: self._page_info, Cmd.CLEAR_DAQ_LIST: self._clear_daq_list,
+            Cmd.TRANSPORT_LAYER_CMD: self._transport_layer_cmd, Cmd.USER_CMD: self._user_cmd,
         }
 
     # --- wiring --------------------------------------------------------------------------------------
@@ -136,6 +162,7 @@ class XcpSlave(CalibrationWrites):
         self.ecu_page = self.xcp_page = WORKING_PAGE
         self._ram = None
         self._txn = None
+        self.data_set = None
 
     def set_measurement(self, provider: Callable[[], bytes] | None) -> None:
         """``provider()`` returns the measurement area's bytes for the current cycle (called only on demand)."""
@@ -168,7 +195,7 @@ class XcpSlave(CalibrationWrites):
             self.stats.ignored += 1
             return []
         pid = pkt[0]
-        if not self.connected and pid != Cmd.CONNECT:
+        if not self.connected and pid != Cmd.CONNECT and not self._is_get_slave_id(pkt):
             self.stats.ignored += 1
             return []
         if pid < Cmd.LEVEL_1_COMMAND:   # STIM: not supported, nothing to answer
@@ -188,9 +215,12 @@ class XcpSlave(CalibrationWrites):
         if page == REFERENCE_PAGE:
             return self.store.values("reference")
         if self.ecu_page == REFERENCE_PAGE and self._ram is not None:
-            return dict(self._ram)
-        values = self.store.values("working")
-        values.update(self.store.staged())
+            values = dict(self._ram)
+        else:
+            values = self.store.values("working")
+            values.update(self.store.staged())
+        if self.data_set:
+            values.update(self.data_set)
         return values
 
     def _readable(self, address: int, n: int) -> bool:
@@ -198,6 +228,9 @@ class XcpSlave(CalibrationWrites):
 
     def read(self, address: int, n: int, page: int | None = None) -> bytes | None:
         """``n`` bytes at ``address`` (calibration memory from ``page``, default the XCP page), or None."""
+        if n > 0 and self._a2l_bytes is not None and address >= A2L_FILE_BASE \
+                and address + n <= A2L_FILE_BASE + len(self._a2l_bytes):
+            return self._a2l_bytes[address - A2L_FILE_BASE:address - A2L_FILE_BASE + n]
         seg = self.memory.segment_of(address, n) if n > 0 else None
         if seg is None:
             return None
@@ -250,6 +283,7 @@ class XcpSlave(CalibrationWrites):
     def _disconnect(self, _pkt: bytes, _now: int) -> list[bytes]:
         self.daq.free()
         self._txn = None
+        self.data_set = None
         self.connected = False
         return [res()]
 
@@ -271,6 +305,11 @@ class XcpSlave(CalibrationWrites):
             kind = GetIdType(pkt[1])
         except ValueError:
             kind = None
+        if kind is GetIdType.ASAM_MC2_UPLOAD and self._a2l is not None:
+            if self._a2l_bytes is None:
+                self._a2l_bytes = self._a2l()
+            self.mta = A2L_FILE_BASE
+            return [res(0x00, 0x00, 0x00, *len(self._a2l_bytes).to_bytes(4, "little"))]
         if kind is None or kind not in self.memory.id_addresses:
             return [res(0x00, 0x00, 0x00, 0, 0, 0, 0)]     # this type is not available: length 0
         address, raw = self.memory.id_addresses[kind]
@@ -392,6 +431,79 @@ class XcpSlave(CalibrationWrites):
             return [err(Err.GENERIC)]
         return [res()]
 
+    def _segment_info(self, pkt: bytes, _now: int) -> list[bytes]:
+        if len(pkt) < 5:
+            return [err(Err.CMD_SYNTAX)]
+        mode, segment, info = pkt[1], pkt[2], pkt[3]
+        if segment != 0:
+            return [err(Err.SEGMENT_NOT_VALID)]
+        cal = self.memory.cal_segment
+        if mode == 0 and info in (0, 1):
+            return [res(0x00, 0x00, 0x00, *(CAL_BASE if info == 0 else cal.size).to_bytes(4, "little"))]
+        if mode == 1:          # two pages, address extension 0, no address mapping, no compression or encryption
+            return [res(2, 0x00, 0x00, 0x00, 0x00)]
+        return [err(Err.OUT_OF_RANGE)]      # mode 2: the segment has no address mapping
+
+    def _page_info(self, pkt: bytes, _now: int) -> list[bytes]:
+        if len(pkt) < 4:
+            return [err(Err.CMD_SYNTAX)]
+        segment, page = pkt[2], pkt[3]
+        if segment != 0:
+            return [err(Err.SEGMENT_NOT_VALID)]
+        if page not in (WORKING_PAGE, REFERENCE_PAGE):
+            return [err(Err.PAGE_NOT_VALID)]
+        # ECU and XCP read access with or without the other (the A2L's DONT_CARE); XCP writes page 0 only
+        return [res(0x3F if page == WORKING_PAGE else 0x0F, 0x00)]
+
+    # --- services ------------------------------------------------------------------------------------
+    def _set_request(self, pkt: bytes, _now: int) -> list[bytes]:
+        if len(pkt) < 2:
+            return [err(Err.CMD_SYNTAX)]
+        if pkt[1] != STORE_CAL_REQ:
+            return [err(Err.OUT_OF_RANGE)]     # DAQ lists are not stored (no resume mode)
+        if self._store_calibration is None:
+            self.last_refusal = "SET_REQUEST: no folder to store calibration data in (--param-dir)"
+            return [err(Err.ACCESS_DENIED)]
+        try:
+            self._store_calibration(self.page_values(WORKING_PAGE))
+        except (OSError, ValueError) as exc:
+            self.last_refusal = f"SET_REQUEST: storing the calibration data failed: {exc}"
+            return [err(Err.GENERIC)]
+        return [res(), bytes((PID_EV, EV_STORE_CAL))]
+
+    def _user_cmd(self, pkt: bytes, _now: int) -> list[bytes]:
+        if len(pkt) < 2:
+            return [err(Err.CMD_SYNTAX)]
+        try:
+            sub = UserCmd(pkt[1])
+        except ValueError:
+            return [err(Err.OUT_OF_RANGE)]
+        if sub is UserCmd.BEGIN_DATA_SET:
+            if self.data_set is not None:
+                return [err(Err.SEQUENCE)]
+            self.data_set = {}
+            return [res()]
+        if self.data_set is None:
+            return [err(Err.SEQUENCE)]
+        values, self.data_set = self.data_set, None
+        if sub is UserCmd.ABORT_DATA_SET or not values:
+            return [res()]
+        return [self._stage(values, op="data_set", what="data set refused: ")]
+
+    def _is_get_slave_id(self, pkt: bytes) -> bool:
+        return (len(pkt) >= 6 and pkt[0] == Cmd.TRANSPORT_LAYER_CMD and pkt[1] == TL_GET_SLAVE_ID
+                and self.config.cmd_can_id is not None)
+
+    def _transport_layer_cmd(self, pkt: bytes, _now: int) -> list[bytes]:
+        if len(pkt) < 2:
+            return [err(Err.CMD_SYNTAX)]
+        if pkt[1] != TL_GET_SLAVE_ID or self.config.cmd_can_id is None:
+            return [err(Err.CMD_UNKNOWN)]
+        if len(pkt) < 6 or pkt[2:5] != b"XCP" or pkt[5] not in (0, 1):
+            return [err(Err.CMD_SYNTAX)]
+        echo = b"XCP" if pkt[5] == 0 else bytes(~b & 0xFF for b in b"XCP")   # mode 1: confirm by inverse echo
+        return [res(*echo, *self.config.cmd_can_id.to_bytes(4, "little"))]
+
     # --- DAQ -----------------------------------------------------------------------------------------
     def _daq_processor_info(self, _pkt: bytes, _now: int) -> list[bytes]:
         return [self.daq.processor_info()]
@@ -411,6 +523,11 @@ class XcpSlave(CalibrationWrites):
 
     def _free_daq(self, _pkt: bytes, _now: int) -> list[bytes]:
         return [self.daq.free()]
+
+    def _clear_daq_list(self, pkt: bytes, _now: int) -> list[bytes]:
+        if len(pkt) < 4:
+            return [err(Err.CMD_SYNTAX)]
+        return [self.daq.clear_list(int.from_bytes(pkt[2:4], "little"))]
 
     def _alloc_daq(self, pkt: bytes, _now: int) -> list[bytes]:
         if len(pkt) < 4:

@@ -24,6 +24,7 @@ class CalibrationWrites:
     """The transfer state and the download commands (a base class of ``XcpSlave``)."""
 
     _txn: _Transfer | None = None
+    data_set: dict[str, float | int] | None = None
 
     # --- calibration writes --------------------------------------------------------------------------
     def _write_check(self, address: int, n: int) -> bytes | None:
@@ -143,6 +144,18 @@ class CalibrationWrites:
             values[entry.name] = value
         if not values:
             return res()
+        if self.data_set is not None:   # a data set: each value alone now, the rules across them at its end
+            try:
+                self.data_set.update(self.store.check_values(values))
+            except ValueError as exc:
+                self.stats.writes_refused += 1
+                self.last_refusal = str(exc)
+                return err(Err.OUT_OF_RANGE)
+            return res()
+        return self._stage(values, op="set")
+
+    def _stage(self, values: dict[str, float | int], *, op: str, what: str = "") -> bytes:
+        """Stage ``values`` for the page the ECU runs (all or nothing): the response packet."""
         try:
             if self.ecu_page == REFERENCE_PAGE and self._ram is not None:
                 image = dict(self._ram)
@@ -150,11 +163,10 @@ class CalibrationWrites:
                 self.store.check_page(image)
                 self._ram = image
             else:
-                self.store.stage_many(values, source=self.config.source, op="set")
+                self.store.stage_many(values, source=self.config.source, op=op)
         except ValueError as exc:
             self.stats.writes_refused += 1
-            self.last_refusal = str(exc)
+            self.last_refusal = what + str(exc)
             return err(Err.OUT_OF_RANGE)
         self.stats.writes_applied += 1
         return res()
-
