@@ -1,6 +1,10 @@
+import subprocess
+import sys
+
 import pytest
 
-from tests.xcp.xcplib import ControllerProcess, LocalBroker, SteppedPlant, write_pyxcp_config
+from tests.conftest import ROOT
+from tests.xcp.xcplib import BusListener, ControllerProcess, LocalBroker, SteppedPlant, write_pyxcp_config
 
 
 class XcpRig:
@@ -30,5 +34,28 @@ def xcp_rig(tmp_path, broker):
     finally:
         if plant is not None:
             plant.close()
+        if controller is not None:
+            controller.kill()
+
+
+@pytest.fixture
+def realtime_pair(tmp_path, broker):
+    """Controller (real time, READY handshake), a listener, then the real-time plant (hdlc at 15 km/h: about
+    40 s of course, far more than the session needs; it is stopped with SIGTERM once the test is done).
+    Everything is stopped by its PID in the finalizer."""
+    controller = listener = plant = None
+    try:
+        controller = ControllerProcess(broker.channel, tmp_path / "ctrl", "--idle-timeout", "30", lockstep=False)
+        listener = BusListener(broker.channel)
+        plant = subprocess.Popen([sys.executable, "-m", "plant_svc", "--manoeuvre", "hdlc", "--speed", "15",
+                                  "--bus", "local", "--channel", broker.channel, "--no-autostart-hub"],
+                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        yield controller, listener, plant
+    finally:
+        if plant is not None and plant.poll() is None:
+            plant.kill()
+            plant.wait(10)
+        if listener is not None:
+            listener.close()
         if controller is not None:
             controller.kill()

@@ -13,15 +13,12 @@ import json
 import os
 import signal
 import struct
-import subprocess
-import sys
 
 import pytest
 
 from controller_svc.params.store import parameter_specs
 from controller_svc.xcp.core.memory import MemoryMap
-from tests.conftest import ROOT
-from tests.xcp.xcplib import XCP_CMD, XCP_RES, BusListener, ControllerProcess, pyxcp_master, write_pyxcp_config
+from tests.xcp.xcplib import XCP_CMD, XCP_RES, pyxcp_master, write_pyxcp_config
 
 pytestmark = pytest.mark.slow
 
@@ -30,29 +27,6 @@ MEMORY = MemoryMap(parameter_specs())
 PARAM = "vehicle.mass_kg"
 NEW_MASS = 1850.0
 DOWNLOAD, POSITIVE = 0xF0, 0xFF
-
-
-@pytest.fixture
-def realtime_pair(tmp_path, broker):
-    """Controller (real time, READY handshake), a listener, then the real-time plant (hdlc at 15 km/h: about
-    40 s of course, far more than the session needs; it is stopped with SIGTERM once the test is done).
-    Everything is stopped by its PID in the finalizer."""
-    controller = listener = plant = None
-    try:
-        controller = ControllerProcess(broker.channel, tmp_path / "ctrl", "--idle-timeout", "30", lockstep=False)
-        listener = BusListener(broker.channel)
-        plant = subprocess.Popen([sys.executable, "-m", "plant_svc", "--manoeuvre", "hdlc", "--speed", "15",
-                                  "--bus", "local", "--channel", broker.channel, "--no-autostart-hub"],
-                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        yield controller, listener, plant
-    finally:
-        if plant is not None and plant.poll() is None:
-            plant.kill()
-            plant.wait(10)
-        if listener is not None:
-            listener.close()
-        if controller is not None:
-            controller.kill()
 
 
 def test_pyxcp_calibrates_the_real_time_controller_beside_the_real_time_plant(realtime_pair, broker, tmp_path):
