@@ -119,6 +119,31 @@ def test_the_a2l_describes_every_parameter_with_the_stores_limits_and_every_sign
         assert needle in text, needle
 
 
+def test_a_second_parser_reads_every_characteristic_at_the_address_the_slave_serves(a2l_file, tmp_path):
+    """pyA2L (pya2ldb, its own ANTLR grammar) reads the file; each CHARACTERISTIC's address, uploaded from the
+    slave, gives the store's value, and its limits are the store's."""
+    import pya2l  # why: a test-only parser, ~1 s to import
+    from pya2l import model
+
+    from controller_svc.xcp.core.memory import MemoryMap
+    from controller_svc.xcp.core.slave import XcpSlave
+
+    store = ParameterStore()
+    slave = XcpSlave(MemoryMap(store.specs()), store)
+    slave.command(bytes((0xFF, 0)), 0)
+    session = pya2l.import_a2l(str(a2l_file), in_memory=True, progress_bar=False, loglevel="WARN",
+                               output_dir=tmp_path)
+    chars = {c.name: c for c in session.query(model.Characteristic).all()}
+    assert list(chars) == [s.name for s in store.specs()]
+    values = store.values()
+    for s in store.specs():
+        c = chars[s.name]
+        assert (c.lowerLimit, c.upperLimit) == (pytest.approx(s.min, rel=1e-15), pytest.approx(s.max, rel=1e-15))
+        raw = slave.read(c.address, 4)
+        got = struct.unpack("<f" if c.deposit == "RL_FLOAT32" else "<i", raw)[0]
+        assert got == pytest.approx(values[s.name], rel=1e-6), s.name
+
+
 @pytest.mark.slow
 def test_every_characteristic_uploads_the_controllers_value_at_its_a2l_address(a2l_file, broker, tmp_path):
     text = a2l_file.read_text()
