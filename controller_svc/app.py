@@ -94,6 +94,8 @@ def run(args) -> int:
                                             for ep in beyond_loopback(cfg)])
         telemetry = ControllerTelemetry(session, node, param_dir=args.param_dir)
         telemetry.bus = handle.bus
+        if xcp is not None:
+            xcp.on_calibration = telemetry.on_calibration   # XCP's reference-page copies reach the log too
 
     def on_cycle(n):
         if args.out:

@@ -22,6 +22,9 @@ from hil.telemetry.health import bus_load_pct, can_node_fields, period_stats
 from hil.telemetry.publisher import TelemetryPublisher
 from hil.telemetry.topics import CALIB_LOG, CONTROLLER_STATE, HEALTH, STRATEGY
 
+# changes of the reference page: the calibration plane's copy and XCP's COPY_CAL_PAGE into page 1
+REFERENCE_PAGE_OPS = ("copy_working_to_reference", "copy_cal_page")
+
 
 class ControllerTelemetry:
     def __init__(self, session: zenoh.Session, node: ControllerNode, *, param_dir: str | None = None):
@@ -30,7 +33,7 @@ class ControllerTelemetry:
         self.publisher = TelemetryPublisher(session, "controller")
         node.on_commit = self._on_commit
         self.calibration = CalibrationServer(session, node.store, notifier=self.notifier, param_dir=param_dir,
-                                             on_change=self._on_calibration)
+                                             on_change=self.on_calibration)
         self._strategy_server = rpc.Server(session, STRATEGY, self._on_strategy)
         self._window_start_ns = time.monotonic_ns()
         self._periods: list[int] = []
@@ -58,8 +61,8 @@ class ControllerTelemetry:
                     timestamp_ns=now, parameter=c.name, old=c.old, new=c.new, page="working", source=c.source,
                     version=result.version, cycle=cycle, op=c.op))
 
-    def _on_calibration(self, op: str, detail: dict) -> None:
-        if op == "copy_working_to_reference":  # the only change that bypasses the commit: log it here
+    def on_calibration(self, op: str, detail: dict) -> None:
+        if op in REFERENCE_PAGE_OPS:  # the reference page is never committed: its changes are logged here
             now = time.monotonic_ns()
             for name, (old, new) in detail["changes"].items():
                 self.publisher.publish(CALIB_LOG, p.CalibChange(

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -87,7 +88,9 @@ class XcpEndpoint:
         self._spare_store = ParameterStore()    # served when a node has no store: writes reach no controller
         self.slave = XcpSlave(self.memory, self._spare_store, SlaveConfig(daq=daq, cmd_can_id=self.options.cmd_id),
                               measurement=self._measurement, a2l=lambda: controller_a2l(self.options).encode(),
-                              store_calibration=self._store_calibration if self.param_dir is not None else None)
+                              store_calibration=self._store_calibration if self.param_dir is not None else None,
+                              on_reference_change=self._reference_changed)
+        self.on_calibration: Callable[[str, dict], None] | None = None   # the calibration log (telemetry's)
         self._queue: deque[bytes] = deque()
         self.dropped = 0
         self._record = None
@@ -138,6 +141,11 @@ class XcpEndpoint:
         if self.clock is not None:
             return self.clock.now_ns() - self._t0_ns
         return node.last.cycle * CYCLE_NS if node.last is not None else 0
+
+    def _reference_changed(self, changes: dict[str, tuple]) -> None:
+        if self.on_calibration is not None:
+            self.on_calibration("copy_cal_page", {"changes": changes, "source": self.slave.config.source,
+                                                  "version": self.slave.store.version})
 
     def _store_calibration(self, values: dict[str, float | int]) -> None:
         write_params_file(self.param_dir / XCP_STORE_FILE, values, page="working", version=self.slave.store.version)

@@ -1,5 +1,7 @@
-"""With the controller's telemetry on: every applied XCP write lands in the calibration log with source "xcp",
-and `hil dcm export|import` work on the running controller (the import applies at a cycle boundary)."""
+"""With the controller's telemetry on: every applied XCP write lands in the calibration log with source "xcp", a
+COPY_CAL_PAGE into the reference page too (page "reference"), SET_REQUEST stores page 0 as a parameter file in
+--param-dir, and `hil dcm export|import` work on the running controller (the import applies at a cycle
+boundary)."""
 
 import os
 import struct
@@ -41,7 +43,10 @@ class LogWatch:
 
 def test_xcp_writes_are_logged_with_source_xcp_and_dcm_reaches_the_running_controller(broker, tmp_path, monkeypatch):
     monkeypatch.setenv("HIL_ZENOH_BASE_PORT", str(free_base_port()))
-    ctrl = ControllerProcess(broker.channel, tmp_path / "ctrl", "--telemetry", env=dict(os.environ))
+    params = tmp_path / "params"
+    params.mkdir()
+    ctrl = ControllerProcess(broker.channel, tmp_path / "ctrl", "--telemetry", "--param-dir", str(params),
+                             env=dict(os.environ))
     plant = session = None
     try:
         plant = SteppedPlant(broker.channel, diagnose=ctrl.describe)
@@ -58,6 +63,14 @@ def test_xcp_writes_are_logged_with_source_xcp_and_dcm_reaches_the_running_contr
             entry = watch.wait_for(lambda e: e.parameter == LAMBDA)
             assert (entry.source, entry.old, entry.new, entry.page) == ("xcp", 10.0, 12.5, "working")
             assert entry.version == answer.param_version and entry.cycle == answer.cycle
+            x.copyCalPage(0, 0, 0, 1)                          # working -> reference
+            ref = watch.wait_for(lambda e: e.parameter == LAMBDA and e.page == "reference")
+            assert (ref.source, ref.op, ref.old, ref.new, ref.cycle) == ("xcp", "copy_cal_page", 10.0, 12.5, -1)
+            x.setRequest(0x01, 0)                              # store calibration data
+            stored = ParameterStore()
+            stored.load_json(params / "xcp_stored.json")
+            stored.commit()
+            assert stored.values()[LAMBDA] == 12.5
 
             env = dict(os.environ)
             dcm = tmp_path / "live.dcm"

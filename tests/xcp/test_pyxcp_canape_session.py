@@ -26,6 +26,7 @@ from controller_svc.calfiles import a2l_for_controller
 from controller_svc.params.store import parameter_specs
 from controller_svc.xcp.core.memory import MEAS_BASE, MemoryMap
 from controller_svc.xcp.core.signals import SIGNALS
+from hil.contract import load_codec
 from tests.xcp.xcplib import XCP_RES, pyxcp_master, write_pyxcp_config
 
 pytestmark = pytest.mark.slow
@@ -112,21 +113,28 @@ def test_a_canape_like_session_and_the_daq_clock_against_the_host_clock(realtime
     assert np.percentile(residual_ms, 99) <= 2.0
 
     # The DAQ: every cycle's five ODTs, reassembled by address, one snapshot each (the cycle counts up).
-    daq = [d for fid, d in frames if fid == XCP_RES and d[0] < 0xFC]
-    assert all(len(d) == 1 + (4 if d[0] == 0 else 0) + PIECES[d[0]] for d in daq), "the packing, frame by frame"
-    samples, current = [], None
-    for d in daq:
-        if d[0] == 0:
-            current = [int.from_bytes(d[1:5], "little"), bytes(d[5:8])]
+    # The DAQ: each cycle's five ODTs, reassembled by address, are one snapshot: the cycle whose CTRL_STATUS went
+    # out just before them (the slave samples once the cycle's frames are sent).
+    codec = load_codec()
+    status_id = codec.spec("CTRL_STATUS").frame_id
+    daq = [(fid, d) for fid, d in frames if (fid == XCP_RES and d[0] < 0xFC) or fid == status_id]
+    assert all(len(d) == 1 + (4 if d[0] == 0 else 0) + PIECES[d[0]] for fid, d in daq if fid == XCP_RES), \
+        "the packing, frame by frame"
+    samples, current, echo = [], None, None
+    for fid, d in daq:
+        if fid == status_id:
+            echo = int(codec.db.decode_message(fid, d, decode_choices=False)["CycleEcho"])
+        elif d[0] == 0:
+            current = [int.from_bytes(d[1:5], "little"), bytes(d[5:8]), echo]
             samples.append(current)
-        elif current is not None and d[0] < len(PIECES):
+        elif current is not None:
             current[1] += bytes(d[1:1 + PIECES[d[0]]])
-    whole = [(ts, raw) for ts, raw in samples if len(raw) == 4 * RUN]
+    whole = [(ts, raw, e) for ts, raw, e in samples if len(raw) == 4 * RUN and e is not None]
     assert len(whole) >= 100, f"{len(whole)} whole samples in 20 s"
-    cycles = [struct.unpack_from("<I", raw, 4 * CYCLE)[0] for _, raw in whole]
-    stamps = [ts for ts, _ in whole]
-    assert all(b >= a for a, b in itertools.pairwise(cycles)), "one snapshot per sample, in order"
-    assert cycles[-1] > cycles[0]
+    mismatched = [(struct.unpack_from("<I", raw, 4 * CYCLE)[0], e) for _, raw, e in whole
+                  if struct.unpack_from("<I", raw, 4 * CYCLE)[0] % 65536 != e]
+    assert not mismatched, f"samples not of the cycle just answered: {mismatched[:5]} of {len(whole)}"
+    stamps = [ts for ts, _, _ in whole]
     assert all(b > a for a, b in itertools.pairwise(stamps)), "DAQ timestamps increase"
     assert before[1] <= stamps[0] and stamps[-1] <= after[1], "DAQ stamps and GET_DAQ_CLOCK: one clock"
     assert any(s % 1000 for s in stamps), "stamps are the free-running clock, not cycle x 10 ms"

@@ -179,3 +179,23 @@ def test_checksum_of_page_0_covers_a_data_set_being_written(rig):
     rig.set_mta(CAL_BASE)
     crc = int.from_bytes(rig.ok(Cmd.BUILD_CHECKSUM, 0, 0, 0, *size.to_bytes(4, "little"))[3:7], "little")
     assert crc == zlib.crc32(rig.upload(CAL_BASE, size))
+
+
+def test_writes_of_another_writer_while_the_ecu_runs_the_reference_page_survive_the_switch_back():
+    changes = []
+    r = Rig()
+    r.slave = XcpSlave(r.memory, r.store, on_reference_change=changes.append)
+    r.connect()
+    mass, lam = "vehicle.mass_kg", "smc.reaching_gain_lambda_1ps"
+    r.ok(Cmd.SET_CAL_PAGE, 0x01, 0, 1)                 # the ECU runs the reference page
+    r.store.commit()
+    assert r.download(r.address(mass), F32.pack(1900.0)) == b"\xff", "XCP calibrates the RAM page meanwhile"
+    r.store.stage(lam, 12.5, source="dashboard")       # the dashboard changes a running value
+    r.store.commit()
+    r.ok(Cmd.SET_CAL_PAGE, 0x01, 0, 0)                 # back to RAM
+    r.store.commit()
+    running = r.store.values()
+    assert running[mass] == 1900.0 and running[lam] == 12.5, "both writers' values run"
+    assert changes == []
+    r.ok(Cmd.COPY_CAL_PAGE, 0, 0, 0, 1)                # RAM -> reference: reported for the calibration log
+    assert len(changes) == 1 and changes[0][mass] == (1830.0, 1900.0) and changes[0][lam] == (10.0, 12.5)

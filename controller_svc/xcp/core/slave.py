@@ -115,7 +115,8 @@ class SlaveStats:
 class XcpSlave(CalibrationWrites):
     def __init__(self, memory: MemoryMap, store: CalibrationStore, config: SlaveConfig | None = None, *,
                  measurement: Callable[[], bytes] | None = None, a2l: Callable[[], bytes] | None = None,
-                 store_calibration: Callable[[dict[str, float | int]], None] | None = None):
+                 store_calibration: Callable[[dict[str, float | int]], None] | None = None,
+                 on_reference_change: Callable[[dict[str, tuple]], None] | None = None):
         self.memory = memory
         self.config = config or SlaveConfig()
         self.store = store
@@ -123,6 +124,8 @@ class XcpSlave(CalibrationWrites):
         self._a2l = a2l
         self._a2l_bytes: bytes | None = None
         self._store_calibration = store_calibration
+        self._on_reference_change = on_reference_change   # name -> (old, new) of a COPY_CAL_PAGE into page 1
+        self._ref_running: dict[str, float | int] = {}    # what switching to page 1 staged as the running values
         self.daq = DaqProcessor(self.config.daq, self._readable)
         self.stats = SlaveStats()
         self.connected = False
@@ -384,10 +387,15 @@ class XcpSlave(CalibrationWrites):
         source = self.config.source
         if page == REFERENCE_PAGE:
             ram = self.page_values(WORKING_PAGE)
-            self.store.stage_many(self.store.values("reference"), source=source, op="set_cal_page")
+            self._ref_running = self.store.values("reference")
+            self.store.stage_many(self._ref_running, source=source, op="set_cal_page")
             self._ram = ram
         else:
-            self.store.stage_many(dict(self._ram or {}), source=source, op="set_cal_page")
+            # Another writer (the dashboard) changed running values while page 1 ran: its values are kept.
+            running = self.store.values("working") | self.store.staged()
+            image = dict(self._ram or {})
+            image.update({n: v for n, v in running.items() if self._ref_running.get(n, v) != v})
+            self.store.stage_many(image, source=source, op="set_cal_page")
             self._ram = None
         self.ecu_page = page
 
@@ -423,7 +431,9 @@ class XcpSlave(CalibrationWrites):
                     self.store.copy_reference_to_working(source=source)
             else:
                 ram = self.page_values(WORKING_PAGE)
-                self.store.set_reference_values(ram)
+                changes = self.store.set_reference_values(ram)
+                if changes and self._on_reference_change is not None:
+                    self._on_reference_change(changes)
                 if self.ecu_page == REFERENCE_PAGE:     # the controller runs the reference page: it follows
                     self.store.stage_many(ram, source=source, op="copy_cal_page")
         except ValueError as exc:
