@@ -21,6 +21,9 @@ from plant_svc.app import add_run_arguments
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_run_arguments(parser)
     parser.add_argument("--strategy", default="proposed", choices=STRATEGIES, help="control strategy")
+    parser.add_argument("--params-file", metavar="JSON", type=argtypes.input_file,
+                        help="controller parameters from this file (a calibration save, hil tune's best_params.json); "
+                             "--param goes on top")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="controller parameter override (repeatable)")
     mode = parser.add_mutually_exclusive_group()
@@ -44,9 +47,22 @@ def summarise(result: RunResult) -> dict:
     }
 
 
+def params_from_file(path: str) -> list[tuple[str, float | int]]:
+    """The file's values that differ from the defaults, as overrides; raises ValueError (ParameterError)."""
+    from controller_svc.params.store import ParameterStore  # why: start-up time of the other commands
+
+    store = ParameterStore()
+    store.load_json(path)
+    result = store.commit()
+    if result.error:
+        raise ValueError(f"--params-file {path}: {result.error}")
+    defaults = ParameterStore().values()
+    return [(name, value) for name, value in store.values().items() if value != defaults[name]]
+
+
 def run(args) -> int:
     try:
-        params = []
+        params = params_from_file(args.params_file) if args.params_file else []
         for item in args.param:
             name, sep, value = item.partition("=")
             if not sep:
