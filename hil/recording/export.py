@@ -1,4 +1,4 @@
-"""`hil export`: a recording's raw frames through python-can's writers, its decoded signals as tables.
+"""`hil export`: a recording's raw frames through python-can's writers, its decoded signals as tables or MF4.
 
 Raw formats (every frame on ``/can/raw``, with its recorded bus timestamp):
 
@@ -9,11 +9,10 @@ Raw formats (every frame on ``/can/raw``, with its recorded bus timestamp):
 * ``asc``: Vector ASC through ``can.ASCWriter``, its ``date`` header the first frame's time (python-can writes
   the export's wall-clock time there; the ASC reader takes absolute times from it).
 * ``blf``: Vector BLF through ``can.BLFWriter``.
-* ``mf4``: ASAM MDF 4 through ``can.MF4Writer``. It needs ``asammdf``, an optional extra
-  (``pip install 'hil4ws[mf4]'``): once installed, python-can imports it (and pandas) on every ``import can``,
-  about 0.4 s more start-up for every service and CLI call. The file's start time is the first frame's
-  (python-can would write the export's time) and data frames go into the writer's MDF in batches
-  (its per-frame path costs ~80 µs a frame, slower than 15x real time); ``can.MF4Reader`` reads it back.
+* ``mf4``: ASAM MDF 4, the bus log through ``can.MF4Writer`` (``can.MF4Reader`` reads it back) and in the same
+  file one channel group per decoded DBC message (the signals with their DBC units and value descriptions,
+  built as the tables below are) and the calibration log: ``hil.recording.mf4``. It needs asammdf, the ``mf4``
+  extra, which ``./dev test`` installs beside the venv so that ``import can`` does not load it (see there).
 
 Table formats (``csv``, ``parquet`` via pyarrow), built from the decoded ``/can/<MESSAGE>`` topics:
 
@@ -32,7 +31,8 @@ Table formats (``csv``, ``parquet`` via pyarrow), built from the decoded ``/can/
   (``--e2e`` tells which).
 
 ``--topic`` restricts either kind to some ``/can/<MESSAGE>`` topics (raw formats: those messages' frames, by
-their DBC IDs); ``--start``/``--end`` to a window in seconds from the recording's first message.
+their DBC IDs; mf4: those frames and decoded groups, ``/can/raw`` alone the bus log only); ``--start``/``--end``
+to a window in seconds from the recording's first message.
 
 Errors are one line and exit 2: an input that is missing or not MCAP, an output that cannot be written, a
 recording without the topics the format needs. Output is written to a hidden ``.part`` file beside the target
@@ -56,13 +56,11 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import datetime
 from pathlib import Path
 
 import can
 import cantools
-import msgspec
-import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -70,6 +68,7 @@ from hil import argtypes
 from hil.contract import load_codec
 from hil.core.codec import Codec
 from hil.recording import format as F
+from hil.recording import mf4
 from hil.recording.reader import MAGIC, ReadResult, RecordedMessage, RecordingReadError, Walker
 
 _OFFSET = argtypes.number(float, lo=0, hi=10**7, unit="s", what="a number of seconds")
@@ -101,7 +100,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--channel", metavar="NAME",
                         help="raw formats: the interface name to write (default: the recorded channel if it is "
                              f"a CAN interface name such as vcan0, else {DEFAULT_CHANNEL})")
-    parser.add_argument("--e2e", action="store_true", help="tables: add a MESSAGE.e2e verdict column per message")
+    parser.add_argument("--e2e", action="store_true",
+                        help="tables: add a MESSAGE.e2e verdict column per message (mf4: a channel)")
 
 
 # --- the recording, as export reads it --------------------------------------------------------------------
@@ -181,14 +181,12 @@ class _Scan:
 # --- what the recording's DBC says -----------------------------------------------------------------------
 
 
-def _specs(scan: _Scan, notes: list[str]):
-    """The E2E-protected message specs (CAN-ID order) of the recording's DBC, else of the installed one."""
-
+def _codec(scan: _Scan, notes: list[str]) -> Codec:
+    """The recording's DBC, else the installed one."""
     text = scan.attachments.get(F.DBC_ATTACHMENT)
     codec = None
     if text is not None:
         try:
-
             codec = Codec(cantools.database.load_string(text.decode(), database_format="dbc", strict=True))
         except Exception as exc:
             notes.append(f"the recording's {F.DBC_ATTACHMENT} does not load ({type(exc).__name__}: {exc}); "
@@ -196,9 +194,17 @@ def _specs(scan: _Scan, notes: list[str]):
     else:
         notes.append(f"the recording has no {F.DBC_ATTACHMENT} attachment; using the installed contract")
     if codec is None:
-
         codec = load_codec()
+    return codec
+
+
+def _protected(codec: Codec):
+    """The E2E-protected message specs in CAN-ID order: the messages with a ``/can/<MESSAGE>`` topic."""
     return sorted((s for s in codec.specs.values() if s.protected), key=lambda s: s.frame_id)
+
+
+def _specs(scan: _Scan, notes: list[str]):
+    return _protected(_codec(scan, notes))
 
 
 def _is_frame_topic(topic: str) -> bool:
@@ -268,54 +274,6 @@ class _AscWriter(can.ASCWriter):
         super().log_event(message, timestamp)
 
 
-class _MF4Writer(can.MF4Writer):
-    """``can.MF4Writer`` starting at the first frame's time, with data frames added in batches."""
-
-    BATCH = 8192
-
-    def __init__(self, file, start_ns: int):
-        super().__init__(file)
-        self._start_ns = start_ns - start_ns % 1000  # MDF header times go through a datetime: whole µs
-        start_s = self._start_ns / 1e9
-        self._mdf.header.start_time = datetime.fromtimestamp(self._start_ns // 1000 / 1e6, tz=UTC)
-        self._start_time = self.last_timestamp = start_s
-        self._batch: list[tuple[int, int, bool, int, bytes, int]] = []
-
-    def add(self, ts_ns: int, frame: F.RawFrame, channel: int) -> None:
-        if frame.is_error or frame.is_rtr or len(frame.data) > 8:
-            self._flush_batch()
-            self.on_message_received(_message(frame, ts_ns, channel))
-            return
-        self._batch.append((ts_ns, frame.id, frame.is_extended, frame.dlc, frame.data, channel))
-        if len(self._batch) >= self.BATCH:
-            self._flush_batch()
-
-    def _flush_batch(self) -> None:
-        if not self._batch:
-            return
-
-        from can.io.mf4 import STD_DTYPE  # why: can.io.mf4 imports asammdf (and pandas) where installed
-
-        batch, self._batch = self._batch, []
-        n = len(batch)
-        ts, ids, ide, dlc, data, chan = zip(*batch, strict=True)
-        rows = np.zeros(n, dtype=STD_DTYPE)
-        rows["CAN_DataFrame.BusChannel"] = chan
-        rows["CAN_DataFrame.ID"] = ids
-        rows["CAN_DataFrame.IDE"] = ide
-        rows["CAN_DataFrame.DLC"] = [len(d) if c is None else c for c, d in zip(dlc, data, strict=True)]
-        rows["CAN_DataFrame.DataLength"] = [len(d) for d in data]
-        rows["CAN_DataFrame.DataBytes"] = np.frombuffer(b"".join(d.ljust(64, b"\0") for d in data),
-                                                        dtype=np.uint8).reshape(n, 64)
-        rel = (np.array(ts, dtype=np.int64) - self._start_ns) / 1e9
-        self._mdf.extend(0, [(rel, None), (rows, None)])
-        self.last_timestamp = max(self.last_timestamp, ts[-1] / 1e9)
-
-    def stop(self) -> None:
-        self._flush_batch()
-        super().stop()
-
-
 def _message(frame: F.RawFrame, ts_ns: int, channel) -> can.Message:
     return can.Message(timestamp=ts_ns / 1e9, arbitration_id=frame.id, is_extended_id=frame.is_extended,
                        is_error_frame=frame.is_error, is_remote_frame=frame.is_rtr,
@@ -323,66 +281,102 @@ def _message(frame: F.RawFrame, ts_ns: int, channel) -> can.Message:
                        is_fd=len(frame.data) > 8, channel=channel, check=False)
 
 
-def _mf4_missing() -> str:
-    from can.io import mf4  # why: it imports asammdf (and pandas) where installed
+class _RawFrames:
+    """The ``/can/raw`` messages into a raw format's writer, opened at the first frame's bus time unless ``open``
+    came first; ``ids``: only frames with these IDs (None: all)."""
 
-    if getattr(mf4, "asammdf", None) is None:
-        return ("--format mf4 needs asammdf (python-can's MF4Writer uses it), which is not installed: "
-                "pip install 'hil4ws[mf4]'")
-    return ""
+    def __init__(self, fmt: str, tmp: Path, ids: set[int] | None, channel: str | None):
+        self.fmt, self.tmp, self.ids, self.fixed = fmt, tmp, ids, channel
+        self.names: dict[str, str] = {}
+        self.writer = None
+        self.frames = self.skipped = 0
 
+    def open(self, start_ns: int):
+        if self.writer is None:
+            self.writer = _open_raw_writer(self.fmt, self.tmp, start_ns)
+        return self.writer
 
-def _export_raw(scan: _Scan, fmt: str, tmp: Path, args, notes: list[str]) -> dict:
-    ids: set[int] | None = None
-    if args.topic and not all(t == F.RAW_TOPIC for t in args.topic):
-        wanted = [t for t in args.topic if t != F.RAW_TOPIC]
-        # the DBC comes first in the file: the scan reads it before the first frame
-        first = _peek(scan)
-        ids = {s.frame_id for s in _selected_specs(_specs(scan, notes), wanted)}
-        frames_iter = first
-    else:
-        frames_iter = iter(scan)
-    decode = F.decode_raw_frame
-    names: dict[str, str] = {}
-    fixed = args.channel
-    writer = None
-    n = skipped = 0
-    try:
-        for m in frames_iter:
-            log_ns = m.log_time_ns
-            try:
-                frame = decode(m.data)
-            except F.RawFrameError:
-                skipped += 1
-                continue
-            if ids is not None and frame.id not in ids:
-                continue
-            ts_ns = frame.timestamp_ns or log_ns
-            chan = fixed or names.get(frame.channel)
-            if chan is None:
-                chan = names[frame.channel] = interface_name(frame.channel)
-            if writer is None:
-                writer = _open_raw_writer(fmt, tmp, ts_ns)
-            if fmt == "mf4":
-                writer.add(ts_ns, frame, can.util.channel2int(chan) or 0)
-            else:
-                writer.on_message_received(_message(frame, ts_ns, chan))
-            n += 1
+    def add(self, m: RecordedMessage) -> None:
+        try:
+            frame = F.decode_raw_frame(m.data)
+        except F.RawFrameError:
+            self.skipped += 1
+            return
+        if self.ids is not None and frame.id not in self.ids:
+            return
+        ts_ns = frame.timestamp_ns or m.log_time_ns
+        chan = self.fixed or self.names.get(frame.channel)
+        if chan is None:
+            chan = self.names[frame.channel] = interface_name(frame.channel)
+        writer = self.writer or self.open(ts_ns)
+        if self.fmt == "mf4" and writer.batches(frame):
+            writer.add(ts_ns, frame, can.util.channel2int(chan) or 0)
+        else:
+            writer.on_message_received(_message(frame, ts_ns, chan))
+        self.frames += 1
+
+    def finish(self, scan: _Scan, notes: list[str]):
+        """After the pass: the writer, opened now if no frame was selected."""
         if F.RAW_TOPIC not in scan.topics_seen():
             raise ExportError(f"{scan.path} has no {F.RAW_TOPIC} channel: it recorded no CAN frames "
                               f"({_what_is_there(scan)})")
-        if writer is None:
-            writer = _open_raw_writer(fmt, tmp, scan.t0_ns or time.time_ns())
+        if self.writer is None:
             notes.append("no frames in the selection: the file holds none")
-    except BaseException:
-        if writer is not None:
+        return self.open(scan.t0_ns or time.time_ns())
+
+    def abort(self) -> None:
+        if self.writer is not None:
             with contextlib.suppress(Exception):
-                writer.stop()
+                self.writer.stop()
+
+    def stop(self, notes: list[str]) -> dict:
+        self.writer.stop()
+        if self.skipped:
+            notes.append(f"{self.skipped} {F.RAW_TOPIC} messages were not CAN frames and were skipped")
+        fixed = {self.fixed} if self.fixed else set()
+        return {"frames": self.frames, "channels": sorted(set(self.names.values()) | fixed)}
+
+
+def _export_raw(scan: _Scan, fmt: str, tmp: Path, args, notes: list[str]) -> dict:
+    wanted = [t for t in args.topic or () if t != F.RAW_TOPIC]
+    # the DBC comes first in the file: the scan reads it before the first frame
+    stream = _peek(scan) if wanted else iter(scan)
+    ids = {s.frame_id for s in _selected_specs(_specs(scan, notes), wanted)} if wanted else None
+    raw = _RawFrames(fmt, tmp, ids, args.channel)
+    try:
+        for m in stream:
+            raw.add(m)
+        raw.finish(scan, notes)
+    except BaseException:
+        raw.abort()
         raise
-    writer.stop()
-    if skipped:
-        notes.append(f"{skipped} {F.RAW_TOPIC} messages were not CAN frames and were skipped")
-    return {"frames": n, "channels": sorted(set(names.values()) | ({fixed} if fixed else set()))}
+    return raw.stop(notes)
+
+
+def _export_mf4(scan: _Scan, tmp: Path, args, notes: list[str]) -> dict:
+    """The bus log as the raw formats write it; in the same MDF the decoded messages as the tables take them and
+    the calibration log (``hil.recording.mf4``)."""
+    stream = _peek(scan)  # reads the DBC attachment at the file's start
+    codec = _codec(scan, notes)
+    protected = _protected(codec)
+    wanted = [t for t in args.topic or () if t != F.RAW_TOPIC]
+    specs = [] if args.topic and not wanted else _selected_specs(protected, wanted)
+    raw = _RawFrames("mf4", tmp, {s.frame_id for s in specs} if wanted else None, args.channel)
+    rest = mf4.Decoded(specs, protected, codec.db, e2e=args.e2e, open_log=raw.open)
+    try:
+        for m in stream:
+            if m.topic == F.RAW_TOPIC:
+                raw.add(m)
+            else:
+                rest.add(m)
+        rest.write(raw.finish(scan, notes))
+    except BaseException:
+        raw.abort()
+        raise
+    if specs and not any(_is_frame_topic(t) for t in scan.topics_seen()):
+        notes.append(f"no decoded /can/<MESSAGE> topics: the message groups are empty ({_what_is_there(scan)})")
+    _decoded_notes(notes, rest.unknown, rest.bad)
+    return {**raw.stop(notes), **rest.counts()}
 
 
 def _what_is_there(scan: _Scan) -> str:
@@ -413,7 +407,7 @@ def _open_raw_writer(fmt: str, tmp: Path, start_ns: int):
         return _AscWriter(tmp, start_ns)
     if fmt == "blf":
         return can.BLFWriter(tmp)
-    return _MF4Writer(tmp, start_ns)
+    return mf4.BusLog(tmp, start_ns)
 
 
 # --- decoded signals as a table --------------------------------------------------------------------------
@@ -489,15 +483,24 @@ class _ParquetSink:
         self._writer.close()
 
 
+def _decoded_notes(notes: list[str], unknown: Counter, bad: int) -> None:
+    if unknown:
+        notes.append(f"topics not in the DBC's protected messages, left out: {', '.join(sorted(unknown))}")
+    if bad:
+        notes.append(f"{bad} messages were not JSON objects and were skipped")
+
+
 def _export_table(scan: _Scan, fmt: str, tmp: Path, args, notes: list[str]) -> dict:
     stream = _peek(scan)  # reads the DBC attachment at the file's start
-    layout = _layout(_selected_specs(_specs(scan, notes), args.topic), args.e2e)
+    specs = _specs(scan, notes)
+    layout = _layout(_selected_specs(specs, args.topic), args.e2e)
+    known = {F.frame_topic(s.name) for s in specs}
     by_topic = layout.by_topic
     width = len(layout.columns)
     sink = _CsvSink(tmp, layout) if fmt == "csv" else _ParquetSink(tmp, layout, scan.path.name)
     flush = getattr(sink, "maybe_flush", None)
     add = sink.add
-    decode = msgspec.json.Decoder().decode
+    frame_values = F.frame_values
     unknown: Counter = Counter()
     row: list | None = None
     seen = 0
@@ -507,14 +510,13 @@ def _export_table(scan: _Scan, fmt: str, tmp: Path, args, notes: list[str]) -> d
         for m in stream:
             lay = by_topic.get(m.topic)
             if lay is None:
-                unknown[m.topic] += 1
+                if m.topic not in known:  # a message left out by --topic is not unknown
+                    unknown[m.topic] += 1
                 continue
-            try:
-                doc = decode(m.data)
-                ts_ns = doc.get("timestamp_ns", m.log_time_ns)
-            except (msgspec.DecodeError, AttributeError):
+            if (got := frame_values(m.data, m.log_time_ns)) is None:
                 bad += 1
                 continue
+            ts_ns, doc = got
             if t0 is None:
                 t0 = scan.t0_ns
             bit, sigs, e2e = lay
@@ -545,10 +547,7 @@ def _export_table(scan: _Scan, fmt: str, tmp: Path, args, notes: list[str]) -> d
     if not any(_is_frame_topic(t) for t in scan.topics_seen()):
         raise ExportError(f"{scan.path} has no decoded /can/<MESSAGE> topics: nothing to tabulate "
                           f"({_what_is_there(scan)})")
-    if unknown:
-        notes.append(f"topics not in the DBC's protected messages, left out: {', '.join(sorted(unknown))}")
-    if bad:
-        notes.append(f"{bad} messages were not JSON objects and were skipped")
+    _decoded_notes(notes, unknown, bad)
     return {"rows": rows, "frames": frames, "columns": width}
 
 
@@ -596,7 +595,7 @@ def export(source: str | Path, fmt: str, output: str | Path | None = None, *, to
         raise ExportError(f"--end {end_s}: must not be before --start")
     if channel is not None and not _IFNAME.fullmatch(channel):
         raise ExportError(f"--channel {channel!r}: an interface name such as can0 (letters, digits, _ . -)")
-    if fmt == "mf4" and (why := _mf4_missing()):
+    if fmt == "mf4" and (why := mf4.load_asammdf()):
         raise ExportError(why)
     if fmt == "parquet":
         try:
@@ -604,14 +603,15 @@ def export(source: str | Path, fmt: str, output: str | Path | None = None, *, to
         except ImportError:
             raise ExportError("--format parquet needs pyarrow, which is not installed: pip install pyarrow") from None
     src = _readable(Path(source))  # before anything is created: a bad input leaves no file behind
-    scan = _Scan(src, topics=_is_frame_topic if fmt in TABLE_FORMATS else F.RAW_TOPIC.__eq__,
-                 window=(start_s, end_s))
+    scan = _Scan(src, topics=_SCAN_TOPICS.get(fmt, F.RAW_TOPIC.__eq__), window=(start_s, end_s))
     out = _output_path(args, src, fmt)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.part")
     try:
         with _progress(scan, progress):
             if fmt in TABLE_FORMATS:
                 counts = _export_table(scan, fmt, tmp, args, notes)
+            elif fmt == "mf4":
+                counts = _export_mf4(scan, tmp, args, notes)
             else:
                 counts = _export_raw(scan, fmt, tmp, args, notes)
         os.replace(tmp, out)
@@ -624,6 +624,12 @@ def export(source: str | Path, fmt: str, output: str | Path | None = None, *, to
     if scan.truncated:
         notes.append(f"the recording was not finished ({scan.truncated}): exported up to its last complete chunk")
     return out, counts
+
+
+_SCAN_TOPICS: dict[str, Callable[[str], bool]] = {
+    "csv": _is_frame_topic, "parquet": _is_frame_topic,
+    "mf4": lambda t: t.startswith(F.FRAME_TOPIC_PREFIX) or t == F.CALIBRATION_TOPIC,
+}
 
 
 @dataclass(frozen=True)
@@ -668,5 +674,8 @@ def run(args) -> int:
     for note in notes:
         print(f"hil export: note: {note}", file=sys.stderr)
     what = f"{counts['rows']} rows x {counts['columns']} columns" if "rows" in counts else f"{counts['frames']} frames"
+    if "messages" in counts:
+        what += (f", {counts['messages']} message groups ({counts['samples']} samples), "
+                 f"{counts['calibration']} calibration changes")
     print(f"hil export: {what} -> {out} ({time.perf_counter() - t:.2f} s)")
     return 0

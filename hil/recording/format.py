@@ -174,6 +174,23 @@ def frame_json(timestamp_ns: int, verdict: str, values: dict[str, float] | None)
     return _encode(doc)
 
 
+def frame_values(data: bytes, log_time_ns: int) -> tuple[int, dict] | None:
+    """A ``/can/<MESSAGE>`` record as its readers (the tables and MF4 of ``hil export``) take it: its bus time
+    (``log_time_ns`` if it has none) and its JSON object, signal values by name (null: not decoded) and ``e2e``;
+    None if it is not a JSON object."""
+    doc = json_object(data)
+    return None if doc is None else (doc.get("timestamp_ns", log_time_ns), doc)
+
+
+def json_object(data: bytes) -> dict | None:
+    """A record's JSON object; None if it is not one."""
+    try:
+        doc = _decode(data)
+    except msgspec.DecodeError:
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
 # --- telemetry: msgspec structs as JSON objects ----------------------------------------------------------
 
 
@@ -190,6 +207,7 @@ def _nullable_numbers(node: Any) -> Any:
 
 
 _encode = msgspec.json.Encoder().encode
+_decode = msgspec.json.Decoder().decode
 _FLAT: set[type] = set()  # payload types without nested structs: encoded straight from their fields
 
 

@@ -10,5 +10,6 @@ HELP = "export a recording: candump, asc, blf, csv, parquet, mf4"
 def add_subparser(subparsers) -> None:
     delegate(subparsers, "export", "hil.recording.export", help=HELP,
              description="Export a recording's raw frames through python-can's writers "
-                         "(candump -L, ASC, BLF, MF4) or its decoded signals as a table (CSV, "
-                         "Parquet; one column per signal, time in s).")
+                         "(candump -L, ASC, BLF), its decoded signals as a table (CSV, "
+                         "Parquet; one column per signal, time in s), or both and the calibration log "
+                         "as ASAM MDF 4 (MF4: one channel group per DBC message).")

@@ -3,6 +3,7 @@ the recorder as a process, schema validation with jsonschema."""
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import signal
@@ -135,6 +136,21 @@ def raw_frames(path: Path) -> list[tuple[int, int, bytes]]:
         doc = m.json()
         out.append((doc["timestamp_ns"], doc["id"], F.raw_frame_data(doc)))
     return out
+
+
+def assert_same_frames(got: list[can.Message], want: list[dict], *, tol_s: float = 1e-6, relative=False):
+    """python-can messages read back from an export are the recorded /can/raw frames (``want``: their JSON)."""
+    assert len(got) == len(want) > 0
+    t0_got, t0_want = got[0].timestamp, want[0]["timestamp_ns"] / 1e9
+    for g, w in zip(got, want, strict=True):
+        assert g.arbitration_id == w["id"]
+        assert g.is_extended_id == w["is_extended"]
+        assert bytes(g.data) == base64.b64decode(w["data"])
+        assert g.dlc == w["dlc"]
+        if relative:
+            assert abs((g.timestamp - t0_got) - (w["timestamp_ns"] / 1e9 - t0_want)) <= tol_s
+        else:
+            assert abs(g.timestamp - w["timestamp_ns"] / 1e9) <= tol_s
 
 
 def align(recorded: list[tuple[int, bytes]], seen: list[tuple[int, bytes]]) -> int:

@@ -1,5 +1,5 @@
 """`hil export`: raw frames round-trip through python-can's readers (and can-utils' log2asc), decoded signals
-as one table (CSV, Parquet), and clear errors that leave nothing behind."""
+as one table (CSV, Parquet), and clear errors that leave nothing behind. MF4: test_export_mf4.py."""
 
 from __future__ import annotations
 
@@ -24,6 +24,7 @@ from hil.recording import export as X
 from hil.recording import format as F
 from hil.recording.reader import read
 from hil_cli.main import main
+from tests.recording.reclib import assert_same_frames
 
 ROOT = Path(__file__).resolve().parents[2]
 CYCLES = 150
@@ -54,20 +55,6 @@ def _export(capsys, *argv) -> tuple[int, str, str]:
     rc = main(["export", *map(str, argv)])
     cap = capsys.readouterr()
     return rc, cap.out, cap.err
-
-
-def _assert_same_frames(got: list[can.Message], want: list[dict], *, tol_s: float = 1e-6, relative=False):
-    assert len(got) == len(want) > 0
-    t0_got, t0_want = got[0].timestamp, want[0]["timestamp_ns"] / 1e9
-    for g, w in zip(got, want, strict=True):
-        assert g.arbitration_id == w["id"]
-        assert g.is_extended_id == w["is_extended"]
-        assert bytes(g.data) == base64.b64decode(w["data"])
-        assert g.dlc == w["dlc"]
-        if relative:
-            assert abs((g.timestamp - t0_got) - (w["timestamp_ns"] / 1e9 - t0_want)) <= tol_s
-        else:
-            assert abs(g.timestamp - w["timestamp_ns"] / 1e9) <= tol_s
 
 
 # --- the scanner ------------------------------------------------------------------------------------------
@@ -104,7 +91,7 @@ def test_candump_reads_back_frame_for_frame(recording, frames, tmp_path, capsys)
     assert rc == 0, err
     assert f"{len(frames)} frames" in stdout
     got = list(can.LogReader(out))
-    _assert_same_frames(got, frames)
+    assert_same_frames(got, frames)
     # the recording's channel ("in-process") is no interface name: can0
     assert {m.channel for m in got} == {"can0"}
     assert not list(tmp_path.glob(".*.part"))
@@ -146,27 +133,15 @@ def test_candump_keeps_an_interface_name_and_takes_channel(recording, tmp_path, 
 def test_asc_reads_back_frame_for_frame(recording, frames, tmp_path, capsys):
     out = tmp_path / "s.asc"
     assert _export(capsys, recording, "--format", "asc", "-o", out)[0] == 0
-    _assert_same_frames(list(can.ASCReader(out)), frames, relative=True)
+    assert_same_frames(list(can.ASCReader(out)), frames, relative=True)
     # absolute times from the headers: the recording's time, not the export's
-    _assert_same_frames(list(can.ASCReader(out, relative_timestamp=False)), frames)
+    assert_same_frames(list(can.ASCReader(out, relative_timestamp=False)), frames)
 
 
 def test_blf_reads_back_frame_for_frame(recording, frames, tmp_path, capsys):
     out = tmp_path / "s.blf"
     assert _export(capsys, recording, "--format", "blf", "-o", out)[0] == 0
-    _assert_same_frames(list(can.BLFReader(out)), frames)
-
-
-def test_mf4_reads_back_frame_for_frame(recording, frames, tmp_path, capsys):
-    out = tmp_path / "s.mf4"
-    rc, _, err = _export(capsys, recording, "--format", "mf4", "-o", out)
-    if X._mf4_missing():
-        assert rc == 2 and "asammdf" in err and "Traceback" not in err
-        assert not out.exists()
-        pytest.skip("asammdf not installed (pip install 'hil4ws[mf4]'): checked the clear error instead")
-    assert rc == 0, err
-    got = sorted(can.MF4Reader(out), key=lambda m: m.timestamp)
-    _assert_same_frames(got, frames)
+    assert_same_frames(list(can.BLFReader(out)), frames)
 
 
 def test_topic_and_window_select_frames(recording, frames, tmp_path, capsys):
@@ -175,13 +150,13 @@ def test_topic_and_window_select_frames(recording, frames, tmp_path, capsys):
     out = tmp_path / "steer.log"
     assert _export(capsys, recording, "--format", "candump", "-o", out, "--topic", "/can/STEER_CMD")[0] == 0
     want = [f for f in frames if f["id"] == steer]
-    _assert_same_frames(list(can.LogReader(out)), want)
+    assert_same_frames(list(can.LogReader(out)), want)
     # a window in seconds from the recording's first message
     t0 = next(iter(read(recording))).log_time_ns
     out = tmp_path / "win.log"
     assert _export(capsys, recording, "--format", "candump", "-o", out, "--start", "0.2", "--end", "0.5")[0] == 0
     want = [f for f in frames if 0.2e9 <= f["timestamp_ns"] - t0 <= 0.5e9]
-    _assert_same_frames(list(can.LogReader(out)), want)
+    assert_same_frames(list(can.LogReader(out)), want)
 
 
 # --- tables -----------------------------------------------------------------------------------------------
@@ -346,7 +321,7 @@ def test_killed_recording_exports_what_is_there(recording, frames, tmp_path, cap
     out = tmp_path / "k.log"
     rc, _, err = _export(capsys, cut, "--format", "candump", "-o", out)
     assert rc == 0 and "not finished" in err, err
-    _assert_same_frames(list(can.LogReader(out)), want)
+    assert_same_frames(list(can.LogReader(out)), want)
     # torn inside its first chunk: nothing complete, and the message says why
     cut.write_bytes(recording.read_bytes()[: recording.stat().st_size // 2])
     rc, _, err = _export(capsys, cut, "--format", "csv", "-o", tmp_path / "k.csv")
