@@ -342,8 +342,12 @@ def test_status_counts_recent_and_since_start_and_the_warning_clears(stack):
     wait_for(lambda: "E2E errors in the last 10 s" in dash.status_html.content, what="the finding")
     assert 'data-level="error"' in dash.status_html.content
     wait_for(lambda: "E2E errors" not in dash.status_html.content, timeout_s=RECENT_S + 10, what="it clears")
-    plant = dash.health_html.content.split('data-service="plant"', 1)[1].split('data-service=', 1)[0]
-    e2e = plant.split('data-counter="e2e_errors"', 1)[1].split("</tr>", 1)[0]
-    assert 'data-recent="0"' in e2e and 'data-total="4"' in e2e
-    ov = plant.split('data-counter="overruns"', 1)[1].split("</tr>", 1)[0]
-    assert 'data-total="2"' in ov
+
+    def row(counter: str) -> str:
+        plant = dash.health_html.content.split('data-service="plant"', 1)[1].split('data-service=', 1)[0]
+        return plant.split(f'data-counter="{counter}"', 1)[1].split("</tr>", 1)[0]
+
+    # the health table is its own panel, rendered on its own tick: wait for it to show the same
+    wait_for(lambda: 'data-recent="0"' in row("e2e_errors"), what="the health table's recent count back to 0")
+    assert 'data-total="4"' in row("e2e_errors")
+    assert 'data-total="2"' in row("overruns")
