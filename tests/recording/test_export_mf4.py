@@ -113,6 +113,22 @@ def test_one_group_per_message_with_the_dbcs_units_counts_and_values(exported, r
     assert counts["samples"] == CYCLES * len(decoded)
 
 
+def test_the_decoded_channels_equal_hil_mcap_cat_of_the_same_signals(exported, recording, capsys):
+    _, _, mdf = exported
+    groups = _groups(mdf)
+    for name in ("VEH_MOTION_1", "STEER_CMD", "CTRL_STATUS"):
+        capsys.readouterr()
+        assert main(["mcap", "cat", "--topic", F.frame_topic(name), str(recording)]) == 0
+        docs = [json.loads(line)["message"] for line in capsys.readouterr().out.splitlines()]
+        group = groups.index(name)
+        channels = [c.name for c in mdf.groups[group].channels if c.name.startswith(f"{name}.")
+                    and not c.name.endswith(".e2e")]
+        assert channels and len(docs) == CYCLES
+        for channel in channels:
+            got = mdf.get(channel, group=group, raw=True).samples
+            assert list(got) == [doc[channel.split(".", 1)[1]] for doc in docs], channel
+
+
 def test_the_bus_log_reads_back_frame_for_frame(exported, recorded):
     path = exported[0]
     want = [doc for _, doc in recorded[0][F.RAW_TOPIC]]
