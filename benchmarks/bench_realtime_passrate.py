@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import shutil
 import signal
 import subprocess
@@ -31,11 +30,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from hil.core.run_line import RUN_LINE  # noqa: E402
 from hil.supervise import Supervisor, free_port  # noqa: E402
 from rig.bench.plan import worker_argv  # noqa: E402
 from rig.browser import NETNS_ENV, browser_missing, private_netns_argv, private_netns_env  # noqa: E402
 
-RUN_END = re.compile(r"run (\d+) finished: (.*)")
 RUN_S = 12.0  # generous: an HDLC run at 90 km/h takes about 7 s, then the plant pauses and starts the next
 
 
@@ -117,12 +116,12 @@ def main() -> int:
                     if first_run is None:
                         first_run = run_id  # the first run that starts with the browser attached
                     at_start[run_id] = ctrl
-                elif e.code == "run_end" and (m := RUN_END.match(e.message)):
-                    run_id = int(m.group(1))
+                elif e.code == "run_end" and (m := RUN_LINE.fullmatch(e.message)):
+                    run_id = int(m["run"])
                     if first_run is None or run_id < first_run:
                         continue
                     before = at_start.get(run_id)
-                    row = {"run": run_id, "verdict": m.group(2), "passed": m.group(2) == "passed",
+                    row = {"run": run_id, "verdict": m["verdict"], "passed": m["verdict"] == "passed",
                            "degraded": None if before is None or ctrl is None
                            else ctrl.degraded_cycles - before.degraded_cycles,
                            "held": None if before is None or ctrl is None else ctrl.held_cycles - before.held_cycles}

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import queue
 import sys
+import threading
 from dataclasses import asdict
 
 import numpy as np
@@ -184,7 +186,8 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def serve(args) -> int:
-    """Real time until stopped, with telemetry and run control over Zenoh."""
+    """Real time until stopped, with telemetry and run control over Zenoh, and a line on stdout for each finished
+    run (hil.core.run_line)."""
     from hil.security import SecurityError, resolve_token, warn_exposed  # why: start-up time
     from hil.telemetry.session import SessionConfigError, beyond_loopback, build_config, open_config  # why: start-up
     from plant_svc.telemetry import PlantTelemetry, RunSettings  # why: start-up time
@@ -218,7 +221,8 @@ def serve(args) -> int:
     warn_exposed("hil plant serve", [f"Zenoh {ep} (user/password authentication with the token)"
                                      for ep in beyond_loopback(cfg)])
     stop = stop_on_signals()
-    telemetry = PlantTelemetry(session, node, settings)
+    printer = _LinePrinter()   # started before the real-time options: it runs at normal priority
+    telemetry = PlantTelemetry(session, node, settings, on_run_end=printer.put)
     try:
         _, timing, collector = apply_realtime_arguments(args, "plant")
     except ValueError as exc:
@@ -241,10 +245,33 @@ def serve(args) -> int:
         finally:
             telemetry.close()
             session.close()
+            printer.close()
             if timing is not None:
                 timing.save(args.timing_out, backend=handle.backend)
     print(json.dumps({"cycles": service.stats.cycles, "runs": telemetry.run_id}))
     return 0
+
+
+class _LinePrinter:
+    """Each finished run's line to stdout (`hil up` echoes it) from a thread of its own: a reader that stops
+    reading must not stall the plant's loop in a write. A closed stdout drops the lines (stop_on_signals)."""
+
+    def __init__(self):
+        self._lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="run-lines", daemon=True)
+        self._thread.start()
+
+    def put(self, line: str) -> None:
+        self._lines.put(line)
+
+    def _run(self) -> None:
+        while (line := self._lines.get()) is not None:
+            print(line, flush=True)
+
+    def close(self, timeout_s: float = 1.0) -> None:
+        """The lines put so far, printed (unless the reader has stalled for `timeout_s`)."""
+        self._lines.put(None)
+        self._thread.join(timeout_s)
 
 
 def make_plant_for(settings):

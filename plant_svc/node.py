@@ -74,6 +74,10 @@ class PlantNode:
         self.last_echo: int | None = None
         self.saturated_clamps = 0
         self.cycle_late = False  # set by the real-time service: this cycle woke > 1 ms after its deadline
+        # What the controller's CTRL_STATUS said during the current run, for the run's result line: each strategy
+        # in the order first heard, and the first and last parameter version.
+        self.run_strategies: tuple[int, ...] = ()
+        self.run_param_versions: tuple[int, int] | None = None
         self._reset_command_state()
         self._rows: list[tuple] = []
 
@@ -98,6 +102,7 @@ class PlantNode:
         self._reset_command_state()
         self._rows = []
         self.rx = RxMonitor(self.codec, COMMAND_MESSAGES)
+        self.run_strategies, self.run_param_versions = (), None
 
     @property
     def finished(self) -> bool:
@@ -164,6 +169,8 @@ class PlantNode:
             self._torque = tuple(v[k] for k in TORQUE_CMD)
         elif result.name == "CTRL_STATUS":
             self.last_echo = int(v["CycleEcho"])
+            if self.mode is PlantMode.RUNNING:
+                self._heard_status(int(v["Strategy"]), int(v["ParamVersion"]))
             if self._steer is not None and self._torque is not None:
                 cmd = ActuatorCommands(steer_rad=self._steer, torque_nm=self._torque)
                 effective = max(int(step), 0)
@@ -174,6 +181,12 @@ class PlantNode:
                 self._answered = True
                 self._e2e_bad = False
             self._steer = self._torque = None
+
+    def _heard_status(self, strategy: int, version: int) -> None:
+        if strategy not in self.run_strategies:
+            self.run_strategies += (strategy,)
+        first = version if self.run_param_versions is None else self.run_param_versions[0]
+        self.run_param_versions = (first, version)
 
     # ---------------------------------------------------------------------------------------- physics
     def _safe_command(self) -> ActuatorCommands:

@@ -2,7 +2,8 @@
 
 Run requests arrive on a worker thread (`hil/plant/run`), are checked there, relayed to the controller
 when they name a strategy, and queued; the plant's own loop applies them at its next cycle boundary
-(`apply_pending`), so the physics is never touched from another thread.
+(`apply_pending`), so the physics is never touched from another thread. There, too, a finished run is told
+once: the ``run_end`` event and `on_run_end` (the service prints it) get the same line (hil.core.run_line).
 """
 
 from __future__ import annotations
@@ -10,10 +11,12 @@ from __future__ import annotations
 import math
 import queue
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import zenoh
 
+from hil.core.run_line import format_run_line
 from hil.core.types import PlantMode
 from hil.telemetry import payloads as p
 from hil.telemetry import rpc
@@ -23,6 +26,7 @@ from hil.telemetry.run import check_run_request
 from hil.telemetry.topics import HEALTH, PLANT_STATE, RUN, RUN_INFO, STRATEGY
 from hil.timing import histogram_us
 from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
+from plant_svc.core.params import GRAVITY_MPS2
 from plant_svc.node import PlantNode
 
 
@@ -71,13 +75,26 @@ def run_verdict(status, time_budget_s: float) -> str:
     return "failed: " + ", ".join(faults)
 
 
+def run_end_line(node: PlantNode, run_id: int, manoeuvre: str) -> str:
+    """The finished run's line: the plant's course status, and what the controller said during the run."""
+    plant = node.plant
+    status = plant.course_status()
+    return format_run_line(
+        run_id=run_id, manoeuvre=manoeuvre, speed_kmh=3.6 * plant.entry_speed_mps, mu=plant.mu,
+        strategies=node.run_strategies, param_versions=node.run_param_versions,
+        verdict=run_verdict(status, plant.duration_s), cones_struck=status.cone_strikes,
+        peak_beta_deg=math.degrees(status.max_abs_beta_rad), peak_a_y_g=status.max_abs_a_y_mps2 / GRAVITY_MPS2)
+
+
 class PlantTelemetry:
     def __init__(self, session: zenoh.Session, node: PlantNode, settings: RunSettings, *,
-                 relay_strategy: bool = True):
+                 relay_strategy: bool = True, on_run_end: Callable[[str], None] | None = None):
         self.session = session
         self.node = node
         self.settings = settings
         self.relay_strategy = relay_strategy
+        self.on_run_end = on_run_end         # the finished run's line, on the plant loop's thread
+        self._run_manoeuvre = settings.manoeuvre
         self.publisher = TelemetryPublisher(session, "plant")
         self._requests: queue.Queue = queue.Queue()
         self.run_id = 0
@@ -117,6 +134,7 @@ class PlantTelemetry:
                         noise=s.noise)
         self.run_id += 1
         self._finished_cycles = 0
+        self._run_manoeuvre = s.manoeuvre
         plant = self.node.plant
         self.publisher.publish(RUN_INFO, p.RunInfo(
             timestamp_ns=time.monotonic_ns(), run_id=self.run_id, manoeuvre=s.manoeuvre,
@@ -126,6 +144,8 @@ class PlantTelemetry:
 
     def apply_pending(self) -> None:
         """Called by the plant loop at each cycle boundary."""
+        if self.node.mode is PlantMode.FINISHED and self._finished_cycles == 0:
+            self._run_end()   # first: a request in this same boundary must not take the run's end away
         while True:
             try:
                 req = self._requests.get_nowait()
@@ -151,14 +171,16 @@ class PlantTelemetry:
                                 seed=s.seed, noise=s.noise)
                 self.node.stop()
         if self.node.mode is PlantMode.FINISHED:
-            if self._finished_cycles == 0:
-                status = self.node.plant.course_status()
-                verdict = run_verdict(status, self.node.plant.duration_s)
-                self.publisher.event(p.Severity.INFO if status.passed else p.Severity.WARNING, "run_end",
-                                     f"run {self.run_id} finished: {verdict}")
             self._finished_cycles += 1
             if self.settings.loop and self._finished_cycles >= self.settings.loop_pause_cycles:
                 self.start_run()
+
+    def _run_end(self) -> None:
+        line = run_end_line(self.node, self.run_id, self._run_manoeuvre)
+        passed = self.node.plant.course_status().passed
+        self.publisher.event(p.Severity.INFO if passed else p.Severity.WARNING, "run_end", line)
+        if self.on_run_end is not None:
+            self.on_run_end(line)
 
     # ------------------------------------------------------------------------------------ publishing
     def on_cycle(self, node: PlantNode, stats) -> None:

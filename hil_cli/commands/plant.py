@@ -16,7 +16,8 @@ def add_subparser(subparsers) -> None:
     p_run.set_defaults(func=run)
     p_serve = sub.add_parser("serve", help="run the plant in real time with telemetry and run control",
                              description="Run the plant service in real time until stopped, publishing telemetry "
-                                         "and taking run requests over Zenoh.")
+                                         "and taking run requests over Zenoh; each finished run prints one line "
+                                         "(the text of its run_end event).")
     app.add_serve_arguments(p_serve)
     p_serve.set_defaults(func=serve)
 

@@ -89,7 +89,8 @@ class DriverOutput:
 
 @dataclass(frozen=True, kw_only=True)
 class CourseStatus:
-    """Referee's verdict so far. ``passed`` = completed, no cone strike, no spin, never off course."""
+    """Referee's verdict so far. ``passed`` = completed, no cone strike, no spin, never off course. The peaks are
+    of the true state, taken at each control period's end (|β| only above 1 m/s, where it means something)."""
 
     cone_strikes: int
     struck_cones: tuple[int, ...]
@@ -97,6 +98,7 @@ class CourseStatus:
     completed: bool
     progress: float
     max_abs_beta_rad: float
+    max_abs_a_y_mps2: float = 0.0
     t_s: float
     off_course: bool = False
 
@@ -172,6 +174,7 @@ class Plant:
         self._off_course = False
         self._completed = False
         self._max_beta = 0.0
+        self._max_a_y = 0.0
 
     @property
     def scenario(self) -> Scenario:
@@ -224,6 +227,7 @@ class Plant:
             self._max_beta = max(self._max_beta, beta)
             if beta > sc.spin_threshold_rad:
                 self._spun = True
+        self._max_a_y = max(self._max_a_y, abs(veh.a_y))
         if course.cones and abs(veh.y - course.y_centre(veh.x)) > sc.off_course_m:
             self._off_course = True
         if math.isfinite(course.end_x_m):
@@ -268,6 +272,7 @@ class Plant:
             completed=self._completed,
             progress=min(max(progress, 0.0), 1.0),
             max_abs_beta_rad=self._max_beta,
+            max_abs_a_y_mps2=self._max_a_y,
             t_s=self.t_s,
             off_course=self._off_course,
         )

@@ -191,3 +191,29 @@ def test_time_is_step_count():
     for _ in range(1234):
         plant.step(ActuatorCommands())
     assert plant.t_ns == 1_234_000_000
+
+
+def test_peak_a_y_is_the_largest_true_a_y_of_the_run_and_starts_again_each_run():
+    """The run line's peak |a_y|: the largest |a_y| of the true state at the end of each control period (the rows
+    simulate logs), not of the noisy sensor; a reset starts the next run from nothing."""
+    sc = get_scenario("hdlc")
+    result = simulate(sc, entry_speed_mps=80 / 3.6, noise=True, seed=3)
+    true_peak = float(np.max(np.abs(result.log.a_y_mps2)))
+    assert result.status.max_abs_a_y_mps2 == true_peak
+    assert 0.3 * 9.81 < true_peak <= 0.85 * 9.81   # a double lane change, within the road's grip
+    assert true_peak != float(np.max(np.abs(result.log.sensor_a_y_mps2)))
+
+    plant = Plant(PlantParams(), sc, seed=3)
+    plant.reset(entry_speed_mps=80 / 3.6, noise=False)
+    seen = 0.0
+    for _ in range(300):   # control periods: 3 s, well into the lane change
+        commands = passthrough_commands(plant.sensors(), plant.params)
+        for _ in range(10):
+            plant.step(commands)
+        seen = max(seen, abs(plant.vehicle.a_y))
+    assert plant.course_status().max_abs_a_y_mps2 == seen > 0.3 * 9.81
+    plant.reset(entry_speed_mps=80 / 3.6, noise=False)
+    assert plant.course_status().max_abs_a_y_mps2 == 0.0
+    for _ in range(10):
+        plant.step(ActuatorCommands())
+    assert plant.course_status().max_abs_a_y_mps2 == abs(plant.vehicle.a_y) < seen
