@@ -2,7 +2,8 @@
 
 Start order: the bus (vcan0 if present, else the local bus, started here), the controller (waits for
 frames), the plant (time master; runs the default HDLC at once, then again every few seconds unless told
-otherwise), the dashboard. The URL is printed once everything is up. Ctrl-C, SIGTERM or SIGHUP (a closed
+otherwise), the dashboard. The URL is printed once everything is up; then each finished run is one line, the
+plant's own (hil.core.run_line), unless ``--quiet``. Ctrl-C, SIGTERM or SIGHUP (a closed
 terminal) stops the processes this command started, by PID, newest first, and waits for each. Should this
 command itself die (SIGKILL), every process it started follows within seconds: each holds a lifeline pipe
 to it (hil.proc). A closed stdout loses the output, nothing else.
@@ -23,6 +24,7 @@ import time
 from hil import argtypes as at
 from hil import proc, supervise
 from hil.bus import BusError, add_bus_arguments, bus_argv, bus_config_from_args, open_bus, resolve_backend
+from hil.core.run_line import is_run_line
 from hil.core.types import MU_MAX, MU_MIN
 from hil.hub import hub_reachable, is_loopback
 from hil.security import SecurityError, add_exposure_arguments, is_wildcard, resolve_token
@@ -62,6 +64,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--timing-out", metavar="DIR", type=at.output_dir,
                         help="the services write their per-cycle stage timestamps here when they stop (hil bench "
                              "reads them)")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no line for each finished run (the start-up lines and errors still show)")
     parser.add_argument("--no-rt", action="store_true", help="run the services without SCHED_FIFO, mlockall and the "
                         "gc freeze")
     add_exposure_arguments(parser, what="the dashboard and every Zenoh port; the CAN hub only with --expose-hub")
@@ -167,6 +171,10 @@ class _Stack:
         self.verbose = os.environ.get("HIL_UP_VERBOSE") == "1"
 
     def _echo(self, name: str, line: str) -> None:
+        if name == "plant" and is_run_line(line):   # as the plant wrote it: the text of its run_end event
+            if not self.args.quiet:
+                self.console.say(line)
+            return
         if self.verbose or "Traceback" in line or "Error" in line or line.startswith("dashboard on") \
                 or line.startswith("hil record:") or "listening beyond loopback" in line:
             self.console.say(f"[{name}] {line}")
