@@ -21,6 +21,7 @@ import zenoh
 
 from controller_svc.calibration import CalibrationServer, CommitNotifier
 from controller_svc.params.store import ParameterStore
+from hil.core.run_line import format_run_line
 from hil.core.types import CtrlMode, PlantMode, Strategy
 from hil.telemetry import payloads as p
 from hil.telemetry import rpc
@@ -30,6 +31,7 @@ from hil.telemetry.session import open_session
 from hil.telemetry.topics import CONTROLLER_STATE, HEALTH, PLANT_STATE, RUN
 from hil.timing import histogram_us
 from plant_svc.core.manoeuvres import SCENARIOS, get_scenario
+from plant_svc.core.params import GRAVITY_MPS2
 
 WHEELBASE_M = 3.05
 WHEEL_RADIUS_M = 0.33
@@ -87,6 +89,7 @@ class FakeStack:
         self.delta_f_rad = 0.0
         self.spin_rad = [0.0] * 4
         self.strikes = 0
+        self.peak_a_y_mps2 = 0.0
 
     # --- run control -------------------------------------------------------------------------------
     def _on_run(self, req: p.RunRequest) -> p.RunReply:
@@ -173,14 +176,18 @@ class FakeStack:
         self.t_s += dt
         for i in range(4):
             self.spin_rad[i] = (self.spin_rad[i] + v / WHEEL_RADIUS_M * dt) % (2 * math.pi)
+        self.peak_a_y_mps2 = max(self.peak_a_y_mps2, abs(v * getattr(self, "yaw_rate", 0.0)))
         completed = self.x_m > sc.course.end_x_m or (sc.duration_s is not None and self.t_s > sc.duration_s)
         if completed or self.t_s >= self._budget_s():
             self.mode = PlantMode.FINISHED
             # What the plant should say (plant_svc/telemetry.py says "0 cone strikes" for a timeout).
             verdict = "passed" if completed else (f"timed out at {self._progress() * 100:.0f} % of the course "
                                                   f"(time budget {self._budget_s():.1f} s spent)")
-            self.plant_pub.event(p.Severity.INFO if completed else p.Severity.WARNING, "run_end",
-                                 f"run {self.run_id} finished: {verdict}")
+            line = format_run_line(run_id=self.run_id, manoeuvre=sc.name, speed_kmh=3.6 * v, mu=self.mu,
+                                   strategies=(int(self.strategy),), param_versions=(self.store.version,) * 2,
+                                   verdict=verdict, cones_struck=0, peak_beta_deg=0.0,   # the fake has no sideslip
+                                   peak_a_y_g=self.peak_a_y_mps2 / GRAVITY_MPS2)
+            self.plant_pub.event(p.Severity.INFO if completed else p.Severity.WARNING, "run_end", line)
 
     def _payloads(self, params) -> tuple[p.PlantState, p.ControllerState]:
         now = time.monotonic_ns()

@@ -34,6 +34,11 @@ def fmt(v, nd: int | None = 2, *, sig: int | None = None, missing: str = MISSING
     return f"{x:.{nd}f}"
 
 
+def counted(n: int, noun: str, plural: str | None = None) -> str:
+    """``n`` and its noun in the right number: "1 cone", "2 cones" (``plural`` when not noun + "s")."""
+    return f"{n} {noun if n == 1 else plural or noun + 's'}"
+
+
 def same(a, b) -> bool:
     """Equality where NaN equals NaN (a recorded NaN replayed as NaN is the same value)."""
     if a == b:
@@ -41,4 +46,4 @@ def same(a, b) -> bool:
     return isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b)
 
 
-__all__ = ["MISSING", "fmt", "same"]
+__all__ = ["MISSING", "counted", "fmt", "same"]

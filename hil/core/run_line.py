@@ -15,7 +15,7 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 
-from hil.core.numbers import MISSING, fmt
+from hil.core.numbers import MISSING, counted, fmt
 from hil.core.types import Strategy
 
 # Named groups are the fields, as text; fullmatch a whole line.
@@ -44,7 +44,7 @@ def format_run_line(*, run_id: int, manoeuvre: str, speed_kmh: float, mu: float,
         first, last = param_versions
         version = str(last) if first == last else f"{first}-{last}"
     return (f"run {run_id} finished: {manoeuvre} {fmt(speed_kmh, sig=4)} km/h, mu {fmt(mu, sig=3)}, {strategy}, "
-            f"param version {version}: {verdict}; {cones_struck} cone{'' if cones_struck == 1 else 's'} struck, "
+            f"param version {version}: {verdict}; {counted(cones_struck, 'cone')} struck, "
             f"peak |beta| {fmt(peak_beta_deg, 2)} deg, peak |a_y| {fmt(peak_a_y_g, 2)} g")
 
 

@@ -67,6 +67,7 @@ from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeR
 from hil import argtypes
 from hil.contract import load_codec
 from hil.core.codec import Codec
+from hil.core.numbers import counted
 from hil.recording import format as F
 from hil.recording import mf4
 from hil.recording.reader import MAGIC, ReadResult, RecordedMessage, RecordingReadError, Walker
@@ -232,6 +233,9 @@ def _selected_specs(specs, topics: list[str] | None):
 
 def _check_topics(topics: list[str] | None, fmt: str) -> None:
     for t in topics or ():
+        if t == F.CALIBRATION_TOPIC and fmt == "mf4":
+            raise ExportError(f"--topic {t}: an MF4 export always holds the calibration log (its own channel "
+                              "group); select /can/<MESSAGE> or /can/raw topics, or none")
         if t.startswith("/") and not t.startswith(F.FRAME_TOPIC_PREFIX):
             raise ExportError(f"--topic {t}: only /can/<MESSAGE> topics export (telemetry, logs and the "
                               "calibration log: `hil mcap cat`)")
@@ -675,7 +679,7 @@ def run(args) -> int:
         print(f"hil export: note: {note}", file=sys.stderr)
     what = f"{counts['rows']} rows x {counts['columns']} columns" if "rows" in counts else f"{counts['frames']} frames"
     if "messages" in counts:
-        what += (f", {counts['messages']} message groups ({counts['samples']} samples), "
-                 f"{counts['calibration']} calibration changes")
+        what += (f", {counted(counts['messages'], 'message group')} ({counted(counts['samples'], 'sample')}), "
+                 f"{counted(counts['calibration'], 'calibration change')}")
     print(f"hil export: {what} -> {out} ({time.perf_counter() - t:.2f} s)")
     return 0

@@ -9,7 +9,7 @@ HELP = "start the whole stack and run the main job"
 
 def add_subparser(subparsers) -> None:
     delegate(subparsers, "up", "hil_cli.stack", help=HELP,
-             description="Start the bus (vcan0 if present, else the loopback hub), the "
+             description="Start the bus (vcan0 if present, else the local bus), the "
                          "controller, the plant and the dashboard, and run the default HDLC "
                          "(90 km/h, mu 0.85, proposed) at once and in a loop. After the start-up "
                          "lines, each finished run prints one line (the text of the plant's run_end "

@@ -158,7 +158,7 @@ def test_topic_selects_frames_and_groups_and_the_summary_line(asammdf, recording
     out = tmp_path / "steer.mf4"
     assert main(["export", str(recording), "--format", "mf4", "-o", str(out), "--topic", "STEER_CMD"]) == 0
     stdout = capsys.readouterr().out
-    assert f"{CYCLES} frames, 1 message groups ({CYCLES} samples), {len(CHANGES)} calibration changes" in stdout
+    assert f"{CYCLES} frames, 1 message group ({CYCLES} samples), {len(CHANGES)} calibration changes" in stdout
     with asammdf.MDF(out) as mdf:
         assert _groups(mdf)[3:] == ["STEER_CMD", mf4.CALIBRATION_GROUP]
         assert "STEER_CMD.e2e" not in [c.name for c in mdf.groups[3].channels]  # only with --e2e
@@ -171,6 +171,11 @@ def test_topic_selects_frames_and_groups_and_the_summary_line(asammdf, recording
     assert "0 message groups" in capsys.readouterr().out
     with asammdf.MDF(out) as mdf:
         assert _groups(mdf)[3:] == [mf4.CALIBRATION_GROUP]
+    # the calibration log is always in: asking for it is refused with why, in one line, and nothing is written
+    out = tmp_path / "cal.mf4"
+    assert main(["export", str(recording), "--format", "mf4", "-o", str(out), "--topic", F.CALIBRATION_TOPIC]) == 2
+    err = capsys.readouterr().err
+    assert "always holds the calibration log" in err and len(err.strip().splitlines()) == 1 and not out.exists()
 
 
 def _with_nulls(src: Path, dst: Path, topic: str, k: int, names: tuple[str, ...]) -> Path:
