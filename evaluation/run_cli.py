@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from controller_svc.app import STRATEGIES
+from controller_svc.params.store import overrides_from_file
 from evaluation.runner import RunConfig, RunResult, run_in_process
 from evaluation.service_pair import run_service_pair
 from hil import argtypes
@@ -47,22 +48,9 @@ def summarise(result: RunResult) -> dict:
     }
 
 
-def params_from_file(path: str) -> list[tuple[str, float | int]]:
-    """The file's values that differ from the defaults, as overrides; raises ValueError (ParameterError)."""
-    from controller_svc.params.store import ParameterStore  # why: start-up time of the other commands
-
-    store = ParameterStore()
-    store.load_json(path)
-    result = store.commit()
-    if result.error:
-        raise ValueError(f"--params-file {path}: {result.error}")
-    defaults = ParameterStore().values()
-    return [(name, value) for name, value in store.values().items() if value != defaults[name]]
-
-
 def run(args) -> int:
     try:
-        params = params_from_file(args.params_file) if args.params_file else []
+        params = list(overrides_from_file(args.params_file)) if args.params_file else []
         for item in args.param:
             name, sep, value = item.partition("=")
             if not sep:

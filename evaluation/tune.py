@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from controller_svc.params.store import ParameterStore, write_text_atomic
+from controller_svc.params.store import ParameterStore, overrides_from_file, write_text_atomic
 from controller_svc.xcp.core.dcm import DcmValue, dcm_text
 from evaluation.figures import pyplot
 from evaluation.metrics import INDEX_NAMES
@@ -436,17 +436,6 @@ def write_params(values: dict[str, float], out: Path, stem: str = "best_params")
     write_text_atomic(dcm, dcm_text((DcmValue(name=s.name, value=page[s.name], unit=s.unit, description=s.description)
                                      for s in store.specs()), header="hil4ws controller parameters, tuned by hil tune"))
     return js, dcm
-
-
-def overrides_from_file(path: str | Path) -> tuple[tuple[str, float], ...]:
-    """The parameters of a store file that differ from the defaults, as `RunConfig.controller_params`."""
-    store = ParameterStore()
-    store.load_json(path)
-    result = store.commit()
-    if result.error:
-        raise ValueError(f"{path}: {result.error}")
-    defaults = ParameterStore().values()
-    return tuple(sorted((n, v) for n, v in store.values().items() if v != defaults[n]))
 
 
 def plot_convergence(study: Study, path: Path) -> None:

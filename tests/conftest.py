@@ -114,6 +114,21 @@ def assert_identical_runs(a, b) -> None:
 
 
 @pytest.fixture
+def zpair():
+    """Two connected loopback Zenoh sessions (a listener, "plant", and a connector, "dashboard") on a free port."""
+    from hil.telemetry.session import open_session  # why: zenoh only for the tests that use it
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    a = open_session("plant", listen=[ep], connect=[])
+    b = open_session("dashboard", listen=[], connect=[ep])
+    try:
+        yield a, b
+    finally:
+        b.close()
+        a.close()
+
+
+@pytest.fixture
 def codec():
     return load_codec()
 

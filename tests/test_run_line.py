@@ -11,11 +11,9 @@ import pytest
 from hil.contract import load_codec
 from hil.core.run_line import RUN_LINE, format_run_line, is_run_line
 from hil.core.types import PlantMode
-from hil.supervise import free_port
 from hil.telemetry import payloads as p
 from hil.telemetry.publisher import TelemetrySubscriber
 from hil.telemetry.run import RunClient
-from hil.telemetry.session import open_session
 from hil.telemetry.topics import EVENTS
 from plant_svc.core.manoeuvres import get_scenario
 from plant_svc.core.plant import Plant
@@ -89,17 +87,6 @@ def test_the_node_keeps_what_the_controller_said_during_the_run_only():
     assert node.run_strategies == () and node.run_param_versions is None
 
 
-@pytest.fixture
-def zpair():
-    """The plant's session (listening on a free loopback port) and a peer connected to it."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    a = open_session("plant", listen=[ep], connect=[])
-    b = open_session("dashboard", listen=[], connect=[ep])
-    try:
-        yield a, b
-    finally:
-        b.close()
-        a.close()
 
 
 def _wait(cond, what: str, timeout_s: float = 20.0):

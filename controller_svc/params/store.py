@@ -379,3 +379,16 @@ class ParameterStore:
             else:
                 self._reference = base
         return len(values)
+
+
+def overrides_from_file(path: str | Path) -> tuple[tuple[str, float | int], ...]:
+    """The parameters of a store file that differ from the defaults, sorted by name, as run overrides
+    (`RunConfig.controller_params`); raises ``ParameterError`` for a file the store refuses."""
+    store = ParameterStore()
+    store.load_json(path)
+    result = store.commit()
+    if result.error:
+        raise ParameterError(f"{path}: {result.error}")
+    defaults = ParameterStore().values()
+    return tuple(sorted((n, v) for n, v in store.values().items() if v != defaults[n]))
+

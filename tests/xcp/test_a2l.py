@@ -133,14 +133,18 @@ def test_a_second_parser_reads_every_characteristic_at_the_address_the_slave_ser
     slave.command(bytes((0xFF, 0)), 0)
     session = pya2l.import_a2l(str(a2l_file), in_memory=True, progress_bar=False, loglevel="WARN",
                                output_dir=tmp_path)
-    chars = {c.name: c for c in session.query(model.Characteristic).all()}
+    try:   # closed here: left to the garbage collector, its SQLite connection is closed from another thread
+        chars = {c.name: (c.address, c.deposit, c.lowerLimit, c.upperLimit)
+                 for c in session.query(model.Characteristic).all()}
+    finally:
+        session.close()
     assert list(chars) == [s.name for s in store.specs()]
     values = store.values()
     for s in store.specs():
-        c = chars[s.name]
-        assert (c.lowerLimit, c.upperLimit) == (pytest.approx(s.min, rel=1e-15), pytest.approx(s.max, rel=1e-15))
-        raw = slave.read(c.address, 4)
-        got = struct.unpack("<f" if c.deposit == "RL_FLOAT32" else "<i", raw)[0]
+        address, deposit, lower, upper = chars[s.name]
+        assert (lower, upper) == (pytest.approx(s.min, rel=1e-15), pytest.approx(s.max, rel=1e-15))
+        raw = slave.read(address, 4)
+        got = struct.unpack("<f" if str(deposit) == "RL_FLOAT32" else "<i", raw)[0]
         assert got == pytest.approx(values[s.name], rel=1e-6), s.name
 
 
