@@ -171,6 +171,10 @@ class Child:
                 self.proc.stdin.close()
 
     # -------------------------------------------------------------------------------------------------- stop
+    def stop_wait_s(self, default_s: float) -> float:
+        """How long `stop_all` waits for this child before SIGKILL: its `stop_timeout_s`, else `default_s`."""
+        return default_s if self.stop_timeout_s is None else self.stop_timeout_s
+
     def send_signal(self, sig: int = signal.SIGTERM) -> None:
         """Send `sig` to the child's PID, unless it has already ended (and been reaped)."""
         if self.proc.poll() is None:
@@ -247,8 +251,7 @@ def stop_all(children: Iterable[Child], sig: int = signal.SIGTERM, timeout_s: fl
         child.send_signal(sig)
     killed = []
     for child in newest_first:
-        wait_s = timeout_s if child.stop_timeout_s is None else child.stop_timeout_s
-        if child.wait(wait_s) is None:
+        if child.wait(child.stop_wait_s(timeout_s)) is None:
             killed.append(child)
         child.reap(0)
     return killed

@@ -295,9 +295,8 @@ class _Stack:
             self.handle.close()
         killed += supervise.stop_all(self.hub, timeout_s=SERVICE_STOP_S)
         for child in killed:
-            wait_s = child.stop_timeout_s or SERVICE_STOP_S
-            self.console.err(f"hil up: the {child.name} did not stop within {wait_s:g} s and was killed; its last "
-                             f"lines:\n{child.tail(40)}")
+            self.console.err(f"hil up: the {child.name} did not stop within {child.stop_wait_s(SERVICE_STOP_S):g} s "
+                             f"and was killed; its last lines:\n{child.tail(40)}")
 
 
 def run(args) -> int:

@@ -66,10 +66,12 @@ class XcpOptions:
             raise ValueError("queue_frames must be positive")
 
 
-def controller_a2l(options: XcpOptions | None = None, asap2_version: str = DEFAULT_ASAP2_VERSION) -> str:
-    """The A2L of the slave that ``options`` configure: ``hil a2l`` writes it, GET_ID type 4 serves it."""
+def controller_a2l(options: XcpOptions | None = None, asap2_version: str = DEFAULT_ASAP2_VERSION, *,
+                   memory: MemoryMap | None = None) -> str:
+    """The A2L of the slave that ``options`` configure: ``hil a2l`` writes it, GET_ID type 4 serves it (with the
+    endpoint's own ``memory`` map)."""
     opts = options or XcpOptions()
-    return a2l_text(MemoryMap(parameter_specs()), can_id_master=opts.cmd_id, can_id_slave=opts.res_id,
+    return a2l_text(memory or MemoryMap(parameter_specs()), can_id_master=opts.cmd_id, can_id_slave=opts.res_id,
                     bitrate_bps=opts.bitrate_bps, asap2_version=asap2_version)
 
 
@@ -87,7 +89,8 @@ class XcpEndpoint:
         self.param_dir = Path(param_dir) if param_dir is not None else None
         self._spare_store = ParameterStore()    # served when a node has no store: writes reach no controller
         self.slave = XcpSlave(self.memory, self._spare_store, SlaveConfig(daq=daq, cmd_can_id=self.options.cmd_id),
-                              measurement=self._measurement, a2l=lambda: controller_a2l(self.options).encode(),
+                              measurement=self._measurement,
+                              a2l=lambda: controller_a2l(self.options, memory=self.memory).encode(),
                               store_calibration=self._store_calibration if self.param_dir is not None else None,
                               on_reference_change=self._reference_changed)
         self.on_calibration: Callable[[str, dict], None] | None = None   # the calibration log (telemetry's)
